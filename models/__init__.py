@@ -1,0 +1,6 @@
+"""CasADi model builders, one module per physical component (DESIGN.md section 2).
+
+Each builder is a pure function from a frozen parameter object to a
+:class:`lapcam.models.base.ComponentModel`; the same object feeds the native CasADi
+integrator and the FMU export, so a model exists once.
+"""

@@ -1,0 +1,135 @@
+"""Tissue parameters: the paper's Table I, fitted parameter files, and the chain for a load.
+
+Units (DESIGN.md section 1): Table I prints E_i in kN/m and eta_i with the unit "(s)"; the
+project reads eta_i in kN*s/m, so the retardation time is ``tau_i = eta_i / E_i``. Inside the
+project everything is SI: E in N/m, eta in N*s/m, tau in s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lapcam.pipeline.errors import DataError, ParameterError
+
+#: Cross-section of the paper's creep specimens, 20 mm x 20 mm [m^2] (DESIGN.md section 1).
+SPECIMEN_AREA_M2 = 4.0e-4
+
+#: How eta in Table I is read: "kNs_per_m" (the project's reading) or "tau_s" (eta printed in
+#: seconds is itself the retardation time; kept only for sensitivity analysis).
+ETA_READINGS = ("kNs_per_m", "tau_s")
+
+
+@dataclass(frozen=True)
+class VoigtChain:
+    """Kelvin-Voigt elements in series (Fig. 1c); element i has spring E_i and dashpot eta_i.
+
+    Creep under a force step F (Eq. 1, typo corrected):
+    ``d(t) = sum_i F / E_i * (1 - exp(-E_i t / eta_i))``.
+    """
+
+    stiffness_N_per_m: tuple[float, ...]
+    viscosity_Ns_per_m: tuple[float, ...]
+
+    def __post_init__(self):
+        E, eta = tuple(map(float, self.stiffness_N_per_m)), tuple(map(float, self.viscosity_Ns_per_m))
+        object.__setattr__(self, "stiffness_N_per_m", E)
+        object.__setattr__(self, "viscosity_Ns_per_m", eta)
+        if len(E) != len(eta) or not E:
+            raise ParameterError(f"VoigtChain needs as many stiffnesses as viscosities (>= 1), "
+                                 f"got {len(E)} and {len(eta)}")
+        for name, values in (("stiffness_N_per_m", E), ("viscosity_Ns_per_m", eta)):
+            for i, value in enumerate(values, start=1):
+                if not (math.isfinite(value) and value > 0):
+                    raise ParameterError(f"VoigtChain.{name}[{i}] must be finite and > 0, got {value}")
+
+    @property
+    def n_elements(self) -> int:
+        return len(self.stiffness_N_per_m)
+
+    @property
+    def retardation_time_s(self) -> tuple[float, ...]:
+        return tuple(eta / E for E, eta in zip(self.stiffness_N_per_m, self.viscosity_Ns_per_m))
+
+    @property
+    def static_compliance_m_per_N(self) -> float:
+        return sum(1.0 / E for E in self.stiffness_N_per_m)
+
+    def creep_m(self, force_N: float, time_s) -> np.ndarray:
+        """Closed-form creep displacement [m] under a constant force step at t = 0 (Eq. 1)."""
+        t = np.asarray(time_s, dtype=float)
+        return sum(force_N / E * (1.0 - np.exp(-t / tau))
+                   for E, tau in zip(self.stiffness_N_per_m, self.retardation_time_s))
+
+    def sorted_by_retardation(self) -> "VoigtChain":
+        order = np.argsort(self.retardation_time_s, kind="stable")
+        return VoigtChain(tuple(self.stiffness_N_per_m[i] for i in order),
+                          tuple(self.viscosity_Ns_per_m[i] for i in order))
+
+    @classmethod
+    def from_tau(cls, stiffness_N_per_m, retardation_time_s) -> "VoigtChain":
+        return cls(tuple(stiffness_N_per_m),
+                   tuple(E * tau for E, tau in zip(stiffness_N_per_m, retardation_time_s)))
+
+
+def table1(eta_reading: str = "kNs_per_m") -> dict[float, VoigtChain]:
+    """Table I of the paper as {load_N: VoigtChain} in SI units."""
+    if eta_reading not in ETA_READINGS:
+        raise ParameterError(f"eta_reading must be one of {ETA_READINGS}, got {eta_reading!r}")
+    with resources.files("lapcam.models").joinpath("table1_creep_parameters.csv").open() as fh:
+        frame = pd.read_csv(fh, comment="#")
+    chains = {}
+    for _, row in frame.iterrows():
+        E = [row[f"E{i}_kN_per_m"] * 1e3 for i in range(1, 5)]
+        if eta_reading == "kNs_per_m":
+            eta = [row[f"eta{i}"] * 1e3 for i in range(1, 5)]
+        else:  # eta printed in s is the retardation time itself
+            eta = [E_i * row[f"eta{i}"] for i, E_i in enumerate(E, start=1)]
+        chains[float(row["load_N"])] = VoigtChain(tuple(E), tuple(eta))
+    return chains
+
+
+def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float, VoigtChain]:
+    """The ``n_elements`` rows of a fit stage's ``parameters.csv`` as {load_N: VoigtChain}."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError("fitted parameter file not found; run `lapcam fit` first", file=path)
+    frame = pd.read_csv(path)
+    needed = ["load_N", "n_elements"] + [f"E{i}_N_per_m" for i in range(1, n_elements + 1)] \
+        + [f"eta{i}_Ns_per_m" for i in range(1, n_elements + 1)]
+    missing = [c for c in needed if c not in frame.columns]
+    if missing:
+        raise DataError(f"missing column(s) {missing}", file=path)
+    rows = frame[frame["n_elements"] == n_elements]
+    if rows.empty:
+        raise DataError(f"no row with n_elements == {n_elements}", file=path)
+    return {float(r["load_N"]): VoigtChain(tuple(r[f"E{i}_N_per_m"] for i in range(1, n_elements + 1)),
+                                           tuple(r[f"eta{i}_Ns_per_m"] for i in range(1, n_elements + 1)))
+            for _, r in rows.iterrows()}
+
+
+def chain_for_load(load_N: float, chains: dict[float, VoigtChain]) -> VoigtChain:
+    """The chain for a nominal normal force (DESIGN.md section 1, quasi-linear viscoelasticity).
+
+    Between tabulated loads, compliance 1/E_i and retardation time tau_i are interpolated
+    linearly, element by element (elements sorted by tau first); outside the table the nearest
+    row is used only if the load is within it, otherwise this is an error (no silent clipping).
+    """
+    loads = sorted(chains)
+    if not loads[0] <= load_N <= loads[-1]:
+        raise ParameterError(f"nominal load {load_N} N is outside the parameter table's range "
+                             f"[{loads[0]}, {loads[-1]}] N")
+    sorted_chains = [chains[load].sorted_by_retardation() for load in loads]
+    n = {c.n_elements for c in sorted_chains}
+    if len(n) != 1:
+        raise ParameterError(f"parameter rows have different numbers of elements: {sorted(n)}")
+    compliance = np.array([[1.0 / E for E in c.stiffness_N_per_m] for c in sorted_chains])
+    tau = np.array([c.retardation_time_s for c in sorted_chains])
+    c_i = [np.interp(load_N, loads, compliance[:, i]) for i in range(compliance.shape[1])]
+    t_i = [np.interp(load_N, loads, tau[:, i]) for i in range(tau.shape[1])]
+    return VoigtChain.from_tau([1.0 / c for c in c_i], t_i)

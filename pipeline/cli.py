@@ -1,0 +1,56 @@
+"""The `lapcam` command-line program: one subcommand per pipeline stage.
+
+Each stage module provides ``add_arguments(parser)`` and ``run(args)``; ``run`` returns the exit
+status. Errors derived from :class:`LapcamError` are printed as one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from lapcam.pipeline.errors import LapcamError
+
+# (subcommand, module, one-line help). The order is the order of the pipeline.
+STAGES = [
+    ("make-creep-data", "lapcam.pipeline.creep_data",
+     "generate the bundled creep data set (seeded) from Table I"),
+    ("ingest", "lapcam.pipeline.ingest",
+     "validate raw creep CSV files and store them in HDF5"),
+    ("fit", "lapcam.pipeline.fit",
+     "fit 1- to 4-element Voigt chains (Eq. 1) to the creep tests of each load"),
+    ("export-fmus", "lapcam.fmus.export",
+     "export the component models and the composed plant as FMI 3.0 FMUs"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lapcam",
+        description="Tissue, capsule and magnet models of a magnetically anchored laparoscopic "
+                    "capsule camera, and the pipeline that tunes its force controller.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="STAGE", required=True)
+    for name, module_name, help_text in STAGES:
+        module = importlib.import_module(module_name)
+        stage = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(stage)
+        stage.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args._run(args) or 0)
+    except LapcamError as exc:
+        print(f"lapcam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

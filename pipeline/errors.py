@@ -1,0 +1,32 @@
+"""Domain exceptions. Messages say what was wrong, where, and what would be right."""
+
+
+class LapcamError(Exception):
+    """Base class of every error lapcam raises on purpose (the CLI prints these without a traceback)."""
+
+
+class DataError(LapcamError):
+    """Raw or stored measurement data that does not meet the documented format."""
+
+    def __init__(self, message, *, file=None, row=None, column=None):
+        where = []
+        if file is not None:
+            where.append(str(file))
+        if row is not None:
+            where.append(f"row {row}")
+        if column is not None:
+            where.append(f"column '{column}'")
+        self.file, self.row, self.column = file, row, column
+        super().__init__(f"{', '.join(where)}: {message}" if where else message)
+
+
+class ParameterError(LapcamError):
+    """A model or configuration parameter outside its valid range, or an unknown key."""
+
+
+class FitError(LapcamError):
+    """A parameter fit that could not be carried out or did not converge."""
+
+
+class FmuExportError(LapcamError):
+    """An FMU that could not be built or does not pass its own checks."""
