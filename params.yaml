@@ -3,6 +3,15 @@
 
 make_creep_data:
   seed: 20180601            # the bundled data set is a pure function of this seed and Table I
+  n_specimens: 5            # paper, Section II: five porcine specimens
+  n_repeats: 5              # paper: each test repeated 5 times
+  duration_s: 20.0          # length of each creep test
+  frame_rate_Hz: 150.0      # camera reading the dial indicator (XIMEA xiQ, 150 fps)
+  resolution_mm: 0.0254     # dial indicator division; readings are rounded to it
+  reading_noise_mm: 0.0127  # sd of white Gaussian reading noise (half a division)
+  specimen_compliance_cv: 0.20  # specimen scatter of each element's 1/E_i (mean over specimens = Table I)
+  specimen_tau_cv: 0.10     # specimen scatter of each element's tau_i (mean over specimens = Table I)
+  repeat_amplitude_cv: 0.03 # repeat-to-repeat scatter of the whole curve (mean over repeats = 1)
 
 fit:
   max_elements: 4           # chains of 1..max_elements Voigt elements are fitted per load
