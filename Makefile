@@ -24,7 +24,8 @@ $(RAW)/.complete: $(STAMP) params.yaml
 	$(BIN)/lapcam make-creep-data --out $(RAW)
 	touch $@
 
-$(STORE): $(RAW)/.complete
+# Reingest when any raw file changes (a user's own CSV dropped into the folder included).
+$(STORE): $(RAW)/.complete $(wildcard $(RAW)/*.csv)
 	$(BIN)/lapcam ingest --raw $(RAW) --out $@
 
 $(FIT)/parameters.csv: $(STORE) params.yaml

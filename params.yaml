@@ -15,6 +15,13 @@ make_creep_data:
 
 fit:
   max_elements: 4           # chains of 1..max_elements Voigt elements are fitted per load
+  tau_start_min_s: 0.005    # log-spaced grid of starting retardation times [s]: from ...
+  tau_start_max_s: 50.0     # ... to, with
+  n_tau_starts: 10          # this many grid points; every n-combination is screened
+  n_refined_starts: 3       # best screened starts refined by Levenberg-Marquardt
+  max_iterations: 200       # Levenberg-Marquardt iterations per start and step
+  confidence_level: 0.95    # of the Wald intervals in parameters.csv
+  min_tests_per_load: 2     # a load with fewer tests (repeats) is a data error
 
 export_fmus:
   nominal_load_N: 2.0       # tissue parameters are taken at this normal force (DESIGN.md 1)
