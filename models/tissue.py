@@ -1,0 +1,466 @@
+"""Abdominal-wall tissue under the capsule: a viscoelastic Winkler bed (DESIGN.md 2.2, Eqs. 2-4).
+
+Physics
+-------
+The capsule is a rigid cylinder (radius r, length L) with its axis horizontal, pushed up into
+the wall by its indentation ``delta`` [m]. The coordinate s [m] runs across the capsule from its
+axis, positive in the direction of motion (+s). The capsule's top profile is::
+
+    z_c(s) = delta - (r - sqrt(r^2 - s^2))        for |s| < r   (nothing below the capsule else)
+
+Every surface point of the wall carries the creep chain of Section II (Eq. 1, four Kelvin-Voigt
+elements in series) with per-area coefficients ``k_i = E_i / A0`` [Pa/m] and ``c_i = eta_i / A0``
+[Pa.s/m], A0 the creep specimens' cross-section (``SPECIMEN_AREA_M2``). All elements carry the
+local contact pressure p(s) [Pa]; the surface deflection is ``w = sum_i u_i`` [m].
+
+In the capsule's frame, sliding at v [m/s] relative to the tissue, the tissue streams backwards::
+
+    du_i/dt = v du_i/ds + (p - k_i u_i) / c_i,        u_i = 0 far ahead (undisturbed tissue).
+
+The series-Voigt chain has no instantaneous spring, so contact is a stiff penalty layer in
+series with the bed (an explicit ODE, no algebraic loop)::
+
+    p = k_pen * smooth_max(z_c - w, 0),     k_pen = penalty_factor / sum_i(1/k_i).
+
+Method of lines (finite volumes): ``n_cells`` uniform cells of width h = 2r/n_cells on [-r, r],
+the only place the capsule can touch, and ``n_outer_cells`` cells growing geometrically on each
+side out to [-S, S] (they carry the undisturbed tissue ahead and the recovery behind). Transport
+is upwind with the flux splitting ``v = v+ + v-``, ``v+- = (v +- sqrt(v^2 + v_0^2)) / 2`` (v_0 =
+1 nm/s), so both signs of v work::
+
+    du_j/dt = [v+ (uR_{j+1/2} - uR_{j-1/2}) + v- (uL_{j+1/2} - uL_{j-1/2})] / dx_j
+              + (p_j - k u_j) / c
+
+with face values from the upwind side only: second-order upwind (MUSCL kappa = -1, the upwind
+cell extrapolated linearly from the next upwind cell; ``upwind_order = 1`` takes the upwind cell
+itself). Ghost cells beyond both ends hold u = 0 (the inflow end is "far ahead"; the outflow
+end's ghosts never enter). Each cell compares its mean deflection with the cell mean of z_c
+(exact integral of the circle), and F_n, F_p use the cell integrals of p and dz_c/ds: the scheme
+is second order in h where the fields are smooth (measured 3x-5x error reduction per halving).
+
+Outputs (summed over the pan slices; each slice has length L / n_slices)
+    normal force   ``F_n = L * int p ds``                      (Eq. 4, y)
+    pressure drag  ``F_p = -L * int p dz_c/ds ds``             (Eq. 4, x; > 0 against +s motion)
+    friction       ``F_f = mu(v) F_n``, Brown-McPhee smooth Coulomb/Stribeck law with the
+                   paper's FE coefficients mu_s = 0.1, mu_d = 0.075
+    fluid shear    ``F_s = L int tau cos(theta) r dtheta``, ``tau = mu_f v cos(theta) / h_f``
+                   (Eq. 3), over the contact arc [-theta_B, theta_F]
+    total          ``F_x = F_p + F_f + F_s``;  pan torque ``T = sum_slices l * F_x(slice)``
+    contact edges  s_F (the +s edge), s_B (the -s edge), where ``z_c - w`` crosses 0 (the open
+                   gap extrapolated linearly from outside the contact), mean over the slices;
+                   ``theta_F = asin(s_F/r)``, ``theta_B = asin(-s_B/r)``, arc
+                   ``r (theta_F + theta_B)`` (what the ribbon potentiometers measure).
+
+Pan: ``n_slices`` slices at the midpoints of [-L/2, L/2]; the slice at axial position l moves
+across the capsule at ``v + omega * l`` and is its own bed. ``n_slices = 1`` is linear motion.
+
+States are the element deflections in mm (``tissue.u1[3]`` or ``tissue.slice2.u1[3]``), so that
+an importer's absolute tolerance derived from nominal 1 is right (0.1 mm to 1 mm at 1-5 N).
+
+Limits of the model: the bed is local (no lateral coupling) and truncated at |s| = S, so residual
+deflection further than S behind the capsule is forgotten when the motion reverses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import brentq
+
+from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain, table1
+from lapcam.pipeline.errors import ParameterError
+
+#: Speed [m/s] that smooths the upwind flux splitting at v = 0 (v+ >= 0 >= v- for every v, so
+#: the split stays dissipative). At rest it leaves a numerical dissipation of rate ~v_0/h ~ 2e-6
+#: 1/s, far below the slowest element's relaxation rate k_4/c_4 ~ 0.1 1/s, so the static state
+#: is unaffected; the right-hand side is Lipschitz in v and smooth for |v| >> v_0.
+UPWIND_SMOOTHING_M_PER_S = 1e-9
+
+#: Range declared for the force outputs [N] (FMI min/max; far above any contact force here).
+F_MAX_N = 1e4
+
+#: Length scale of the state scaling: states are element deflections in mm.
+STATE_SCALE_M = 1e-3
+
+
+def _default_chain() -> VoigtChain:
+    # The Table I row of the project's nominal normal force (params.yaml export_fmus: 2 N).
+    return table1()[2.0]
+
+
+@dataclass(frozen=True)
+class TissueParams:
+    """Parameters of the tissue bed under the capsule (SI units; DESIGN.md 2.2).
+
+    ``chain`` is the specimen chain (E_i [N/m], eta_i [N.s/m] as fitted on the 20 mm x 20 mm
+    specimens); the bed uses ``k_i = E_i / A0``, ``c_i = eta_i / A0``. ``penalty_factor`` is the
+    contact penalty stiffness over the bed's static stiffness ``1 / sum_i(1/k_i)``; the penalty
+    layer's compliance adds ``1 / penalty_factor`` to the bed's static compliance.
+
+    Grid: ``n_cells`` uniform cells on [-r, r] (the default 60, h = 0.42 mm, keeps the depth for a
+    given normal force within 1 % and the pressure drag within 2.6 % of the steady solver for
+    1-5 N and 10-100 mm/s), plus ``n_outer_cells`` growing cells on each side out to
+    ``half_width_m`` = S. ``n_slices`` pan slices (1: linear motion only). ``upwind_order`` 2
+    (default) or 1. ``friction_smoothing_speed_m_per_s`` is the speed of the static friction
+    peak; ``contact_smoothing_Pa`` the pressure over which the penalty's max(., 0) is rounded.
+    """
+
+    chain: VoigtChain = field(default_factory=_default_chain)
+    radius_m: float = 0.0125
+    length_m: float = 0.080
+    n_cells: int = 60
+    n_outer_cells: int = 4
+    half_width_m: float = 0.025
+    penalty_factor: float = 1000.0
+    mu_static: float = 0.1
+    mu_dynamic: float = 0.075
+    friction_smoothing_speed_m_per_s: float = 1e-3
+    fluid_viscosity_Pa_s: float = 1e-3
+    fluid_film_m: float = 10e-6
+    n_slices: int = 4
+    contact_smoothing_Pa: float = 1.0
+    upwind_order: int = 2
+
+    def __post_init__(self):
+        if not isinstance(self.chain, VoigtChain):
+            raise ParameterError(f"TissueParams.chain must be a VoigtChain, got "
+                                 f"{type(self.chain).__name__}")
+
+        def positive(name):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ParameterError(f"TissueParams.{name} must be finite and > 0, got {value!r}")
+
+        for name in ("radius_m", "length_m", "half_width_m", "friction_smoothing_speed_m_per_s",
+                     "fluid_film_m", "contact_smoothing_Pa"):
+            positive(name)
+        for name in ("mu_static", "mu_dynamic", "fluid_viscosity_Pa_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ParameterError(f"TissueParams.{name} must be finite and >= 0, got {value!r}")
+        if self.mu_dynamic > self.mu_static:
+            raise ParameterError(f"TissueParams.mu_dynamic ({self.mu_dynamic}) must not exceed "
+                                 f"mu_static ({self.mu_static})")
+        if not (isinstance(self.penalty_factor, (int, float)) and math.isfinite(self.penalty_factor)
+                and self.penalty_factor >= 50):
+            raise ParameterError(f"TissueParams.penalty_factor must be >= 50 (penalty stiffness "
+                                 f"over the bed's static stiffness), got {self.penalty_factor!r}")
+        for name, least in (("n_cells", 3), ("n_outer_cells", 1), ("n_slices", 1)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+                    and value >= least):
+                raise ParameterError(f"TissueParams.{name} must be an integer >= {least}, "
+                                     f"got {value!r}")
+        if self.upwind_order not in (1, 2):
+            raise ParameterError(f"TissueParams.upwind_order must be 1 or 2, got "
+                                 f"{self.upwind_order!r}")
+        if not self.half_width_m > self.radius_m:
+            raise ParameterError(f"TissueParams.half_width_m ({self.half_width_m} m) must exceed "
+                                 f"the capsule radius ({self.radius_m} m)")
+
+    # --- derived quantities (SI) -------------------------------------------------------------
+    @property
+    def k_Pa_per_m(self) -> tuple[float, ...]:
+        """Per-area element stiffnesses ``k_i = E_i / A0`` [Pa/m]."""
+        return tuple(E / SPECIMEN_AREA_M2 for E in self.chain.stiffness_N_per_m)
+
+    @property
+    def c_Pa_s_per_m(self) -> tuple[float, ...]:
+        """Per-area element viscosities ``c_i = eta_i / A0`` [Pa.s/m]."""
+        return tuple(eta / SPECIMEN_AREA_M2 for eta in self.chain.viscosity_Ns_per_m)
+
+    @property
+    def static_bed_stiffness_Pa_per_m(self) -> float:
+        return 1.0 / sum(1.0 / k for k in self.k_Pa_per_m)
+
+    @property
+    def penalty_stiffness_Pa_per_m(self) -> float:
+        return self.penalty_factor * self.static_bed_stiffness_Pa_per_m
+
+    def cell_faces_m(self) -> np.ndarray:
+        """Faces of the grid on [-S, S] [m]: ``n_cells`` uniform cells on [-r, r] (where contact
+        can occur) and ``n_outer_cells`` cells on each side in (r, S], growing geometrically from
+        the inner width (they only carry the undisturbed tissue ahead and the recovery behind)."""
+        r, S, n, n_out = self.radius_m, self.half_width_m, self.n_cells, self.n_outer_cells
+        h = 2.0 * r / n
+        inner = np.linspace(-r, r, n + 1)
+        span = S - r
+        if abs(span - n_out * h) <= 1e-12 * S:
+            widths = np.full(n_out, h)
+        else:  # h (q + q^2 + ... + q^n_out) = S - r, solved for the growth ratio q
+            def excess(q):
+                return h * sum(q ** m for m in range(1, n_out + 1)) - span
+            lo, hi = (1e-6, 1.0) if span < n_out * h else (1.0, 2.0)
+            while excess(hi) < 0:
+                hi *= 2.0
+            q = brentq(excess, lo, hi, xtol=1e-14)
+            widths = h * q ** np.arange(1, n_out + 1)
+        outer = r + np.cumsum(widths)
+        outer[-1] = S
+        return np.concatenate([-outer[::-1], inner, outer])
+
+    def cell_centres_m(self) -> np.ndarray:
+        f = self.cell_faces_m()
+        return 0.5 * (f[1:] + f[:-1])
+
+    def cell_widths_m(self) -> np.ndarray:
+        return np.diff(self.cell_faces_m())
+
+    def slice_positions_m(self) -> np.ndarray:
+        """Axial positions l [m] of the pan slices: midpoints of n equal parts of [-L/2, L/2]."""
+        n = self.n_slices
+        return -self.length_m / 2 + self.length_m / n * (np.arange(n) + 0.5)
+
+
+def _smooth_pos(x, eps):
+    """``max(x, 0)`` smoothed over |x| ~ eps: ``(x + sqrt(x^2 + eps^2)) / 2``."""
+    return 0.5 * (x + ca.sqrt(x * x + eps * eps))
+
+
+def friction_coefficient(v, mu_s, mu_d, v_t):
+    """Smooth Coulomb friction with static peak (Brown and McPhee, J. Comput. Nonlinear Dyn. 2016).
+
+    ``mu(v) = mu_d tanh(4 v/v_t) + (mu_s - mu_d) (v/v_t) / (((v/v_t)^2)/4 + 3/4)^2``: odd in v,
+    0 at v = 0, peaks at mu_s at |v| = v_t, tends to mu_d for |v| >> v_t. Works on floats and SX.
+    """
+    z = v / v_t
+    tanh = ca.tanh if isinstance(v, (ca.SX, ca.MX)) else np.tanh
+    return mu_d * tanh(4.0 * z) + (mu_s - mu_d) * z / (0.25 * z * z + 0.75) ** 2
+
+
+def _grid(params: TissueParams):
+    """Cell faces, centres, widths [m], which cells lie under the capsule, the cell means of
+    ``r - sqrt(r^2 - s^2)`` (so that ``mean z_c = delta - drop``) and the cell integrals of
+    ``dz_c/ds``."""
+    r = params.radius_m
+    faces = params.cell_faces_m()
+    s = 0.5 * (faces[1:] + faces[:-1])
+    dx = np.diff(faces)
+    # only cells lying wholly under the capsule (|s| <= r) can touch it
+    in_reach = (np.abs(faces[:-1]) <= r * (1 + 1e-12)) & (np.abs(faces[1:]) <= r * (1 + 1e-12))
+    f_cl = np.clip(faces, -r, r)
+    drop_face = r - np.sqrt(r * r - f_cl * f_cl)
+    G = 0.5 * (f_cl * np.sqrt(r * r - f_cl * f_cl) + r * r * np.arcsin(f_cl / r))
+    drop = r - np.diff(G) / dx                      # exact cell mean of the circle
+    slope_int = -np.diff(drop_face)
+    return faces, s, dx, in_reach, drop, slope_int
+
+
+def static_state(params: TissueParams, delta_m: float) -> np.ndarray:
+    """The model's states [mm] in static equilibrium at indentation ``delta_m`` (v = omega = 0).
+
+    Every dashpot has relaxed, so each element carries the cell's pressure, ``u_i = p / k_i``, and
+    the penalty layer is in series with the bed: ``p = max(mean z_c, 0) / (sum 1/k_i + 1/k_pen)``
+    (the contact smoothing of ``contact_smoothing_Pa`` is left out). Use it as a consistent start
+    (x0) instead of an indentation step into undeformed tissue, which the chain, having no
+    instantaneous spring, can only meet with the penalty stiffness (a force spike).
+    """
+    _, _, _, in_reach, drop, _ = _grid(params)
+    k = np.array(params.k_Pa_per_m)
+    p = np.where(in_reach, np.clip(delta_m - drop, 0.0, None), 0.0) \
+        / (np.sum(1.0 / k) + 1.0 / params.penalty_stiffness_Pa_per_m)
+    one_slice = np.concatenate([p / k_i for k_i in k]) / STATE_SCALE_M
+    return np.tile(one_slice, params.n_slices)
+
+
+def build_tissue(params: TissueParams | None = None) -> ComponentModel:
+    """The tissue bed under the capsule as an explicit ODE (DESIGN.md 2.2); see the module doc."""
+    params = TissueParams() if params is None else params
+    n_el = params.chain.n_elements
+    M = params.n_slices
+    r, L = params.radius_m, params.length_m
+    faces, s, dx, in_reach, drop, slope_int = _grid(params)
+    N = len(s)
+    ls = params.slice_positions_m()
+    L_slice = L / M
+    # second-order upwind (MUSCL kappa = -1) on the non-uniform grid: the face value is the
+    # upwind cell's value extrapolated linearly from the next upwind cell. Ghost cells (two at
+    # each end, the end width repeated) hold u = 0: undisturbed tissue far ahead.
+    xg = np.concatenate([[s[0] - 2 * dx[0], s[0] - dx[0]], s, [s[-1] + dx[-1], s[-1] + 2 * dx[-1]]])
+    fidx = np.arange(N + 1)                         # face f lies between cells f-1 and f
+    # v > 0: upwind cell of face f is cell f (padded index f+2), next upwind f+1 (f+3)
+    beta_R = (xg[fidx + 2] - faces) / (xg[fidx + 3] - xg[fidx + 2])
+    # v < 0: upwind cell of face f is cell f-1 (padded f+1), next upwind f-2 (padded f)
+    beta_L = (faces - xg[fidx + 1]) / (xg[fidx + 1] - xg[fidx])
+    # inputs
+    delta = ca.SX.sym("delta")
+    v = ca.SX.sym("v")
+    omega = ca.SX.sym("omega")
+    u_sym = ca.vertcat(delta, v, omega)
+    # run-time parameters
+    E = ca.SX.sym("E", n_el)
+    eta = ca.SX.sym("eta", n_el)
+    mu_s, mu_d = ca.SX.sym("mu_s"), ca.SX.sym("mu_d")
+    mu_f, h_f = ca.SX.sym("mu_f"), ca.SX.sym("h_f")
+    p_sym = ca.vertcat(E, eta, mu_s, mu_d, mu_f, h_f)
+    k = E / SPECIMEN_AREA_M2
+    c = eta / SPECIMEN_AREA_M2
+    k_static = 1.0 / ca.sum1(1.0 / k)
+    k_pen = params.penalty_factor * k_static
+    p_eps = params.contact_smoothing_Pa
+
+    x_blocks, ode_blocks = [], []
+    Fn_tot = Fp_tot = Ff_tot = Fs_tot = Fx_tot = T_tot = 0
+    sF_sum = sB_sum = 0
+    states = []
+    for m in range(M):
+        v_m = v + omega * ls[m]
+        v0 = UPWIND_SMOOTHING_M_PER_S
+        v_abs = ca.sqrt(v_m * v_m + v0 * v0)
+        v_plus, v_minus = 0.5 * (v_m + v_abs), 0.5 * (v_m - v_abs)
+        xs = ca.SX.sym(f"x{m}", N, n_el)          # scaled deflections [mm], cells x elements
+        U = xs * STATE_SCALE_M                     # [m]
+        w = ca.sum2(U)                             # surface deflection per cell [m]
+        gap_in = [None] * N
+        p_cells = []
+        for j in range(N):
+            if in_reach[j]:
+                g = delta - drop[j] - w[j]
+                gap_in[j] = g
+                p_cells.append(_smooth_pos(k_pen * g, p_eps))
+            else:
+                p_cells.append(ca.SX(0))
+        P = ca.vertcat(*p_cells)                   # contact pressure per cell [Pa]
+        Kr = ca.repmat(k.T, N, 1)
+        Cr = ca.repmat(c.T, N, 1)
+        pad = ca.vertcat(ca.SX.zeros(2, n_el), U, ca.SX.zeros(2, n_el))  # ghosts: 0 far ahead
+        if params.upwind_order == 1:
+            face_R = pad[2:N + 3, :]                 # v > 0: upwind cell is the one at +s
+            face_L = pad[1:N + 2, :]                 # v < 0: upwind cell is the one at -s
+        else:
+            bR, bL = ca.DM(beta_R), ca.DM(beta_L)
+            face_R = pad[2:N + 3, :] + (pad[2:N + 3, :] - pad[3:N + 4, :]) * ca.repmat(bR, 1, n_el)
+            face_L = pad[1:N + 2, :] + (pad[1:N + 2, :] - pad[0:N + 1, :]) * ca.repmat(bL, 1, n_el)
+        inv_dx = ca.repmat(ca.DM(1.0 / dx), 1, n_el)
+        dU = ((v_plus * (face_R[1:, :] - face_R[:-1, :])
+               + v_minus * (face_L[1:, :] - face_L[:-1, :])) * inv_dx
+              + (ca.repmat(P, 1, n_el) - U * Kr) / Cr)
+        x_blocks.append(ca.vec(xs))               # column-major: element 1 cells 1..N, then 2 ...
+        ode_blocks.append(ca.vec(dU / STATE_SCALE_M))
+        prefix = "tissue." if M == 1 else f"tissue.slice{m + 1}."
+        where = "" if M == 1 else f" of slice {m + 1} (axial position {ls[m] * 1e3:.1f} mm)"
+        for i in range(n_el):
+            for j in range(N):
+                states.append(Variable(
+                    f"{prefix}u{i + 1}[{j + 1}]", "mm",
+                    f"deflection of Voigt element {i + 1} at cell {j + 1} (s = {s[j] * 1e3:.3f} mm)"
+                    f"{where}, in mm", min=-1e3 * r * 4, max=1e3 * r * 4, start=0.0, nominal=1.0))
+
+        Fn = L_slice * ca.dot(P, ca.DM(dx))
+        Fp = -L_slice * ca.dot(P, ca.DM(slope_int))
+        # contact edges: where the gap g = z_c - w changes sign between neighbouring cells. In
+        # contact g ~ p/k_pen ~ 0, so the zero is found by extrapolating the open gap linearly
+        # from the two cells outside contact (exact for the flat surface ahead, clamped to the
+        # pair of cells that brackets the edge).
+        sF, sB = ca.SX(0), ca.SX(0)
+        reach = [j for j in range(N) if in_reach[j]]
+        for n_pair in range(len(reach) - 1):     # left to right: the last front edge wins
+            a, b = reach[n_pair], reach[n_pair + 1]
+            ga, gb = gap_in[a], gap_in[b]
+            cross = s[a] + (s[b] - s[a]) * ga / (ga - gb + 1e-300)
+            if n_pair + 2 < len(reach):
+                gc = gap_in[reach[n_pair + 2]]
+                den = gc - gb
+                extra = s[b] - gb * (s[reach[n_pair + 2]] - s[b]) / ca.if_else(den < 0, den, -1.0)
+                cross = ca.if_else(den < 0, ca.fmax(s[a], ca.fmin(s[b], extra)), cross)
+            sF = ca.if_else(ca.logic_and(ga > 0, gb <= 0), cross, sF)
+        for n_pair in reversed(range(len(reach) - 1)):  # right to left: the last back edge wins
+            a, b = reach[n_pair], reach[n_pair + 1]
+            ga, gb = gap_in[a], gap_in[b]
+            cross = s[a] + (s[b] - s[a]) * ga / (ga - gb - 1e-300)
+            if n_pair >= 1:
+                gz = gap_in[reach[n_pair - 1]]
+                den = gz - ga
+                extra = s[a] + ga * (s[a] - s[reach[n_pair - 1]]) / ca.if_else(den < 0, den, -1.0)
+                cross = ca.if_else(den < 0, ca.fmax(s[a], ca.fmin(s[b], extra)), cross)
+            sB = ca.if_else(ca.logic_and(ga <= 0, gb > 0), cross, sB)
+        # contact reaching the outermost cells under the capsule: the edge is that cell
+        g_first, g_last = gap_in[reach[0]], gap_in[reach[-1]]
+        sF = ca.if_else(g_last > 0, s[reach[-1]], sF)
+        sB = ca.if_else(g_first > 0, s[reach[0]], sB)
+        thF = ca.asin(sF / r)
+        thB = ca.asin(-sB / r)
+        Ff = friction_coefficient(v_m, mu_s, mu_d, params.friction_smoothing_speed_m_per_s) * Fn
+        # Eq. 3: L int_{-theta_B}^{theta_F} mu_f v cos^2(theta)/h_f r dtheta
+        arc_int = r * (0.5 * (thF + thB) + 0.25 * (ca.sin(2 * thF) + ca.sin(2 * thB)))
+        Fs = L_slice * mu_f * v_m / h_f * arc_int
+        Fx = Fp + Ff + Fs
+        Fn_tot += Fn
+        Fp_tot += Fp
+        Ff_tot += Ff
+        Fs_tot += Fs
+        Fx_tot += Fx
+        T_tot += ls[m] * Fx
+        sF_sum += sF
+        sB_sum += sB
+
+    sF_mean, sB_mean = sF_sum / M, sB_sum / M
+    thF, thB = ca.asin(sF_mean / r), ca.asin(-sB_mean / r)
+    y = ca.vertcat(Fn_tot, Fp_tot, Ff_tot, Fs_tot, Fx_tot, T_tot, sF_mean, sB_mean, thF, thB,
+                   r * (thF + thB))
+    x = ca.vertcat(*x_blocks)
+    ode = ca.vertcat(*ode_blocks)
+
+    inputs = (
+        Variable("tissue.delta", "m", "indentation of the capsule into the wall: capsule top "
+                 "above the undeformed wall surface", min=-r, max=r, start=0.0),
+        Variable("tissue.v", "m/s", "sliding speed of the capsule relative to the tissue, "
+                 "positive in +s", min=-1.0, max=1.0, start=0.0),
+        Variable("tissue.omega", "rad/s", "pan rate of the capsule about the wall normal",
+                 min=-20.0, max=20.0, start=0.0),
+    )
+    pars = tuple(
+        Variable(f"tissue.E{i + 1}", "N/m", f"spring stiffness E{i + 1} of Voigt element {i + 1} "
+                 f"(specimen value; per area E/A0 with A0 = {SPECIMEN_AREA_M2} m2)",
+                 min=1.0, max=1e9, start=params.chain.stiffness_N_per_m[i])
+        for i in range(n_el)) + tuple(
+        Variable(f"tissue.eta{i + 1}", "N.s/m", f"dashpot viscosity eta{i + 1} of Voigt element "
+                 f"{i + 1} (specimen value; per area eta/A0)",
+                 min=1e-3, max=1e9, start=params.chain.viscosity_Ns_per_m[i])
+        for i in range(n_el)) + (
+        Variable("tissue.mu_static", "1", "static (peak) Coulomb friction coefficient",
+                 min=0.0, max=2.0, start=params.mu_static),
+        Variable("tissue.mu_dynamic", "1", "dynamic (sliding) Coulomb friction coefficient",
+                 min=0.0, max=2.0, start=params.mu_dynamic),
+        Variable("tissue.mu_f", "Pa.s", "viscosity of the peritoneal fluid film (Eq. 3)",
+                 min=0.0, max=10.0, start=params.fluid_viscosity_Pa_s),
+        Variable("tissue.h_f", "m", "thickness of the peritoneal fluid film (Eq. 3)",
+                 min=1e-9, max=1e-2, start=params.fluid_film_m),
+    )
+    outputs = (
+        Variable("tissue.F_n", "N", "normal force of the tissue on the capsule (Eq. 4, y)",
+                 min=0.0, max=F_MAX_N),
+        Variable("tissue.F_p", "N", "pressure drag (Eq. 4, x), positive against motion in +s",
+                 min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.F_f", "N", "Coulomb friction, smoothed at v = 0, positive against "
+                 "motion in +s", min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.F_s", "N", "fluid shear of the peritoneal film (Eq. 3), positive "
+                 "against motion in +s", min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.F_x", "N", "total horizontal resisting force F_p + F_f + F_s, "
+                 "positive against motion in +s", min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.T", "N.m", "pan torque of the tissue on the capsule, sum over slices "
+                 "of l * F_x, positive against omega > 0", min=-F_MAX_N * L, max=F_MAX_N * L),
+        Variable("tissue.s_F", "m", "front (+s) contact edge, mean over pan slices",
+                 min=-r, max=r),
+        Variable("tissue.s_B", "m", "back (-s) contact edge, mean over pan slices",
+                 min=-r, max=r),
+        Variable("tissue.theta_F", "rad", "front contact angle asin(s_F/r)",
+                 min=-math.pi / 2, max=math.pi / 2),
+        Variable("tissue.theta_B", "rad", "back contact angle asin(-s_B/r)",
+                 min=-math.pi / 2, max=math.pi / 2),
+        Variable("tissue.arc", "m", "contact arc length r (theta_F + theta_B), what the ribbon "
+                 "potentiometers measure", min=-math.pi * r, max=math.pi * r),
+    )
+    return ComponentModel(
+        name="Tissue", x=x, u=u_sym, p=p_sym, ode=ode, y=y, states=tuple(states), inputs=inputs,
+        parameters=pars, outputs=outputs,
+        description="Viscoelastic Winkler bed of abdominal-wall tissue under a sliding and "
+                    "panning capsule (DESIGN.md 2.2; Eqs. 2-4 of the seed paper)",
+        metadata={"params": params, "cell_centres_m": s, "cell_widths_m": dx,
+                  "slice_positions_m": ls, "state_scale_m": STATE_SCALE_M,
+                  "state_layout": "slice-major, then element-major, then cell"},
+    )
