@@ -1,0 +1,309 @@
+"""FMI 3.0 model-exchange FMUs from :class:`ComponentModel` objects, and the `export-fmus` stage.
+
+:func:`export_fmu` turns any ComponentModel into ``<name>.fmu``:
+
+1. a CasADi ``DaeBuilder`` with one scalar per state (local, continuous), input, parameter
+   (tunable) and output, named and described as in the model; the ODE and outputs are the model's
+   own SX function, called on the builder's symbols, so the FMU evaluates exactly the equations
+   the native integrator (:func:`lapcam.models.base.simulate`) uses;
+2. ``DaeBuilder.export_fmu`` (CasADi 3.8.2, experimental) writes the C sources and
+   modelDescription.xml into a temporary build directory;
+3. the known defects of that output are repaired: the model description by
+   :mod:`lapcam.fmus.model_description`, the C wrapper by :mod:`lapcam.fmus.wrapper`;
+4. gcc compiles ``binaries/<arch>-linux/<name>.so``; the C sources stay in ``sources/``;
+5. the archive is zipped, checked with FMPy's validation, and moved into place atomically.
+
+The stage ``lapcam export-fmus --out DIR [--parameters parameters.csv] [--params params.yaml]``
+exports CreepSpecimen, Tissue, Capsule, Magnet and Plant (the builders that exist) with tissue
+parameters from the fit (at ``export_fmus.nominal_load_N``) or from Table I.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import importlib
+import inspect
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import typing
+import zipfile
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+
+from lapcam.fmus import model_description as md
+from lapcam.fmus.wrapper import patch_wrapper, strip_adjoint
+from lapcam.models.base import ComponentModel
+from lapcam.models.parameters import VoigtChain, chain_for_load, read_fitted_parameters, table1
+from lapcam.pipeline.config import load_section
+from lapcam.pipeline.errors import FmuExportError, LapcamError, ParameterError
+
+log = logging.getLogger(__name__)
+
+_CAUSALITY = {"states": ("local", "continuous"), "inputs": ("input", "continuous"),
+              "parameters": ("parameter", "tunable"), "outputs": ("output", "continuous")}
+
+
+def fmi_platform() -> tuple[str, str]:
+    """(FMI 3.0 platform tuple, shared-library suffix) of this machine, e.g. x86_64-linux, .so."""
+    machine = platform.machine().lower()
+    arch = {"x86_64": "x86_64", "amd64": "x86_64", "aarch64": "aarch64", "arm64": "aarch64",
+            "i686": "x86", "i386": "x86"}.get(machine)
+    system = {"linux": ("linux", ".so"), "darwin": ("darwin", ".dylib")}.get(sys.platform)
+    if arch is None or system is None:
+        raise FmuExportError(f"building FMU binaries on {machine}/{sys.platform} is not supported "
+                             f"(supported: x86_64 or aarch64 on Linux or macOS)")
+    return f"{arch}-{system[0]}", system[1]
+
+
+def fmi_headers_dir() -> Path:
+    """The FMI 3.0 headers (fmi3Functions.h ...) that ship with FMPy."""
+    path = Path(str(resources.files("fmpy") / "c-code"))
+    if not (path / "fmi3Functions.h").exists():
+        raise FmuExportError(f"fmi3Functions.h not found in {path}")
+    return path
+
+
+def build_dae(model: ComponentModel) -> ca.DaeBuilder:
+    """The model as a DaeBuilder: ``der(x_i) = ode_i(x, u, p)``, ``y_j = g_j(x, u, p)``."""
+    dae = ca.DaeBuilder(model.name)
+    symbols = {}
+    for group, (causality, variability) in _CAUSALITY.items():
+        symbols[group] = []
+        for var in getattr(model, group):
+            opts = {"unit": var.unit, "description": var.description}
+            if group != "outputs":
+                opts["start"] = md.input_start(var) if group == "inputs" else float(var.start)
+            for key in ("min", "max"):
+                value = getattr(var, key)
+                if value not in (float("inf"), float("-inf")):
+                    opts[key] = float(value)
+            if var.nominal is not None:
+                opts["nominal"] = float(var.nominal)
+            symbols[group].append(dae.add(var.name, causality, variability, opts))
+
+    def column(group):
+        return ca.vertcat(*symbols[group]) if symbols[group] else ca.MX(0, 1)
+
+    xdot, y = model.function()(column("states"), column("inputs"), column("parameters"))
+    for i, x in enumerate(symbols["states"]):
+        dae.eq(dae.der(x), xdot[i])
+    for j, out in enumerate(symbols["outputs"]):
+        dae.eq(out, y[j])
+    return dae
+
+
+_OPTIMISE_BELOW_BYTES = 2_000_000
+
+
+def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path) -> None:
+    compiler = os.environ.get("CC", "gcc")
+    if shutil.which(compiler) is None:
+        raise FmuExportError(f"C compiler {compiler!r} not found (set CC or install gcc)")
+    # gcc's time and memory grow faster than linearly with the size of CasADi's straight-line
+    # functions: the 1000-state tissue bed's 6 MB source takes about 60 s at -O1 and 15 s at -O0
+    # (measured on this project's 2-core machine); large sources are compiled without optimisation.
+    optimisation = "-O1" if sum(s.stat().st_size for s in sources) < _OPTIMISE_BELOW_BYTES else "-O0"
+    command = [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
+               *[str(s) for s in sources], "-o", str(library), "-lm"]
+    result = subprocess.run(command, cwd=cwd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise FmuExportError(f"compiling {library.name} failed ({' '.join(command)}):\n"
+                             f"{result.stderr[-4000:]}")
+    if result.stderr.strip():
+        log.debug("compiler messages for %s:\n%s", library.name, result.stderr)
+
+
+def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False) -> Path:
+    """Write ``out_dir/<model.name>.fmu``, an FMI 3.0 model-exchange FMU; returns its path.
+
+    ``adjoint_derivatives=False`` leaves CasADi's adjoint derivative code out (see
+    :func:`lapcam.fmus.wrapper.strip_adjoint`: it dominates the compile time of large models);
+    forward directional derivatives are always included.
+
+    Raises :class:`FmuExportError` when generation, compilation or FMPy's validation of the
+    result fails; nothing is written to ``out_dir`` then.
+    """
+    if not isinstance(model, ComponentModel):
+        raise FmuExportError(f"export_fmu needs a ComponentModel, got {type(model).__name__}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / f"{model.name}.fmu"
+    platform_tuple, suffix = fmi_platform()
+    with tempfile.TemporaryDirectory(prefix=f"lapcam-fmu-{model.name}-") as tmp:
+        build = Path(tmp) / "build"
+        build.mkdir()
+        dae = build_dae(model)
+        with contextlib.chdir(build):  # export_fmu writes into the working directory
+            files = dae.export_fmu({"no_warning": True, "with_serialization": False})
+        name = model.name
+        expected = {f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml",
+                    "modelDescription.xml"}
+        if set(files) != expected:
+            raise FmuExportError(f"{name}: CasADi generated {sorted(files)}, expected "
+                                 f"{sorted(expected)}")
+        root = md.repair((build / "modelDescription.xml").read_text(), model)
+        wrap, model_c = build / f"{name}_wrap.c", build / f"{name}.c"
+        wrapper_text = patch_wrapper(wrap.read_text(), name, md.variable_table(root),
+                                     root.get("instantiationToken"))
+        if not adjoint_derivatives:
+            model_text, wrapper_text = strip_adjoint(model_c.read_text(), wrapper_text, name)
+            model_c.write_text(model_text)
+            root.find("ModelExchange").set("providesAdjointDerivatives", "false")
+        wrap.write_text(wrapper_text)
+        (build / "modelDescription.xml").write_text(md.to_text(root))
+        library = build / f"{name}{suffix}"
+        _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build)
+
+        staged = Path(tmp) / f"{name}.fmu"
+        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.write(build / "modelDescription.xml", "modelDescription.xml")
+            for local in (f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml"):
+                archive.write(build / local, f"sources/{local}")
+            archive.write(library, f"binaries/{platform_tuple}/{name}{suffix}")
+        _validate(staged)
+        fd, partial = tempfile.mkstemp(prefix=f".{name}.", suffix=".fmu.part", dir=out_dir)
+        os.close(fd)
+        try:
+            shutil.copyfile(staged, partial)
+            os.replace(partial, target)
+        except BaseException:
+            Path(partial).unlink(missing_ok=True)
+            raise
+    return target
+
+
+def _validate(fmu: Path) -> None:
+    from fmpy.validation import validate_fmu
+    problems = validate_fmu(str(fmu))
+    if problems:
+        raise FmuExportError(f"{fmu.name} fails FMPy's validation: " + "; ".join(problems))
+
+
+# ---- the stage -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ExportFmusConfig:
+    """params.yaml section ``export_fmus``."""
+
+    nominal_load_N: float = 2.0  # tissue parameters are taken at this normal force [N]
+
+    def __post_init__(self):
+        if not (isinstance(self.nominal_load_N, (int, float)) and self.nominal_load_N > 0):
+            raise ParameterError(f"export_fmus.nominal_load_N must be a positive number of N, "
+                                 f"got {self.nominal_load_N!r}")
+
+
+#: (FMU name, module, builder): exported in this order, when the module exists.
+COMPONENTS = (
+    ("CreepSpecimen", "lapcam.models.specimen", "build_creep_specimen"),
+    ("Tissue", "lapcam.models.tissue", "build_tissue"),
+    ("Capsule", "lapcam.models.capsule", "build_capsule"),
+    ("Magnet", "lapcam.models.magnet", "build_magnet"),
+    ("Plant", "lapcam.models.plant", "build_plant"),
+)
+
+
+def tissue_chain(parameters_csv: str | Path | None, nominal_load_N: float) -> VoigtChain:
+    """The four-element chain at the nominal load: from a fit's parameters.csv, else Table I."""
+    chains = read_fitted_parameters(parameters_csv) if parameters_csv else table1()
+    return chain_for_load(nominal_load_N, chains)
+
+
+def with_chain(params, chain: VoigtChain):
+    """``params`` with every (nested) dataclass field ``chain`` holding a VoigtChain set to
+    ``chain``: how the tissue parameters reach the Tissue model and the Plant's tissue."""
+    if not dataclasses.is_dataclass(params) or isinstance(params, type):
+        return params
+    changes = {}
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if f.name == "chain" and isinstance(value, VoigtChain):
+            changes[f.name] = chain
+        else:
+            new = with_chain(value, chain)
+            if new is not value:
+                changes[f.name] = new
+    return dataclasses.replace(params, **changes) if changes else params
+
+
+def builder_arguments(fn, chain: VoigtChain) -> tuple:
+    """What a component builder is called with, found from its first parameter's annotation:
+    the chain itself (``build_creep_specimen(chain: VoigtChain)``), or the builder's parameter
+    dataclass with its defaults and the chain put in (``build_tissue(params: TissueParams)``)."""
+    parameters = list(inspect.signature(fn).parameters.values())
+    if not parameters:
+        return ()
+    hint = typing.get_type_hints(fn).get(parameters[0].name)
+    candidates = typing.get_args(hint) or (hint,)
+    if VoigtChain in candidates:
+        return (chain,)
+    for candidate in candidates:
+        if inspect.isclass(candidate) and dataclasses.is_dataclass(candidate):
+            return (with_chain(candidate(), chain),)
+    raise FmuExportError(f"{fn.__module__}.{fn.__name__}: cannot tell what to call it with "
+                         f"(first parameter annotated {hint!r}; expected VoigtChain or a "
+                         f"parameter dataclass)")
+
+
+def build_components(chain: VoigtChain) -> dict[str, ComponentModel]:
+    """{FMU name: model} of every component whose builder module exists."""
+    models = {}
+    for fmu_name, module_name, builder in COMPONENTS:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            log.warning("%s: %s does not exist yet; %s.fmu not exported", fmu_name, module_name,
+                        fmu_name)
+            continue
+        fn = getattr(module, builder, None)
+        if fn is None:
+            log.warning("%s: %s has no %s(); not exported", fmu_name, module_name, builder)
+            continue
+        model = fn(*builder_arguments(fn, chain))
+        if model.name != fmu_name:
+            raise FmuExportError(f"{module_name}.{builder}() returned a model named "
+                                 f"{model.name!r}, expected {fmu_name!r}")
+        models[fmu_name] = model
+    return models
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="folder for the .fmu files")
+    parser.add_argument("--parameters", type=Path, default=None,
+                        help="parameters.csv of `lapcam fit` (default: the paper's Table I)")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"),
+                        help="params.yaml with an export_fmus section (default: ./params.yaml)")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_section(args.params, "export_fmus", ExportFmusConfig)
+    chain = tissue_chain(args.parameters, config.nominal_load_N)
+    source = args.parameters or "Table I"
+    log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,
+             source, [round(e, 1) for e in chain.stiffness_N_per_m],
+             [round(t, 4) for t in chain.retardation_time_s])
+    for name, model in build_components(chain).items():
+        started = time.perf_counter()
+        try:
+            path = export_fmu(model, args.out)
+        except LapcamError:
+            raise
+        except Exception as exc:  # CasADi or the compiler failed in an unexpected way
+            raise FmuExportError(f"{name}: {exc}") from exc
+        print(f"{path}: {model.x.numel()} states, {model.u.numel()} inputs, "
+              f"{model.p.numel()} parameters, {model.y.numel()} outputs, exported in "
+              f"{time.perf_counter() - started:.2f} s")
+    return 0
