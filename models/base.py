@@ -106,12 +106,14 @@ class ComponentModel:
 
 
 def simulate(model: ComponentModel, t_s, u_of_t=None, p=None, x0=None,
-             rtol: float = 1e-10, atol: float = 1e-12) -> dict[str, np.ndarray]:
+             rtol: float = 1e-10, atol: float = 1e-12,
+             integrator_options: dict | None = None) -> dict[str, np.ndarray]:
     """CasADi-native integration (CVODES) on the grid ``t_s``; returns {variable name: samples}.
 
     ``u_of_t(t) -> array`` gives the inputs, held constant from each grid point to the next
     (zero-order hold, what an FMU importer does with sampled inputs). This is the reference the
-    FMUs are compared against.
+    FMUs are compared against. ``integrator_options`` are passed on to CasADi's CVODES
+    (e.g. ``{"linear_solver": "csparse"}``). A model with no states is evaluated directly.
     """
     t_s = np.asarray(t_s, dtype=float)
     p = model.p0() if p is None else np.asarray(p, dtype=float)
@@ -120,10 +122,14 @@ def simulate(model: ComponentModel, t_s, u_of_t=None, p=None, x0=None,
     U = np.zeros((nu, len(t_s)))
     if u_of_t is not None:
         U = np.column_stack([np.asarray(u_of_t(t), dtype=float).reshape(nu) for t in t_s])
-    dae = {"x": model.x, "u": model.u, "p": model.p, "ode": model.ode}
-    integrator = ca.integrator("simulate_" + model.name, "cvodes", dae, t_s[0], t_s[1:],
-                               {"abstol": atol, "reltol": rtol})
-    X = np.column_stack([x0, np.array(integrator(x0=x0, p=p, u=U[:, :-1])["xf"])])
+    if model.x.numel() == 0:
+        X = np.zeros((0, len(t_s)))
+    else:
+        dae = {"x": model.x, "u": model.u, "p": model.p, "ode": model.ode}
+        options = {"abstol": atol, "reltol": rtol, **(integrator_options or {})}
+        integrator = ca.integrator("simulate_" + model.name, "cvodes", dae, t_s[0], t_s[1:],
+                                   options)
+        X = np.column_stack([x0, np.array(integrator(x0=x0, p=p, u=U[:, :-1])["xf"])])
     Y = np.array(model.function().map(len(t_s))(X, U, np.tile(p[:, None], len(t_s)))[1])
     out = {"time": t_s}
     for rows, metas in ((X, model.states), (U, model.inputs), (Y, model.outputs)):
