@@ -211,6 +211,8 @@ COMPONENTS = (
     ("Capsule", "lapcam.models.capsule", "build_capsule"),
     ("Magnet", "lapcam.models.magnet", "build_magnet"),
     ("Plant", "lapcam.models.plant", "build_plant"),
+    # the Plant's tissue bed as its own FMU, for the co-simulation master (issue 4)
+    ("PlantTissue", "lapcam.pipeline.cosim_components", "build_plant_tissue"),
 )
 
 

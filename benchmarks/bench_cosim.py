@@ -1,0 +1,80 @@
+"""Wall time of a closed-loop-sized run: plant + 100 Hz proportional force controller on D.
+
+Three ways, same scenario (experiments/systems/plant.yaml and components.yaml: the wall
+thickens by 4 mm at 1 s, the stator moves 20 mm at 10 mm/s from 0.5 s):
+1. the master with Capsule + PlantTissue + Magnet FMUs (fmus/ must hold them: `make fmus`
+   and the PlantTissue export),
+2. the master with the single Plant FMU,
+3. CasADi-native CVODES on the composed model (lapcam.models.plant.build_plant), restarted at
+   every 10 ms sample instant with the same zero-order-hold controller, in a Python loop.
+Prints wall times, the ratios and the real-time factors.  Usage:
+    .venv/bin/python benchmarks/bench_cosim.py [--stop-time 10] [--rtol 1e-6]
+"""
+
+import argparse
+import time
+
+import casadi as ca
+import numpy as np
+
+from lapcam.models.plant import build_plant
+from lapcam.pipeline.cosim import System, run
+from lapcam.pipeline.cosim_blocks import ProportionalForceController
+
+
+def native(stop, rtol, linear_solver=None):
+    plant = build_plant()
+    ctrl = ProportionalForceController(force_input="plant.F_c")
+    dt = ctrl.sample_time_s
+    integ = ca.integrator("bench", "cvodes", {"x": plant.x, "u": plant.u, "p": plant.p,
+                                              "ode": plant.ode}, 0.0, dt,
+                          {"abstol": rtol, "reltol": rtol,  # states scaled to nominal 1
+                           **({"linear_solver": linear_solver} if linear_solver else {})})
+    out = plant.function()
+    x, p = plant.x0(), plant.p0()
+    iF = plant.index("outputs", "plant.F_c")
+    F_c = []
+    started = time.perf_counter()
+    for k in range(int(round(stop / dt))):
+        t = k * dt
+        H = 0.026 if t < 1.0 else 0.030
+        x_s = 0.01 * (min(max(t, 0.5), 2.5) - 0.5)
+        u0 = np.array([0.010, x_s, 0.0, H])
+        F = float(out(x, u0, p)[1][iF])
+        D = ctrl.step(t, {"plant.F_c": F})["controller.D"]
+        x = np.array(integ(x0=x, p=p, u=np.array([D, x_s, 0.0, H]))["xf"]).ravel()
+        F_c.append(F)
+    return time.perf_counter() - started, np.array(F_c)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--stop-time", type=float, default=10.0)
+    ap.add_argument("--rtol", type=float, default=1e-6)
+    args = ap.parse_args()
+    stop = args.stop_time
+    times, finals = {}, {}
+    for label, path, sig in (("master, 3 FMUs", "experiments/systems/components.yaml",
+                              "tissue.F_n"),
+                             ("master, Plant FMU", "experiments/systems/plant.yaml",
+                              "plant.F_c")):
+        r = run(System.from_yaml(path), stop, rtol=args.rtol, progress=False,
+                output_interval_s=0.01)
+        times[label] = r.stats["wall_time_s"]
+        finals[label] = r[sig][-1]
+        print(f"{label:20s} {times[label]:8.2f} s wall for {stop:g} s  "
+              f"(steps {r.stats['steps']}, Jacobians {r.stats['jacobians']} taking "
+              f"{r.stats['jacobian_time_s']:.2f} s, restarts {r.stats['restarts']}); "
+              f"final F_c {finals[label]:.5f} N")
+    for label, ls in (("native (lapacklu)", "lapacklu"), ("native (default)", None)):
+        t_n, F = native(stop, args.rtol, ls)
+        times[label] = t_n
+        print(f"{label:20s} {t_n:8.2f} s wall; F_c at the last instant {F[-1]:.5f} N")
+    t_native = min(v for k, v in times.items() if k.startswith("native"))
+    for label, value in times.items():
+        print(f"{label:20s} ratio to fastest native {value / t_native:6.2f}   real-time factor "
+              f"{stop / value:6.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+"""Extra component models exported for co-simulation (``lapcam export-fmus`` COMPONENTS).
+
+``PlantTissue``: the tissue bed exactly as the composed Plant uses it (the plant's mesh,
+``lapcam.models.plant.default_plant_tissue``: 40 cells on [-r, r], 2 pan slices, 100 Pa
+contact smoothing), with the chain of the export's nominal load. Connected to the Capsule and
+Magnet FMUs by the master it reproduces Plant.fmu (experiments/systems/components.yaml); the
+Tissue FMU keeps the finer default mesh (60 cells, 4 slices) for the interaction experiments.
+Variable names are the tissue's (``tissue.F_n``, ``tissue.delta`` ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from lapcam.models.base import ComponentModel
+from lapcam.models.parameters import VoigtChain
+from lapcam.models.plant import default_plant_tissue
+from lapcam.models.tissue import build_tissue
+
+
+def build_plant_tissue(chain: VoigtChain | None = None) -> ComponentModel:
+    """The Plant's tissue bed (Eqs. 2-4 on the plant's mesh) as the model "PlantTissue"."""
+    params = default_plant_tissue() if chain is None else replace(default_plant_tissue(),
+                                                                  chain=chain)
+    model = build_tissue(params)
+    return replace(model, name="PlantTissue",
+                   description="Tissue bed on the composed Plant's mesh (40 cells, 2 slices, "
+                               "100 Pa contact smoothing) for co-simulation: " + model.description)

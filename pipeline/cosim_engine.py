@@ -1,0 +1,973 @@
+"""The engine behind :func:`lapcam.pipeline.cosim.run`: FMU access, signal graph, RHS, Jacobian,
+solver loop with time events. See :mod:`lapcam.pipeline.cosim` for the method.
+
+Signals live in one float array ``sig`` (one slot per signal). Per right-hand-side call the
+*plan* (a list of batched operations in topological order) sets the FMUs' connected inputs
+from the slots and reads the FMU outputs into slots; FMU calls go straight to the FMI C
+functions through ctypes with preallocated buffers (fmpy's FMU3Model loads and instantiates
+the FMU and does the initialization; its per-call Python wrappers are bypassed in the loop).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import math
+import re
+import shutil
+import tempfile
+import time as _time
+from ctypes import POINTER, byref, c_bool, c_double, c_uint32
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.integrate import BDF
+
+from lapcam.pipeline.cosim import CosimError, CosimResult, System, _unknown
+from lapcam.pipeline.errors import ParameterError
+
+log = logging.getLogger(__name__)
+
+_DBL = POINTER(c_double)
+_STATUS = ("OK", "Warning", "Discard", "Error", "Fatal")
+
+
+def _ptr(array: np.ndarray, offset: int = 0):
+    return ctypes.cast(array.ctypes.data + 8 * offset, _DBL)
+
+
+def _vr_array(vrs) -> ctypes.Array:
+    return (c_uint32 * max(len(vrs), 1))(*vrs)
+
+
+class FmuInstance:
+    """One instantiated model-exchange FMU with fast access to its Float64 variables."""
+
+    def __init__(self, name: str, path: Path, workdir: Path):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi3 import FMU3Model
+        path = Path(path)
+        if not path.is_file():
+            raise ParameterError(f"FMU of instance {name!r} not found: {path}")
+        self.name, self.path = name, path
+        try:
+            md = read_model_description(str(path))
+        except Exception as exc:
+            raise ParameterError(f"{path}: not a readable FMU ({exc})") from exc
+        if md.fmiVersion != "3.0" or md.modelExchange is None:
+            raise ParameterError(f"{path}: instance {name!r} must be an FMI 3.0 model-exchange "
+                                 f"FMU (fmiVersion {md.fmiVersion}, model exchange "
+                                 f"{'yes' if md.modelExchange else 'no'})")
+        if md.numberOfEventIndicators:
+            raise ParameterError(f"{path}: {md.numberOfEventIndicators} event indicators; the "
+                                 f"master handles time events only (no state events)")
+        self.md = md
+        self.needs_completed_step = bool(md.modelExchange.needsCompletedIntegratorStep)
+        unzip = extract(str(path), unzipdir=str(workdir / name))
+        self.messages: list[str] = []
+        self.model = FMU3Model(guid=md.guid, unzipDirectory=unzip,
+                               modelIdentifier=md.modelExchange.modelIdentifier,
+                               instanceName=name)
+
+        def logger(_env, status, category, message):
+            text = message.decode("utf-8", "replace") if message else ""
+            self.messages.append(f"[{_STATUS[status] if 0 <= status < 5 else status}] {text}")
+            del self.messages[:-20]
+
+        self.model.instantiate(logMessage=logger)
+        self.instantiated = True
+        self.c = self.model.component
+        fn = self.model._functions
+        self._setTime = fn["fmi3SetTime"]
+        self._setX = fn["fmi3SetContinuousStates"]
+        self._getDx = fn["fmi3GetContinuousStateDerivatives"]
+        self._get = fn["fmi3GetFloat64"]
+        self._set = fn["fmi3SetFloat64"]
+        self._dd = fn.get("fmi3GetDirectionalDerivative")
+        self._completed = fn["fmi3CompletedIntegratorStep"]
+        self.variables = {v.name: v for v in md.modelVariables}
+        self.states = [d.variable.derivative for d in md.derivatives]
+        self.derivatives = [d.variable for d in md.derivatives]
+        self.nx = len(self.states)
+        self.state_index = {v.name: i for i, v in enumerate(self.states)}
+        self.output_deps = {u.variable.name: u.dependencies for u in md.outputs}
+        self.derivative_deps = {d.variable.name: d.dependencies for d in md.derivatives}
+        self.inputs = [v.name for v in md.modelVariables if v.causality == "input"]
+
+    # -- checked calls --------------------------------------------------------------------
+    def check(self, status: int, what: str, t: float | None = None) -> None:
+        if status > 1:
+            at = f" at t = {t:.6g} s" if t is not None else ""
+            messages = "; ".join(self.messages[-3:])
+            raise CosimError(f"FMU instance {self.name!r} ({self.path.name}): {what} returned "
+                             f"{_STATUS[status] if status < 5 else status}{at}"
+                             + (f": {messages}" if messages else ""))
+
+    def unit(self, name: str) -> str:
+        v = self.variables[name]
+        if v.unit:
+            return v.unit
+        if v.declaredType is not None and getattr(v.declaredType, "unit", None):
+            return v.declaredType.unit
+        return ""
+
+    def nominals(self) -> np.ndarray:
+        out = []
+        for v in self.states:
+            nominal = v.nominal
+            if nominal is None and v.declaredType is not None:
+                nominal = getattr(v.declaredType, "nominal", None)
+            out.append(abs(float(nominal)) if nominal not in (None, 0) else 1.0)
+        return np.array(out, dtype=float)
+
+    def initialize(self, start_values: dict[str, float], t0: float, tol: float) -> np.ndarray:
+        """Instantiate -> initialization mode (start values) -> continuous-time mode; x0."""
+        m = self.model
+        x_overrides = {}
+        m.enterInitializationMode(tolerance=tol, startTime=t0)
+        for name, value in start_values.items():
+            v = self.variables[name]
+            if name in self.state_index:
+                x_overrides[self.state_index[name]] = float(value)
+                continue
+            if v.type != "Float64":
+                raise ParameterError(f"start value for {self.name}:{name}: only Float64 "
+                                     f"variables are supported, it is {v.type}")
+            if v.causality not in ("parameter", "input") and v.initial not in ("exact", "approx"):
+                raise ParameterError(f"start value for {name!r}: a {v.causality} variable "
+                                     f"(initial={v.initial}) cannot be set")
+            vr = _vr_array([v.valueReference])
+            value_buf = (c_double * 1)(float(value))
+            self.check(self._set(self.c, vr, 1, value_buf, 1), f"setting {name} = {value}")
+        try:
+            m.exitInitializationMode()
+            while True:
+                discrete_needed, terminate, *_ = m.updateDiscreteStates()
+                if not discrete_needed or terminate:
+                    break
+            m.enterContinuousTimeMode()
+        except Exception as exc:
+            raise CosimError(f"FMU instance {self.name!r}: initialization failed ({exc}); "
+                             f"{'; '.join(self.messages[-3:])}") from exc
+        x0 = np.zeros(self.nx)
+        if self.nx:
+            self.check(self.model._functions["fmi3GetContinuousStates"](
+                self.c, _ptr(x0), self.nx), "fmi3GetContinuousStates")
+        for i, value in x_overrides.items():
+            x0[i] = value
+        return x0
+
+    def free(self) -> None:
+        if getattr(self, "instantiated", False):
+            try:
+                self.model.terminate()
+            except Exception:  # an FMU in error state may refuse; free it anyway
+                pass
+            self.model.freeInstance()
+            self.instantiated = False
+
+
+class _Op:
+    """A batched FMU access: set inputs from slots (``set``) or get variables into slots."""
+
+    __slots__ = ("kind", "fmu", "vrs", "n", "buf", "ptr", "slots", "W", "const")
+
+    def __init__(self, kind, fmu, vrs, slots, W=None, const=None):
+        self.kind, self.fmu = kind, fmu
+        self.vrs, self.n = _vr_array(vrs), len(vrs)
+        self.buf = np.zeros(max(len(vrs), 1))
+        self.ptr = _ptr(self.buf)
+        self.slots = np.asarray(slots, dtype=int)
+        self.W, self.const = W, const
+
+
+_TERM = re.compile(r"\s*([+-])?\s*([^+\-\s][^+\-]*?)\s*(?=[+-]|$)")
+
+
+def parse_linear(expression: str) -> list[tuple[float, str | None]]:
+    """``"a + 2*b - 0.016"`` -> [(1, "a"), (2, "b"), (-0.016, None)]. Signal names may not
+    contain + or -; a term is ``name``, ``number``, ``number*name`` or ``name*number``."""
+    text = expression.strip()
+    if not text:
+        raise ParameterError("empty connection source")
+    # split on + and - that are not part of a number's exponent (1e-3)
+    tokens = re.split(r"(?<![eE])(?<![eE]\d)\s*([+-])\s*", text)
+    terms, sign = [], 1.0
+    if tokens and tokens[0] == "":
+        tokens = tokens[1:]
+    else:
+        tokens = ["+"] + tokens
+    for i in range(0, len(tokens), 2):
+        if i + 1 >= len(tokens) or not tokens[i + 1].strip():
+            raise ParameterError(f"connection source {expression!r}: dangling {tokens[i]!r}")
+        sign = -1.0 if tokens[i] == "-" else 1.0
+        term = tokens[i + 1].strip()
+        parts = [p.strip() for p in term.split("*")]
+        coef, name = sign, None
+        for part in parts:
+            try:
+                coef *= float(part)
+            except ValueError:
+                if name is not None:
+                    raise ParameterError(f"connection source {expression!r}: term {term!r} "
+                                         f"multiplies two signals (only linear combinations)")
+                name = part
+        terms.append((coef, name))
+    return terms
+
+
+class Master:
+    """Builds the plan of a :class:`System` and integrates it (used by ``cosim.run``)."""
+
+    def __init__(self, system: System, rtol: float = 1e-6):
+        if not isinstance(system, System):
+            raise ParameterError(f"run() needs a System, got {type(system).__name__}")
+        if not system.fmus:
+            raise ParameterError("the system has no FMUs")
+        self.system, self.rtol = system, rtol
+        self.workdir = Path(tempfile.mkdtemp(prefix="lapcam-cosim-"))
+        self.fmus: dict[str, FmuInstance] = {}
+        try:
+            for name, path in system.fmus.items():
+                if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", name):
+                    raise ParameterError(f"FMU instance name {name!r} must be an identifier")
+                self.fmus[name] = FmuInstance(name, Path(path), self.workdir)
+            self._build()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for f in self.fmus.values():
+            f.free()
+        self.fmus = {}
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+    # -- names --------------------------------------------------------------------------
+    def _fmu_variable(self, name: str):
+        """(instance, variable name) of an FMU signal, or None."""
+        owners = [i for i, f in self.fmus.items() if name in f.variables]
+        if len(owners) == 1:
+            return owners[0], name
+        if len(owners) > 1:
+            raise ParameterError(f"signal {name!r} is a variable of FMU instances "
+                                 f"{owners}; write it as '<instance>.{name}'")
+        head, _, rest = name.partition(".")
+        if head in self.fmus and rest in self.fmus[head].variables:
+            return head, rest
+        return None
+
+    def _known_names(self) -> list[str]:
+        names = [n for f in self.fmus.values() for n in f.variables if n != "time"]
+        names += [o for b in self.system.blocks for o in b.outputs]
+        names += list(self.system.inputs)
+        return names
+
+    def _slot(self, name: str, *, create_external: bool = False) -> int:
+        if name in self.slot_of:
+            return self.slot_of[name]
+        if create_external or self._fmu_variable(name) is not None:
+            return self._new_slot(name)
+        raise ParameterError(_unknown("signal", name, self._known_names()))
+
+    def _new_slot(self, name: str) -> int:
+        self.slot_of[name] = len(self.slot_names)
+        self.slot_names.append(name)
+        return self.slot_of[name]
+
+    # -- the signal graph and the plan -----------------------------------------------------
+    def _build(self) -> None:
+        system = self.system
+        self.slot_of: dict[str, int] = {}
+        self.slot_names: list[str] = []
+        # blocks
+        names = set()
+        for b in system.blocks:
+            for attr in ("name", "sample_time_s", "inputs", "outputs", "reset", "step"):
+                if not hasattr(b, attr):
+                    raise ParameterError(f"block {b!r} has no attribute {attr!r} (see "
+                                         f"DiscreteBlock)")
+            if b.name in names:
+                raise ParameterError(f"two blocks are named {b.name!r}")
+            names.add(b.name)
+            if b.name in self.fmus:
+                raise ParameterError(f"block {b.name!r} has the name of an FMU instance")
+            if not (isinstance(b.sample_time_s, (int, float)) and b.sample_time_s > 0
+                    and math.isfinite(b.sample_time_s)):
+                raise ParameterError(f"block {b.name!r}: sample_time_s must be > 0 s, got "
+                                     f"{b.sample_time_s!r}")
+            for o in b.outputs:
+                if not o.startswith(b.name + "."):
+                    raise ParameterError(f"block {b.name!r}: output {o!r} must be named "
+                                         f"'{b.name}.<signal>'")
+                if self._fmu_variable(o) is not None or o in self.slot_of:
+                    raise ParameterError(f"block output {o!r} clashes with another signal")
+                self._new_slot(o)
+        self.block_output_slots = {o for b in system.blocks for o in b.outputs}
+
+        # targets: FMU inputs driven by connections or external functions
+        self.drive: dict[tuple[str, str], list[tuple[float, int | None]]] = {}
+        self.external: list[tuple[int, Callable]] = []
+        targets_seen = {}
+        for name, fn in system.inputs.items():
+            if not callable(fn):
+                raise ParameterError(f"external input {name!r} must be a function of time")
+            target = self._fmu_variable(name)
+            if target is None:
+                if name in self.slot_of:
+                    raise ParameterError(f"external input {name!r} clashes with a block output")
+                self.external.append((self._slot(name, create_external=True), fn))
+            else:
+                self._check_input(target, name, "external input")
+                slot = self._new_slot(f"__external__:{name}")
+                self.external.append((slot, fn))
+                self.drive[target] = [(1.0, slot)]
+                targets_seen[target] = f"external input {name!r}"
+        for pair in system.connections:
+            if not (isinstance(pair, (tuple, list)) and len(pair) == 2
+                    and all(isinstance(s, str) for s in pair)):
+                raise ParameterError(f"a connection must be (source, target) strings, got "
+                                     f"{pair!r}")
+            source, target_name = pair
+            target = self._fmu_variable(target_name)
+            if target is None:
+                raise ParameterError("connection target: " + _unknown(
+                    "FMU input", target_name,
+                    [n for f in self.fmus.values() for n in f.inputs]))
+            self._check_input(target, target_name, "connection target")
+            if target in targets_seen:
+                raise ParameterError(f"FMU input {target_name!r} is driven twice (by "
+                                     f"{targets_seen[target]} and by {source!r})")
+            targets_seen[target] = f"connection from {source!r}"
+            terms = []
+            for coef, name in parse_linear(source):
+                if name is None:
+                    terms.append((coef, None))
+                    continue
+                try:
+                    terms.append((coef, self._slot(name)))
+                except ParameterError as exc:
+                    raise ParameterError(f"connection {source!r} -> {target_name!r}: "
+                                         f"{exc}") from None
+            self.drive[target] = terms
+
+        # every FMU variable that has a slot and is not a driven input is read from its FMU
+        target_slots = {}
+        for (inst, var) in self.drive:
+            target_slots[(inst, var)] = self._slot_for_var(inst, var)
+        self.target_slots = target_slots
+        # block inputs must resolve
+        for b in system.blocks:
+            for name in b.inputs:
+                try:
+                    self._slot(name)
+                except ParameterError as exc:
+                    raise ParameterError(f"block {b.name!r} input: {exc}") from None
+        self._order_blocks()
+
+    def _slot_for_var(self, inst: str, var: str) -> int:
+        for name in (var, f"{inst}.{var}"):
+            if name in self.slot_of and self._fmu_variable(name) == (inst, var):
+                return self.slot_of[name]
+        owners = [i for i, f in self.fmus.items() if var in f.variables]
+        return self._new_slot(var if len(owners) == 1 else f"{inst}.{var}")
+
+    def _check_input(self, target, name, what) -> None:
+        inst, var = target
+        v = self.fmus[inst].variables[var]
+        if v.causality != "input":
+            raise ParameterError(f"{what} {name!r} is not an FMU input (causality "
+                                 f"{v.causality}); inputs of {inst!r}: "
+                                 f"{', '.join(self.fmus[inst].inputs)}")
+
+    def _var_of_slot(self, slot: int):
+        name = self.slot_names[slot]
+        if name.startswith("__external__:") or name in self.block_output_slots:
+            return None
+        return self._fmu_variable(name)
+
+    def _deps_of(self, slot: int) -> list[int]:
+        """Slots that must be computed before ``slot`` within one evaluation."""
+        var = self._var_of_slot(slot)
+        if var is None:
+            return []
+        inst, name = var
+        if var in self.drive:
+            return [s for _, s in self.drive[var] if s is not None]
+        f = self.fmus[inst]
+        if name in f.state_index:
+            return []
+        v = f.variables[name]
+        if name in f.output_deps and f.output_deps[name] is not None:
+            dep_names = [d.name for d in f.output_deps[name]]
+        elif v.causality in ("parameter", "independent") or v.variability in ("constant",
+                                                                               "fixed", "tunable"):
+            dep_names = []
+        else:  # unknown dependencies: all inputs of this FMU
+            dep_names = f.inputs
+        return [self.target_slots[(inst, d)] for d in dep_names if (inst, d) in self.drive]
+
+    def _levels(self, slots: set[int]) -> dict[int, int]:
+        level: dict[int, int] = {}
+        state: dict[int, int] = {}  # 1 visiting, 2 done
+
+        def visit(s, path):
+            if state.get(s) == 2:
+                return level[s]
+            if state.get(s) == 1:
+                cycle = path[path.index(s):] + [s]
+                raise ParameterError("algebraic loop (direct feedthrough cycle) through the "
+                                     "signals " + " -> ".join(self.slot_names[c] for c in cycle))
+            state[s] = 1
+            deps = self._deps_of(s)
+            level[s] = 1 + max((visit(d, path + [s]) for d in deps), default=-1)
+            state[s] = 2
+            return level[s]
+
+        for s in sorted(slots):
+            visit(s, [])
+        return level
+
+    def _ops_for(self, slots: set[int], level: dict[int, int], skip: set[int]) -> list[_Op]:
+        ops = []
+        for lv in sorted({level[s] for s in slots}):
+            here = [s for s in slots if level[s] == lv and s not in skip]
+            for inst in self.fmus:
+                f = self.fmus[inst]
+                sets = [s for s in here if (v := self._var_of_slot(s)) is not None
+                        and v[0] == inst and v in self.drive]
+                gets = [s for s in here if (v := self._var_of_slot(s)) is not None
+                        and v[0] == inst and v not in self.drive]
+                if sets:
+                    vrs = [f.variables[self._var_of_slot(s)[1]].valueReference for s in sets]
+                    W = np.zeros((len(sets), self.n_slots))
+                    const = np.zeros(len(sets))
+                    for r, s in enumerate(sets):
+                        for coef, src in self.drive[self._var_of_slot(s)]:
+                            if src is None:
+                                const[r] += coef
+                            else:
+                                W[r, src] += coef
+                    ops.append(_Op("set", f, vrs, sets, W, const))
+                if gets:
+                    vrs = [f.variables[self._var_of_slot(s)[1]].valueReference for s in gets]
+                    ops.append(_Op("get", f, vrs, gets))
+        return ops
+
+    def _plan(self) -> None:
+        # slots needed by the derivatives: every driven input and (transitively) its sources
+        needed: set[int] = set()
+        stack = list(self.target_slots.values())
+        while stack:
+            s = stack.pop()
+            if s in needed:
+                continue
+            needed.add(s)
+            stack.extend(self._deps_of(s))
+        self.n_slots = len(self.slot_names)
+        level = self._levels(needed)
+        self.rhs_slots = needed
+        self.rhs_ops = self._ops_for(needed, level, skip=set())
+        self.rhs_level = level
+        self.extra_ops: list[_Op] = []
+        self.extra_slots: set[int] = set()
+
+    def _require(self, slots: list[int]) -> None:
+        """FMU variables recorded or read by blocks that the RHS plan does not compute get
+        extra read operations, evaluated only at events and output points."""
+        new = {s for s in slots if s not in self.rhs_slots and self._var_of_slot(s) is not None
+               and self._var_of_slot(s) not in self.drive}
+        if new:
+            level = self._levels(new | self.rhs_slots)
+            self.extra_slots = new
+            self.extra_ops = self._ops_for(new, level, skip=self.rhs_slots)
+
+    def _order_blocks(self) -> None:
+        """Dependency order of the blocks (a block reading another's output, directly or
+        through FMU feedthrough, steps after it); a cycle is an error."""
+        blocks = self.system.blocks
+        out_owner = {self.slot_of[o]: b.name for b in blocks for o in b.outputs}
+
+        def ancestors(slot, seen):
+            if slot in seen:
+                return seen
+            seen.add(slot)
+            for d in self._deps_of(slot):
+                ancestors(d, seen)
+            return seen
+
+        deps = {}
+        for b in blocks:
+            anc = set()
+            for name in b.inputs:
+                ancestors(self.slot_of[name], anc)
+            deps[b.name] = {out_owner[s] for s in anc if s in out_owner} - {b.name}
+        order, state = [], {}
+
+        def visit(n, path):
+            if state.get(n) == 2:
+                return
+            if state.get(n) == 1:
+                cyc = path[path.index(n):] + [n]
+                raise ParameterError("blocks read each other's outputs at the same instant "
+                                     "(a loop): " + " -> ".join(cyc))
+            state[n] = 1
+            for d in sorted(deps[n]):
+                visit(d, path + [n])
+            state[n] = 2
+            order.append(n)
+
+        for b in blocks:
+            visit(b.name, [])
+        by_name = {b.name: b for b in blocks}
+        self.blocks = [by_name[n] for n in order]
+
+    # -- evaluation ------------------------------------------------------------------------
+    def _set_states(self, t: float, x: np.ndarray) -> None:
+        np.copyto(self.xbuf, x)
+        for f, a, n in self.layout:
+            f.check(f._setTime(f.c, t), "fmi3SetTime", t)
+            if n:
+                f.check(f._setX(f.c, _ptr(self.xbuf, a), n), "fmi3SetContinuousStates", t)
+
+    def _run_ops(self, ops, t) -> None:
+        sig = self.sig
+        for op in ops:
+            f = op.fmu
+            if op.kind == "set":
+                np.dot(op.W, sig, out=op.buf)
+                op.buf += op.const
+                sig[op.slots] = op.buf[:op.n]
+                f.check(f._set(f.c, op.vrs, op.n, op.ptr, op.n), "fmi3SetFloat64", t)
+            else:
+                f.check(f._get(f.c, op.vrs, op.n, op.ptr, op.n), "fmi3GetFloat64", t)
+                sig[op.slots] = op.buf[:op.n]
+
+    def _signals(self, t: float, x: np.ndarray, extra: bool = False) -> None:
+        self._set_states(t, x)
+        te = min(t, self._t_left)  # left limit at the end of an integration interval
+        for slot, fn in self.external:
+            self.sig[slot] = fn(te)
+        self._run_ops(self.rhs_ops, t)
+        if extra and self.extra_ops:
+            self._run_ops(self.extra_ops, t)
+
+    def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
+        self.n_rhs += 1
+        self._signals(t, x)
+        for f, a, n in self.layout:
+            if n:
+                f.check(f._getDx(f.c, _ptr(self.dx, a), n),
+                        "fmi3GetContinuousStateDerivatives", t)
+        return self.dx.copy()
+
+    # -- Jacobian ----------------------------------------------------------------------------
+    def _prepare_jacobian(self) -> None:
+        """Index maps for J = A + B (I - L D)^-1 L C (module docstring of cosim)."""
+        self.u_list = list(self.drive)                     # driven inputs (inst, var)
+        u_index = {u: i for i, u in enumerate(self.u_list)}
+        # outputs used as sources of driven inputs
+        y_list = []
+        for u in self.u_list:
+            for _, s in self.drive[u]:
+                if s is not None and self._var_of_slot(s) is not None \
+                        and self._var_of_slot(s) not in self.drive:
+                    v = self._var_of_slot(s)
+                    if v not in y_list:
+                        y_list.append(v)
+        self.y_list = y_list
+        y_index = {y: i for i, y in enumerate(y_list)}
+        nu, ny = len(self.u_list), len(y_list)
+        L = np.zeros((nu, ny))
+        Lu = np.zeros((nu, nu))  # inputs copied from other driven inputs (rare)
+        for i, u in enumerate(self.u_list):
+            for coef, s in self.drive[u]:
+                if s is None:
+                    continue
+                v = self._var_of_slot(s)
+                if v is None:
+                    continue
+                if v in self.drive:
+                    Lu[i, u_index[v]] += coef
+                else:
+                    L[i, y_index[v]] += coef
+        self.L, self.Lu = L, Lu
+        self.jac_parts = []
+        for f, a, n in self.layout:
+            us = [u for u in self.u_list if u[0] == f.name]
+            ys = [y for y in y_list if y[0] == f.name]
+            knowns = [v.valueReference for v in f.states] + \
+                     [f.variables[u[1]].valueReference for u in us]
+            unknowns = [v.valueReference for v in f.derivatives] + \
+                       [f.variables[y[1]].valueReference for y in ys]
+            part = dict(fmu=f, a=a, n=n, u_idx=[u_index[u] for u in us],
+                        y_idx=[y_index[y] for y in ys], knowns=knowns,
+                        unknowns=_vr_array(unknowns), n_unknowns=len(unknowns))
+            part.update(self._coloring(f, knowns, ys))
+            self.jac_parts.append(part)
+        if any(p["fmu"]._dd is None and (p["n"] or p["u_idx"]) for p in self.jac_parts):
+            missing = [p["fmu"].name for p in self.jac_parts if p["fmu"]._dd is None]
+            raise ParameterError(f"FMU instances {missing} provide no directional derivatives")
+
+    def _colored_part(self, p, t, A_rows, A_cols, A_vals, B, C, D, known, seed) -> None:
+        f, a, n = p["fmu"], p["a"], p["n"]
+        dd, c = f._dd, f.c
+        sens = np.zeros(n)
+        sptr = _ptr(sens)
+        vals = np.zeros((n, len(p["knowns"])))
+        for g in p["groups"]:
+            f.check(dd(c, p["deriv_unknowns"], n, g["knowns"], g["nk"], g["seed"], g["nk"],
+                       sptr, n), "fmi3GetDirectionalDerivative", t)
+            vals[g["rows"], g["cols"]] = sens[g["rows"]]
+        Ak = vals[:, :n]
+        r, cc = np.nonzero(Ak)
+        A_rows.append(a + r)
+        A_cols.append(a + cc)
+        A_vals.append(Ak[r, cc])
+        if p["u_idx"]:
+            B[np.ix_(np.arange(a, a + n), p["u_idx"])] = vals[:, n:]
+        ny = p["n_out"]
+        if ny:
+            out = np.zeros((len(p["knowns"]), ny))
+            base = out.ctypes.data
+            for j, vr in enumerate(p["knowns"]):
+                known[0] = vr
+                status = dd(c, p["out_unknowns"], ny, known, 1, seed, 1,
+                            ctypes.cast(base + 8 * j * ny, _DBL), ny)
+                if status > 1:
+                    f.check(status, "fmi3GetDirectionalDerivative", t)
+            C[np.ix_(p["y_idx"], np.arange(a, a + n))] = out[:n].T
+            if p["u_idx"]:
+                D[np.ix_(p["y_idx"], p["u_idx"])] = out[n:].T
+
+    @staticmethod
+    def _coloring(f: FmuInstance, knowns: list[int], ys) -> dict:
+        """Column groups for the derivative rows from the FMU's ModelStructure: columns
+        (knowns) that share no derivative row are seeded together (Curtis-Powell-Reid), so
+        d xdot / d known takes one directional derivative per group; the output rows (dense
+        in the states, e.g. the normal force sums every cell) take one call per known with
+        only the outputs as unknowns. Empty when the structure is not declared."""
+        n, nk = f.nx, len(knowns)
+        if not n or any(f.derivative_deps.get(d.name) is None for d in f.derivatives):
+            return {}
+        col_of = {vr: j for j, vr in enumerate(knowns)}
+        rows_of = [[] for _ in range(nk)]
+        for i, d in enumerate(f.derivatives):
+            for dep in f.derivative_deps[d.name]:
+                j = col_of.get(dep.valueReference)
+                if j is not None:
+                    rows_of[j].append(i)
+        occupied, colors = [], []
+        for j in range(nk):
+            rows = np.array(rows_of[j], dtype=int)
+            for c, occ in enumerate(occupied):
+                if not occ[rows].any():
+                    occ[rows] = True
+                    colors[c].append(j)
+                    break
+            else:
+                occ = np.zeros(n, dtype=bool)
+                occ[rows] = True
+                occupied.append(occ)
+                colors.append([j])
+        if len(colors) >= 0.5 * nk:  # no gain
+            return {}
+        groups = []
+        for cols in colors:
+            r = np.concatenate([np.array(rows_of[j], dtype=int) for j in cols]) \
+                if cols else np.zeros(0, int)
+            c = np.concatenate([np.full(len(rows_of[j]), j, dtype=int) for j in cols])
+            groups.append(dict(knowns=_vr_array([knowns[j] for j in cols]), nk=len(cols),
+                               seed=(c_double * len(cols))(*([1.0] * len(cols))),
+                               rows=r, cols=c))
+        yvrs = [f.variables[y[1]].valueReference for y in ys]
+        return dict(groups=groups, deriv_unknowns=_vr_array([v.valueReference
+                                                             for v in f.derivatives]),
+                    out_unknowns=_vr_array(yvrs), n_out=len(yvrs))
+
+    def jacobian(self, t: float, x: np.ndarray) -> sp.csc_matrix:
+        self.n_jac += 1
+        started = _time.perf_counter()
+        self.rhs(t, x)  # sets states and inputs at (t, x)
+        N, nu, ny = self.nx, len(self.u_list), len(self.y_list)
+        A_rows, A_cols, A_vals = [], [], []
+        B = np.zeros((N, nu))
+        C = np.zeros((ny, N))
+        D = np.zeros((ny, nu))
+        seed = (c_double * 1)(1.0)
+        known = (c_uint32 * 1)()
+        for p in self.jac_parts:
+            f, a, n, nun = p["fmu"], p["a"], p["n"], p["n_unknowns"]
+            nk = len(p["knowns"])
+            if not nk or not nun:
+                continue
+            if "groups" in p:
+                self._colored_part(p, t, A_rows, A_cols, A_vals, B, C, D, known, seed)
+                continue
+            # one directional derivative per known (state or connected input): a column of
+            # [d xdot / d known; d y / d known]
+            sens = np.zeros((nk, nun))
+            base = sens.ctypes.data
+            dd, c, unknowns = f._dd, f.c, p["unknowns"]
+            for j, vr in enumerate(p["knowns"]):
+                known[0] = vr
+                status = dd(c, unknowns, nun, known, 1, seed, 1,
+                            ctypes.cast(base + 8 * j * nun, _DBL), nun)
+                if status > 1:
+                    f.check(status, "fmi3GetDirectionalDerivative", t)
+            cols = sens.T                                  # (n + ny_k) x (n + nu_k)
+            Ak = cols[:n, :n]
+            r, cc = np.nonzero(Ak)
+            A_rows.append(a + r)
+            A_cols.append(a + cc)
+            A_vals.append(Ak[r, cc])
+            if p["y_idx"]:
+                C[np.ix_(p["y_idx"], np.arange(a, a + n))] = cols[n:, :n]
+            if p["u_idx"]:
+                B[np.ix_(np.arange(a, a + n), p["u_idx"])] = cols[:n, n:]
+                if p["y_idx"]:
+                    D[np.ix_(p["y_idx"], p["u_idx"])] = cols[n:, n:]
+        A = sp.csc_matrix((np.concatenate(A_vals) if A_vals else np.zeros(0),
+                           (np.concatenate(A_rows) if A_rows else np.zeros(0, int),
+                            np.concatenate(A_cols) if A_cols else np.zeros(0, int))),
+                          shape=(N, N))
+        if nu:
+            M = np.eye(nu) - self.Lu - self.L @ D
+            G = np.linalg.solve(M, self.L @ C)            # du/dx, nu x N
+            BG = B @ G
+            BG[np.abs(BG) < 1e-300] = 0.0
+            J = (A + sp.csc_matrix(BG)).tocsc()
+        else:
+            J = A
+        # Drop round-off fill (exact zeros computed as 1e-20 through the feedthrough solve):
+        # it only costs LU fill; Newton's convergence needs J to ~1e-3, not to 1e-12.
+        big = np.max(np.abs(J.data)) if J.nnz else 0.0
+        J.data[np.abs(J.data) <= 1e-12 * big] = 0.0
+        J.eliminate_zeros()
+        self.t_jac += _time.perf_counter() - started
+        return J
+
+    # -- the run loop ------------------------------------------------------------------------
+    def simulate(self, stop: float, dt_out: float, record, progress: bool) -> CosimResult:
+        system = self.system
+        self.n_rhs = self.n_jac = self.n_steps = self.n_restarts = self.n_lu = 0
+        self.t_jac = 0.0
+        started = _time.perf_counter()
+        # initialization
+        per_fmu: dict[str, dict] = {i: {} for i in self.fmus}
+        for name, value in system.start_values.items():
+            var = self._fmu_variable(name)
+            if var is None:
+                raise ParameterError("start value: " + _unknown("FMU variable", name,
+                                                                self._known_names()))
+            per_fmu[var[0]][var[1]] = value
+        x0, self.layout, a = [], [], 0
+        nominals = []
+        for inst, f in self.fmus.items():
+            x0.append(f.initialize(per_fmu[inst], 0.0, self.rtol))
+            self.layout.append((f, a, f.nx))
+            nominals.append(f.nominals())
+            a += f.nx
+        self.nx = a
+        x = np.concatenate(x0) if x0 else np.zeros(0)
+        self.xbuf, self.dx = np.zeros(self.nx), np.zeros(self.nx)
+        atol = self.rtol * (np.concatenate(nominals) if nominals else np.zeros(0))
+        # recorded signals
+        if record is None:
+            record = self._default_record()
+        rec_slots = [self._slot(name) for name in record]
+        block_in_slots = {b.name: [self._slot(n) for n in b.inputs] for b in self.blocks}
+        self._plan()
+        self._require(rec_slots + [s for v in block_in_slots.values() for s in v])
+        self.sig = np.zeros(self.n_slots)
+        block_out_slots = {b.name: [self.slot_of[o] for o in b.outputs] for b in self.blocks}
+        self._prepare_jacobian()
+        self.J, self.J_time = None, -math.inf
+        self._solver = None
+        self._t_left, self._tiny = np.inf, 0
+        units = {name: self._unit(name) for name in record}
+
+        n_out = int(math.floor(stop / dt_out + 1e-9)) + 1
+        t_out = np.arange(n_out) * dt_out
+        if t_out[-1] < stop - 1e-12 * max(stop, 1.0):
+            t_out = np.append(t_out, stop)
+        data = np.full((len(t_out), len(rec_slots)), np.nan)
+        k_out = 0
+        counters = {b.name: 0 for b in self.blocks}
+        for b in self.blocks:
+            b.reset()
+
+        breakpoints = sorted({float(tb) for _, fn in self.external
+                              for tb in getattr(fn, "breakpoints_s", ()) if 0 < tb < stop})
+
+        def next_instant():
+            tb = next((b for b in breakpoints if b > t + 1e-12 * max(1.0, t)), math.inf)
+            return min(min((counters[b.name] * b.sample_time_s for b in self.blocks),
+                           default=math.inf), tb)
+
+        def do_events(t, x):
+            self._signals(t, x, extra=True)
+            due = [b for b in self.blocks
+                   if abs(counters[b.name] * b.sample_time_s - t) <= 1e-9 * max(1.0, t)]
+            for b in due:
+                values = {n: float(self.sig[s]) for n, s in zip(b.inputs, block_in_slots[b.name])}
+                out = b.step(t, values)
+                if not isinstance(out, dict) or set(out) != set(b.outputs):
+                    got = sorted(out) if isinstance(out, dict) else type(out).__name__
+                    raise CosimError(f"block {b.name!r} step at t = {t:g} s returned {got}, "
+                                     f"expected the outputs {list(b.outputs)}")
+                for name, s in zip(b.outputs, block_out_slots[b.name]):
+                    value = float(out[name])
+                    if not math.isfinite(value):
+                        raise CosimError(f"block {b.name!r} output {name!r} = {value} at "
+                                         f"t = {t:g} s")
+                    self.sig[s] = value
+                counters[b.name] += 1
+                self._signals(t, x, extra=True)
+
+        def record_at(k, t, x):
+            self._signals(t, x, extra=True)
+            data[k] = self.sig[rec_slots]
+
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=stop, unit="s_sim", desc="cosim", leave=False,
+                       bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}]")
+        t, h_last = 0.0, None
+        try:
+            while True:
+                if self.blocks and next_instant() <= t + 1e-12 * max(1.0, t):
+                    do_events(t, x)
+                while k_out < len(t_out) and t_out[k_out] <= t + 1e-12 * max(1.0, t):
+                    record_at(k_out, t, x)
+                    k_out += 1
+                if t >= stop * (1 - 1e-14):
+                    break
+                t_end = min(next_instant(), stop)
+                if not self.nx:
+                    t = t_end
+                    continue
+                x, t, h_last = self._integrate(t, x, t_end, atol, h_last, t_out, k_out, data,
+                                               rec_slots)
+                k_out = int(np.searchsorted(t_out, t - 1e-12 * max(1.0, t), side="left"))
+                # t_out[< k_out] recorded; points equal to t recorded at the top of the loop
+                self.n_restarts += 1
+                if bar is not None:
+                    bar.update(t - bar.n)
+        finally:
+            if bar is not None:
+                bar.close()
+        wall = _time.perf_counter() - started
+        signals = {name: data[:, i].copy() for i, name in enumerate(record)}
+        stats = {"wall_time_s": wall, "rhs_calls": self.n_rhs, "jacobians": self.n_jac,
+                 "jacobian_time_s": self.t_jac, "steps": self.n_steps,
+                 "restarts": self.n_restarts, "lu_factorizations": self.n_lu, "states": self.nx, "rtol": self.rtol}
+        return CosimResult(time_s=t_out, signals=signals, units=units, stats=stats)
+
+    def _integrate(self, t0, x0, t_end, atol, h_last, t_out, k_out, data, rec_slots):
+        """BDF from t0 to t_end (no input discontinuity inside); records output points."""
+        self._fresh = 0  # a fresh solver (restart) at every sample instant: the inputs jump
+        # inside [t0, t_end] external functions are evaluated at t < t_end: a step exactly at
+        # t_end (an instant) belongs to the next interval, as the blocks' outputs do
+        self._t_left = np.nextafter(t_end, -np.inf)
+
+        def jac(t, x):
+            # A solver restart gets the last Jacobian; a repeated request (Newton
+            # convergence trouble) a fresh one unless the last is from this interval;
+            # the third request always a fresh one. (Measured: keeping a Jacobian for
+            # 20 ms or longer costs 3-30x more steps; J changes with the contact set.)
+            self._fresh += 1
+            if self.J is None or (self._fresh > 1 and self.J_time < t0) \
+                    or self._fresh > 2:
+                self.J = self.jacobian(t, x)
+                self.J_time = t
+            return self.J
+
+        # scipy's own first step (measured: starting each interval with the last step size
+        # instead costs twice the Jacobians, the first order-1 step after an input jump fails)
+        solver = BDF(self.rhs, t0, x0, t_end, rtol=self.rtol, atol=atol, jac=jac)
+        solver.lu = self._banded_lu
+        self._solver = solver
+        while solver.status == "running":
+            t_prev = solver.t
+            message = solver.step()
+            if solver.status == "failed":
+                raise CosimError(f"the BDF solver failed at t = {solver.t:.6g} s: {message}")
+            self.n_steps += 1
+            tiny = solver.step_size is not None and solver.step_size < 1e-12 * max(1.0, solver.t)
+            self._tiny = self._tiny + 1 if tiny else 0
+            if self._tiny > 200:
+                raise CosimError(f"the step size collapsed to {solver.step_size:.3g} s at "
+                                 f"t = {solver.t:.9g} s (a discontinuity the solver cannot "
+                                 f"pass: put it on a sample instant or a breakpoint)")
+            for f, a, n in self.layout:
+                if f.needs_completed_step:
+                    self._set_states(solver.t, solver.y)
+                    enter, terminate = c_bool(), c_bool()
+                    f.check(f._completed(f.c, c_bool(True), byref(enter), byref(terminate)),
+                            "fmi3CompletedIntegratorStep", solver.t)
+                    if enter.value or terminate.value:
+                        raise CosimError(f"FMU {f.name!r} requested an event or termination "
+                                         f"at t = {solver.t:g} s (not supported)")
+            if k_out < len(t_out) and t_out[k_out] < solver.t - 1e-12 * max(1.0, solver.t):
+                dense = solver.dense_output()
+                while k_out < len(t_out) and t_out[k_out] < solver.t - 1e-12 * max(1.0, solver.t):
+                    tk = t_out[k_out]
+                    if tk > t_prev - 1e-15:
+                        self._signals(tk, dense(tk), extra=True)
+                        data[k_out] = self.sig[rec_slots]
+                    k_out += 1
+        self._t_left = np.inf
+        h = solver.step_size if solver.step_size else h_last
+        return solver.y.copy(), t_end, h
+
+    def _banded_lu(self, A):
+        """Factorize scipy's BDF Newton matrix ``A = I - c J`` with the bordered-banded LU
+        (:mod:`lapcam.pipeline.cosim_linalg`); the structure analysis is redone per Jacobian."""
+        from lapcam.pipeline.cosim_linalg import BorderedBanded
+        if getattr(self, "_struct_J", None) is not self.J:
+            self._struct, self._struct_J = BorderedBanded(self.J), self.J
+        self.n_lu += 1
+        return self._struct.factor(A)
+
+    # -- record defaults and units -------------------------------------------------------------
+    def _default_record(self) -> list[str]:
+        names = []
+
+        def add(n):
+            if n not in names and not n.startswith("__external__:"):
+                names.append(n)
+        for name in self.system.inputs:
+            add(name)
+        for source, target in self.system.connections:
+            for _, n in parse_linear(source):
+                if n is not None:
+                    add(n)
+            add(target)
+        for b in self.blocks:
+            for n in b.inputs:
+                add(n)
+            for n in b.outputs:
+                add(n)
+        return names
+
+    def _unit(self, name: str) -> str:
+        var = self._fmu_variable(name)
+        if var is not None:
+            return self.fmus[var[0]].unit(var[1])
+        for b in self.system.blocks:
+            if name in b.outputs:
+                return dict(getattr(b, "units", {}) or {}).get(name, "")
+        # an external signal: the unit of an FMU input it feeds directly
+        for source, target in self.system.connections:
+            terms = parse_linear(source)
+            if len(terms) == 1 and terms[0][1] == name:
+                tv = self._fmu_variable(target)
+                if tv is not None:
+                    return self.fmus[tv[0]].unit(tv[1])
+        return ""
+
+

@@ -1,0 +1,192 @@
+"""System and experiment files (YAML) for the co-simulation master.
+
+Format (every key but ``fmus`` optional; paths relative to the file)::
+
+    fmus:                      # instance name -> FMU
+      plant: ../../fmus/Plant.fmu
+    initial_states_from: ../../fmus/Plant.fmu   # start the states at another FMU's start values
+                                                # (states of the same name), e.g. the Plant's rest
+    start_values:              # FMU variable -> value (parameters, input starts, states)
+      plant.H: 0.030
+    inputs:                    # external signals: functions of time [s]
+      plant.x_s: {ramp: {start_s: 0.2, slope_per_s: 0.01, initial: 0.0}}
+      plant.H: 0.026                               # a constant
+      stator.D: {step: {time_s: 0.1, before: 0.010, after: 0.012}}
+      plant.psi_s: {table: {time_s: [0, 1, 2], value: [0, 0.5, 0.5]}}   # linear interpolation
+    connections:               # [source, FMU input]; source: a signal or a linear combination
+      - [controller.D, plant.D]
+      - [stator.H + stator.D + 0.016 - capsule.delta, magnet.h]
+    blocks:                    # discrete blocks: "module:Class" plus keyword parameters
+      - class: lapcam.pipeline.cosim_blocks:ProportionalForceController
+        name: controller
+        sample_time_s: 0.01
+        force_input: plant.F_c
+    run:                       # defaults of lapcam.pipeline.cosim.run
+      stop_time_s: 10.0
+      output_interval_s: 0.01
+      rtol: 1.0e-6
+
+An *experiment* file names a system file (``system: ../systems/plant.yaml``) and adds or
+overrides any of the keys above (mappings merged, lists appended).
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from lapcam.pipeline.cosim import System
+from lapcam.pipeline.errors import DataError
+
+KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
+        "system", "description"}
+RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
+
+
+def _read(path: Path) -> dict:
+    if not path.is_file():
+        raise DataError(f"system file not found: {path}", file=str(path))
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise DataError(f"not valid YAML: {exc}", file=str(path)) from exc
+    if not isinstance(data, dict):
+        raise DataError("a system file must be a mapping with at least 'fmus'", file=str(path))
+    unknown = set(data) - KEYS
+    if unknown:
+        raise DataError(f"unknown keys {sorted(unknown)}; expected some of {sorted(KEYS)}",
+                        file=str(path))
+    return data
+
+
+def _merged(path: Path, seen=()) -> tuple[dict, Path]:
+    data = _read(path)
+    for key in ("fmus", "initial_states_from"):  # paths relative to the file that names them
+        if key == "fmus" and isinstance(data.get("fmus"), dict):
+            data["fmus"] = {k: str((path.parent / v).resolve()) for k, v in data["fmus"].items()}
+        elif key == "initial_states_from" and data.get(key):
+            data[key] = str((path.parent / data[key]).resolve())
+    if "system" not in data:
+        return data, path
+    base_path = (path.parent / data.pop("system")).resolve()
+    if base_path in seen:
+        raise DataError(f"system files include each other: {base_path}", file=str(path))
+    base, _ = _merged(base_path, seen + (base_path,))
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            base[key] = {**base[key], **value}
+        elif isinstance(value, list) and isinstance(base.get(key), list):
+            base[key] = base[key] + value
+        else:
+            base[key] = value
+    return base, path
+
+
+class TimeFunction:
+    """``f(t)`` with the times of its kinks and jumps (``breakpoints_s``): the master restarts
+    its solver there, as at a block's sample instant."""
+
+    def __init__(self, fn, breakpoints_s=(), text=""):
+        self.fn, self.breakpoints_s, self.text = fn, tuple(breakpoints_s), text
+
+    def __call__(self, t):
+        return self.fn(t)
+
+    def __repr__(self):
+        return f"TimeFunction({self.text})"
+
+
+def time_function(spec, where: str):
+    """A function of time from a YAML value: number, {step}, {ramp}, {table}."""
+    if isinstance(spec, (int, float)) and not isinstance(spec, bool):
+        value = float(spec)
+        return lambda t: value
+    if isinstance(spec, dict) and len(spec) == 1:
+        (kind, p), = spec.items()
+        p = p or {}
+        try:
+            if kind == "step":
+                t_s, before, after = float(p["time_s"]), float(p["before"]), float(p["after"])
+                return TimeFunction(lambda t: before if t < t_s else after, (t_s,), str(spec))
+            if kind == "ramp":
+                start, slope = float(p.get("start_s", 0.0)), float(p["slope_per_s"])
+                initial = float(p.get("initial", 0.0))
+                stop = float(p.get("stop_s", math.inf))
+                return TimeFunction(
+                    lambda t: initial + slope * (min(max(t, start), stop) - start),
+                    (start,) + ((stop,) if math.isfinite(stop) else ()), str(spec))
+            if kind == "table":
+                ts = np.asarray(p["time_s"], dtype=float)
+                vs = np.asarray(p["value"], dtype=float)
+                if ts.ndim != 1 or ts.shape != vs.shape or len(ts) < 1 or np.any(np.diff(ts) <= 0):
+                    raise ValueError("time_s and value must be equally long lists, time_s "
+                                     "increasing")
+                return TimeFunction(lambda t: float(np.interp(t, ts, vs)), tuple(ts), str(spec))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"{where}: bad {kind} parameters {p!r} ({exc})") from None
+    raise DataError(f"{where}: expected a number or one of {{step: {{time_s, before, after}}}}, "
+                    f"{{ramp: {{slope_per_s, start_s, initial, stop_s}}}}, "
+                    f"{{table: {{time_s, value}}}}; got {spec!r}")
+
+
+def make_block(spec: dict, where: str):
+    if not isinstance(spec, dict) or "class" not in spec:
+        raise DataError(f"{where}: a block needs 'class: module:Class' and its parameters")
+    target = spec["class"]
+    module_name, _, cls_name = str(target).partition(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), cls_name)
+    except (ImportError, AttributeError) as exc:
+        raise DataError(f"{where}: cannot import block class {target!r} ({exc})") from None
+    kwargs = {k: v for k, v in spec.items() if k != "class"}
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise DataError(f"{where}: {target}({', '.join(kwargs)}): {exc}") from None
+
+
+def state_starts(fmu_path: str | Path) -> dict[str, float]:
+    """{state name: start value} of an FMU's continuous states."""
+    from fmpy import read_model_description
+    md = read_model_description(str(fmu_path))
+    return {d.variable.derivative.name: float(d.variable.derivative.start or 0.0)
+            for d in md.derivatives}
+
+
+def load_system(path: str | Path) -> System:
+    path = Path(path)
+    data, _ = _merged(path.resolve())
+    file = str(path)
+    fmus = data.get("fmus")
+    if not isinstance(fmus, dict) or not fmus:
+        raise DataError("'fmus' must map instance names to .fmu files", file=file)
+    start = {}
+    if data.get("initial_states_from"):
+        start.update(state_starts(data["initial_states_from"]))
+    sv = data.get("start_values") or {}
+    if not isinstance(sv, dict):
+        raise DataError("'start_values' must map FMU variables to numbers", file=file)
+    for k, v in sv.items():
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise DataError(f"start value of {k!r} must be a number, got {v!r}", file=file)
+        start[k] = float(v)
+    inputs = {k: time_function(v, f"{file}: inputs.{k}")
+              for k, v in (data.get("inputs") or {}).items()}
+    conns = []
+    for i, c in enumerate(data.get("connections") or []):
+        if not (isinstance(c, list) and len(c) == 2 and all(isinstance(s, str) for s in c)):
+            raise DataError(f"connections[{i}] must be [source, target], got {c!r}", file=file)
+        conns.append((c[0], c[1]))
+    blocks = [make_block(b, f"{file}: blocks[{i}]")
+              for i, b in enumerate(data.get("blocks") or [])]
+    run = data.get("run") or {}
+    unknown = set(run) - RUN_KEYS
+    if unknown:
+        raise DataError(f"run: unknown keys {sorted(unknown)}; expected {sorted(RUN_KEYS)}",
+                        file=file)
+    return System(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
+                  inputs=inputs, run_settings=dict(run), source=file)

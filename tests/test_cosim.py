@@ -1,0 +1,156 @@
+"""Co-simulation master (issue 4): three connected FMUs == the composed Plant FMU == CasADi-native
+integration of the composed model; discrete blocks; algebraic loops and bad names; files.
+
+The FMUs are exported once per session into a temporary folder (fixture ``fmus``).
+"""
+
+import h5py
+import numpy as np
+import pytest
+
+from lapcam.fmus.export import export_fmu, tissue_chain
+from lapcam.models.base import simulate
+from lapcam.models.capsule import build_capsule
+from lapcam.models.magnet import MagnetParams, build_magnet
+from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
+from lapcam.pipeline.cosim import CosimResult, System, run
+from lapcam.pipeline.cosim_blocks import SampleHold
+from lapcam.pipeline.cosim_components import build_plant_tissue
+from lapcam.pipeline.cosim_yaml import state_starts
+from lapcam.pipeline.errors import ParameterError
+
+STOP_S = 0.5
+D_STEP_S, D0_M, D1_M = 0.1, 0.010, 0.012   # stator gap step: the capsule sinks out
+
+
+def d_of_t(t):
+    return D0_M if t < D_STEP_S else D1_M
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fmus")
+    chain = tissue_chain(None, 2.0)
+    plant = build_plant(PlantParams(tissue=default_plant_tissue()))
+    paths = {"Plant": export_fmu(plant, out),
+             "PlantTissue": export_fmu(build_plant_tissue(chain), out),
+             "Capsule": export_fmu(build_capsule(), out),
+             "Magnet": export_fmu(build_magnet(), out)}
+    return paths, plant
+
+
+def component_system(paths, d_source="stator.D"):
+    mp = MagnetParams()
+    e = mp.e_s_m + mp.e_r_m
+    conns = [("capsule.delta", "tissue.delta"), ("capsule.v_x", "tissue.v"),
+             ("capsule.omega", "tissue.omega"), ("stator.x_s - capsule.x", "magnet.dx"),
+             (f"stator.H + {d_source} + {e!r} - capsule.delta", "magnet.h"),
+             ("stator.psi_s - capsule.psi", "magnet.dpsi"), ("magnet.F_x", "capsule.F_mx"),
+             ("magnet.F_y", "capsule.F_my"), ("magnet.T", "capsule.T_m"),
+             ("tissue.F_n", "capsule.F_n"), ("tissue.F_x", "capsule.F_x"),
+             ("tissue.T", "capsule.T_t")]
+    inputs = {"stator.H": lambda t: 0.026, "stator.x_s": lambda t: 0.0,
+              "stator.psi_s": lambda t: 0.0}
+    if d_source == "stator.D":
+        inputs["stator.D"] = d_of_t
+    return System(fmus={"capsule": paths["Capsule"], "tissue": paths["PlantTissue"],
+                        "magnet": paths["Magnet"]},
+                  start_values=state_starts(paths["Plant"]), connections=conns, inputs=inputs)
+
+
+def test_components_equal_plant_fmu_and_native(fmus):
+    paths, plant = fmus
+    rtol = 1e-8
+    comp = run(component_system(paths), STOP_S, output_interval_s=0.01, rtol=rtol,
+               record=["tissue.F_n", "capsule.delta", "magnet.h", "tissue.F_x"],
+               progress=False)
+    single = run(System(fmus={"plant": paths["Plant"]}, inputs={"plant.D": d_of_t}), STOP_S,
+                 output_interval_s=0.01, rtol=rtol,
+                 record=["plant.F_c", "plant.delta", "plant.h", "plant.F_x"], progress=False)
+    t = comp.time_s
+    native = simulate(plant, t, lambda tt: np.array([d_of_t(tt), 0.0, 0.0, 0.026]))
+    # The step makes the capsule sink out: F_c falls from 2.0 N by about 0.37 N.
+    assert native["plant.F_c"][0] == pytest.approx(2.005, abs=0.01)
+    assert native["plant.F_c"][-1] < 1.7
+    for ours, theirs in (("tissue.F_n", "plant.F_c"), ("capsule.delta", "plant.delta"),
+                         ("magnet.h", "plant.h")):
+        scale = np.max(np.abs(native[theirs]))
+        # 1e-4 relative (the issue's requirement): both integrations run at rtol 1e-8 (the
+        # native one at 1e-10), far below; relative to the signal's peak because the
+        # signals do not cross zero.
+        np.testing.assert_allclose(comp[ours], single[theirs], rtol=0, atol=1e-4 * scale)
+        np.testing.assert_allclose(comp[ours], native[theirs], rtol=0, atol=1e-4 * scale)
+        np.testing.assert_allclose(single[theirs], native[theirs], rtol=0, atol=1e-4 * scale)
+
+
+def test_sample_and_hold_changes_only_at_its_instants(fmus):
+    paths, _ = fmus
+    ts = 0.05
+    system = System(fmus={"plant": paths["Plant"]}, inputs={"plant.D": d_of_t},
+                    blocks=[SampleHold("sensor", ts, ["plant.F_c"])])
+    r = run(system, 0.3, output_interval_s=0.01, rtol=1e-7, progress=False)
+    held, force, t = r["sensor.F_c"], r["plant.F_c"], r.time_s
+    k = np.round(t / ts, 9)
+    at_instant = np.isclose(k, np.round(k))
+    # at its instants the block holds the signal of that instant (exactly the same value)
+    np.testing.assert_array_equal(held[at_instant], force[at_instant])
+    # between instants it keeps the value of the last instant, although F_c moves
+    last = np.floor(k + 1e-9).astype(int)
+    for i in np.nonzero(~at_instant)[0]:
+        j = np.nonzero(at_instant & (np.floor(k + 1e-9).astype(int) == last[i]))[0][0]
+        assert held[i] == held[j]
+    hold = (t > D_STEP_S - 1e-9) & (t < D_STEP_S + ts - 1e-9)  # one hold interval
+    assert np.ptp(force[hold]) > 0.05 and np.ptp(held[hold]) == 0.0  # F_c moves, held not
+
+
+def test_algebraic_loop_is_an_error_naming_its_signals(fmus):
+    paths, _ = fmus
+    # magnet.F_y depends on magnet.h (direct feedthrough): feeding it back is a loop
+    system = System(fmus={"magnet": paths["Magnet"]}, connections=[("magnet.F_y", "magnet.h")])
+    with pytest.raises(ParameterError, match=r"algebraic loop.*magnet\.(h|F_y).*magnet\.(F_y|h)"):
+        run(system, 0.1, progress=False)
+
+
+def test_bad_connection_name_lists_close_matches(fmus):
+    paths, _ = fmus
+    system = component_system(paths)
+    system.connections[9] = ("tissue.F_nn", "capsule.F_n")
+    with pytest.raises(ParameterError, match=r"'tissue\.F_nn'.*close matches: tissue\.F_n"):
+        run(system, 0.1, progress=False)
+    system = component_system(paths)
+    system.connections[0] = ("capsule.delta", "tissue.dleta")
+    with pytest.raises(ParameterError, match=r"'tissue\.dleta'.*tissue\.delta"):
+        run(system, 0.1, progress=False)
+
+
+def test_yaml_system_and_hdf5(fmus, tmp_path):
+    paths, _ = fmus
+    text = f"""
+fmus: {{plant: {paths['Plant']}}}
+inputs:
+  plant.H: 0.026
+connections:
+  - [controller.D, plant.D]
+blocks:
+  - class: lapcam.pipeline.cosim_blocks:ProportionalForceController
+    name: controller
+    sample_time_s: 0.01
+    force_input: plant.F_c
+    set_point_N: 1.5
+    gain_m_per_N: 0.002
+run: {{stop_time_s: 0.2}}
+"""
+    (tmp_path / "s.yaml").write_text(text)
+    system = System.from_yaml(tmp_path / "s.yaml")
+    r = run(system, system.run_settings["stop_time_s"], progress=False)
+    assert isinstance(r, CosimResult)
+    # the controller lowers F_c from 2.0 N towards its set point 1.5 N by raising D
+    assert r["controller.D"][-1] > 0.010 and r["plant.F_c"][-1] < 1.95
+    # D applied to the plant is the controller's held output
+    np.testing.assert_array_equal(r["plant.D"], r["controller.D"])
+    path = r.to_hdf5(tmp_path / "out" / "cosim.h5")
+    with h5py.File(path) as f:
+        assert list(f)[0] == "time_s"
+        assert f["plant.F_c"].attrs["unit"] == "N" and f["controller.D"].attrs["unit"] == "m"
+        np.testing.assert_array_equal(f["plant.F_c"][:], r["plant.F_c"])
+    assert r.plot(tmp_path / "out" / "signals.png").stat().st_size > 1000
