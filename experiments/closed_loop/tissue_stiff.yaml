@@ -1,0 +1,26 @@
+# A tissue 2.0 x as stiff as Table I (2 N row: every E_i and eta_i scaled, tau_i kept), with the
+# 10 mm wall step at 0.5 s.
+system: system.yaml
+description: tissue 2.0 x Table I, 10 mm wall step
+start_values:
+  tissue.E1: 26053.2
+  tissue.E2: 7704.4
+  tissue.E3: 7732.8
+  tissue.E4: 19691.8
+  tissue.eta1: 695.8
+  tissue.eta2: 659.2
+  tissue.eta3: 661.6
+  tissue.eta4: 199788
+inputs:
+  plant.H: {step: {time_s: 0.5, before: 0.026, after: 0.036}}
+blocks:
+  - class: lapcam.pipeline.controller:ForceSensor
+    name: force_sensor
+    force_input: plant.F_c
+    seed: 1
+  - class: lapcam.pipeline.controller:ForceControlLoop
+    name: loop
+    tick_s: 0.005
+    controller: {design: results/controller/controller.json, D0_m: 0.010}
+run:
+  stop_time_s: 2.5

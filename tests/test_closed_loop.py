@@ -1,0 +1,72 @@
+"""Closed-loop runs: the metrics of summary.csv, and the controller through the master."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lapcam.pipeline.closed_loop import ClosedLoopConfig, run_scenario, summarise
+from lapcam.pipeline.cosim import CosimResult
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ClosedLoopConfig()
+
+
+def test_summary_metrics_on_a_known_trace():
+    t = np.arange(0, 3.0, 0.01)                    # 300 samples
+    F = np.full_like(t, 2.0)
+    F[50:60] = 0.3                                 # 0.1 s below F_min
+    F[100:105] = 5.5                               # 0.05 s above F_max
+    F[200] = 2.2                                   # last excursion > 0.1 N from the final 2 N
+    x_s = np.zeros_like(t)
+    x_s[150] = 0.011                               # one sample 11 mm ahead of the capsule
+    res = CosimResult(t, {"plant.F_c": F, "loop.x_s": x_s, "plant.x": np.zeros_like(t)}, {})
+    row = summarise("synthetic", "closed", res, CONFIG)
+    assert row["min_Fc_N"] == 0.3 and row["max_Fc_N"] == 5.5
+    assert row["time_outside_band_s"] == pytest.approx(0.15, abs=1e-9)
+    assert row["overload"] and row["decoupled"] and row["fall"]      # fall: decoupled
+    assert row["settling_s"] == pytest.approx(2.01, abs=1e-9)
+    rms = math.sqrt((10 * 1.7 ** 2 + 5 * 3.5 ** 2 + 0.2 ** 2) / 300)
+    assert row["rms_error_N"] == pytest.approx(rms, rel=1e-12)
+
+
+def test_controller_holds_the_band_through_a_wall_step(tmp_path):
+    """Plant.fmu through the master with the controller (explicit gains, not a stage output):
+    a 10 mm thickening at 0.3 s. The force must stay inside [F_min, F_max] and come back."""
+    fmu = ROOT / "fmus" / "Plant.fmu"
+    if not fmu.exists():
+        pytest.skip("fmus/Plant.fmu not built (make fmus)")
+    scenario = tmp_path / "step.yaml"
+    scenario.write_text(f"""
+system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
+fmus: {{plant: {fmu}}}
+inputs:
+  plant.H: {{step: {{time_s: 0.3, before: 0.026, after: 0.036}}}}
+blocks:
+  - class: lapcam.pipeline.controller:ForceSensor
+    name: force_sensor
+    force_input: plant.F_c
+    gain_error: 0.0
+    hysteresis_N: 0.0
+    seed: 1
+  - class: lapcam.pipeline.controller:ForceControlLoop
+    name: loop
+    tick_s: 0.005
+    controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
+                  h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
+run:
+  stop_time_s: 1.5
+""")
+    res, row = run_scenario(scenario, "closed", CONFIG)
+    F = res["plant.F_c"]
+    t = res.time_s
+    assert not row["fall"] and not row["overload"]
+    assert row["time_outside_band_s"] == 0.0
+    # the 10 mm step drops the pull from 2.5 N to ~1.2 N at once (F_c ~ 0.7 N); the loop then
+    # closes the gap by 10 mm at <= 30 mm/s: back within 0.1 N of 2 N (noise 0.02 N) by 1.3 s
+    assert np.min(F[t > 0.3]) < 1.0
+    assert np.all(np.abs(F[t > 1.3] - 2.0) < 0.1)
+    assert np.max(np.abs(np.diff(res["loop.D"]) / np.diff(t))) <= 0.030 + 1e-9

@@ -1,0 +1,229 @@
+"""Controller design: linearisation against the nonlinear plant, margins recomputed
+independently, the PID's z-domain model against the law it stands for, spec violations."""
+
+from __future__ import annotations
+
+import math
+
+import control as ct
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+from lapcam.pipeline.config import load_section
+from lapcam.pipeline.controller import MagnetModel, PidGains, PidLaw
+from lapcam.pipeline.controller_design import (
+    DesignConfig, PlantCase, actuator_and_sensor, build_loop, dc_gain_check, design_gains,
+    evaluate, find_operating_point, margins_from_response, settling_time_s, step_check)
+from lapcam.pipeline.errors import FitError, ParameterError
+
+CONFIG = DesignConfig()
+
+
+@pytest.fixture(scope="module")
+def default_point():
+    case = PlantCase.build()
+    return find_operating_point("default", case, 2.0, CONFIG.default_wall_m, CONFIG.set_point_N,
+                                CONFIG.D_min_m, CONFIG.D_max_m)
+
+
+@pytest.fixture(scope="module")
+def default_loop(default_point):
+    return build_loop(default_point, CONFIG, MagnetModel(), default_point.h_m)
+
+
+def test_operating_point_has_the_wanted_force_and_the_rest_geometry(default_point):
+    op = default_point
+    # the secant stops within 1e-7 N of the target
+    assert op.F_c_N == pytest.approx(CONFIG.set_point_N, abs=1e-6)
+    # h = H + D + e_s + e_r - delta (DESIGN.md 2.4), e_s = 10 mm, e_r = 6 mm
+    assert op.h_m == pytest.approx(op.wall_m + op.D_m + 0.016 - op.delta_m, abs=1e-12)
+    # at rest the pull carries weight and contact force: coaxial dipole closed form
+    pull = 3 * 4e-7 * math.pi * 18.7 * 1.5 / (2 * math.pi * op.h_m ** 4)
+    assert pull - 0.050 * 9.81 == pytest.approx(op.F_c_N, rel=1e-6)  # Newton residual 1e-6
+
+
+def test_dc_gain_matches_finite_difference_of_rest_state(default_point):
+    check = dc_gain_check(default_point)
+    # central difference over +-0.05 mm: truncation ~ (5*6/6) (dD/h)^2 ~ 5e-6 relative,
+    # rest-state solves converge to 1e-10 N / 1e-4 mm -> 2e-6 relative; 1e-4 leaves room.
+    assert check["relative_difference"] < 1e-4
+    # and it is the magnet's negative stiffness softened by the tissue: |dF/dD| > k_m
+    k_m = MagnetModel().stiffness_N_per_m(default_point.h_m)
+    assert -check["linear_N_per_m"] > k_m
+
+
+def test_small_step_response_matches_the_nonlinear_plant(default_point, default_loop):
+    up = step_check(default_point, default_loop.plant, 1e-4, 0.5, 51)
+    down = step_check(default_point, default_loop.plant, -1e-4, 0.5, 51)
+    odd = 0.5 * (up["nonlinear_dF_N"] - down["nonlinear_dF_N"])   # even (quadratic) part cancels
+    amp = np.max(np.abs(up["linear_dF_N"]))
+    assert amp > 0.01          # 0.1 mm at ~200 N/m: ~0.02 N, far above solver noise
+    # the cubic term of F ~ h^-4 is ~5 (dh/h)^2 = 2e-5 of the step; CVODES at rtol 1e-8
+    assert np.max(np.abs(odd - up["linear_dF_N"])) < 1e-4 * amp
+
+
+def test_reduced_model_keeps_the_frequency_response(default_loop):
+    # balanced truncation drops Hankel values < 1e-9 of the largest: error bound 2 sum(sigma)
+    assert default_loop.reduction_error_rel < 1e-6
+    assert default_loop.plant.nstates < 20
+
+
+def test_margins_function_against_closed_form():
+    # L(s) = k e^{-s tau} / s: crossover at w = k, PM = 90 deg - k tau; phase -180 deg at
+    # w = pi / (2 tau), where |L| = 2 k tau / pi: GM = -20 log10(2 k tau / pi)
+    k, tau = 3.0, 0.05
+    w = np.logspace(-2, 3, 200001)
+    L = k * np.exp(-1j * w * tau) / (1j * w)
+    m = margins_from_response(w, L)
+    # grid spacing 5.8e-5 relative in w: interpolation errors far below 1e-3
+    assert m["crossover_rad_per_s"] == pytest.approx(k, rel=1e-4)
+    assert m["phase_margin_deg"] == pytest.approx(90 - math.degrees(k * tau), abs=1e-3)
+    assert m["gain_margin_db"] == pytest.approx(-20 * math.log10(2 * k * tau / math.pi),
+                                                abs=1e-3)
+
+
+def _full_order_sampled_plant(op):
+    """ZOH sampling of arm -> full plant (390 states) -> sensor lag, by its own matrix
+    exponential (not python-control's c2d, not the reduced model)."""
+    lin = op.lin
+    iD, iF = lin.input_names.index("plant.D"), lin.output_names.index("plant.F_c")
+    wn, zeta, tau = (CONFIG.arm_natural_frequency_rad_per_s, CONFIG.arm_damping,
+                     CONFIG.force_sensor_lag_s)
+    n = lin.A.shape[0]
+    # states: arm (D, Ddot), plant, sensor lag
+    A = np.zeros((n + 3, n + 3))
+    A[0, 1] = 1.0
+    A[1, 0], A[1, 1] = -wn ** 2, -2 * zeta * wn
+    A[2:2 + n, 2:2 + n] = lin.A
+    A[2:2 + n, 0] = lin.B[:, iD]
+    A[-1, 2:2 + n] = lin.C[iF] / tau
+    A[-1, 0] += lin.D[iF, iD] / tau
+    A[-1, -1] = -1.0 / tau
+    B = np.zeros((n + 3, 1))
+    B[1, 0] = wn ** 2
+    Ts = CONFIG.sample_time_s
+    M = sl.expm(np.block([[A, B], [np.zeros((1, n + 4))]]) * Ts)
+    Ad, Bd = M[:n + 3, :n + 3], M[:n + 3, n + 3:]
+    Cd = np.zeros((1, n + 3))
+    Cd[0, -1] = 1.0
+    return Ad, Bd, Cd
+
+
+def _full_order_loop_response(sampled, gains, schedule, omega):
+    """Loop frequency response from the FULL-order linearisation (390 states), sampled with its
+    own matrix exponential, evaluated by dense solves: independent of the reduced model,
+    python-control's interconnect and the design's frequency-response path."""
+    Ad, Bd, Cd = sampled
+    Ts = CONFIG.sample_time_s
+    n3 = Ad.shape[0]
+    out = []
+    for w in omega:
+        z = np.exp(1j * w * Ts)
+        G = (Cd @ np.linalg.solve(z * np.eye(n3) - Ad, Bd))[0, 0]
+        C = gains.kp_m_per_N + gains.ki_m_per_Ns * Ts / (z - 1)
+        out.append(-schedule * C * z ** -CONFIG.computation_delay_samples * G)
+    return np.array(out)
+
+
+def test_margins_recomputed_from_the_full_order_model(default_point, default_loop):
+    gains = PidGains(0.0025, 0.045, 0.0, CONFIG.derivative_filter_s, CONFIG.sample_time_s)
+    r = evaluate(gains, default_loop, CONFIG)
+    # bracket the crossovers found by the design path and refine by bisection on the
+    # independent full-order response
+    def bisect(f, lo, hi):
+        for _ in range(40):      # bracket ratio 1.56 -> 1e-13 relative
+            mid = math.sqrt(lo * hi)
+            if f(lo) * f(mid) <= 0:
+                hi = mid
+            else:
+                lo = mid
+        return math.sqrt(lo * hi)
+
+    sampled = _full_order_sampled_plant(default_point)
+
+    def L(w):
+        return _full_order_loop_response(sampled, gains, default_loop.schedule, [w])[0]
+
+    wc = 2 * math.pi * r["crossover_hz"]
+    wc_full = bisect(lambda w: abs(L(w)) - 1.0, 0.8 * wc, 1.25 * wc)
+    pm_full = 180.0 + math.degrees(np.angle(L(wc_full)))
+    w180 = 2 * math.pi * r["phase_crossover_hz"]
+    w180_full = bisect(lambda w: np.angle(L(w) * -1), 0.8 * w180, 1.25 * w180)
+    gm_full = -20 * math.log10(abs(L(w180_full)))
+    # reduction error < 1e-6 and interpolation on a 3000-point grid: 0.05 deg / 0.02 dB
+    assert r["phase_margin_deg"] == pytest.approx(pm_full, abs=0.05)
+    assert r["gain_margin_db"] == pytest.approx(gm_full, abs=0.02)
+    assert r["crossover_hz"] == pytest.approx(wc_full / (2 * math.pi), rel=1e-3)
+    # python-control's own margin routine on the reduced loop agrees too
+    loop = -default_loop.schedule * gains.transfer_function() \
+        * ct.tf([1.0], [1.0, 0.0], CONFIG.sample_time_s) * default_loop.Gd[0, 0]
+    gm, pm, *_ = ct.stability_margins(loop, method="frd")
+    assert 20 * math.log10(gm) == pytest.approx(gm_full, abs=0.05)
+    assert pm == pytest.approx(pm_full, abs=0.1)
+
+
+def test_pid_transfer_function_is_the_law():
+    gains = PidGains(0.003, 0.04, 0.0005, 0.02, 0.01)
+    law = PidLaw(gains, 0.0, math.inf)
+    rng = np.random.default_rng(3)
+    e = rng.standard_normal(200)
+    u = np.array([law.update(v) for v in e])
+    t = np.arange(200) * 0.01
+    ref = ct.forced_response(gains.transfer_function(), t, e).outputs.ravel()
+    # same recursion in floating point: agreement to rounding
+    np.testing.assert_allclose(u, ref, rtol=0, atol=1e-12)
+
+
+def test_absurd_gains_are_reported_as_not_meeting_the_specs(default_loop):
+    absurd = PidGains(0.05, 0.5, 0.0, CONFIG.derivative_filter_s, CONFIG.sample_time_s)
+    r = evaluate(absurd, default_loop, CONFIG)
+    assert r["gain_margin_db"] < CONFIG.gain_margin_spec_dB
+    assert not r["margins_met"]
+    sluggish = PidGains(1e-4, 1e-4, 0.0, CONFIG.derivative_filter_s, CONFIG.sample_time_s)
+    r = evaluate(sluggish, default_loop, CONFIG)
+    assert r["margins_met"] and not r["settling_met"] and math.isinf(r["settling_s"])
+
+
+def test_design_fails_loudly_when_no_gain_meets_the_margins(default_loop):
+    from dataclasses import replace
+    cfg = replace(CONFIG, kp_min_m_per_N=0.03, kp_max_m_per_N=0.05, ki_min_m_per_Ns=0.3,
+                  ki_max_m_per_Ns=0.5, n_grid=3)
+    with pytest.raises(FitError, match="no gains"):
+        design_gains([default_loop], cfg)
+
+
+def test_designed_gains_meet_specs_at_the_default_point(default_loop):
+    from dataclasses import replace
+    cfg = replace(CONFIG, n_grid=12)
+    gains, _ = design_gains([default_loop], cfg)
+    r = evaluate(gains, default_loop, cfg)
+    assert r["phase_margin_deg"] >= cfg.phase_margin_spec_deg + cfg.margin_buffer_deg
+    assert r["gain_margin_db"] >= cfg.gain_margin_spec_dB + cfg.margin_buffer_dB
+    assert r["settling_s"] <= cfg.settling_time_spec_s
+
+
+def test_settling_time_definition():
+    t = np.arange(6) * 0.1
+    assert settling_time_s(t, np.array([1.0, 0.5, 0.05, 0.2, 0.01, 0.0]), 0.1) == pytest.approx(0.4)
+    assert math.isinf(settling_time_s(t, np.array([1.0, 0, 0, 0, 0, 0.5]), 0.1))
+
+
+def test_config_rejects_bad_values(tmp_path):
+    with pytest.raises(ParameterError, match="controller_type"):
+        DesignConfig(controller_type="LQR")
+    with pytest.raises(ParameterError, match="F_min_N"):
+        DesignConfig(F_min_N=3.0)
+    p = tmp_path / "params.yaml"
+    p.write_text("design:\n  set_point: 2.0\n")
+    with pytest.raises(ParameterError, match="unknown key"):
+        load_section(p, "design", DesignConfig)
+
+
+def test_arm_model_is_second_order_at_4_hz():
+    arm, sensor = actuator_and_sensor(CONFIG)
+    poles = np.linalg.eigvals(arm.A)
+    wn = np.abs(poles)
+    np.testing.assert_allclose(wn, 2 * math.pi * 4.0, rtol=1e-12)
+    np.testing.assert_allclose(-poles.real / wn, 0.8, rtol=1e-12)
+    assert ct.dcgain(sensor) == pytest.approx(1.0)
