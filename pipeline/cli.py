@@ -23,6 +23,14 @@ STAGES = [
      "fit 1- to 4-element Voigt chains (Eq. 1) to the creep tests of each load"),
     ("export-fmus", "lapcam.fmus.export",
      "export the component models and the composed plant as FMI 3.0 FMUs"),
+    ("interaction", "lapcam.pipeline.interaction",
+     "the paper's rig experiments (Fig. 4): linear motion, normal force, pan, creep"),
+    ("design", "lapcam.pipeline.controller_design",
+     "design the contact-force controller (PI, margins, settling) on linearised plants"),
+    ("cosim", "lapcam.pipeline.cosim_cli",
+     "co-simulate a system of FMUs and discrete blocks (experiments/systems/*.yaml)"),
+    ("closed-loop", "lapcam.pipeline.closed_loop",
+     "run every closed-loop scenario with the controller and with D held (open loop)"),
 ]
 
 

@@ -1,0 +1,16 @@
+# Fig. 4(b) of the seed paper: horizontal force during linear motion at 50 mm/s under five
+# normal forces. Rig, phases and tissue parameters as in linear_speed.yaml: each run uses the
+# Table I row of its own normal force (chain_for_load), eta read as kN*s/m.
+# motion_s = 1.5 s: three transits of the capsule diameter (3 * 25 mm / 50 mm/s).
+experiment: normal_force
+motion: linear
+tissue_parameters: table1
+eta_reading: kNs_per_m
+indentation_s: 1.0
+output_interval_s: 0.01
+runs:
+  - {normal_force_N: 1.0, speed_m_per_s: 0.050, motion_s: 1.5}
+  - {normal_force_N: 2.0, speed_m_per_s: 0.050, motion_s: 1.5}
+  - {normal_force_N: 3.0, speed_m_per_s: 0.050, motion_s: 1.5}
+  - {normal_force_N: 4.0, speed_m_per_s: 0.050, motion_s: 1.5}
+  - {normal_force_N: 5.0, speed_m_per_s: 0.050, motion_s: 1.5}

@@ -1,0 +1,593 @@
+"""The paper's interaction experiments on the virtual balance rig (Sections IV-V, Fig. 4).
+
+Stage ``lapcam interaction --out results/interaction [--fmus fmus/] [--experiments DIR]``.
+
+Each experiment file (``experiments/interaction/*.yaml``, see ``linear_speed.yaml`` for the
+keys) lists runs of the balance rig of :mod:`lapcam.models.rig`: a dead weight
+``normal_force_N`` presses the capsule into the tissue; the first ``indentation_s`` is
+indentation only (the paper's first second), then the tissue is driven underneath at
+``speed_m_per_s`` (motion ``linear``) or the capsule turned at ``omega_rad_per_s`` (``pan``) for
+``motion_s``; ``creep`` runs keep still. Tissue parameters per run: the row of the run's normal
+force (:func:`lapcam.models.parameters.chain_for_load`) of Table I (read with the file's
+``eta_reading``) or of a fit's parameters.csv, set as start values of the Tissue FMU's
+parameters ``tissue.E1..``, ``tissue.eta1..``.
+
+Each run is a :class:`lapcam.pipeline.cosim.System`: the Rig and Tissue FMUs connected
+(``rig.delta -> tissue.delta``, ``rig.v -> tissue.v``, ``rig.omega -> tissue.omega``,
+``tissue.F_n -> rig.F_n``) and a motion-plan block (:class:`MotionPlan`, sampled at the end of
+the indentation phase) that drives ``rig.v_cmd`` and ``rig.omega_cmd``. ``backend="native"``
+integrates the same wiring composed symbolically (:func:`lapcam.models.rig.compose_rig_tissue`)
+with CasADi's CVODES instead: the reference the master is checked against.
+
+Outputs in ``--out``:
+    summary.csv        one row per run: experiment, normal_force_N, speed_m_per_s,
+                       omega_rad_per_s, depth_mm, pressure_drag_N, friction_N, viscous_N,
+                       horizontal_force_N, torque_Nm, theta_F_deg, theta_B_deg (values at the
+                       end of the motion phase: the steady state)
+    steady_check.csv   per run and quantity: the simulated value, the independent reference
+                       (steady solver :mod:`lapcam.models.tissue_steady` for linear motion and
+                       pan, closed-form static depth for creep), the relative deviation, and the
+                       relative drift over the last 10 % of the motion phase
+    timeseries.h5      /<experiment>/<run>/time_s and every recorded signal (unit attributes)
+    <experiment>.png   Fig. 4(a)/(b) layout: horizontal force against time, one line per run;
+                       pan: torque against time; creep: indentation against time with references
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import logging
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from lapcam.models.parameters import ETA_READINGS, VoigtChain, chain_for_load, \
+    read_fitted_parameters, table1
+from lapcam.models.rig import RigParams, build_rig, compose_rig_tissue, quasi_static_creep, \
+    static_depth_m
+from lapcam.models.tissue import TissueParams, build_tissue, friction_coefficient
+from lapcam.models.tissue_steady import delta_for_normal_force, steady_contact
+from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
+
+log = logging.getLogger(__name__)
+
+MOTIONS = ("linear", "pan", "creep")
+
+#: Columns of summary.csv, in order (issue 4).
+SUMMARY_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "omega_rad_per_s",
+                   "depth_mm", "pressure_drag_N", "friction_N", "viscous_N",
+                   "horizontal_force_N", "torque_Nm", "theta_F_deg", "theta_B_deg")
+
+#: Signals recorded per run (structured FMU variable names) and their SI units.
+RECORDED = {"rig.delta": "m", "rig.v": "m/s", "rig.omega": "rad/s", "rig.v_delta": "m/s",
+            "tissue.F_n": "N", "tissue.F_p": "N", "tissue.F_f": "N", "tissue.F_s": "N",
+            "tissue.F_x": "N", "tissue.T": "N.m", "tissue.theta_F": "rad",
+            "tissue.theta_B": "rad", "tissue.arc": "m"}
+
+#: Wiring of the rig and the tissue (source signal, FMU input).
+CONNECTIONS = [("rig.delta", "tissue.delta"), ("rig.v", "tissue.v"),
+               ("rig.omega", "tissue.omega"), ("tissue.F_n", "rig.F_n"),
+               ("plan.v_cmd", "rig.v_cmd"), ("plan.omega_cmd", "rig.omega_cmd")]
+
+#: Fraction of the motion phase over which the steady-state drift is measured.
+DRIFT_WINDOW = 0.1
+
+
+# ---- experiment files ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Run:
+    """One rig run (SI units). ``label`` names it inside its experiment."""
+
+    experiment: str
+    motion: str
+    normal_force_N: float
+    speed_m_per_s: float
+    omega_rad_per_s: float
+    indentation_s: float
+    motion_s: float
+    output_interval_s: float
+    chain: VoigtChain
+    eta_reading: str
+
+    @property
+    def stop_time_s(self) -> float:
+        return self.indentation_s + self.motion_s
+
+    @property
+    def label(self) -> str:
+        def g(x):
+            return f"{x:g}".replace(".", "p").replace("-", "m")
+        if self.motion == "linear":
+            return f"F{g(self.normal_force_N)}N_v{g(self.speed_m_per_s * 1e3)}mm_per_s"
+        if self.motion == "pan":
+            return f"F{g(self.normal_force_N)}N_omega{g(round(self.omega_rad_per_s, 4))}rad_per_s"
+        return f"F{g(self.normal_force_N)}N"
+
+
+_FILE_KEYS = {"experiment", "motion", "tissue_parameters", "eta_reading", "indentation_s",
+              "output_interval_s", "runs"}
+_RUN_KEYS = {"normal_force_N", "speed_m_per_s", "omega_rad_per_s", "motion_s"}
+
+
+def _number(value, file, where, key, low=None, low_inclusive=True):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DataError(f"{where}{key} must be a finite number, got {value!r}", file=file)
+    if low is not None and (value < low or (value == low and not low_inclusive)):
+        op = ">=" if low_inclusive else ">"
+        raise DataError(f"{where}{key} must be {op} {low}, got {value!r}", file=file)
+    return float(value)
+
+
+def load_experiment(path: str | Path) -> list[Run]:
+    """The runs of one experiment file; every key checked, errors name the file and the key."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError("experiment file not found", file=path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise DataError(f"not valid YAML: {exc}", file=path) from None
+    if not isinstance(data, dict):
+        raise DataError("expected a mapping with keys " + ", ".join(sorted(_FILE_KEYS)), file=path)
+    unknown = sorted(set(data) - _FILE_KEYS)
+    if unknown:
+        raise DataError(f"unknown key(s) {unknown}; expected some of {sorted(_FILE_KEYS)}",
+                        file=path)
+    for key in ("experiment", "motion", "runs"):
+        if key not in data:
+            raise DataError(f"missing key '{key}'", file=path)
+    name = data["experiment"]
+    if not isinstance(name, str) or not name.replace("_", "").isalnum():
+        raise DataError(f"experiment must be a name of letters, digits and _, got {name!r}",
+                        file=path)
+    motion = data["motion"]
+    if motion not in MOTIONS:
+        raise DataError(f"motion must be one of {MOTIONS}, got {motion!r}", file=path)
+    reading = data.get("eta_reading", "kNs_per_m")
+    if reading not in ETA_READINGS:
+        raise DataError(f"eta_reading must be one of {ETA_READINGS}, got {reading!r}", file=path)
+    source = data.get("tissue_parameters", "table1")
+    if not isinstance(source, str):
+        raise DataError(f"tissue_parameters must be 'table1' or a path, got {source!r}", file=path)
+    if source == "table1":
+        chains = table1(reading)
+    else:
+        csv_path = Path(source) if Path(source).is_absolute() else path.parent / source
+        if not csv_path.exists() and Path(source).exists():
+            csv_path = Path(source)
+        if reading != "kNs_per_m":
+            raise DataError("eta_reading applies to Table I only; a fit's parameters.csv is in "
+                            "SI units already", file=path)
+        chains = read_fitted_parameters(csv_path)
+    indentation = _number(data.get("indentation_s", 1.0), path, "", "indentation_s", 0.0)
+    interval = _number(data.get("output_interval_s", 0.01), path, "", "output_interval_s", 0.0,
+                       low_inclusive=False)
+    runs_data = data["runs"]
+    if not isinstance(runs_data, list) or not runs_data:
+        raise DataError("runs must be a non-empty list", file=path)
+    runs = []
+    for i, entry in enumerate(runs_data, start=1):
+        where = f"runs[{i}]."
+        if not isinstance(entry, dict):
+            raise DataError(f"runs[{i}] must be a mapping", file=path)
+        bad = sorted(set(entry) - _RUN_KEYS)
+        if bad:
+            raise DataError(f"{where} unknown key(s) {bad}; expected some of {sorted(_RUN_KEYS)}",
+                            file=path)
+        for key in ("normal_force_N", "motion_s"):
+            if key not in entry:
+                raise DataError(f"{where}{key} is missing", file=path)
+        F = _number(entry["normal_force_N"], path, where, "normal_force_N", 0.0,
+                    low_inclusive=False)
+        T = _number(entry["motion_s"], path, where, "motion_s", 0.0, low_inclusive=False)
+        v = _number(entry.get("speed_m_per_s", 0.0), path, where, "speed_m_per_s")
+        w = _number(entry.get("omega_rad_per_s", 0.0), path, where, "omega_rad_per_s")
+        if motion == "linear" and (v == 0.0 or w != 0.0):
+            raise DataError(f"{where}: a linear run needs speed_m_per_s != 0 and no "
+                            f"omega_rad_per_s", file=path)
+        if motion == "pan" and (w == 0.0 or v != 0.0):
+            raise DataError(f"{where}: a pan run needs omega_rad_per_s != 0 and no "
+                            f"speed_m_per_s", file=path)
+        if motion == "creep" and (v != 0.0 or w != 0.0):
+            raise DataError(f"{where}: a creep run has neither speed nor pan rate", file=path)
+        if motion != "creep" and indentation <= 0:
+            raise DataError("indentation_s must be > 0 before a motion", file=path)
+        if not (abs(v) <= 1.0 and abs(w) <= 20.0):
+            raise DataError(f"{where}: |speed| <= 1 m/s and |omega| <= 20 rad/s (the Tissue "
+                            f"FMU's input ranges), got {v}, {w}", file=path)
+        try:
+            chain = chain_for_load(F, chains)
+        except ParameterError as exc:
+            raise DataError(f"{where}normal_force_N: {exc}", file=path) from None
+        runs.append(Run(name, motion, F, v, w, indentation, T, interval, chain, reading))
+    labels = [r.label for r in runs]
+    if len(set(labels)) != len(labels):
+        raise DataError(f"two runs with the same force and speed: {labels}", file=path)
+    return runs
+
+
+# ---- the motion plan -------------------------------------------------------------------------
+
+class MotionPlan:
+    """Discrete block: ``plan.v_cmd`` and ``plan.omega_cmd`` are 0 during the indentation phase
+    and the run's speed and pan rate from ``indentation_s`` on (zero-order hold between its
+    samples at k * indentation_s; a step, as in the paper's two-step FE simulation)."""
+
+    units = {"plan.v_cmd": "m/s", "plan.omega_cmd": "rad/s"}
+
+    def __init__(self, speed_m_per_s: float, omega_rad_per_s: float, start_s: float):
+        self.name = "plan"
+        self.sample_time_s = float(start_s)
+        self.inputs: tuple[str, ...] = ()
+        self.outputs = ("plan.v_cmd", "plan.omega_cmd")
+        self.speed, self.omega, self.start_s = float(speed_m_per_s), float(omega_rad_per_s), \
+            float(start_s)
+
+    def reset(self) -> None:
+        pass
+
+    def value(self, t_s: float) -> tuple[float, float]:
+        moving = t_s >= self.start_s * (1 - 1e-12)
+        return (self.speed, self.omega) if moving else (0.0, 0.0)
+
+    def step(self, t_s: float, inputs: dict) -> dict:
+        v, w = self.value(t_s)
+        return {"plan.v_cmd": v, "plan.omega_cmd": w}
+
+
+def tissue_start_values(chain: VoigtChain) -> dict[str, float]:
+    """The Tissue FMU's parameters for a chain: tissue.E1.. [N/m], tissue.eta1.. [N.s/m]."""
+    values = {f"tissue.E{i}": E for i, E in enumerate(chain.stiffness_N_per_m, start=1)}
+    values |= {f"tissue.eta{i}": eta for i, eta in enumerate(chain.viscosity_Ns_per_m, start=1)}
+    return values
+
+
+def output_grid(run: Run) -> np.ndarray:
+    """Recording instants: every output_interval_s, with the end of the indentation included."""
+    n = max(1, int(round(run.stop_time_s / run.output_interval_s)))
+    t = np.linspace(0.0, run.stop_time_s, n + 1)
+    if run.indentation_s > 0 and run.motion != "creep":
+        t = np.unique(np.concatenate([t, [run.indentation_s]]))
+    return t
+
+
+# ---- running one experiment ------------------------------------------------------------------
+
+def build_system(run: Run, fmus_dir: Path):
+    """The run as a co-simulation System (Rig + Tissue FMUs and the motion plan)."""
+    from lapcam.pipeline.cosim import System
+    paths = {"rig": fmus_dir / "Rig.fmu", "tissue": fmus_dir / "Tissue.fmu"}
+    for name, p in paths.items():
+        if not p.exists():
+            raise DataError(f"{p.name} not found; run `lapcam export-fmus --out {fmus_dir}`"
+                            + (" (the stage exports Rig.fmu itself if missing)" if name == "rig"
+                               else ""), file=p)
+    start = {"rig.F_load": run.normal_force_N} | tissue_start_values(run.chain)
+    plan = MotionPlan(run.speed_m_per_s, run.omega_rad_per_s,
+                      run.indentation_s if run.indentation_s > 0 else run.stop_time_s)
+    return System(fmus={k: str(v) for k, v in paths.items()}, start_values=start,
+                  connections=list(CONNECTIONS), blocks=[plan], inputs={})
+
+
+def run_master(run: Run, fmus_dir: Path, rtol: float = 1e-6, progress: bool = False) -> dict:
+    """Simulate one run through the co-simulation master; {signal: samples} with "time_s"."""
+    from lapcam.pipeline.cosim import run as cosim_run
+    system = build_system(run, Path(fmus_dir))
+    result = cosim_run(system, run.stop_time_s, output_interval_s=run.output_interval_s,
+                       rtol=rtol, record=list(RECORDED), progress=progress)
+    out = {"time_s": np.asarray(result.time_s, float)}
+    for name in RECORDED:
+        out[name] = np.asarray(result[name], float)
+    return out
+
+
+def native_model(run: Run, n_slices: int = 4, **tissue_options):
+    """Rig and tissue composed symbolically for CasADi-native integration (the reference)."""
+    tissue = build_tissue(TissueParams(chain=run.chain, n_slices=n_slices, **tissue_options))
+    return compose_rig_tissue(build_rig(RigParams(load_N=run.normal_force_N)), tissue)
+
+
+def run_native(run: Run, model=None, rtol: float = 1e-8, atol: float = 1e-8,
+               t_s=None) -> dict:
+    """Simulate one run with CasADi's CVODES on the composed model (zero-order-hold plan)."""
+    from lapcam.models.base import simulate
+    if model is None:
+        model = native_model(run, n_slices=4 if run.motion == "pan" else 1)
+    plan = MotionPlan(run.speed_m_per_s, run.omega_rad_per_s,
+                      run.indentation_s if run.indentation_s > 0 else run.stop_time_s)
+    t = output_grid(run) if t_s is None else np.asarray(t_s, float)
+    p = model.p0()
+    for name, value in tissue_start_values(run.chain).items():
+        p[model.index("parameters", name)] = value
+    res = simulate(model, t, lambda tt: [run.normal_force_N, *plan.value(tt)], p=p,
+                   rtol=rtol, atol=atol)
+    out = {"time_s": res["time"]}
+    for name in RECORDED:
+        out[name] = np.asarray(res[name], float)
+    return out
+
+
+# ---- steady values and references ------------------------------------------------------------
+
+def summary_row(run: Run, series: dict) -> dict:
+    """The steady values of a run: its last sample (the end of the motion phase)."""
+    last = {name: float(values[-1]) for name, values in series.items()}
+    return {"experiment": run.experiment, "normal_force_N": run.normal_force_N,
+            "speed_m_per_s": run.speed_m_per_s, "omega_rad_per_s": run.omega_rad_per_s,
+            "depth_mm": 1e3 * last["rig.delta"], "pressure_drag_N": last["tissue.F_p"],
+            "friction_N": last["tissue.F_f"], "viscous_N": last["tissue.F_s"],
+            "horizontal_force_N": last["tissue.F_x"], "torque_Nm": last["tissue.T"],
+            "theta_F_deg": math.degrees(last["tissue.theta_F"]),
+            "theta_B_deg": math.degrees(last["tissue.theta_B"])}
+
+
+def drift(run: Run, series: dict, name: str) -> float:
+    """Relative change of a signal over the last DRIFT_WINDOW of the motion phase."""
+    t, y = series["time_s"], series[name]
+    i = int(np.searchsorted(t, run.stop_time_s - DRIFT_WINDOW * run.motion_s))
+    scale = max(abs(y[-1]), 1e-12)
+    return float((y[-1] - y[min(i, len(y) - 1)]) / scale)
+
+
+def _pan_slices(params: TissueParams) -> np.ndarray:
+    return params.slice_positions_m()
+
+
+def reference(run: Run, tissue_params: TissueParams | None = None) -> dict:
+    """Independent reference of a run's steady values (SI), not using the time-domain model.
+
+    linear: :func:`delta_for_normal_force` (depth where the steady F_n equals the load) and its
+    pressure drag; friction mu_d-law * F_n. pan: the rigid capsule has one depth for all slices
+    (slice m at axial position l_m slides at omega * l_m and carries 1/n_slices of the length):
+    brentq on delta for sum_m F_n,m = F_load, then T = sum_m l_m (F_p,m + mu(v_m) F_n,m).
+    creep: the closed-form static depth (:func:`static_depth_m`) and the quasi-static
+    rigid-contact creep at the run's end (:func:`quasi_static_creep`).
+    Fluid shear (Eq. 3, ~1e-4 N) is left out of the horizontal force and torque.
+    """
+    from scipy.optimize import brentq
+    base = TissueParams(chain=run.chain) if tissue_params is None else \
+        dataclasses.replace(tissue_params, chain=run.chain)
+    F = run.normal_force_N
+    mu = (lambda v: float(friction_coefficient(v, base.mu_static, base.mu_dynamic,
+                                               base.friction_smoothing_speed_m_per_s)))
+    if run.motion == "linear":
+        ref = delta_for_normal_force(base, F, run.speed_m_per_s)
+        return {"depth_m": ref.delta_m, "pressure_drag_N": ref.F_p_N,
+                "horizontal_force_N": ref.F_p_N + mu(run.speed_m_per_s) * F}
+    if run.motion == "pan":
+        ls = _pan_slices(base)
+        n = len(ls)
+
+        def contacts(delta):
+            return [steady_contact(base, delta, run.omega_rad_per_s * l) for l in ls]
+
+        def residual(delta):
+            return sum(c.F_n_N for c in contacts(delta)) / n - F
+        d0 = static_depth_m(base, F)
+        delta = brentq(residual, 0.3 * d0, 1.2 * d0, xtol=1e-14, rtol=1e-12)
+        cs = contacts(delta)
+        T = sum(l * (c.F_p_N + mu(run.omega_rad_per_s * l) * c.F_n_N) for l, c in zip(ls, cs)) / n
+        return {"depth_m": delta, "torque_Nm": T}
+    t = np.array([0.0, run.stop_time_s])
+    return {"depth_m": float(quasi_static_creep(base, F, t)[-1]),
+            "static_depth_m": static_depth_m(base, F)}
+
+
+def check_rows(run: Run, row: dict, series: dict, tissue_params=None) -> list[dict]:
+    """Rows of steady_check.csv for one run: simulated value, reference, deviation, drift."""
+    ref = reference(run, tissue_params)
+    sim = {"depth_m": row["depth_mm"] * 1e-3, "pressure_drag_N": row["pressure_drag_N"],
+           "horizontal_force_N": row["horizontal_force_N"] - row["viscous_N"],
+           "torque_Nm": row["torque_Nm"], "static_depth_m": row["depth_mm"] * 1e-3}
+    signal = {"depth_m": "rig.delta", "static_depth_m": "rig.delta",
+              "pressure_drag_N": "tissue.F_p", "horizontal_force_N": "tissue.F_x",
+              "torque_Nm": "tissue.T"}
+    rows = []
+    for quantity, value in ref.items():
+        rows.append({"experiment": run.experiment, "run": run.label, "quantity": quantity,
+                     "simulated": sim[quantity], "reference": value,
+                     "relative_deviation": sim[quantity] / value - 1,
+                     "relative_drift_last_10pct": drift(run, series, signal[quantity])})
+    return rows
+
+
+# ---- outputs ---------------------------------------------------------------------------------
+
+def _atomic_path(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_csv(path: Path, rows: list[dict], columns) -> Path:
+    tmp = _atomic_path(path)
+    try:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(columns))
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v)
+                                 for k, v in row.items()})
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_timeseries(path: Path, results: list[tuple[Run, dict]], backend: str) -> Path:
+    """``/<experiment>/<run>/time_s`` first, then every signal; ``unit`` attributes."""
+    import h5py
+    tmp = _atomic_path(path)
+    try:
+        with h5py.File(tmp, "w", track_order=True) as h5:
+            h5.attrs["backend"] = backend
+            for run, series in results:
+                g = h5.require_group(run.experiment).create_group(run.label, track_order=True)
+                g.attrs.update(normal_force_N=run.normal_force_N, speed_m_per_s=run.speed_m_per_s,
+                               omega_rad_per_s=run.omega_rad_per_s, motion=run.motion,
+                               indentation_s=run.indentation_s, motion_s=run.motion_s,
+                               eta_reading=run.eta_reading,
+                               E_N_per_m=np.array(run.chain.stiffness_N_per_m),
+                               eta_Ns_per_m=np.array(run.chain.viscosity_Ns_per_m))
+                g.create_dataset("time_s", data=series["time_s"]).attrs["unit"] = "s"
+                for name, unit in RECORDED.items():
+                    g.create_dataset(name, data=series[name]).attrs["unit"] = unit
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def plot_experiment(path: Path, runs_results: list[tuple[Run, dict]]) -> Path:
+    """Fig. 4(a)/(b) layout: one line per run against time (force, torque or depth)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    run0 = runs_results[0][0]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    if run0.motion == "creep":
+        for run, s in runs_results:
+            line, = ax.plot(s["time_s"], 1e3 * s["rig.delta"], lw=1.2,
+                            label=f"{run.normal_force_N:g} N")
+            params = TissueParams(chain=run.chain)
+            t = s["time_s"]
+            ax.plot(t, 1e3 * quasi_static_creep(params, run.normal_force_N, t), "k:", lw=0.8)
+            d_static = static_depth_m(params, run.normal_force_N)
+            J = run.chain.creep_m(1.0, t) / run.chain.static_compliance_m_per_N
+            ax.plot(t, 1e3 * d_static * J, "--", color=line.get_color(), lw=0.7, alpha=0.7)
+        ax.set_ylabel("indentation delta [mm]")
+        ax.set_title(f"{run0.experiment}: rig (solid), quasi-static rigid-contact reference "
+                     f"(dotted),\nEq. 1 scaled to the static depth (dashed)", fontsize=9)
+    else:
+        key, unit, scale = ("tissue.T", "torque [mN m]", 1e3) if run0.motion == "pan" else \
+            ("tissue.F_x", "horizontal force [N]", 1.0)
+        for run, s in runs_results:
+            label = (f"omega = {run.omega_rad_per_s:.3g} rad/s" if run.motion == "pan" else
+                     f"v = {run.speed_m_per_s * 1e3:g} mm/s, F_n = {run.normal_force_N:g} N")
+            ax.plot(s["time_s"], scale * s[key], lw=1.2, label=label)
+        ax.axvline(run0.indentation_s, color="0.6", lw=0.6, ls=":")
+        ax.set_ylabel(unit)
+        ax.set_title(f"{run0.experiment} (eta read as {run0.eta_reading}); the first "
+                     f"{run0.indentation_s:g} s is indentation only", fontsize=9)
+    ax.set_xlabel("time [s]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = _atomic_path(path.with_suffix(".png"))
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+# ---- the stage -------------------------------------------------------------------------------
+
+def ensure_rig_fmu(fmus_dir: Path, out_dir: Path) -> Path:
+    """The folder holding Rig.fmu: ``fmus_dir`` if it has one, else it is exported into
+    ``out_dir/fmus`` (2 states, a second or two) and Tissue.fmu is linked from ``fmus_dir``."""
+    if (fmus_dir / "Rig.fmu").exists():
+        return fmus_dir
+    from lapcam.fmus.export import export_fmu
+    local = out_dir / "fmus"
+    log.info("Rig.fmu not in %s: exporting it into %s", fmus_dir, local)
+    export_fmu(build_rig(), local)
+    tissue = fmus_dir / "Tissue.fmu"
+    if not tissue.exists():
+        raise DataError(f"Tissue.fmu not found; run `lapcam export-fmus --out {fmus_dir}`",
+                        file=tissue)
+    link = local / "Tissue.fmu"
+    link.unlink(missing_ok=True)
+    link.symlink_to(tissue.resolve())
+    return local
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="results folder")
+    parser.add_argument("--fmus", type=Path, default=Path("fmus"),
+                        help="folder with Tissue.fmu (and Rig.fmu; exported if missing)")
+    parser.add_argument("--experiments", type=Path, nargs="+",
+                        default=[Path("experiments/interaction")],
+                        help="experiment files or folders of *.yaml (default: "
+                             "experiments/interaction)")
+    parser.add_argument("--backend", choices=("master", "native"), default="master",
+                        help="co-simulation master on the FMUs (default) or CasADi-native "
+                             "integration of the composed model")
+    parser.add_argument("--rtol", type=float, default=1e-6, help="solver relative tolerance")
+
+
+def experiment_files(paths) -> list[Path]:
+    files = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files += sorted(p.glob("*.yaml"))
+        elif p.exists():
+            files.append(p)
+        else:
+            raise DataError("experiment file or folder not found", file=p)
+    if not files:
+        raise DataError("no experiment files (*.yaml) found", file=", ".join(map(str, paths)))
+    return files
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+    runs = [r for f in experiment_files(args.experiments) for r in load_experiment(f)]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fmus_dir = ensure_rig_fmu(Path(args.fmus), out) if args.backend == "master" else None
+    results, summary, checks = [], [], []
+    started = time.perf_counter()
+    for run_ in tqdm(runs, desc="interaction runs", unit="run"):
+        t0 = time.perf_counter()
+        try:
+            if args.backend == "master":
+                series = run_master(run_, fmus_dir, rtol=args.rtol)
+            else:
+                series = run_native(run_, rtol=min(args.rtol, 1e-8), atol=min(args.rtol, 1e-8))
+        except LapcamError:
+            raise
+        except Exception as exc:  # a solver or FMU failure: name the run
+            raise LapcamError(f"{run_.experiment}/{run_.label}: {exc}") from exc
+        row = summary_row(run_, series)
+        results.append((run_, series))
+        summary.append(row)
+        checks += check_rows(run_, row, series)
+        log.info("%s/%s: %.1f s simulated in %.1f s wall", run_.experiment, run_.label,
+                 run_.stop_time_s, time.perf_counter() - t0)
+    write_csv(out / "summary.csv", summary, SUMMARY_COLUMNS)
+    write_csv(out / "steady_check.csv", checks,
+              ("experiment", "run", "quantity", "simulated", "reference", "relative_deviation",
+               "relative_drift_last_10pct"))
+    write_timeseries(out / "timeseries.h5", results, args.backend)
+    by_experiment: dict[str, list] = {}
+    for run_, series in results:
+        by_experiment.setdefault(run_.experiment, []).append((run_, series))
+    for name, items in by_experiment.items():
+        plot_experiment(out / f"{name}.png", items)
+    # static_depth_m is the end point of a creep that a finite run has not reached: reported,
+    # not counted as a deviation
+    worst = max((abs(c["relative_deviation"]) for c in checks
+                 if c["quantity"] != "static_depth_m"), default=0.0)
+    print(f"{len(runs)} runs ({args.backend}) in {time.perf_counter() - started:.1f} s; "
+          f"largest deviation from the independent references {worst:.2%}; wrote "
+          f"{out / 'summary.csv'}, {out / 'steady_check.csv'}, {out / 'timeseries.h5'}, "
+          f"{', '.join(f'{n}.png' for n in by_experiment)}")
+    return 0
