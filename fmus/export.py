@@ -212,7 +212,7 @@ COMPONENTS = (
     ("Magnet", "lapcam.models.magnet", "build_magnet"),
     ("Plant", "lapcam.models.plant", "build_plant"),
     # the Plant's tissue bed as its own FMU, for the co-simulation master (issue 4)
-    ("PlantTissue", "lapcam.pipeline.cosim_components", "build_plant_tissue"),
+    ("PlantTissue", "lapcam.models.plant_tissue", "build_plant_tissue"),
 )
 
 

@@ -15,7 +15,7 @@ from lapcam.models.magnet import MagnetParams, build_magnet
 from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
 from lapcam.pipeline.cosim import CosimResult, System, run
 from lapcam.pipeline.cosim_blocks import SampleHold
-from lapcam.pipeline.cosim_components import build_plant_tissue
+from lapcam.models.plant_tissue import build_plant_tissue
 from lapcam.pipeline.cosim_yaml import state_starts
 from lapcam.pipeline.errors import ParameterError
 

@@ -39,6 +39,7 @@ FMU_NAMES = [name for name, _module, _builder in ex.COMPONENTS]
 EXCITATION = {
     "CreepSpecimen": ({"specimen.F": 2.0}, 20.0, 31),
     "Tissue": ({"tissue.delta": 1.0e-3, "tissue.v": 0.02, "tissue.omega": 0.5}, 0.3, 31),
+    "PlantTissue": ({"tissue.delta": 1.0e-3, "tissue.v": 0.02, "tissue.omega": 0.5}, 0.3, 31),
     "Capsule": ({"capsule.F_mx": 0.01, "capsule.F_my": 0.5, "capsule.T_m": 1e-4}, 0.5, 31),
     "Magnet": ({"magnet.dx": 0.005, "magnet.h": 0.05, "magnet.dpsi": 0.1}, 1.0, 11),
     "Plant": ({"plant.x_s": 0.005, "plant.D": 0.012, "plant.psi_s": 0.05}, 0.1, 201),
@@ -459,6 +460,7 @@ INPUT_DIR = Path(__file__).resolve().parents[1] / "experiments" / "fmu_inputs"
 README_RUNS = {
     "CreepSpecimen": ("CreepSpecimen_step_2N.csv", None),  # the FMU's DefaultExperiment: 20 s
     "Tissue": ("Tissue_slide_1mm_20mm_per_s.csv", 1.0),
+    "PlantTissue": ("Tissue_slide_1mm_20mm_per_s.csv", 1.0),  # same inputs as Tissue
     "Capsule": ("Capsule_forces.csv", 1.0),
     "Magnet": ("Magnet_offset_sweep.csv", 1.0),
     "Plant": ("Plant_gap_step.csv", 2.0),

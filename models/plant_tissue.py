@@ -1,4 +1,4 @@
-"""Extra component models exported for co-simulation (``lapcam export-fmus`` COMPONENTS).
+"""The Plant's tissue bed as a component of its own (exported as ``PlantTissue``).
 
 ``PlantTissue``: the tissue bed exactly as the composed Plant uses it (the plant's mesh,
 ``lapcam.models.plant.default_plant_tissue``: 40 cells on [-r, r], 2 pan slices, 100 Pa
