@@ -49,7 +49,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -65,6 +64,7 @@ from lapcam.models.parameters import VoigtChain, table1
 from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue, rest_state
 from lapcam.models.tissue import build_tissue
 from lapcam.pipeline.config import load_section
+from lapcam.pipeline.files import atomic_write
 from lapcam.pipeline.errors import FitError, ParameterError
 
 log = logging.getLogger(__name__)
@@ -755,22 +755,6 @@ def design(config: DesignConfig) -> dict:
     return {"gains": gains, "loops": loops, "rows": rows, "search": search, "ref": ref,
             "magnet": magnet}
 
-
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
     g, ref = result["gains"], result["ref"]
     rows = result["rows"]
@@ -930,10 +914,10 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
     doc = controller_json(result, config, checks)
     frame = pd.DataFrame([{k: r[k] for k in MARGIN_COLUMNS} for r in result["rows"]],
                          columns=MARGIN_COLUMNS)
-    _atomic_write(out_dir / "margins.csv",
-                  lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
-    _atomic_write(out_dir / "controller.json",
-                  lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2, default=_finite)
+    atomic_write(out_dir / "margins.csv",
+                 lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
+    atomic_write(out_dir / "controller.json",
+                 lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2, default=_finite)
                                                    + "\n"))
     tmp_b, tmp_n = out_dir / ".bode.png.tmp", out_dir / ".nyquist.png.tmp"
     try:
@@ -943,8 +927,8 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
     finally:
         tmp_b.unlink(missing_ok=True)
         tmp_n.unlink(missing_ok=True)
-    _atomic_write(out_dir / "step_response.png", lambda tmp: plot_steps(result, config, tmp))
-    _atomic_write(out_dir / "linearisation_check.png",
+    atomic_write(out_dir / "step_response.png", lambda tmp: plot_steps(result, config, tmp))
+    atomic_write(out_dir / "linearisation_check.png",
                   lambda tmp: plot_linearisation(step, tmp))
     return doc
 

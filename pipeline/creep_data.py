@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +40,7 @@ import pandas as pd
 
 from lapcam.models.parameters import VoigtChain, table1
 from lapcam.pipeline.config import load_section
+from lapcam.pipeline.files import atomic_write
 from lapcam.pipeline.errors import ParameterError
 
 #: Columns of the raw creep CSV format (DESIGN.md section 3), in file order.
@@ -210,16 +209,9 @@ def raw_file_name(specimen: str, load_N: float) -> str:
 
 
 def write_csv_atomic(frame: pd.DataFrame, path: Path) -> None:
-    """Write ``frame`` as a raw creep CSV (floats with 6 decimals) via a temp file and rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            frame.to_csv(fh, index=False, float_format="%.6f", columns=list(RAW_COLUMNS))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``frame`` as a raw creep CSV (floats with 6 decimals), atomically."""
+    atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6f",
+                                                columns=list(RAW_COLUMNS)))
 
 
 def write_raw_folder(frame: pd.DataFrame, out_dir: str | Path) -> list[tuple[Path, int, int]]:

@@ -49,8 +49,6 @@ import itertools
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +61,7 @@ from scipy import optimize, stats
 from lapcam.models.parameters import VoigtChain
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.creep_store import CreepTest, read_store
+from lapcam.pipeline.files import atomic_write
 from lapcam.pipeline.errors import DataError, FitError, ParameterError
 
 log = logging.getLogger(__name__)
@@ -748,22 +747,6 @@ def metrics_dict(result: FitResult, n_elements: int) -> dict:
         }
     return out
 
-
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def plot_creep_fit(result: FitResult, n_elements: int, path):
     """The paper's Fig. 2a: mean creep of the tests (band: range over tests) and fitted curves.
 
@@ -837,12 +820,12 @@ def write_outputs(result: FitResult, out_dir: str | Path) -> None:
     n_plot = max(next(iter(result.loads.values())).fits)
     frame = parameters_frame(result)
     metrics = metrics_dict(result, n_plot)
-    _atomic_write(out_dir / "parameters.csv",
-                  lambda tmp: frame.to_csv(tmp, index=False, float_format="%.10g"))
-    _atomic_write(out_dir / "metrics.json",
-                  lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=2) + "\n"))
-    _atomic_write(out_dir / "creep_fit.png", lambda tmp: plot_creep_fit(result, n_plot, tmp))
-    _atomic_write(out_dir / "residuals.png", lambda tmp: plot_residuals(result, n_plot, tmp))
+    atomic_write(out_dir / "parameters.csv",
+                 lambda tmp: frame.to_csv(tmp, index=False, float_format="%.10g"))
+    atomic_write(out_dir / "metrics.json",
+                 lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=2) + "\n"))
+    atomic_write(out_dir / "creep_fit.png", lambda tmp: plot_creep_fit(result, n_plot, tmp))
+    atomic_write(out_dir / "residuals.png", lambda tmp: plot_residuals(result, n_plot, tmp))
 
 
 # --------------------------------------------------------------------------------------------
