@@ -30,8 +30,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +38,7 @@ import pandas as pd
 
 from lapcam.models.parameters import VoigtChain
 from lapcam.pipeline.config import load_section
+from lapcam.pipeline.files import atomic_write
 from lapcam.pipeline.errors import DataError
 
 log = logging.getLogger(__name__)
@@ -130,15 +129,7 @@ def write_summary(rows: list[dict], path: Path) -> None:
     frame = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
     for c in ("fall", "overload", "decoupled"):
         frame[c] = frame[c].map(lambda b: "true" if b else "false")
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        frame.to_csv(tmp, index=False, float_format="%.6g")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
 
 
 def plot_run(runs: dict, scenario: str, config: ClosedLoopConfig, path: Path) -> None:
@@ -162,14 +153,9 @@ def plot_run(runs: dict, scenario: str, config: ClosedLoopConfig, path: Path) ->
     for ax in (a, b):
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     finally:
-        Path(tmp).unlink(missing_ok=True)
         plt.close(fig)
 
 

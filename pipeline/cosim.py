@@ -43,14 +43,13 @@ from __future__ import annotations
 
 import difflib
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 
+from lapcam.pipeline.files import atomic_write
 from lapcam.pipeline.errors import LapcamError, ParameterError
 
 
@@ -138,10 +137,8 @@ class CosimResult:
         (creation order tracked, so time comes first); atomic (temporary file, then rename)."""
         import h5py
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-        os.close(fd)
-        try:
+
+        def write(tmp):
             with h5py.File(tmp, "w", track_order=True) as f:
                 d = f.create_dataset("time_s", data=self.time_s)
                 d.attrs["unit"] = "s"
@@ -152,10 +149,8 @@ class CosimResult:
                 for key, value in self.stats.items():
                     if isinstance(value, (int, float, str)):
                         f.attrs[key] = value
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+
+        atomic_write(path, write)
         return path
 
     def plot(self, path: str | Path, signals: list[str] | None = None) -> Path:
@@ -182,15 +177,8 @@ class CosimResult:
             ax.set_xlabel("time [s]", fontsize=8)
         fig.tight_layout()
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-        os.close(fd)
         try:
-            fig.savefig(tmp, dpi=110)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+            atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
         finally:
             plt.close(fig)
         return path

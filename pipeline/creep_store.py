@@ -15,8 +15,6 @@ ingest never leaves a half-written store.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +22,7 @@ import h5py
 import numpy as np
 
 from lapcam.pipeline.errors import DataError
+from lapcam.pipeline.files import atomic_write
 
 FORMAT = "lapcam-creep/1"
 
@@ -48,11 +47,7 @@ class CreepTest:
 
 def write_store(path: str | Path, tests: list[CreepTest]) -> None:
     """Write ``tests`` to an HDF5 store at ``path`` atomically (see module docstring)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    def write(tmp):
         with h5py.File(tmp, "w") as h5:
             h5.attrs["format"] = FORMAT
             h5.attrs["n_tests"] = len(tests)
@@ -75,10 +70,8 @@ def write_store(path: str | Path, tests: list[CreepTest]) -> None:
                        ("source_file", h5py.string_dtype())])
             ds = h5.create_dataset("summary", data=summary)
             ds.attrs["units"] = "load_N: N, duration_s: s, final_displacement_m: m"
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write)
 
 
 def read_store(path: str | Path) -> list[CreepTest]:
