@@ -4,12 +4,11 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-RAW    := data/raw/creep
-STORE  := data/processed/creep.h5
-FIT    := results/fit
-FMUS   := fmus
+# dvc.yaml's stages call `lapcam`, so the venv goes first on PATH; DVC must not phone home.
+export PATH := $(abspath $(BIN)):$(PATH)
+export DVC_NO_ANALYTICS := 1
 
-.PHONY: run test venv fmus clean bench
+.PHONY: run test venv fmus browser clean bench
 
 venv: $(STAMP)
 
@@ -19,30 +18,29 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c requirements.lock -e '.[test]'
 	touch $@
 
-# The bundled creep data set is generated, deterministically, from Table I.
-$(RAW)/.complete: $(STAMP) params.yaml
-	$(BIN)/lapcam make-creep-data --out $(RAW)
-	touch $@
+# The whole pipeline (dvc.yaml): only the stages whose data, code or params changed rerun.
+# Each stage prints its own time ("lapcam STAGE: finished in ..."); a second run does nothing.
+run: $(STAMP)
+	@start=$$(date +%s); dvc repro && \
+	  echo "make run: pipeline done in $$(( $$(date +%s) - start )) s; report: reports/index.html"
 
-# Reingest when any raw file changes (a user's own CSV dropped into the folder included).
-$(STORE): $(RAW)/.complete $(wildcard $(RAW)/*.csv)
-	$(BIN)/lapcam ingest --raw $(RAW) --out $@
-
-$(FIT)/parameters.csv: $(STORE) params.yaml
-	$(BIN)/lapcam fit --data $(STORE) --out $(FIT)
-
+# The FMUs the tests run: the pipeline up to its fmus stage (data -> fit -> FMUs).
 fmus: $(STAMP)
-	$(BIN)/lapcam export-fmus --out $(FMUS)
+	dvc repro fmus
 
-run: $(FIT)/parameters.csv
-	$(BIN)/lapcam export-fmus --out $(FMUS) --parameters $(FIT)/parameters.csv
-	@echo "Done: $(FIT)/creep_fit.png, $(FIT)/parameters.csv, $(FMUS)/*.fmu"
+# The report's rendering test needs Debian's chromium: installed here when missing and possible
+# (root with apt-get, as on CI); otherwise that one test is skipped and says why.
+browser:
+	@command -v chromium >/dev/null 2>&1 || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }; } || \
+	  echo "make: chromium is not installed; the report rendering test will be skipped"
 
-test: $(STAMP) fmus
+test: fmus browser
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_fit.py
 
 clean:
-	rm -rf $(VENV) data/processed results $(FMUS)/*.fmu $(FMUS)/build $(RAW)
+	rm -rf $(VENV) data/bundled data/processed results reports $(VENV) fmus/*.fmu fmus/build

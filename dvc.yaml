@@ -1,2 +1,185 @@
-# DVC pipeline: filled in by the DVC issue. Until then `make run` runs the stages in order.
-stages: {}
+# The lapcam pipeline: `make run` (= dvc repro with the venv on PATH). Each stage calls one
+# `lapcam` subcommand; its deps are the data it reads and the code it runs (every lapcam module
+# it imports: `python -m lapcam.pipeline.stage_deps STAGE` lists them, and
+# tests/test_dvc_pipeline.py fails if a stage misses one), its params are its params.yaml
+# section. Results folders are whole outputs; metrics and plots inside them are declared
+# at the end.
+stages:
+  bundled_data:
+    desc: the bundled creep data set (used when data/raw/creep holds no CSV)
+    cmd: lapcam make-creep-data --out data/bundled/creep
+    deps:
+      - models/__init__.py
+      - models/parameters.py
+      - models/table1_creep_parameters.csv
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/creep_data.py
+      - pipeline/errors.py
+      - pipeline/files.py
+    params:
+      - make_creep_data
+    outs:
+      - data/bundled/creep
+  ingest:
+    desc: validate the creep CSVs into HDF5 (a bad file stops here; the previous store is kept)
+    cmd: lapcam ingest --raw data/raw/creep --bundled data/bundled/creep --out data/processed/creep.h5
+    deps:
+      - data/raw/creep
+      - data/bundled/creep
+      - models/__init__.py
+      - models/parameters.py
+      - models/table1_creep_parameters.csv
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/creep_data.py
+      - pipeline/creep_store.py
+      - pipeline/errors.py
+      - pipeline/files.py
+      - pipeline/ingest.py
+    outs:
+      - data/processed/creep.h5:
+          persist: true
+  fit:
+    desc: Voigt chains (Eq. 1) per load
+    cmd: lapcam fit --data data/processed/creep.h5 --out results/fit
+    deps:
+      - data/processed/creep.h5
+      - models/__init__.py
+      - models/parameters.py
+      - models/table1_creep_parameters.csv
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/creep_store.py
+      - pipeline/errors.py
+      - pipeline/files.py
+      - pipeline/fit.py
+    params:
+      - fit
+    outs:
+      - results/fit
+  fmus:
+    desc: FMI 3.0 FMUs with the fitted tissue
+    cmd: lapcam export-fmus --out fmus --parameters results/fit/parameters.csv
+    deps:
+      - results/fit
+      - fmus/__init__.py
+      - fmus/export.py
+      - fmus/model_description.py
+      - fmus/units.py
+      - fmus/wrapper.py
+      - models/__init__.py
+      - models/base.py
+      - models/parameters.py
+      - models/table1_creep_parameters.csv
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/errors.py
+    params:
+      - export_fmus
+    outs:
+      - fmus/CreepSpecimen.fmu
+      - fmus/Tissue.fmu
+      - fmus/Capsule.fmu
+      - fmus/Magnet.fmu
+      - fmus/Plant.fmu
+      - fmus/PlantTissue.fmu
+  interaction:
+    desc: the paper's rig experiments (Fig. 4)
+    cmd: lapcam interaction --out results/interaction --fmus fmus
+    deps:
+      - fmus/Tissue.fmu
+      - experiments/interaction
+      - fmus/__init__.py
+      - fmus/export.py
+      - fmus/model_description.py
+      - fmus/units.py
+      - fmus/wrapper.py
+      - models/__init__.py
+      - models/base.py
+      - models/parameters.py
+      - models/rig.py
+      - models/table1_creep_parameters.csv
+      - models/tissue.py
+      - models/tissue_steady.py
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/cosim.py
+      - pipeline/cosim_engine.py
+      - pipeline/cosim_linalg.py
+      - pipeline/cosim_yaml.py
+      - pipeline/errors.py
+      - pipeline/files.py
+      - pipeline/interaction.py
+    params:
+      - interaction
+    outs:
+      - results/interaction
+  design:
+    desc: force controller (python-control)
+    cmd: lapcam design --out results/controller --parameters results/fit/parameters.csv
+    deps:
+      - results/fit
+      - models/__init__.py
+      - models/base.py
+      - models/capsule.py
+      - models/magnet.py
+      - models/parameters.py
+      - models/plant.py
+      - models/table1_creep_parameters.csv
+      - models/tissue.py
+      - models/tissue_steady.py
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/controller.py
+      - pipeline/controller_design.py
+      - pipeline/errors.py
+      - pipeline/files.py
+    params:
+      - design
+    outs:
+      - results/controller
+  closed_loop:
+    desc: closed- vs open-loop scenarios
+    cmd: lapcam closed-loop --out results/closed_loop
+    deps:
+      - fmus/Plant.fmu
+      - results/controller
+      - experiments/closed_loop
+      - models/__init__.py
+      - models/base.py
+      - models/capsule.py
+      - models/magnet.py
+      - models/parameters.py
+      - models/plant.py
+      - models/table1_creep_parameters.csv
+      - models/tissue.py
+      - models/tissue_steady.py
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/closed_loop.py
+      - pipeline/config.py
+      - pipeline/controller.py
+      - pipeline/controller_design.py
+      - pipeline/cosim.py
+      - pipeline/cosim_engine.py
+      - pipeline/cosim_linalg.py
+      - pipeline/cosim_yaml.py
+      - pipeline/errors.py
+      - pipeline/files.py
+    params:
+      - closed_loop
+    outs:
+      - results/closed_loop
+metrics:
+  - results/fit/metrics.json
+plots:
+  - results/fit/creep_fit.png
+  - results/interaction/linear_speed.png
+  - results/interaction/normal_force.png

@@ -10,6 +10,7 @@ import argparse
 import importlib
 import logging
 import sys
+import time
 
 from lapcam.pipeline.errors import LapcamError
 
@@ -31,6 +32,9 @@ STAGES = [
      "co-simulate a system of FMUs and discrete blocks (experiments/systems/*.yaml)"),
     ("closed-loop", "lapcam.pipeline.closed_loop",
      "run every closed-loop scenario with the controller and with D held (open loop)"),
+    ("sweep", "lapcam.pipeline.sweep",
+     "virtual-patient cohort sweep of the closed loop on dask.distributed"),
+    ("report", "lapcam.pipeline.report", "the tuning report: one self-contained HTML page"),
 ]
 
 
@@ -53,11 +57,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
+    started = time.perf_counter()
     try:
-        return int(args._run(args) or 0)
+        status = int(args._run(args) or 0)
     except LapcamError as exc:
         print(f"lapcam {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    # The stage time, on every run: `make run` (dvc repro) shows one line per stage.
+    print(f"lapcam {args.command}: finished in {time.perf_counter() - started:.1f} s "
+          f"(exit status {status})", flush=True)
+    return status
 
 
 if __name__ == "__main__":

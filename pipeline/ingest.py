@@ -294,9 +294,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of raw creep CSV files (time_s, displacement_mm, load_N, "
                              "specimen, repeat)")
     parser.add_argument("--out", required=True, type=Path, help="HDF5 store to write")
+    parser.add_argument("--bundled", type=Path, default=None,
+                        help="folder of the bundled data set, read instead of --raw when --raw "
+                             "holds no CSV file (the user has no data of their own)")
+
+
+def choose_raw_folder(raw: Path, bundled: Path | None) -> Path:
+    """The user's folder if it holds any CSV file, else the bundled data set (DVC pipeline)."""
+    if bundled is None or (raw.is_dir() and any(p.is_file() for p in raw.glob("*.csv"))):
+        return raw
+    log.info("no CSV files in %s: using the bundled data set in %s", raw, bundled)
+    return bundled
 
 
 def run(args: argparse.Namespace) -> int:
+    args.raw = choose_raw_folder(args.raw, args.bundled)
     # Unit warnings become log lines (one per file), also when a later file stops the ingest.
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DisplacementUnitWarning)
