@@ -6,6 +6,20 @@ co-simulation experiment (``lapcam.pipeline.cosim``: Plant.fmu, the FlexiForce b
 written) and ``open`` (the loop block's ``hold_gap``: D held at its start value, no interlock,
 no stop of the motion plan).
 
+The stage runs every scenario x mode on a pool of ``closed_loop.workers`` processes (spawned,
+one BLAS thread each, longest scenarios first), prints each run's wall time and the total, and
+writes ONE ``summary.csv`` (every scenario x {closed, open}, rewritten after each finished run
+so an interrupted stage keeps what ran), ``<scenario>_<mode>.h5`` and ``<scenario>.png``. A run
+that fails (the master raising) is reported and the stage exits with an error after the
+others have finished. For every closed run it prints whether the acceptance holds: no fall, no
+overload, at most ``max_outside_band_fraction`` (2 %) of the time outside [F_min, F_max].
+
+Scenarios (``experiments/closed_loop/``): the thickness scenarios are set so that the held
+stator fails (the issue's own check that a scenario is not too easy): the wall thinning by
+10 mm over 0.5 s (thickness_step, tissue_soft, tissue_stiff) overloads it, and the traverses
+into the thickest wall (20 -> 46 mm) lose the capsule (the pull no longer carries the
+weight beyond H = 44.6 mm at D = 16 mm).
+
 Initial state: the plant starts at rest (``lapcam.models.plant.rest_state``) for the
 scenario's own start: the wall thickness at t = 0, the loop's initial gap ``D0_m`` and the
 tissue parameters the scenario sets (``start_values`` of ``tissue.E1..4``/``tissue.eta1..4``),
@@ -39,7 +53,7 @@ import pandas as pd
 from lapcam.models.parameters import VoigtChain
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.files import atomic_write
-from lapcam.pipeline.errors import DataError
+from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +64,9 @@ SUMMARY_COLUMNS = ["scenario", "mode", "duration_s", "min_Fc_N", "max_Fc_N",
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:
-    """The ``closed_loop:`` section of params.yaml (SI)."""
+    """The ``closed_loop:`` section of params.yaml (SI). ``workers``: processes running the
+    scenarios in parallel (1: in this process); ``max_outside_band_fraction``: the closed
+    loop's acceptance bound on time outside [F_min, F_max] (issue 5: 2 %), reported per run."""
 
     set_point_N: float = 2.0
     F_min_N: float = 0.5
@@ -59,6 +75,46 @@ class ClosedLoopConfig:
     decoupling_offset_m: float = 0.010
     settling_tolerance_N: float = 0.1
     loop_block: str = "loop"
+    workers: int = 2
+    max_outside_band_fraction: float = 0.02
+
+    def __post_init__(self):
+        if not (isinstance(self.workers, int) and not isinstance(self.workers, bool)
+                and self.workers >= 1):
+            raise ParameterError(f"closed_loop.workers must be an integer >= 1, got "
+                                 f"{self.workers!r}")
+        for name in ("F_min_N", "F_max_N", "set_point_N", "settling_tolerance_N",
+                     "decoupling_offset_m", "max_outside_band_fraction"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v <= 0:
+                raise ParameterError(f"closed_loop.{name} must be a finite number > 0, got "
+                                     f"{v!r}")
+        if not self.F_min_N < self.set_point_N < self.F_max_N:
+            raise ParameterError(f"closed_loop: need F_min_N < set_point_N < F_max_N, got "
+                                 f"{self.F_min_N}, {self.set_point_N}, {self.F_max_N}")
+
+
+def _fmu_tissue_starts(system) -> dict:
+    """The tissue parameters the scenario's FMU carries (``tissue.E1..4``, ``tissue.eta1..4``
+    start values: Table I, or the fit when the FMUs were exported with ``--parameters``), so
+    the rest state is computed for the tissue the FMU will simulate. Falls back to the plant's
+    default tissue if no FMU declares them."""
+    from lapcam.models.plant import default_plant_tissue
+    chain = default_plant_tissue().chain
+    out = {f"tissue.E{i}": chain.stiffness_N_per_m[i - 1] for i in range(1, 5)}
+    out.update({f"tissue.eta{i}": chain.viscosity_Ns_per_m[i - 1] for i in range(1, 5)})
+    for path in system.fmus.values():
+        key = str(Path(path).resolve())
+        if key not in _FMU_STARTS:
+            from fmpy import read_model_description
+            md = read_model_description(key)
+            _FMU_STARTS[key] = {v.name: float(v.start) for v in md.modelVariables
+                                if v.name in out and v.start is not None}
+        found = _FMU_STARTS[key]
+        if len(found) == len(out):
+            return dict(found)
+    return out
 
 
 def _initial_rest_states(system, loop_name: str) -> dict:
@@ -68,19 +124,30 @@ def _initial_rest_states(system, loop_name: str) -> dict:
     if loop is None:
         raise DataError(f"scenario has no block named {loop_name!r}", file=system.source)
     sv = system.start_values
-    base = PlantCase.build().params.tissue.chain
-    E = tuple(float(sv.get(f"tissue.E{i}", base.stiffness_N_per_m[i - 1])) for i in range(1, 5))
-    eta = tuple(float(sv.get(f"tissue.eta{i}", base.viscosity_Ns_per_m[i - 1]))
-                for i in range(1, 5))
-    case = PlantCase.build(VoigtChain(E, eta))
+    base = _fmu_tissue_starts(system)
+    E = tuple(float(sv.get(f"tissue.E{i}", base[f"tissue.E{i}"])) for i in range(1, 5))
+    eta = tuple(float(sv.get(f"tissue.eta{i}", base[f"tissue.eta{i}"])) for i in range(1, 5))
     H0 = float(system.inputs["plant.H"](0.0)) if "plant.H" in system.inputs \
         else float(sv.get("plant.H", 0.026))
     D0 = loop.arm.D0
-    rest = case.rest(D0, H0)
-    if rest is None:
-        raise DataError(f"no rest state at D = {D0 * 1e3:.1f} mm, H = {H0 * 1e3:.1f} mm: the "
-                        f"capsule would fall at the start", file=system.source)
-    return {v.name: float(x) for v, x in zip(case.plant.states, rest[0])}
+    key = (E, eta, D0, H0)
+    if key not in _REST_CACHE:
+        if (E, eta) not in _CASE_CACHE:
+            _CASE_CACHE[(E, eta)] = PlantCase.build(VoigtChain(E, eta))
+        case = _CASE_CACHE[(E, eta)]
+        rest = case.rest(D0, H0)
+        if rest is None:
+            raise DataError(f"no rest state at D = {D0 * 1e3:.1f} mm, H = {H0 * 1e3:.1f} mm: "
+                            f"the capsule would fall at the start", file=system.source)
+        _REST_CACHE[key] = {v.name: float(x) for v, x in zip(case.plant.states, rest[0])}
+    return dict(_REST_CACHE[key])
+
+
+# per process: the closed and open runs of a scenario, and scenarios sharing a tissue, start
+# from the same plant build and rest state (a worker runs many scenarios)
+_CASE_CACHE: dict = {}
+_REST_CACHE: dict = {}
+_FMU_STARTS: dict = {}
 
 
 def run_scenario(path: Path, mode: str, config: ClosedLoopConfig, progress: bool = False):
@@ -163,34 +230,138 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenarios", type=Path, default=Path("experiments/closed_loop"),
                         help="folder of scenario files (default: experiments/closed_loop)")
     parser.add_argument("--out", required=True, type=Path,
-                        help="output folder: summary.csv, <scenario>_<mode>.h5, <scenario>.png")
+                        help="output folder: summary.csv (every scenario x mode), "
+                             "<scenario>_<mode>.h5, <scenario>.png")
     parser.add_argument("--only", nargs="*", default=None, help="scenario names to run")
     parser.add_argument("--modes", nargs="+", default=["closed", "open"],
                         choices=["closed", "open"], help="which runs (default: both)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="parallel processes (default: params.yaml closed_loop.workers)")
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help="parameter file; its `closed_loop:` section")
 
 
+def load_trace(path: Path):
+    """A run's HDF5 file (``CosimResult.to_hdf5`` layout) back as a CosimResult."""
+    import h5py
+    from lapcam.pipeline.cosim import CosimResult
+    with h5py.File(path, "r") as f:
+        t = np.asarray(f["time_s"])
+        signals = {k: np.asarray(f[k]) for k in f.keys() if k != "time_s"}
+        units = {k: str(f[k].attrs.get("unit", "")) for k in signals}
+    return CosimResult(t, signals, units)
+
+
+def _run_one(path: str, mode: str, config: ClosedLoopConfig, out_dir: str) -> dict:
+    """One run in a worker process: simulate, write ``<scenario>_<mode>.h5``, return the row
+    and the wall times (the whole run, and the master's integration alone)."""
+    import time
+    t0 = time.perf_counter()
+    res, row = run_scenario(Path(path), mode, config)
+    res.to_hdf5(Path(out_dir) / f"{Path(path).stem}_{mode}.h5")
+    return {"row": row, "wall_s": time.perf_counter() - t0,
+            "master_wall_s": float(res.stats.get("wall_time_s", math.nan))}
+
+
+def _estimated_cost(path: Path) -> float:
+    """Simulated time of a scenario (longest first balances the pool)."""
+    from lapcam.pipeline.cosim import System
+    try:
+        return float(System.from_yaml(path).run_settings.get("stop_time_s", 2.0))
+    except LapcamError:
+        return 0.0
+
+
+def _ordered(rows: list[dict]) -> list[dict]:
+    order = {"closed": 0, "open": 1}
+    return sorted(rows, key=lambda r: (r["scenario"], order.get(r["mode"], 2)))
+
+
+def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
+            workers: int, report=print) -> tuple[list[dict], list[str]]:
+    """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each); the
+    summary is rewritten after every finished run, so an interrupted stage keeps what ran.
+    Returns (rows in scenario/mode order, failures as text)."""
+    import os
+    import time
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import multiprocessing as mp
+    tasks = sorted(((p, m) for p in files for m in modes),
+                   key=lambda pm: -_estimated_cost(pm[0]))
+    rows, failures = [], []
+    start = time.perf_counter()
+
+    def done(path, mode, out):
+        rows.append(out["row"])
+        r = out["row"]
+        report(f"{r['scenario']:<18} {mode:<6} {out['wall_s']:6.1f} s wall (master "
+               f"{out['master_wall_s']:.1f} s): F_c {r['min_Fc_N']:.3f}..{r['max_Fc_N']:.3f} N, "
+               f"outside band {r['time_outside_band_s']:.2f} s, fall {r['fall']}, overload "
+               f"{r['overload']}, decoupled {r['decoupled']}")
+        write_summary(_ordered(rows), out_dir / "summary.csv")
+
+    if workers <= 1:
+        for path, mode in tasks:
+            try:
+                done(path, mode, _run_one(str(path), mode, config, str(out_dir)))
+            except LapcamError as exc:
+                failures.append(f"{path.stem} {mode}: {exc}")
+                report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
+    else:
+        keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+        saved = {k: os.environ.get(k) for k in keys}
+        for k in keys:                  # inherited by the spawned workers: no oversubscription
+            os.environ.setdefault(k, "1")
+        try:
+            with ProcessPoolExecutor(max_workers=workers,
+                                     mp_context=mp.get_context("spawn")) as pool:
+                futures = {pool.submit(_run_one, str(p), m, config, str(out_dir)): (p, m)
+                           for p, m in tasks}
+                for fut in as_completed(futures):
+                    path, mode = futures[fut]
+                    try:
+                        done(path, mode, fut.result())
+                    except LapcamError as exc:
+                        failures.append(f"{path.stem} {mode}: {exc}")
+                        report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    report(f"closed-loop: {len(rows)} runs on {workers} worker(s) in "
+           f"{time.perf_counter() - start:.1f} s wall")
+    return _ordered(rows), failures
+
+
 def run_stage(args: argparse.Namespace) -> int:
     config = load_section(args.params, "closed_loop", ClosedLoopConfig)
+    workers = config.workers if args.workers is None else int(args.workers)
+    if workers < 1:
+        raise ParameterError(f"--workers must be >= 1, got {workers}")
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for path in scenario_files(args.scenarios):
-        if args.only and path.stem not in args.only:
-            continue
-        runs = {}
-        for mode in args.modes:
-            res, row = run_scenario(path, mode, config)
-            res.to_hdf5(args.out / f"{path.stem}_{mode}.h5")
-            runs[mode] = res
-            rows.append(row)
-            log.info("%-22s %-6s min %.3f max %.3f N, outside %.3f s, fall %s, overload %s, "
-                     "decoupled %s, settling %.2f s, rms %.3f N (%.1f s wall)", row["scenario"],
-                     mode, row["min_Fc_N"], row["max_Fc_N"], row["time_outside_band_s"],
-                     row["fall"], row["overload"], row["decoupled"], row["settling_s"],
-                     row["rms_error_N"], res.stats.get("wall_time_s", math.nan))
-        plot_run(runs, path.stem, config, args.out / f"{path.stem}.png")
-        write_summary(rows, args.out / "summary.csv")      # after every scenario: partial runs count
+    files = [p for p in scenario_files(args.scenarios) if not args.only or p.stem in args.only]
+    if args.only:
+        unknown = sorted(set(args.only) - {p.stem for p in files})
+        if unknown:
+            raise DataError(f"no scenario file(s) named {unknown}", file=str(args.scenarios))
+    rows, failures = run_all(files, args.modes, config, args.out, workers)
+    for path in files:
+        runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes
+                if (args.out / f"{path.stem}_{m}.h5").is_file()}
+        if runs:
+            plot_run(runs, path.stem, config, args.out / f"{path.stem}.png")
+    limit = config.max_outside_band_fraction
+    for r in rows:
+        if r["mode"] == "closed":
+            frac = r["time_outside_band_s"] / r["duration_s"]
+            ok = not r["fall"] and not r["overload"] and frac <= limit
+            print(f"  {r['scenario']:<18} closed loop: {'meets' if ok else 'FAILS'} no fall / "
+                  f"no overload / <= {100 * limit:g} % outside the band ({100 * frac:.2f} %)")
+    if failures:
+        raise LapcamError(f"{len(failures)} run(s) failed (the summary holds the others): "
+                          + "; ".join(failures))
     return 0
 
 

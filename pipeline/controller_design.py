@@ -32,11 +32,34 @@ disturbance is the wall thickness H (it enters through h exactly like D): a 10 m
 must settle within 1 s (``|F_c - F_ref| <= tolerance`` from then on) without the recovery
 overshooting F_max.
 
-Operating points: each Table I load row (its own tissue chain, at that contact force, on the
-default 26 mm wall), the default wall at the set point, and the thinnest and thickest walls
-(18 and 46 mm) at the set point. D is found so that the rest state has the wanted F_c; where
-that needs D outside the arm's range [0, 60] mm the point is taken at the range's end and
-flagged unreachable (the loop saturates there).
+Operating points (what "every Table I load row" means for a regulating loop). The loop holds
+F_c at the set point whatever the patient, so a Table I row stands for a patient whose wall
+behaves like that row's tissue: ``row_<L>N`` is row L's chain AT THE SET POINT on the default
+wall, and every spec is judged there. Linearising a row at its own load (the previous reading)
+puts the 5 and 6 N rows at or above F_max, where "no overshoot above F_max" cannot hold by
+definition, and describes no state the loop regulates to. The loop does pass through the whole
+band in transients, so its stability is checked at the band's edges too: ``band_<F>N`` for
+F_min and F_max, each with the chain of its own load (quasi-linear viscoelasticity: the row of
+the force actually carried), judged on the margins only. The walls: ``wall_<H>mm_default``
+(the same point as the set point's row), ``_thinnest`` (18 mm) and ``_thickest`` (46 mm), at
+the set point with the set point's row.
+
+D comes from the rest relation (:meth:`PlantCase.gap_for_force_m`): the indentation where the
+bed carries F and the distance where the pull is F + m g fix ``D = h - H - e_s - e_r +
+delta``. Where that D is outside the arm's range [0, 60] mm the point is taken at the range's
+end and flagged: on the 46 mm wall the set point needs D = -10 mm, and at D = 0 the magnet
+gives only 0.69 N; the thickest wall with the set point reachable is 36 mm. After the +10 mm
+step, the same force needs the same h and delta, so D must move by exactly -10 mm: where that
+leaves the range no controller can settle (:func:`step_feasibility`; e.g. the stiff 0.5 N row
+needs D = -0.5 mm, and at D = 0 the force stays 0.10 N short). These points are marked
+``physically_infeasible`` in controller.json and margins.csv, with the numbers in ``note``;
+the gain search judges settling only where it is feasible. A SUDDEN 10 mm thinning raises the
+force at once to the pull at h - 10 mm (5.5 N at the default point, above F_max) before any arm
+can move: :func:`feasibility_summary` gives the number, and the closed-loop scenarios thin the
+wall at a rate the arm can follow.
+
+Settling and overshoot are judged on both the linear sampled loop and the loop with the arm's
+rate and range limits (:func:`simulate_rate_limited`); ``settling_s`` is the larger.
 
 Outputs (``--out``, each written atomically): controller.json, margins.csv, bode.png,
 nyquist.png, step_response.png, linearisation_check.png.
@@ -185,13 +208,25 @@ class Linearisation:
                      outputs=[n.replace("plant.", "") for n in outputs], name="plant")
 
 
+_JACOBIANS: dict = {}
+
+
 def linearise(model: ComponentModel, x, u, p=None) -> Linearisation:
     """``A = df/dx``, ``B = df/du``, ``C = dg/dx``, ``D = dg/du`` by CasADi's algorithmic
-    differentiation at (x, u, p). States keep the model's scaling (capsule mm, tissue mm)."""
+    differentiation at (x, u, p). States keep the model's scaling (capsule mm, tissue mm).
+    The Jacobian function is built once per model object."""
     p = model.p0() if p is None else np.asarray(p, dtype=float)
-    jac = ca.Function("jacobians", [model.x, model.u, model.p],
-                      [ca.jacobian(model.ode, model.x), ca.jacobian(model.ode, model.u),
-                       ca.jacobian(model.y, model.x), ca.jacobian(model.y, model.u), model.y])
+    cached = _JACOBIANS.get(id(model))
+    if cached is None or cached[0] is not model:
+        jac = ca.Function("jacobians", [model.x, model.u, model.p],
+                          [ca.jacobian(model.ode, model.x), ca.jacobian(model.ode, model.u),
+                           ca.jacobian(model.y, model.x), ca.jacobian(model.y, model.u),
+                           model.y])
+        if len(_JACOBIANS) > 32:
+            _JACOBIANS.clear()
+        _JACOBIANS[id(model)] = (model, jac)
+    else:
+        jac = cached[1]
     A, B, C, D, y = (np.array(m, dtype=float) for m in jac(x, u, p))
     return Linearisation(A, B, C, D, np.asarray(x, float), np.asarray(u, float), y.ravel(),
                          tuple(v.name for v in model.inputs), tuple(v.name for v in model.outputs))
@@ -236,6 +271,65 @@ class PlantCase:
         y = self.magnet.function()([], um, self.magnet.p0())[1]
         return float(y[self.magnet.index("outputs", "magnet.F_y")])
 
+    # -- the static bed and the rest relation, without rebuilding solvers ---------------------
+    @property
+    def weight_N(self) -> float:
+        return self.params.capsule.mass_kg * self.params.capsule.g_m_per_s2
+
+    def magnet_model(self):
+        """:class:`lapcam.pipeline.controller.MagnetModel` of this plant's magnet (cached)."""
+        if getattr(self, "_magnet_model", None) is None:
+            from lapcam.pipeline.controller import MagnetModel
+            self._magnet_model = MagnetModel(self.params.magnet)
+        return self._magnet_model
+
+    def bed_force_N(self, delta_m: float) -> float:
+        """Static normal force F_n [N] of the plant's own (discretised) bed at indentation delta:
+        the tissue model's ODE solved for its steady state at v = omega = 0 (Newton, the same
+        solve ``rest_state`` makes), its F_n output. The rootfinder is built once per case."""
+        if getattr(self, "_bed", None) is None:
+            t = self.tissue
+            i_delta = t.index("inputs", "tissue.delta")
+            d = ca.SX.sym("delta")
+            ut = ca.SX.zeros(t.u.numel())
+            ut[i_delta] = d
+            xdot, y = t.function()(t.x, ut, ca.DM(t.p0()))
+            solver = ca.rootfinder("design_bed", "newton", ca.Function("bed", [t.x, d], [xdot]),
+                                   {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
+            F_n = ca.Function("F_n", [t.x, d], [y[t.index("outputs", "tissue.F_n")]])
+            x0 = np.zeros(t.x.numel())
+            self._bed = lambda delta: float(F_n(solver(x0, delta), delta))
+        return self._bed(delta_m)
+
+    def gap_for_force_m(self, F_target_N: float, H_m: float) -> tuple[float, float, float]:
+        """The rest state's gap for a contact force, exactly and with no range limit:
+        (D [m], h [m], delta [m]) with ``bed_force(delta) = F``, ``F_my(h) = F + m g`` and
+        ``D = h - H - e_s - e_r + delta`` (DESIGN.md 2.4). D may be negative: the force then
+        needs the stator closer than the skin allows."""
+        tp, mp = self.params.tissue, self.params.magnet
+        delta = brentq(lambda dl: self.bed_force_N(dl) - F_target_N, 1e-9, 0.5 * tp.radius_m,
+                       xtol=1e-13, rtol=1e-12)
+        h = self.magnet_model().distance_for_pull_m(F_target_N + self.weight_N)
+        return h - H_m - mp.e_s_m - mp.e_r_m + delta, h, delta
+
+    def static_force_N(self, D_m: float, H_m: float) -> float:
+        """Contact force [N] at rest from the rest relation ``F_my(h(delta)) - m g =
+        bed_force(delta)`` (brentq on delta): ``rest_force_N`` without building the full
+        rest state. 0 if the pull does not exceed the weight at delta = 0 (the capsule falls)."""
+        mp = self.params.magnet
+        e = mp.e_s_m + mp.e_r_m
+        mm = self.magnet_model()
+
+        def residual(dl):
+            return mm.pull_N(H_m + D_m + e - dl) - self.weight_N - self.bed_force_N(dl)
+
+        hi = 0.5 * self.params.tissue.radius_m
+        if not residual(1e-9) > 0:
+            return 0.0
+        if residual(hi) > 0:
+            return math.inf
+        return self.bed_force_N(brentq(residual, 1e-9, hi, xtol=1e-13, rtol=1e-12))
+
     def rest_force_N(self, D_m: float, H_m: float) -> float:
         """Contact force F_c [N] at rest. Without a rest state: 0 if the pull does not exceed
         the weight at delta = 0 (the capsule falls), +inf if it does (the capsule would sink
@@ -251,7 +345,11 @@ class PlantCase:
 @dataclass
 class OperatingPoint:
     """A linearisation point: name, tissue chain's load row [N], wall H [m], gap D [m], the
-    contact force wanted and obtained [N], and whether D lies in the arm's range."""
+    contact force wanted and obtained [N], and whether D lies in the arm's range.
+
+    ``D_needed_m`` is the gap the wanted force needs (outside the range when not reachable);
+    ``judged`` says which specs apply there: "all" (the loop regulates to this force) or
+    "margins" (a point the loop passes through, e.g. the band's edges: stability only)."""
 
     name: str
     load_row_N: float
@@ -264,31 +362,30 @@ class OperatingPoint:
     reachable: bool
     lin: Linearisation = field(repr=False)
     case: PlantCase = field(repr=False)
+    D_needed_m: float = math.nan
+    judged: str = "all"
 
     def summary(self) -> dict:
         return {"name": self.name, "load_row_N": self.load_row_N, "wall_m": self.wall_m,
                 "D_m": self.D_m, "target_F_c_N": self.target_F_c_N, "F_c_N": self.F_c_N,
-                "h_m": self.h_m, "delta_m": self.delta_m, "reachable": self.reachable}
+                "h_m": self.h_m, "delta_m": self.delta_m, "reachable": self.reachable,
+                "D_needed_m": self.D_needed_m, "judged": self.judged}
 
 
 def _gap_guess_m(case: PlantCase, wall_m: float, F_target_N: float) -> float:
     """D [m] from the closed forms: delta with the static bed force (tissue_steady) equal to
     F_target, h with F_my(h) = F_target + m g, then D = h - H - e_s - e_r + delta."""
     from lapcam.models.tissue_steady import static_normal_force_N
-    from lapcam.pipeline.controller import MagnetModel
     tp, mp = case.params.tissue, case.params.magnet
     delta = brentq(lambda d: static_normal_force_N(tp, d) - F_target_N, 1e-9,
                    0.5 * tp.radius_m, xtol=1e-12)
-    weight = case.params.capsule.mass_kg * case.params.capsule.g_m_per_s2
-    h = MagnetModel(mp).distance_for_pull_m(F_target_N + weight)
+    h = case.magnet_model().distance_for_pull_m(F_target_N + case.weight_N)
     return h - wall_m - mp.e_s_m - mp.e_r_m + delta
 
 
-def find_operating_point(name: str, case: PlantCase, load_row_N: float, wall_m: float,
-                         F_target_N: float, D_min_m: float, D_max_m: float) -> OperatingPoint:
-    """Rest state with F_c = F_target at wall H. Start from the closed-form guess
-    (:func:`_gap_guess_m`), then secant steps on ``rest_state``'s F_c(D) until it is within
-    1e-7 N of the target. Outside [D_min, D_max] the nearer end is used (``reachable`` False)."""
+def _secant_gap_m(name: str, case: PlantCase, wall_m: float, F_target_N: float) -> float:
+    """Fallback: secant steps on ``rest_state``'s F_c(D) from the closed-form guess until
+    within 1e-7 N of the target."""
     def excess(D):
         return case.rest_force_N(D, wall_m) - F_target_N
 
@@ -304,40 +401,90 @@ def find_operating_point(name: str, case: PlantCase, load_row_N: float, wall_m: 
         raise FitError(f"operating point {name}: no gap D gives F_c = {F_target_N} N at H = "
                        f"{wall_m * 1e3:.1f} mm (secant ended at D = {D1 * 1e3:.3f} mm, "
                        f"F_c - target = {f1} N)")
-    D, reachable = D1, D_min_m <= D1 <= D_max_m
-    if not reachable:
-        D = min(max(D, D_min_m), D_max_m)
-    rest = case.rest(D, wall_m)
+    return D1
+
+
+def find_operating_point(name: str, case: PlantCase, load_row_N: float, wall_m: float,
+                         F_target_N: float, D_min_m: float, D_max_m: float,
+                         judged: str = "all") -> OperatingPoint:
+    """Rest state with F_c = F_target at wall H, linearised there.
+
+    The gap comes from the rest relation directly (:meth:`PlantCase.gap_for_force_m`: the
+    indentation where the plant's own bed carries F, the distance where the pull is F + m g),
+    then ``rest_state`` gives the full state there; if its force misses the target by more than
+    1e-6 N, secant steps on ``rest_state`` refine D. Outside [D_min, D_max] the nearer end is
+    used (``reachable`` False, ``D_needed_m`` keeps the gap the force would need)."""
+    if judged not in ("all", "margins"):
+        raise ParameterError(f"find_operating_point: judged must be 'all' or 'margins', got "
+                             f"{judged!r}")
+    try:
+        D_needed = case.gap_for_force_m(F_target_N, wall_m)[0]
+    except (ValueError, ParameterError):      # no bracket: fall back to the secant
+        D_needed = math.nan
+    reachable = bool(D_min_m <= D_needed <= D_max_m)
+    D = min(max(D_needed, D_min_m), D_max_m) if math.isfinite(D_needed) else D_needed
+    rest = case.rest(D, wall_m) if math.isfinite(D) else None
+    pl = case.plant
+    iF = pl.index("outputs", "plant.F_c")
+    if math.isfinite(D_needed) and reachable and (
+            rest is None or abs(float(rest[1][iF]) - F_target_N) > 1e-6):
+        D_needed = D = _secant_gap_m(name, case, wall_m, F_target_N)
+        rest = case.rest(D, wall_m)
+    elif not math.isfinite(D_needed):
+        D_needed = _secant_gap_m(name, case, wall_m, F_target_N)
+        reachable = bool(D_min_m <= D_needed <= D_max_m)
+        D = min(max(D_needed, D_min_m), D_max_m)
+        rest = case.rest(D, wall_m)
     if rest is None:
         raise FitError(f"operating point {name}: no rest state at D = {D * 1e3:.2f} mm, "
                        f"H = {wall_m * 1e3:.1f} mm (the capsule falls)")
     x, y = rest
-    pl = case.plant
     lin = linearise(pl, x, case.inputs(D, wall_m))
-    return OperatingPoint(name, load_row_N, wall_m, float(D), F_target_N,
-                          float(y[pl.index("outputs", "plant.F_c")]),
+    return OperatingPoint(name, load_row_N, wall_m, float(D), F_target_N, float(y[iF]),
                           float(y[pl.index("outputs", "plant.h")]),
-                          float(y[pl.index("outputs", "plant.delta")]), reachable, lin, case)
+                          float(y[pl.index("outputs", "plant.delta")]), reachable, lin, case,
+                          float(D_needed), judged)
 
 
-def operating_points(config: DesignConfig) -> list[OperatingPoint]:
-    """Every Table I row (own chain, 26 mm wall, F_c = the row's load), then the default,
-    thinnest and thickest walls at the set point (chain of the set point's row)."""
-    chains = table1()
+def operating_points(config: DesignConfig,
+                     chains: dict[float, VoigtChain] | None = None) -> list[OperatingPoint]:
+    """The operating points of the design (module docstring, "Operating points").
+
+    1. ``row_<L>N``: the tissue of every Table I row L at the set point on the default wall
+       (all specs: a patient's wall may be like any row, the loop holds it at the set point);
+    2. ``band_<F>N``: the band's edges F_min and F_max, each with the tissue of its own load
+       (chain_for_load), default wall: margins only (the loop passes through them);
+    3. ``wall_<H>mm_<label>``: the default, thinnest and thickest walls at the set point with
+       the set point's tissue row (all specs; the default wall is the same point as the set
+       point's row, kept under its own name).
+
+    ``chains``: {load [N]: VoigtChain}, the tissue rows (default Table I; the pipeline passes
+    the fit's parameters.csv).
+    """
+    from lapcam.models.parameters import chain_for_load
+    chains = table1() if chains is None else dict(chains)
+    cases = {load: PlantCase.build(chain) for load, chain in chains.items()}
+    sp = config.set_point_N
     points = []
-    cases = {}
-    for load, chain in chains.items():
-        cases[load] = PlantCase.build(chain)
-        points.append(find_operating_point(f"load_{load:g}N", cases[load], load,
-                                           config.default_wall_m, load, config.D_min_m,
-                                           config.D_max_m))
-    nominal = cases.get(config.set_point_N) or PlantCase.build(
-        min(chains.items(), key=lambda kv: abs(kv[0] - config.set_point_N))[1])
-    row = min(chains, key=lambda k: abs(k - config.set_point_N))
+    for load, case in cases.items():
+        points.append(find_operating_point(f"row_{load:g}N", case, load, config.default_wall_m,
+                                           sp, config.D_min_m, config.D_max_m))
+    for F in (config.F_min_N, config.F_max_N):
+        case = cases.get(F) or PlantCase.build(chain_for_load(F, chains))
+        points.append(find_operating_point(f"band_{F:g}N", case, F, config.default_wall_m, F,
+                                           config.D_min_m, config.D_max_m, judged="margins"))
+    row = sp if sp in cases else None
+    nominal = cases[row] if row is not None else PlantCase.build(chain_for_load(sp, chains))
+    row = sp
+    same = next((op for op in points if op.case is nominal and op.judged == "all"), None)
     for label, wall in (("default", config.default_wall_m), ("thinnest", config.thin_wall_m),
                         ("thickest", config.thick_wall_m)):
-        points.append(find_operating_point(f"wall_{wall * 1e3:g}mm_{label}", nominal, row, wall,
-                                           config.set_point_N, config.D_min_m, config.D_max_m))
+        name = f"wall_{wall * 1e3:g}mm_{label}"
+        if same is not None and wall == config.default_wall_m:
+            points.append(replace(same, name=name))
+            continue
+        points.append(find_operating_point(name, nominal, row, wall, sp, config.D_min_m,
+                                           config.D_max_m))
     return points
 
 
@@ -355,10 +502,24 @@ def balanced_truncation(sys: ct.StateSpace, rel_tol: float = 1e-9) -> tuple[ct.S
     """
     import scipy.linalg as sl
     A, B, C, D = (np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D))
-    if np.max(np.linalg.eigvals(A).real) >= 0:
+    # one real Schur form A = U T U^T serves the stability check (the real parts of the
+    # eigenvalues are T's diagonal: LAPACK standardises 2x2 blocks to equal diagonals) and both
+    # Lyapunov equations (Bartels-Stewart, as scipy's solve_continuous_lyapunov does per call)
+    T, U = sl.schur(A, output="real")
+    if np.max(np.diag(T)) >= 0:
         raise FitError("balanced_truncation: the plant linearisation is not stable")
-    Wc = sl.solve_continuous_lyapunov(A, -B @ B.T)
-    Wo = sl.solve_continuous_lyapunov(A.T, -C.T @ C)
+
+    def lyap(Q, trans):
+        """X with op(A) X + X op(A)^T = Q, op(A) = A (trans "N") or A^T ("T")."""
+        F = U.T @ Q @ U
+        Y, scale, info = sl.lapack.dtrsyl(T, T, F, trana=trans,
+                                          tranb="T" if trans == "N" else "N")
+        if info < 0:
+            raise FitError(f"balanced_truncation: LAPACK dtrsyl failed (info {info})")
+        return U @ (Y / scale) @ U.T          # dtrsyl solves for scale * F (overflow guard)
+
+    Wc = lyap(-B @ B.T, "N")
+    Wo = lyap(-C.T @ C, "T")
 
     def factor(W):
         w, V = np.linalg.eigh(0.5 * (W + W.T))
@@ -564,6 +725,7 @@ class LoopModel:
     schedule: float
     hankel_sigma: np.ndarray
     reduction_error_rel: float
+    step_feasible: bool = True    # can any controller settle here after the wall step
 
 
 def frequency_grid(config: DesignConfig, n: int = 3000) -> np.ndarray:
@@ -650,7 +812,8 @@ def design_gains(loops: list[LoopModel], config: DesignConfig):
     if not passing:
         raise FitError("design: no gains on the search grid meet the margin specs at every "
                        "operating point; widen the grid or relax design.margin_buffer_*")
-    judged = [lp for lp in loops if lp.op.reachable and lp.op.F_c_N < config.F_max_N]
+    judged = [lp for lp in loops if lp.op.judged == "all" and lp.op.reachable
+              and lp.step_feasible]
     best, best_key = None, None
     # most integral action first (disturbance rejection), then judge by settling
     for g, pm, gm in sorted(passing, key=lambda c: -c[0].ki_m_per_Ns)[:400]:
@@ -717,43 +880,141 @@ def _finite(v):
     return v
 
 
-def design(config: DesignConfig) -> dict:
-    """Operating points, loops, gains and their evaluation (everything the outputs show)."""
+def step_feasibility(op: OperatingPoint, config: DesignConfig) -> dict:
+    """Can ANY controller settle at this point after the wall step? After the step the same
+    force needs the same h and delta, so the gap must move by exactly minus the step:
+    ``D_after = D_needed - step``. If that is outside [D_min, D_max] no controller can bring
+    the force back; the force at the range's end on the new wall is given (rest relation)."""
+    step = config.disturbance_step_m
+    # an OperatingPoint built without D_needed_m (NaN): at a reachable point it is D itself
+    D_needed = op.D_needed_m if math.isfinite(op.D_needed_m) else op.D_m
+    D_after = D_needed - step
+    feasible = bool(op.reachable and config.D_min_m <= D_after <= config.D_max_m)
+    out = {"D_after_step_needed_m": float(D_after), "step_feasible": feasible}
+    if not feasible:
+        D_end = min(max(D_after, config.D_min_m), config.D_max_m)
+        out["F_c_at_range_end_after_step_N"] = op.case.static_force_N(D_end, op.wall_m + step)
+    return out
+
+
+def feasibility_summary(points: list[OperatingPoint], config: DesignConfig) -> dict:
+    """What the magnet and the arm can reach at all (numbers for controller.json): the force at
+    D = D_min on the thickest wall, the thickest wall on which the set point is reachable, and
+    the force a SUDDEN wall thinning by the disturbance step gives at the default point before
+    anything moves (tissue dashpots locked: the pull at h - step, minus the weight)."""
+    ref = next(op for op in points if op.name.endswith("_default"))
+    case = ref.case
+    thick = next(op for op in points if op.name.endswith("_thickest"))
+    sp = config.set_point_N
+    e = case.params.magnet.e_s_m + case.params.magnet.e_r_m
+
+    def excess(H):
+        return case.static_force_N(config.D_min_m, H) - sp
+
+    lo, hi = config.thin_wall_m * 0.5, 0.2
+    H_max = brentq(excess, lo, hi, xtol=1e-7) if excess(lo) > 0 > excess(hi) else math.nan
+    step = config.disturbance_step_m
+    sudden = case.magnet_model().pull_N(ref.h_m - step) - case.weight_N
+    return {
+        "set_point_N": sp,
+        "thickest_wall_m": thick.wall_m,
+        "D_needed_on_thickest_wall_m": thick.D_needed_m,
+        "F_c_at_D_min_on_thickest_wall_N": case.static_force_N(config.D_min_m, thick.wall_m),
+        "thickest_wall_with_set_point_reachable_m": H_max,
+        "sudden_thinning_step_m": step,
+        "F_c_right_after_sudden_thinning_N": sudden,
+        "sudden_thinning_overloads": bool(sudden > config.F_max_N),
+        "h_at_default_point_m": ref.h_m,
+        "e_s_plus_e_r_m": e,
+        "note": ("a wall thinning faster than the arm (rate limit) cannot be followed by any "
+                 "controller: the pull rises as (h/(h - dH))^4 at once; the closed-loop "
+                 "scenarios thin the wall at a rate the arm can follow"),
+    }
+
+
+def judge(gains, lp: LoopModel, config: DesignConfig, feas: dict | None = None) -> dict:
+    """Everything the design reports for one operating point, and whether its specs hold:
+    :func:`evaluate` (margins, linear settling and overshoot), the loop with the arm's rate and
+    range limits (:func:`simulate_rate_limited`; settling and overshoot judged on the worse of
+    the two), :func:`step_feasibility`, and the notes where no controller can meet a spec.
+    ``feas``: a precomputed :func:`step_feasibility` result."""
+    op = lp.op
+    feas = step_feasibility(op, config) if feas is None else feas
+    r = evaluate(gains, lp, config)
+    rl = simulate_rate_limited(gains, lp.schedule, lp.plant, config, op.D_m)
+    dF = rl["F_c_N"]
+    r["settling_linear_s"] = r["settling_s"]
+    r["overshoot_linear_N"] = r["overshoot_N"]
+    r["settling_rate_limited_s"] = settling_time_s(rl["time_s"], dF,
+                                                   config.settling_tolerance_N)
+    r["overshoot_rate_limited_N"] = float(max(np.max(dF), 0.0))
+    # judged on the arm as it is (rate and range limits) and on the linear loop
+    r["settling_s"] = max(r["settling_linear_s"], r["settling_rate_limited_s"])
+    r["overshoot_N"] = max(r["overshoot_linear_N"], r["overshoot_rate_limited_N"])
+    r["settling_met"] = bool(r["settling_s"] <= config.settling_time_spec_s)
+    r["overshoot_met"] = bool(op.F_c_N + r["overshoot_N"] <= config.F_max_N)
+    r["max_arm_speed_m_per_s"] = float(np.max(np.abs(rl["D_rate_m_per_s"])))
+    r["D_range_m"] = [float(np.min(rl["D_m"])), float(np.max(rl["D_m"]))]
+    r.update(feas)
+    r["specs_judged"] = op.judged
+    r["physically_infeasible"] = False
+    notes = []
+    if not op.reachable:
+        r["settling_met"] = False
+        r["physically_infeasible"] = True
+        notes.append(f"set point {op.target_F_c_N:g} N needs D = {op.D_needed_m * 1e3:.2f} mm,"
+                     f" outside the arm's range [{config.D_min_m * 1e3:g}, "
+                     f"{config.D_max_m * 1e3:g}] mm; at D = {op.D_m * 1e3:g} mm the magnet "
+                     f"gives {op.F_c_N:.3f} N (the loop saturates there; margins are those "
+                     f"of the unsaturated linear loop at that D)")
+    elif not r["step_feasible"]:
+        r["physically_infeasible"] = not r["settling_met"]
+        notes.append(f"after the +{config.disturbance_step_m * 1e3:g} mm wall step "
+                     f"{op.target_F_c_N:g} N needs D = "
+                     f"{r['D_after_step_needed_m'] * 1e3:.2f} mm; at the "
+                     f"range's end the force is {r['F_c_at_range_end_after_step_N']:.3f} N")
+    if op.judged == "margins":
+        r["physically_infeasible"] = False     # settling/overshoot are not specs here
+        notes.append("band edge: the loop passes through this force but does not regulate "
+                     "to it; only the margins are specs here (settling and overshoot shown "
+                     "for information)")
+        r["all_met"] = bool(r["margins_met"])
+    else:
+        r["all_met"] = bool(r["margins_met"] and r["settling_met"] and r["overshoot_met"])
+    if notes:
+        r["note"] = "; ".join(notes)
+    r.update({"op": op.summary(), "reduced_order": lp.plant.nstates,
+              "reduction_error_rel": lp.reduction_error_rel,
+              "dc_gain_N_per_m": float(ct.dcgain(lp.plant[["F_c"], ["D"]]))})
+    return r
+
+
+def design(config: DesignConfig, chains: dict[float, VoigtChain] | None = None) -> dict:
+    """Operating points, loops, gains and their evaluation (everything the outputs show);
+    ``chains`` as in :func:`operating_points` (default Table I)."""
     from lapcam.pipeline.controller import MagnetModel
     magnet = MagnetModel()
-    points = operating_points(config)
+    points = operating_points(config, chains)
     ref = next(op for op in points if op.name.endswith("_default"))
-    loops = [build_loop(op, config, magnet, ref.h_m) for op in points]
+    loops, built = [], {}
+    for op in points:                  # an alias point (same linearisation) reuses its loop
+        lp = built.get(id(op.lin))
+        lp = build_loop(op, config, magnet, ref.h_m) if lp is None else replace(lp, op=op)
+        built[id(op.lin)] = lp
+        loops.append(lp)
+    feas = {}
     for lp in loops:
-        log.info("%s: D = %.3f mm, F_c = %.3f N, h = %.2f mm, reduced to %d states (rel. error "
-                 "%.1e), schedule %.3f", lp.op.name, lp.op.D_m * 1e3, lp.op.F_c_N,
-                 lp.op.h_m * 1e3, lp.plant.nstates, lp.reduction_error_rel, lp.schedule)
+        feas[lp.op.name] = step_feasibility(lp.op, config)
+        lp.step_feasible = feas[lp.op.name]["step_feasible"]
+        log.info("%s: D = %.3f mm (needed %.3f), F_c = %.3f N, h = %.2f mm, reduced to %d states "
+                 "(rel. error %.1e), schedule %.3f, step feasible %s", lp.op.name,
+                 lp.op.D_m * 1e3, lp.op.D_needed_m * 1e3, lp.op.F_c_N, lp.op.h_m * 1e3,
+                 lp.plant.nstates, lp.reduction_error_rel, lp.schedule, lp.step_feasible)
     gains, search = design_gains(loops, config)
-    rows = []
-    for lp in loops:
-        r = evaluate(gains, lp, config)
-        rl = simulate_rate_limited(gains, lp.schedule, lp.plant, config, lp.op.D_m)
-        dF = rl["F_c_N"]
-        r["settling_rate_limited_s"] = settling_time_s(rl["time_s"], dF,
-                                                       config.settling_tolerance_N)
-        r["overshoot_rate_limited_N"] = float(max(np.max(dF), 0.0))
-        r["max_arm_speed_m_per_s"] = float(np.max(np.abs(rl["D_rate_m_per_s"])))
-        r["D_range_m"] = [float(np.min(rl["D_m"])), float(np.max(rl["D_m"]))]
-        if not lp.op.reachable:
-            r["settling_met"] = False
-            r["note"] = ("set point unreachable with D in the arm's range: the operating point is "
-                         "at the range's end, the loop saturates (margins are those of the "
-                         "unsaturated linear loop)")
-        if lp.op.F_c_N >= config.F_max_N:
-            r["overshoot_met"] = False
-            r["note"] = "operating force at or above F_max"
-        r["all_met"] = bool(r["margins_met"] and r["settling_met"] and r["overshoot_met"])
-        r.update({"op": lp.op.summary(), "reduced_order": lp.plant.nstates,
-                  "reduction_error_rel": lp.reduction_error_rel,
-                  "dc_gain_N_per_m": float(ct.dcgain(lp.plant[["F_c"], ["D"]]))})
-        rows.append(r)
+    rows = [judge(gains, lp, config, feas[lp.op.name]) for lp in loops]
     return {"gains": gains, "loops": loops, "rows": rows, "search": search, "ref": ref,
-            "magnet": magnet}
+            "magnet": magnet, "feasibility": feasibility_summary(points, config)}
+
 
 def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
     g, ref = result["gains"], result["ref"]
@@ -794,6 +1055,13 @@ def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
             "operating_points": [{k: _finite(v) if not isinstance(v, (dict, list)) else v
                                   for k, v in r.items()} for r in rows],
         },
+        "tissue_parameters": result.get("tissue_parameters", "Table I"),
+        "feasibility": result.get("feasibility", {}),
+        "operating_point_reading": (
+            "row_<L>N: the tissue of Table I row L at the set point (the loop regulates every "
+            "patient to the set point); band_<F>N: the band's edges with their own rows, margins "
+            "only; wall_<H>mm: walls at the set point. physically_infeasible marks a spec no "
+            "controller can meet with this magnet and arm (see note)"),
         "linearisation_checks": checks,
         "design_search": result["search"],
     }
@@ -801,6 +1069,8 @@ def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
 
 MARGIN_COLUMNS = ["operating_point", "phase_margin_deg", "gain_margin_db", "crossover_hz",
                   "settling_s", "overshoot_N"]
+# after the issue's columns: which specs apply, whether they hold, and what no controller can do
+MARGIN_FLAG_COLUMNS = ["specs_judged", "all_met", "physically_infeasible", "note"]
 
 
 def plot_bode_nyquist(result: dict, config: DesignConfig, bode_path, nyquist_path):
@@ -912,8 +1182,10 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
                              "max_abs_difference_N": step["max_abs_difference_N"],
                              "step_amplitude_N": step["step_amplitude_N"]}}
     doc = controller_json(result, config, checks)
-    frame = pd.DataFrame([{k: r[k] for k in MARGIN_COLUMNS} for r in result["rows"]],
-                         columns=MARGIN_COLUMNS)
+    cols = MARGIN_COLUMNS + MARGIN_FLAG_COLUMNS
+    frame = pd.DataFrame([{k: r.get(k, "") for k in cols} for r in result["rows"]], columns=cols)
+    for c in ("all_met", "physically_infeasible"):
+        frame[c] = frame[c].map(lambda b: "true" if b else "false")
     atomic_write(out_dir / "margins.csv",
                  lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
     atomic_write(out_dir / "controller.json",
@@ -939,11 +1211,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "nyquist.png, step_response.png, linearisation_check.png")
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help="parameter file; its `design:` section (default: params.yaml)")
+    parser.add_argument("--parameters", type=Path, default=None,
+                        help="fitted tissue parameters (`lapcam fit`'s parameters.csv, its "
+                             "4-element rows per load) for the load rows; default: Table I")
+
+
+def within_model_range(chains: dict[float, VoigtChain]) -> tuple[dict, list[str]]:
+    """Fitted chains made valid for the tissue model's declared parameter ranges.
+
+    A 4-element fit where the data support 3 elements holds one very stiff element (README,
+    "How many elements?": E up to about 1e12 N/m); the model declares E_i, eta_i in
+    [min, max]. Such an element is effectively rigid: it is replaced by E = E_max with
+    eta = min(E_max tau, eta_max), which changes the chain's static compliance by 1/E_max
+    (1e-9 m/N against about 1e-4 m/N: 1e-5 relative). Returns (chains, messages)."""
+    t = build_tissue(default_plant_tissue())
+    rng = {v.name: (v.min, v.max) for v in t.parameters}
+    out, notes = {}, []
+    for load, c in chains.items():
+        E, eta = list(c.stiffness_N_per_m), list(c.viscosity_Ns_per_m)
+        for i in range(len(E)):
+            (E_lo, E_hi), (n_lo, n_hi) = rng[f"tissue.E{i + 1}"], rng[f"tissue.eta{i + 1}"]
+            if not (E_lo <= E[i] <= E_hi and n_lo <= eta[i] <= n_hi):
+                tau = eta[i] / E[i]
+                newE = min(max(E[i], E_lo), E_hi)
+                newEta = min(max(newE * tau, n_lo), n_hi)
+                notes.append(f"{load:g} N row, element {i + 1}: E {E[i]:.4g} N/m, eta "
+                             f"{eta[i]:.4g} N.s/m outside the model's range; set to "
+                             f"{newE:.4g} N/m, {newEta:.4g} N.s/m (compliance change "
+                             f"{abs(1 / newE - 1 / E[i]):.2g} m/N of {sum(1 / e for e in E):.3g})")
+                E[i], eta[i] = newE, newEta
+        out[load] = VoigtChain(tuple(E), tuple(eta))
+    return out, notes
 
 
 def run(args: argparse.Namespace) -> int:
+    from lapcam.models.parameters import read_fitted_parameters
     config = load_section(args.params, "design", DesignConfig)
-    result = design(config)
+    chains = None
+    if args.parameters:
+        chains, notes = within_model_range(read_fitted_parameters(args.parameters))
+        for n in notes:
+            log.warning("%s: %s", args.parameters, n)
+    result = design(config, chains)
+    result["tissue_parameters"] = str(args.parameters) if args.parameters else "Table I"
     doc = write_outputs(result, config, args.out)
     g = result["gains"]
     log.info("gains: Kp = %.4g m/N, Ki = %.4g m/(N.s), Kd = %.4g m.s/N (%s, Ts = %g s)",

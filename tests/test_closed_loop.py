@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapcam.pipeline.closed_loop import ClosedLoopConfig, run_scenario, summarise
+from lapcam.pipeline.closed_loop import (ClosedLoopConfig, load_trace, run_all, run_scenario,
+                                         summarise)
 from lapcam.pipeline.cosim import CosimResult
+from lapcam.pipeline.errors import ParameterError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ClosedLoopConfig()
@@ -70,3 +72,69 @@ run:
     assert np.min(F[t > 0.3]) < 1.0
     assert np.all(np.abs(F[t > 1.3] - 2.0) < 0.1)
     assert np.max(np.abs(np.diff(res["loop.D"]) / np.diff(t))) <= 0.030 + 1e-9
+
+
+def _tiny_scenario(path: Path, H_after_m: float) -> Path:
+    fmu = ROOT / "fmus" / "Plant.fmu"
+    path.write_text(f"""
+system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
+fmus: {{plant: {fmu}}}
+inputs:
+  plant.H: {{table: {{time_s: [0.0, 0.1, 0.3], value: [0.026, 0.026, {H_after_m}]}}}}
+blocks:
+  - class: lapcam.pipeline.controller:ForceSensor
+    name: force_sensor
+    force_input: plant.F_c
+    seed: 1
+  - class: lapcam.pipeline.controller:ForceControlLoop
+    name: loop
+    tick_s: 0.005
+    controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
+                  h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
+run:
+  stop_time_s: 0.3
+""")
+    return path
+
+
+def test_parallel_stage_writes_one_summary_equal_to_the_serial_runs(tmp_path):
+    """Two scenarios x {closed, open} on a 2-process pool: ONE summary.csv with all four rows
+    in scenario/mode order, a trace per run, and the same numbers as running them here."""
+    if not (ROOT / "fmus" / "Plant.fmu").exists():
+        pytest.skip("fmus/Plant.fmu not built (make fmus)")
+    files = [_tiny_scenario(tmp_path / "a_thin.yaml", 0.022),
+             _tiny_scenario(tmp_path / "b_thick.yaml", 0.030)]
+    modes = ["closed", "open"]
+    par, ser = tmp_path / "par", tmp_path / "ser"
+    par.mkdir()
+    ser.mkdir()
+    messages = []
+    rows_par, fail_par = run_all(files, modes, CONFIG, par, 2, messages.append)
+    # the serial reference: one scenario is enough to compare numbers (and halves the cost)
+    rows_ser, fail_ser = run_all(files[:1], modes, CONFIG, ser, 1, lambda m: None)
+    assert not fail_par and not fail_ser
+    summary = (par / "summary.csv").read_text().splitlines()
+    assert len(summary) == 5
+    assert [ln.split(",")[:2] for ln in summary[1:]] == [
+        ["a_thin", "closed"], ["a_thin", "open"], ["b_thick", "closed"], ["b_thick", "open"]]
+    assert sum("wall" in m for m in messages) == 5          # per run, and the total
+    for rp, rs in zip(rows_par, rows_ser):
+        assert rp["scenario"] == rs["scenario"] and rp["mode"] == rs["mode"]
+        for k in ("min_Fc_N", "max_Fc_N", "rms_error_N"):
+            # same code and seeds, but the workers run one BLAS thread: LU rounding differs in
+            # the last bits, which moves the adaptive steps; results agree to the solver's rtol
+            # (1e-6), not bitwise (measured: 5.5e-8 relative)
+            assert rp[k] == pytest.approx(rs[k], rel=1e-6)
+    # the thinning raises the force with D held, the thickening lowers it; the trace is there
+    opened = {r["scenario"]: r for r in rows_par if r["mode"] == "open"}
+    assert opened["a_thin"]["max_Fc_N"] > 2.3 and opened["b_thick"]["min_Fc_N"] < 1.7
+    tr = load_trace(par / "a_thin_open.h5")
+    assert tr.time_s[0] == 0.0 and np.max(tr["plant.F_c"]) == pytest.approx(
+        opened["a_thin"]["max_Fc_N"], rel=1e-12)
+
+
+def test_config_validation():
+    with pytest.raises(ParameterError, match="workers"):
+        ClosedLoopConfig(workers=0)
+    with pytest.raises(ParameterError, match="F_min_N < set_point_N"):
+        ClosedLoopConfig(set_point_N=6.0)

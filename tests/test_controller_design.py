@@ -12,9 +12,11 @@ import scipy.linalg as sl
 
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.controller import MagnetModel, PidGains, PidLaw
+from lapcam.models.parameters import table1
 from lapcam.pipeline.controller_design import (
-    DesignConfig, PlantCase, actuator_and_sensor, build_loop, dc_gain_check, design_gains,
-    evaluate, find_operating_point, margins_from_response, settling_time_s, step_check)
+    DesignConfig, PlantCase, actuator_and_sensor, balanced_truncation, build_loop, dc_gain_check,
+    design_gains, evaluate, find_operating_point, margins_from_response, settling_time_s,
+    step_check, step_feasibility)
 from lapcam.pipeline.errors import FitError, ParameterError
 
 CONFIG = DesignConfig()
@@ -132,12 +134,14 @@ def test_margins_recomputed_from_the_full_order_model(default_point, default_loo
     # bracket the crossovers found by the design path and refine by bisection on the
     # independent full-order response
     def bisect(f, lo, hi):
-        for _ in range(40):      # bracket ratio 1.56 -> 1e-13 relative
+        f_lo = f(lo)             # one full-order evaluation per halving (each is a dense solve)
+        for _ in range(30):      # bracket ratio 1.56 -> 4e-10 relative
             mid = math.sqrt(lo * hi)
-            if f(lo) * f(mid) <= 0:
+            f_mid = f(mid)
+            if f_lo * f_mid <= 0:
                 hi = mid
             else:
-                lo = mid
+                lo, f_lo = mid, f_mid
         return math.sqrt(lo * hi)
 
     sampled = _full_order_sampled_plant(default_point)
@@ -227,3 +231,110 @@ def test_arm_model_is_second_order_at_4_hz():
     np.testing.assert_allclose(wn, 2 * math.pi * 4.0, rtol=1e-12)
     np.testing.assert_allclose(-poles.real / wn, 0.8, rtol=1e-12)
     assert ct.dcgain(sensor) == pytest.approx(1.0)
+
+
+def _dipole_pull_N(h_m):
+    """Coaxial dipole attraction 3 mu0 m_s m_r / (2 pi h^4), m_s = 18.7, m_r = 1.5 A m^2."""
+    return 3 * 4e-7 * math.pi * 18.7 * 1.5 / (2 * math.pi * h_m ** 4)
+
+
+def test_gap_from_the_rest_relation_is_the_rest_state(default_point):
+    case = default_point.case
+    D, h, delta = case.gap_for_force_m(CONFIG.set_point_N, CONFIG.default_wall_m)
+    # rest_state (brentq on the force balance, then a Newton polish of all 390 states) is an
+    # independent solve: its force at that D is the target to its 1e-10 N convergence
+    assert case.rest_force_N(D, CONFIG.default_wall_m) == pytest.approx(2.0, abs=1e-6)
+    assert _dipole_pull_N(h) - 0.050 * 9.81 == pytest.approx(2.0, rel=1e-9)   # brentq xtol
+    assert h == pytest.approx(CONFIG.default_wall_m + D + 0.016 - delta, abs=1e-15)
+    # the fast static force agrees with rest_state off the operating point too
+    for D_m, H_m in ((0.0, 0.036), (0.02, 0.026)):
+        assert case.static_force_N(D_m, H_m) == pytest.approx(case.rest_force_N(D_m, H_m),
+                                                              abs=1e-7)
+
+
+def test_thickest_wall_is_flagged_with_the_force_reachable_at_D_min(default_point):
+    op = find_operating_point("thick", default_point.case, 2.0, 0.046, 2.0, CONFIG.D_min_m,
+                              CONFIG.D_max_m)
+    assert not op.reachable and op.D_m == CONFIG.D_min_m
+    # 2 N needs the same h and delta as on the 26 mm wall: D shifts by exactly -20 mm
+    assert op.D_needed_m == pytest.approx(default_point.D_m - 0.020, abs=1e-9)
+    # at D = 0 the rest force is the dipole pull at the rest h minus the weight: below 2 N
+    assert op.F_c_N == pytest.approx(_dipole_pull_N(op.h_m) - 0.050 * 9.81, rel=1e-6)
+    assert CONFIG.F_min_N < op.F_c_N < 0.8
+    feas = step_feasibility(op, CONFIG)
+    assert not feas["step_feasible"]
+
+
+def test_step_feasibility_of_the_stiff_row():
+    """The 0.5 N row's tissue is stiffest: at 2 N it sinks least, so on the 26 mm wall the gap is
+    smallest and a +10 mm wall step needs D < 0; the force reachable at D = 0 after the step is
+    below the settling band: no controller settles there."""
+    case = PlantCase.build(table1()[0.5])
+    op = find_operating_point("stiff", case, 0.5, CONFIG.default_wall_m, 2.0, CONFIG.D_min_m,
+                              CONFIG.D_max_m)
+    feas = step_feasibility(op, CONFIG)
+    assert op.reachable and feas["D_after_step_needed_m"] < 0 and not feas["step_feasible"]
+    F_end = case.rest_force_N(0.0, CONFIG.default_wall_m + CONFIG.disturbance_step_m)
+    assert feas["F_c_at_range_end_after_step_N"] == pytest.approx(F_end, abs=1e-7)
+    assert F_end < CONFIG.set_point_N - CONFIG.settling_tolerance_N
+
+
+def test_balanced_truncation_gramians_against_scipy():
+    """Hankel singular values sqrt(eig(Wc Wo)) with scipy's own Lyapunov solver (a second
+    Schur factorisation per equation) on a random stable system."""
+    rng = np.random.default_rng(7)
+    n = 12
+    A = rng.standard_normal((n, n))
+    A -= (np.max(np.linalg.eigvals(A).real) + 0.5) * np.eye(n)
+    B, C = rng.standard_normal((n, 2)), rng.standard_normal((1, n))
+    sys = ct.ss(A, B, C, np.zeros((1, 2)))
+    red, sigma = balanced_truncation(sys, rel_tol=0.0)
+    Wc = sl.solve_continuous_lyapunov(A, -B @ B.T)
+    Wo = sl.solve_continuous_lyapunov(A.T, -C.T @ C)
+    ref = np.sqrt(np.sort(np.abs(np.linalg.eigvals(Wc @ Wo)))[::-1])
+    # eig(Wc Wo) squares the conditioning: the reference resolves Hankel values only down to
+    # about sqrt(eps) sigma_1 = 1.5e-8 sigma_1, hence the absolute part; above, 1e-6 relative
+    np.testing.assert_allclose(sigma, ref, rtol=1e-6, atol=1e-8 * ref[0])
+    # keeping every state the reduced model is the system itself
+    w = 1j * np.logspace(-2, 2, 7)
+    for s_ in w:
+        G = C @ np.linalg.solve(s_ * np.eye(n) - A, B)
+        Gr = red.C @ np.linalg.solve(s_ * np.eye(red.nstates) - red.A, red.B)
+        np.testing.assert_allclose(Gr, G, rtol=1e-8, atol=1e-10)
+
+
+def test_fitted_rigid_element_is_brought_into_the_model_range():
+    """A 4-element fit of 3-element data holds a near-rigid element (E ~ 4e11 N/m); the tissue
+    model declares E, eta <= 1e9: the element becomes E = 1e9 with the static compliance
+    (sum 1/E_i) unchanged to 1e-5 relative, the other elements untouched."""
+    from lapcam.models.parameters import VoigtChain
+    from lapcam.pipeline.controller_design import within_model_range
+    t1 = table1()[0.5]
+    E = t1.stiffness_N_per_m[:3] + (4.374e11,)
+    eta = t1.viscosity_Ns_per_m[:3] + (8.748e13,)
+    fixed, notes = within_model_range({0.5: VoigtChain(E, eta), 2.0: table1()[2.0]})
+    c = fixed[0.5]
+    assert c.stiffness_N_per_m[3] == 1e9 and c.viscosity_Ns_per_m[3] <= 1e9
+    assert c.stiffness_N_per_m[:3] == E[:3] and c.viscosity_Ns_per_m[:3] == eta[:3]
+    comp = sum(1 / e for e in E)
+    assert abs(sum(1 / e for e in c.stiffness_N_per_m) - comp) / comp < 1e-5
+    assert fixed[2.0] == table1()[2.0] and len(notes) == 1 and "element 4" in notes[0]
+
+
+def test_judged_settling_respects_the_arm_rate_limit(default_loop):
+    """With the arm's limits the force cannot settle before the arm has travelled the 10 mm the
+    wall step asks for at its 30 mm/s: settling >= 0.33 s, while the unlimited linear loop may
+    be faster; the designed gains meet every spec at the default point."""
+    from lapcam.pipeline.controller_design import judge
+    gains = PidGains(0.00284, 0.04526, 0.0, CONFIG.derivative_filter_s, CONFIG.sample_time_s)
+    r = judge(gains, default_loop, CONFIG)
+    travel_s = CONFIG.disturbance_step_m / CONFIG.arm_rate_limit_m_per_s
+    assert r["settling_rate_limited_s"] >= travel_s
+    assert r["settling_s"] == max(r["settling_linear_s"], r["settling_rate_limited_s"])
+    assert r["max_arm_speed_m_per_s"] <= CONFIG.arm_rate_limit_m_per_s + 1e-12
+    # the gap closes by the step (same force needs the same h): D ends 10 mm lower
+    assert r["D_range_m"][0] == pytest.approx(default_loop.op.D_m - CONFIG.disturbance_step_m,
+                                              abs=2e-5)
+    # (0.02 mm = 4 mN at dF/dD = 210 N/m: the integral action has removed the error by the
+    # end of the 3 s run and the arm does not undershoot its final gap; measured 2.4 um)
+    assert r["step_feasible"] and r["all_met"] and not r["physically_infeasible"]

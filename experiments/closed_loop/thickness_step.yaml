@@ -1,8 +1,13 @@
-# A 10 mm step in wall thickness (26 -> 36 mm) at 0.5 s.
+# A 10 mm change of wall thickness: the wall THINS from 30 to 20 mm over 0.5 s (20 mm/s, as a
+# 50 mm/s traverse over a sloping wall gives), starting at 0.5 s. The stator starts at the 2 N
+# gap of the 30 mm wall (D = 6 mm). With D held the pull rises as (h / (h - 10 mm))^4: F_c goes
+# to about 5.5 N, above F_max (overload); the controller opens the gap by 10 mm (arm <= 30 mm/s).
+# A SUDDEN 10 mm thinning overloads under any controller (the force jumps before the arm can
+# move: controller.json, feasibility); the design's sudden step is a thickening.
 system: system.yaml
-description: 10 mm wall-thickness step
+description: wall thins 30 -> 20 mm over 0.5 s
 inputs:
-  plant.H: {step: {time_s: 0.5, before: 0.026, after: 0.036}}
+  plant.H: {table: {time_s: [0.0, 0.5, 1.0], value: [0.030, 0.030, 0.020]}}
 blocks:
   - class: lapcam.pipeline.controller:ForceSensor
     name: force_sensor
@@ -11,6 +16,6 @@ blocks:
   - class: lapcam.pipeline.controller:ForceControlLoop
     name: loop
     tick_s: 0.005
-    controller: {design: results/controller/controller.json, D0_m: 0.010}
+    controller: {design: results/controller/controller.json, D0_m: 0.006}
 run:
   stop_time_s: 2.5

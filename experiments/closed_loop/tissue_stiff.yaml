@@ -1,7 +1,8 @@
-# A tissue 2.0 x as stiff as Table I (2 N row: every E_i and eta_i scaled, tau_i kept), with the
-# 10 mm wall step at 0.5 s.
+# A tissue 2 x as stiff as Table I (2 N row: every E_i and eta_i scaled, tau_i kept), with
+# the wall thinning 30 -> 20 mm over 0.5 s from 0.5 s (as thickness_step.yaml); the stator starts
+# at D = 6 mm (about 2 N on the 30 mm wall).
 system: system.yaml
-description: tissue 2.0 x Table I, 10 mm wall step
+description: tissue 2 x Table I, wall thins 30 -> 20 mm over 0.5 s
 start_values:
   tissue.E1: 26053.2
   tissue.E2: 7704.4
@@ -12,7 +13,7 @@ start_values:
   tissue.eta3: 661.6
   tissue.eta4: 199788
 inputs:
-  plant.H: {step: {time_s: 0.5, before: 0.026, after: 0.036}}
+  plant.H: {table: {time_s: [0.0, 0.5, 1.0], value: [0.030, 0.030, 0.020]}}
 blocks:
   - class: lapcam.pipeline.controller:ForceSensor
     name: force_sensor
@@ -21,6 +22,6 @@ blocks:
   - class: lapcam.pipeline.controller:ForceControlLoop
     name: loop
     tick_s: 0.005
-    controller: {design: results/controller/controller.json, D0_m: 0.010}
+    controller: {design: results/controller/controller.json, D0_m: 0.006}
 run:
   stop_time_s: 2.5

@@ -1,9 +1,13 @@
-# Traverse of 100 mm at 10 mm/s while the wall thickens from 20 to 40 mm (linearly, over the
-# traverse); the stator starts at the 2 N gap of the 20 mm wall (D = 16 mm).
+# Traverse of 100 mm at 10 mm/s while the wall thickens from 20 mm to the thickest insufflated
+# wall, 46 mm (Rivas et al.; linearly over the traverse). The stator starts at the 2 N gap of the
+# 20 mm wall (D = 16 mm). The issue's 20 -> 40 mm leaves a held stator at 0.14 N: out of the band
+# but still holding; beyond 44.6 mm a held stator's pull no longer carries the weight and the
+# capsule falls. The controller closes the gap to D = 0 (reached at H = 36 mm, the thickest wall
+# on which 2 N is reachable) and then holds 0.69 N at 46 mm, inside the band.
 system: system.yaml
-description: 100 mm traverse at 10 mm/s, wall 20 -> 40 mm
+description: 100 mm traverse at 10 mm/s, wall 20 -> 46 mm
 inputs:
-  plant.H: {table: {time_s: [0.0, 0.5, 10.5], value: [0.020, 0.020, 0.040]}}
+  plant.H: {table: {time_s: [0.0, 0.5, 10.5], value: [0.020, 0.020, 0.046]}}
 blocks:
   - class: lapcam.pipeline.controller:ForceSensor
     name: force_sensor
