@@ -52,7 +52,7 @@ import pandas as pd
 
 from lapcam.models.parameters import VoigtChain
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, write_metrics_json
 from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
 
 log = logging.getLogger(__name__)
@@ -197,6 +197,9 @@ def write_summary(rows: list[dict], path: Path) -> None:
     for c in ("fall", "overload", "decoupled"):
         frame[c] = frame[c].map(lambda b: "true" if b else "false")
     atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
+    # The same table for `dvc metrics show/diff` (DVC reads JSON, not CSV).
+    write_metrics_json(Path(path).with_suffix(".json"), rows, ["scenario", "mode"],
+                       SUMMARY_COLUMNS[2:])
 
 
 def plot_run(runs: dict, scenario: str, config: ClosedLoopConfig, path: Path) -> None:

@@ -87,7 +87,7 @@ from lapcam.models.parameters import VoigtChain, table1
 from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue, rest_state
 from lapcam.models.tissue import build_tissue
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, write_metrics_json
 from lapcam.pipeline.errors import FitError, ParameterError
 
 log = logging.getLogger(__name__)
@@ -1188,6 +1188,9 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
         frame[c] = frame[c].map(lambda b: "true" if b else "false")
     atomic_write(out_dir / "margins.csv",
                  lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
+    # The same table for `dvc metrics show/diff` (DVC reads JSON, not CSV).
+    write_metrics_json(out_dir / "margins.json", result["rows"], ["operating_point"],
+                       [c for c in MARGIN_COLUMNS if c != "operating_point"] + ["all_met"])
     atomic_write(out_dir / "controller.json",
                  lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2, default=_finite)
                                                    + "\n"))

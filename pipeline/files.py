@@ -27,3 +27,29 @@ def atomic_write(path: str | Path, write) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_metrics_json(path: str | Path, rows: list[dict], keys: list[str],
+                       values: list[str]) -> None:
+    """A table as the nested JSON that ``dvc metrics show/diff`` reads, written atomically.
+
+    ``rows`` are nested by the ``keys`` columns (``{scenario: {mode: {value: ...}}}``). JSON
+    has no infinity or NaN, so a non-finite number (a run that never settles) becomes null.
+    """
+    import json
+    import math
+
+    def plain(v):
+        if hasattr(v, "item"):                       # numpy scalar
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    doc: dict = {}
+    for row in rows:
+        node = doc
+        for k in keys[:-1]:
+            node = node.setdefault(str(row[k]), {})
+        node[str(row[keys[-1]])] = {v: plain(row.get(v)) for v in values}
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2) + "\n"))

@@ -213,3 +213,17 @@ def test_pipeline_reruns_only_what_changed(repo):
     assert "lapcam ingest: error: data/raw/creep/bad.csv, row 1, column 'displacment_mm'" in text, text
     assert _ran(failed.stdout) == {"ingest"}
     assert _digest(repo) == before
+
+
+def test_metrics_json_is_what_dvc_reads(tmp_path):
+    """Nested by the key columns; inf (never settles) becomes null, which DVC's JSON parser takes."""
+    import json
+    import math
+    from lapcam.pipeline.files import write_metrics_json
+    rows = [{"scenario": "a", "mode": "closed", "max_Fc_N": 2.5, "settling_s": 0.4, "fall": False},
+            {"scenario": "a", "mode": "open", "max_Fc_N": 6.1, "settling_s": math.inf, "fall": True}]
+    path = tmp_path / "summary.json"
+    write_metrics_json(path, rows, ["scenario", "mode"], ["max_Fc_N", "settling_s", "fall"])
+    doc = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON {c}"))
+    assert doc == {"a": {"closed": {"max_Fc_N": 2.5, "settling_s": 0.4, "fall": False},
+                         "open": {"max_Fc_N": 6.1, "settling_s": None, "fall": True}}}
