@@ -66,3 +66,49 @@ closed_loop:                # lapcam closed-loop: scenario metrics (issue 5)
   decoupling_offset_m: 0.010  # |x_s - x| above: capsule left behind
   settling_tolerance_N: 0.1 # settled: |F_c - F_final| within this
   loop_block: loop          # name of the ForceControlLoop block in the scenario files
+  workers: 2                # processes running the scenario x mode runs in parallel (1: serial)
+  max_outside_band_fraction: 0.02  # closed-loop acceptance: <= 2 % of a run outside [F_min, F_max]
+
+sweep:                      # lapcam sweep: virtual-patient cohort sweeps on dask (issue 8)
+  workers: 2                # local cluster: worker processes without --workers
+  threads_per_worker: 1     # the master is single-threaded Python: one thread per process
+  allowed_failures: 3       # a task whose worker died is rescheduled this often, then fails
+  worker_memory_limit: auto # dask memory_limit per local worker ("auto": RAM / workers)
+  fmu_cache_dir: ""         # worker FMU cache folder; "" = <system temp>/lapcam-fmu-cache
+  confidence_level: 0.95    # Wilson intervals of rates, bootstrap intervals of means
+  bootstrap_samples: 2000   # percentile-bootstrap resamples of each mean
+  bootstrap_seed: 0
+  percentiles: [5, 50, 95]  # of min/max F_c, time outside the band, RMS error
+
+estimation:                 # lapcam estimate: tissue estimation at insertion, retune (issue 6)
+  window_s: 3.0             # insertion test: D held this long after first touch
+  sample_time_s: 0.01       # force sensor and ribbon potentiometers, 100 Hz
+  n_potentiometers: 2       # ribbon potentiometers, each reading the contact arc; mean used
+  anchoring_force_N: 2.0    # the held gap aims at this force on the template tissue
+  n_hall_at_touch: 10       # Hall readings averaged at first touch to see the wall
+  hall_sample_time_s: 0.007 # Hall-effect distance estimate, one per 7 ms (DESIGN.md 2.5)
+  truth_rtol: 1.0e-6        # CVODES tolerances of the true plant's window
+  truth_atol: 1.0e-8
+  template_load_N: 2.0      # Table I row the estimator scales
+  force_calibration: hall   # hall: FlexiForce offset from the Hall-sensor force; none: raw
+  calibration_start_s: 1.0  # quasi-static part of the window (calibration, wall)
+  fit_start_s: 0.02         # samples before this are left out (contact still forming)
+  gn_max_iterations: 40     # Gauss-Newton / Levenberg
+  gn_step_tolerance: 1.0e-9 # on the log scales
+  gn_initial_damping: 1.0e-3
+  max_abs_log_scale: 3.0    # scales kept in [e^-3, e^3]
+  ci_z: 1.96                # 95 % intervals
+  check_force_N: 2.0        # truth checks: static indentation and steady drag at this force ...
+  check_speed_m_per_s: 0.020  # ... and this sliding speed
+  retune_n_grid: 20         # gain grid of the retune (per axis; the design stage uses 40)
+  D_margin_m: 0.002         # range of D kept in reserve when choosing a feasible set point
+  set_point_step_N: 0.05    # a lowered set point is rounded down to this
+  cohort: {}                # CohortConfig overrides for --cohort (pipeline/patients.py)
+  cohort_size: 20           # `lapcam estimate --cohort` (the pipeline's stage): patients ...
+  cohort_seed: 0            # ... sampled with this seed
+  workers: 2                # processes estimating patients in parallel
+
+interaction:                # lapcam interaction: the paper's rig experiments (Fig. 4, issue 4)
+  workers: 2                # processes running the runs in parallel (1 = in the stage's process)
+  rtol: 1.0e-6              # master's relative tolerance (absolute: rtol x each state's nominal)
+  native_rtol: 1.0e-8       # CVODES rtol = atol of --backend native (min with rtol)

@@ -32,6 +32,8 @@ STAGES = [
      "co-simulate a system of FMUs and discrete blocks (experiments/systems/*.yaml)"),
     ("closed-loop", "lapcam.pipeline.closed_loop",
      "run every closed-loop scenario with the controller and with D held (open loop)"),
+    ("estimate", "lapcam.pipeline.estimation",
+     "virtual patients: tissue estimation at insertion, controller retuned and judged"),
     ("sweep", "lapcam.pipeline.sweep",
      "virtual-patient cohort sweep of the closed loop on dask.distributed"),
     ("report", "lapcam.pipeline.report", "the tuning report: one self-contained HTML page"),

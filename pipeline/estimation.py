@@ -129,6 +129,9 @@ class EstimationConfig:
     D_margin_m: float = 0.002
     set_point_step_N: float = 0.05
     cohort: dict = field(default_factory=dict)
+    cohort_size: int = 20           # `--cohort` without a number: this many patients ...
+    cohort_seed: int = 0            # ... sampled with this seed (unless --seed)
+    workers: int = 2                # processes estimating patients in parallel (1: in-process)
 
     def __post_init__(self):
         for name, value in asdict(self).items():
@@ -144,7 +147,8 @@ class EstimationConfig:
             if not getattr(self, name) > 0:
                 raise ParameterError(f"estimation.{name} must be > 0, got {getattr(self, name)}")
         for name, least in (("n_potentiometers", 1), ("n_hall_at_touch", 1),
-                            ("gn_max_iterations", 1), ("retune_n_grid", 2)):
+                            ("gn_max_iterations", 1), ("retune_n_grid", 2), ("cohort_size", 1),
+                            ("cohort_seed", 0), ("workers", 1)):
             v = getattr(self, name)
             if not (float(v).is_integer() and v >= least):
                 raise ParameterError(f"estimation.{name} must be an integer >= {least}, got {v}")
@@ -815,8 +819,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--patient", type=Path, help="one patient file (experiments/patients/*.yaml)")
     what.add_argument("--patients", type=Path, help="a folder of patient files")
-    what.add_argument("--cohort", type=int, help="a sampled cohort of this many patients")
-    parser.add_argument("--seed", type=int, default=0, help="cohort seed (default 0)")
+    what.add_argument("--cohort", type=int, nargs="?", const=0, metavar="N",
+                      help="a sampled cohort of N patients (without N: estimation.cohort_size)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="cohort seed (default: estimation.cohort_seed)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="parallel processes (default: estimation.workers)")
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder: summary.csv, estimation.png, controllers/*.json "
                              "(and patients/*.yaml for a sampled cohort)")
@@ -826,6 +834,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help="parameter file: its `estimation:` and `design:` sections")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _patient_outcome(patient, config, design_config, default):
+    """run_patient, with a LapcamError returned (not raised) so the pool keeps going."""
+    try:
+        return run_patient(patient, config, design_config, default)
+    except LapcamError as exc:
+        return exc
+
+
+def _each_patient(patients, config, design_config, default, workers):
+    """(patient, (row, result) or LapcamError) in the patients' order; a process pool if workers > 1.
+
+    Each patient is independent (its own truth simulation, estimate and retune), so the
+    cohort splits over processes; results are taken in order, so the summary does not depend
+    on the number of workers.
+    """
+    if workers == 1:
+        for p in patients:
+            yield p, _patient_outcome(p, config, design_config, default)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_patient_outcome, p, config, design_config, default)
+                   for p in patients]
+        for p, fut in zip(patients, futures):
+            yield p, fut.result()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -848,13 +884,20 @@ def run(args: argparse.Namespace) -> int:
     elif args.patients is not None:
         patients = load_patients(args.patients)
     else:
-        patients = sample_cohort(args.cohort, args.seed, config.cohort_config())
+        patients = sample_cohort(args.cohort or config.cohort_size,
+                                 config.cohort_seed if args.seed is None else args.seed,
+                                 config.cohort_config())
     started = time.perf_counter()
     rows, results = [], []
     failed = []
-    for p in tqdm(patients, desc="patients", unit="patient", disable=args.no_progress):
+    workers = max(1, min(args.workers or config.workers, len(patients)))
+    for p, outcome in tqdm(_each_patient(patients, config, design_config, default, workers),
+                           total=len(patients), desc="patients", unit="patient",
+                           disable=args.no_progress):
         try:
-            row, result = run_patient(p, config, design_config, default)
+            if isinstance(outcome, BaseException):
+                raise outcome
+            row, result = outcome
         except LapcamError as exc:      # one patient's failure is a row, not the end of the run
             log.error("%s: %s", p.name, exc)
             failed.append(p.name)
@@ -874,7 +917,7 @@ def run(args: argparse.Namespace) -> int:
                  row["indentation_error_pct"], row["drag_error_pct"], row["compute_s"],
                  row["default_meets_specs"], row["retuned_meets_specs"])
     out = Path(args.out)
-    if args.cohort is not None:                 # the sampled patients, as patient files
+    if args.patient is None and args.patients is None:   # the sampled patients, as files
         for p in patients:
             save_patient(p, out / "patients" / f"{p.name}.yaml")
     frame = write_summary(rows, out / "summary.csv")
