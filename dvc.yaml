@@ -6,7 +6,7 @@
 # at the end.
 stages:
   bundled_data:
-    desc: the bundled creep data set (used when data/raw/creep holds no CSV)
+    desc: "the bundled creep data set (used when data/raw/creep holds no CSV)"
     cmd: lapcam make-creep-data --out data/bundled/creep
     deps:
       - models/__init__.py
@@ -23,7 +23,7 @@ stages:
     outs:
       - data/bundled/creep
   ingest:
-    desc: validate the creep CSVs into HDF5 (a bad file stops here; the previous store is kept)
+    desc: "validate the creep CSVs into HDF5 (a bad file stops here; the previous store is kept)"
     cmd: lapcam ingest --raw data/raw/creep --bundled data/bundled/creep --out data/processed/creep.h5
     deps:
       - data/raw/creep
@@ -43,7 +43,7 @@ stages:
       - data/processed/creep.h5:
           persist: true
   fit:
-    desc: Voigt chains (Eq. 1) per load
+    desc: "Voigt chains (Eq. 1) per load"
     cmd: lapcam fit --data data/processed/creep.h5 --out results/fit
     deps:
       - data/processed/creep.h5
@@ -62,7 +62,7 @@ stages:
     outs:
       - results/fit
   fmus:
-    desc: FMI 3.0 FMUs with the fitted tissue
+    desc: "FMI 3.0 FMUs with the fitted tissue"
     cmd: lapcam export-fmus --out fmus --parameters results/fit/parameters.csv
     deps:
       - results/fit
@@ -89,7 +89,7 @@ stages:
       - fmus/Plant.fmu
       - fmus/PlantTissue.fmu
   interaction:
-    desc: the paper's rig experiments (Fig. 4)
+    desc: "the paper's rig experiments (Fig. 4)"
     cmd: lapcam interaction --out results/interaction --fmus fmus
     deps:
       - fmus/Tissue.fmu
@@ -112,6 +112,7 @@ stages:
       - pipeline/cosim.py
       - pipeline/cosim_engine.py
       - pipeline/cosim_linalg.py
+      - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
       - pipeline/errors.py
       - pipeline/files.py
@@ -121,7 +122,7 @@ stages:
     outs:
       - results/interaction
   design:
-    desc: force controller (python-control)
+    desc: "force controller (python-control)"
     cmd: lapcam design --out results/controller --parameters results/fit/parameters.csv
     deps:
       - results/fit
@@ -146,7 +147,7 @@ stages:
     outs:
       - results/controller
   closed_loop:
-    desc: closed- vs open-loop scenarios
+    desc: "closed- vs open-loop scenarios"
     cmd: lapcam closed-loop --out results/closed_loop
     deps:
       - fmus/Plant.fmu
@@ -170,6 +171,7 @@ stages:
       - pipeline/cosim.py
       - pipeline/cosim_engine.py
       - pipeline/cosim_linalg.py
+      - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
       - pipeline/errors.py
       - pipeline/files.py
@@ -177,9 +179,72 @@ stages:
       - closed_loop
     outs:
       - results/closed_loop
+  estimation:
+    desc: "virtual patients: tissue estimated at insertion, controller retuned and judged"
+    cmd: lapcam estimate --cohort --out results/estimation --controller results/controller/controller.json --no-progress
+    deps:
+      - results/controller
+      - models/__init__.py
+      - models/base.py
+      - models/capsule.py
+      - models/magnet.py
+      - models/parameters.py
+      - models/plant.py
+      - models/table1_creep_parameters.csv
+      - models/tissue.py
+      - models/tissue_steady.py
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/controller.py
+      - pipeline/controller_design.py
+      - pipeline/errors.py
+      - pipeline/estimation.py
+      - pipeline/files.py
+      - pipeline/patients.py
+    params:
+      - estimation
+      - design
+    outs:
+      - results/estimation
+  report:
+    desc: "the tuning report (reports/index.html)"
+    cmd: lapcam report --out reports --fit results/fit --interaction results/interaction --controller results/controller --closed-loop results/closed_loop --estimation results/estimation
+    deps:
+      - results/fit
+      - results/interaction
+      - results/controller
+      - results/closed_loop
+      - results/estimation
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/errors.py
+      - pipeline/files.py
+      - pipeline/report.py
+    outs:
+      - reports
 metrics:
   - results/fit/metrics.json
+  - results/controller/margins.json
+  - results/closed_loop/summary.json
+  - results/estimation/metrics.json
 plots:
   - results/fit/creep_fit.png
   - results/interaction/linear_speed.png
   - results/interaction/normal_force.png
+  - results/interaction/linear_speed_tau_s.png
+  - results/interaction/normal_force_tau_s.png
+  - results/interaction/pan.png
+  - results/interaction/creep.png
+  - results/closed_loop/anchoring.png
+  - results/closed_loop/noise_burst.png
+  - results/closed_loop/pan_pi.png
+  - results/closed_loop/pan_pi_over_2.png
+  - results/closed_loop/pan_pi_over_6.png
+  - results/closed_loop/sensor_dropout.png
+  - results/closed_loop/thickness_step.png
+  - results/closed_loop/tissue_soft.png
+  - results/closed_loop/tissue_stiff.png
+  - results/closed_loop/traverse_10mm_s.png
+  - results/closed_loop/traverse_50mm_s.png
+  - results/estimation/estimation.png

@@ -836,6 +836,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def write_cohort_metrics(frame: pd.DataFrame, path: Path) -> None:
+    """The cohort's figures of merit for `dvc metrics show/diff` (the issue's acceptance numbers)."""
+    def worst(column):
+        values = pd.to_numeric(frame.get(column), errors="coerce").abs()
+        return float(values.max()) if values.notna().any() else None
+
+    def count(column):
+        return int(frame[column].astype(str).str.lower().eq("true").sum()) if column in frame else 0
+
+    doc = {"n_patients": int(len(frame)),
+           "indentation_error_pct_max_abs": worst("indentation_error_pct"),
+           "drag_error_pct_max_abs": worst("drag_error_pct"),
+           "compute_s_max": worst("compute_s"), "window_s": worst("window_s"),
+           "default_meets_specs": count("default_meets_specs"),
+           "retuned_meets_specs": count("retuned_meets_specs")}
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2) + "\n"))
+
+
 def _patient_outcome(patient, config, design_config, default):
     """run_patient, with a LapcamError returned (not raised) so the pool keeps going."""
     try:
@@ -921,6 +939,7 @@ def run(args: argparse.Namespace) -> int:
         for p in patients:
             save_patient(p, out / "patients" / f"{p.name}.yaml")
     frame = write_summary(rows, out / "summary.csv")
+    write_cohort_metrics(frame, out / "metrics.json")
     if not results:
         raise FitError(f"every patient failed ({', '.join(failed)}); see summary.csv")
     for r in results:

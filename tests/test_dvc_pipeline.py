@@ -42,7 +42,24 @@ MODULES = {name: module for name, module, _ in STAGES}
 # (how many runs, how long), never the physics.
 SMALL = {
     "make_creep_data": {"n_specimens": 2, "n_repeats": 2, "duration_s": 10.0},
+    "design": {"n_grid": 12},
+    "estimation": {"cohort_size": 2, "retune_n_grid": 6},
 }
+# ... and fewer experiment files: the interaction stage runs the first run of Fig. 4(b), the
+# closed loop the thickness scenario (closed and open).
+KEEP_EXPERIMENTS = {"experiments/interaction": {"normal_force.yaml": 1},
+                    "experiments/closed_loop": {"system.yaml": None, "thickness_step.yaml": None}}
+
+
+def _shrink_experiments(repo: Path) -> None:
+    for folder, keep in KEEP_EXPERIMENTS.items():
+        for path in sorted((repo / folder).glob("*.yaml")):
+            if path.name not in keep:
+                path.unlink()
+            elif keep[path.name] is not None:
+                doc = yaml.safe_load(path.read_text())
+                doc["runs"] = doc["runs"][:keep[path.name]]
+                path.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
 def _stage_items():
@@ -168,6 +185,7 @@ def repo(tmp_path_factory):
     for section, values in SMALL.items():
         params[section].update(values)
     (dest / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    _shrink_experiments(dest)
     _run(["git", "init", "-q"], dest)
     _run(["git", "add", "-A"], dest)
     _run(["git", "commit", "-qm", "lapcam copy"], dest)
