@@ -9,16 +9,18 @@ thickens by 4 mm at 1 s, the stator moves 20 mm at 10 mm/s from 0.5 s):
    every 10 ms sample instant with the same zero-order-hold controller, in a Python loop.
 Prints wall times, the ratios and the real-time factors.  Usage:
     .venv/bin/python benchmarks/bench_cosim.py [--stop-time 10] [--rtol 1e-6]
+        [--methods radau bdf] [--no-native]
 """
 
 import argparse
+import math
 import time
 
 import casadi as ca
 import numpy as np
 
 from lapcam.models.plant import build_plant
-from lapcam.pipeline.cosim import System, run
+from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim_blocks import ProportionalForceController
 
 
@@ -47,33 +49,51 @@ def native(stop, rtol, linear_solver=None):
     return time.perf_counter() - started, np.array(F_c)
 
 
+def run_master(path, stop, rtol, method):
+    """``cosim.run`` with the master's solver chosen (radau or bdf)."""
+    from lapcam.pipeline.cosim_engine import Master
+    master = Master(System.from_yaml(path), rtol=rtol, method=method)
+    try:
+        return master.simulate(stop, 0.01, None, False)
+    finally:
+        master.close()
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--stop-time", type=float, default=10.0)
     ap.add_argument("--rtol", type=float, default=1e-6)
+    ap.add_argument("--methods", nargs="+", default=["radau"], choices=["radau", "bdf"],
+                    help="master's solver(s): radau (default, warm restarts) and/or bdf "
+                         "(scipy's BDF restarted cold at every instant, the first version)")
+    ap.add_argument("--no-native", action="store_true", help="skip the CasADi-native runs")
     args = ap.parse_args()
     stop = args.stop_time
     times, finals = {}, {}
-    for label, path, sig in (("master, 3 FMUs", "experiments/systems/components.yaml",
-                              "tissue.F_n"),
-                             ("master, Plant FMU", "experiments/systems/plant.yaml",
-                              "plant.F_c")):
-        r = run(System.from_yaml(path), stop, rtol=args.rtol, progress=False,
-                output_interval_s=0.01)
-        times[label] = r.stats["wall_time_s"]
-        finals[label] = r[sig][-1]
-        print(f"{label:20s} {times[label]:8.2f} s wall for {stop:g} s  "
-              f"(steps {r.stats['steps']}, Jacobians {r.stats['jacobians']} taking "
-              f"{r.stats['jacobian_time_s']:.2f} s, restarts {r.stats['restarts']}); "
-              f"final F_c {finals[label]:.5f} N")
-    for label, ls in (("native (lapacklu)", "lapacklu"), ("native (default)", None)):
+    for method in args.methods:
+        for label, path, sig in (("master, 3 FMUs", "experiments/systems/components.yaml",
+                                  "tissue.F_n"),
+                                 ("master, Plant FMU", "experiments/systems/plant.yaml",
+                                  "plant.F_c")):
+            label = f"{label} ({method})"
+            r = run_master(path, stop, args.rtol, method)
+            times[label] = r.stats["wall_time_s"]
+            finals[label] = r[sig][-1]
+            print(f"{label:28s} {times[label]:8.2f} s wall for {stop:g} s  "
+                  f"(steps {r.stats['steps']}, rhs {r.stats['rhs_calls']}, Jacobians "
+                  f"{r.stats['jacobians']} taking {r.stats['jacobian_time_s']:.2f} s, LU "
+                  f"{r.stats['lu_factorizations']}, restarts {r.stats['restarts']}); "
+                  f"final F_c {finals[label]:.5f} N", flush=True)
+    for label, ls in (() if args.no_native else
+                      (("native (lapacklu)", "lapacklu"), ("native (default)", None))):
         t_n, F = native(stop, args.rtol, ls)
         times[label] = t_n
         print(f"{label:20s} {t_n:8.2f} s wall; F_c at the last instant {F[-1]:.5f} N")
-    t_native = min(v for k, v in times.items() if k.startswith("native"))
+    natives = [v for k, v in times.items() if k.startswith("native")]
+    t_native = min(natives) if natives else math.nan
     for label, value in times.items():
-        print(f"{label:20s} ratio to fastest native {value / t_native:6.2f}   real-time factor "
-              f"{stop / value:6.2f}x")
+        print(f"{label:28s} ratio to fastest native {value / t_native:6.2f}   real-time "
+              f"factor {stop / value:6.2f}x")
 
 
 if __name__ == "__main__":

@@ -6,11 +6,12 @@ signals (a motion plan ramp, a wall-thickness step) and discrete-time blocks (se
 controllers, motion plans) with their own sample times. :func:`run` integrates it:
 
 * **Continuous part.** The FMUs' continuous states are concatenated into one vector x and
-  integrated by one stiff BDF solver between communication points, with the FMUs' own
+  integrated by one stiff solver between communication points, with the FMUs' own
   derivatives: every right-hand-side call sets time and states in every FMU, then resolves the
   connections in topological order of the signal graph (an FMU output is read only after every
-  input it depends on, by the FMU's ``ModelStructure``, has been set: direct feedthrough), then
-  reads ``dx/dt`` from every FMU. A cycle in that graph is an algebraic loop and an error that
+  input it depends on, by the FMU's ``ModelStructure``, has been set: direct feedthrough; an
+  FMU's inputs are set as early and its outputs read as late as that order allows, so that it
+  evaluates its model once per call), then reads ``dx/dt`` from every FMU. A cycle in that graph is an algebraic loop and an error that
   names its signals.
 * **Jacobian.** Exact, from the FMUs' forward directional derivatives
   (``fmi3GetDirectionalDerivative``): per FMU k the blocks ``A_k = d xdot_k / d x_k``,
@@ -18,14 +19,22 @@ controllers, motion plans) with their own sample times. :func:`run` integrates i
   connection map ``u = L y + (external)`` the coupled Jacobian is
   ``J = A + B (I - L D)^-1 L C`` (sparse; ``I - L D`` is invertible because there is no
   algebraic loop). FMU columns that share no derivative row (ModelStructure) are seeded
-  together. It is reused across solver restarts (the state hardly changes at a sample
-  instant) and recomputed when the solver asks again (Newton convergence trouble). The
-  Newton matrices ``I - c J`` are factorized by a bordered-banded LU
+  together; output rows that depend on every state (the tissue's normal force) take one call
+  per state, the costly part, so a *partial* refresh keeps C from the last full Jacobian.
+  The Newton matrices are factorized by a bordered-banded LU
   (:mod:`lapcam.pipeline.cosim_linalg`: banded tissue bed, dense capsule border).
-* **Solver.** scipy's BDF (variable order 1-5, rtol as given, atol = rtol x state nominal),
-  restarted at every sample instant and at the breakpoints of the external functions
-  (steps, ramp corners, table points), which are evaluated as left limits at the end of an
-  interval.
+* **Solver.** Radau IIA of order 5 (:mod:`lapcam.pipeline.cosim_solver`), one solver for the
+  whole run, tolerances ``0.3 x rtol`` and ``0.3 x rtol x`` each state's nominal (its error
+  estimate discounts the stiff contact modes that the forces amplify). It is a one-step
+  method, so the restarts at the sample instants and at the breakpoints of the external
+  functions (steps, ramp corners, table points; evaluated as left limits at the end of an
+  interval) keep the step size, the Jacobian and the LU factors. Modified Newton: J is
+  refreshed (partially first) only when Newton fails at a step no longer than one it handled
+  or converges slowly. An FMU that refuses a trial state (an input outside its declared range:
+  ``fmi3Error``) makes the step shrink; only a persistent failure, a step collapsing to
+  rounding level or too many tiny steps is a :class:`CosimError` naming t and the cause.
+  Output points are step ends. ``Master(..., method="bdf")`` keeps the first version (scipy's
+  BDF restarted cold at every instant) for comparison.
 * **Discrete blocks.** At each block's sample instants ``k * sample_time_s`` (time events):
   integrate to the instant, read the signals, step the due blocks in dependency order, apply
   their outputs (zero-order hold until their next instant) and restart the solver.

@@ -31,6 +31,9 @@ from lapcam.pipeline.errors import ParameterError
 log = logging.getLogger(__name__)
 
 _DBL = POINTER(c_double)
+#: The Radau solver's tolerances are this factor times the run's rtol and atol (see
+#: Master._integrate_radau).
+RADAU_TOLERANCE_FACTOR = 0.3
 _STATUS = ("OK", "Warning", "Discard", "Error", "Fatal")
 
 
@@ -221,7 +224,10 @@ def parse_linear(expression: str) -> list[tuple[float, str | None]]:
 class Master:
     """Builds the plan of a :class:`System` and integrates it (used by ``cosim.run``)."""
 
-    def __init__(self, system: System, rtol: float = 1e-6):
+    def __init__(self, system: System, rtol: float = 1e-6, method: str = "radau"):
+        if method not in ("radau", "bdf"):
+            raise ParameterError(f"solver method must be 'radau' or 'bdf', got {method!r}")
+        self.method = method
         if not isinstance(system, System):
             raise ParameterError(f"run() needs a System, got {type(system).__name__}")
         if not system.fmus:
@@ -456,6 +462,77 @@ class Master:
                     ops.append(_Op("get", f, vrs, gets))
         return ops
 
+    def _ordered_ops(self, slots: set[int]) -> list[_Op]:
+        """Batched operations for ``slots`` in a topological order that sets an FMU's inputs
+        as early and reads its outputs as late as the dependencies allow: a model-exchange FMU
+        re-evaluates its model when an input changes after an output was read, so reading
+        ``tissue.F_n`` before setting ``tissue.v`` would cost a second evaluation per RHS."""
+        var = {s: self._var_of_slot(s) for s in slots}
+        nodes = {s for s in slots if var[s] is not None}
+        deps = {s: {d for d in self._deps_of(s) if d in nodes} for s in nodes}
+        users: dict[int, set[int]] = {s: set() for s in nodes}
+        for s, ds in deps.items():
+            for d in ds:
+                users[d].add(s)
+        is_set = {s: var[s] in self.drive for s in nodes}
+        pending_sets = {}
+        for s in nodes:
+            if is_set[s]:
+                pending_sets[var[s][0]] = pending_sets.get(var[s][0], 0) + 1
+        ready = {s for s in nodes if not deps[s]}
+        sequence = []
+        while ready:
+            sets = sorted(s for s in ready if is_set[s])
+            if sets:
+                batch = sets
+            else:
+                # read the FMU with the fewest inputs still to be set (ideally none)
+                inst = min({var[s][0] for s in ready},
+                           key=lambda i: (pending_sets.get(i, 0), list(self.fmus).index(i)))
+                batch = sorted(s for s in ready if var[s][0] == inst)
+            for s in batch:
+                ready.discard(s)
+                sequence.append(s)
+                if is_set[s]:
+                    pending_sets[var[s][0]] -= 1
+                for u in users[s]:
+                    deps[u].discard(s)
+                    if not deps[u]:
+                        ready.add(u)
+        if len(sequence) != len(nodes):  # _levels reports cycles first; defensive
+            raise ParameterError("algebraic loop among the signals "
+                                 + ", ".join(self.slot_names[s] for s in nodes - set(sequence)))
+        ops, run_ = [], []
+
+        def flush():
+            if not run_:
+                return
+            kind = "set" if is_set[run_[0]] else "get"
+            inst = var[run_[0]][0]
+            f = self.fmus[inst]
+            vrs = [f.variables[var[s][1]].valueReference for s in run_]
+            if kind == "set":
+                W = np.zeros((len(run_), self.n_slots))
+                const = np.zeros(len(run_))
+                for r, s in enumerate(run_):
+                    for coef, src in self.drive[var[s]]:
+                        if src is None:
+                            const[r] += coef
+                        else:
+                            W[r, src] += coef
+                ops.append(_Op("set", f, vrs, list(run_), W, const))
+            else:
+                ops.append(_Op("get", f, vrs, list(run_)))
+            run_.clear()
+
+        # group consecutive operations of one kind on one FMU (a set batch may mix FMUs)
+        for s in sequence:
+            if run_ and (is_set[s] != is_set[run_[0]] or var[s][0] != var[run_[0]][0]):
+                flush()
+            run_.append(s)
+        flush()
+        return ops
+
     def _plan(self) -> None:
         # slots needed by the derivatives: every driven input and (transitively) its sources
         needed: set[int] = set()
@@ -469,7 +546,7 @@ class Master:
         self.n_slots = len(self.slot_names)
         level = self._levels(needed)
         self.rhs_slots = needed
-        self.rhs_ops = self._ops_for(needed, level, skip=set())
+        self.rhs_ops = self._ordered_ops(needed)
         self.rhs_level = level
         self.extra_ops: list[_Op] = []
         self.extra_slots: set[int] = set()
@@ -611,7 +688,8 @@ class Master:
             missing = [p["fmu"].name for p in self.jac_parts if p["fmu"]._dd is None]
             raise ParameterError(f"FMU instances {missing} provide no directional derivatives")
 
-    def _colored_part(self, p, t, A_rows, A_cols, A_vals, B, C, D, known, seed) -> None:
+    def _colored_part(self, p, t, A_rows, A_cols, A_vals, B, C, D, known, seed,
+                      keep_outputs: bool = False) -> None:
         f, a, n = p["fmu"], p["a"], p["n"]
         dd, c = f._dd, f.c
         sens = np.zeros(n)
@@ -630,14 +708,20 @@ class Master:
             B[np.ix_(np.arange(a, a + n), p["u_idx"])] = vals[:, n:]
         ny = p["n_out"]
         if ny:
-            out = np.zeros((len(p["knowns"]), ny))
+            # the output rows (dense in the states: one call per known) are the costly part;
+            # a partial refresh (keep_outputs) recomputes only their input columns (D)
+            cached = p.get("out_cache") if keep_outputs else None
+            out = np.zeros((len(p["knowns"]), ny)) if cached is None else cached.copy()
             base = out.ctypes.data
             for j, vr in enumerate(p["knowns"]):
+                if cached is not None and j < n:
+                    continue
                 known[0] = vr
                 status = dd(c, p["out_unknowns"], ny, known, 1, seed, 1,
                             ctypes.cast(base + 8 * j * ny, _DBL), ny)
                 if status > 1:
                     f.check(status, "fmi3GetDirectionalDerivative", t)
+            p["out_cache"] = out
             C[np.ix_(p["y_idx"], np.arange(a, a + n))] = out[:n].T
             if p["u_idx"]:
                 D[np.ix_(p["y_idx"], p["u_idx"])] = out[n:].T
@@ -687,7 +771,13 @@ class Master:
                                                              for v in f.derivatives]),
                     out_unknowns=_vr_array(yvrs), n_out=len(yvrs))
 
-    def jacobian(self, t: float, x: np.ndarray) -> sp.csc_matrix:
+    def jacobian_partial(self, t: float, x: np.ndarray) -> sp.csc_matrix:
+        """J with fresh state blocks A and input columns (B, D) but the output rows' state
+        columns C of the last full J, for FMUs whose derivative rows are seeded in groups
+        (the tissue bed: 23 calls instead of 1000); a modified-Newton refresh."""
+        return self.jacobian(t, x, keep_outputs=True)
+
+    def jacobian(self, t: float, x: np.ndarray, keep_outputs: bool = False) -> sp.csc_matrix:
         self.n_jac += 1
         started = _time.perf_counter()
         self.rhs(t, x)  # sets states and inputs at (t, x)
@@ -704,7 +794,8 @@ class Master:
             if not nk or not nun:
                 continue
             if "groups" in p:
-                self._colored_part(p, t, A_rows, A_cols, A_vals, B, C, D, known, seed)
+                self._colored_part(p, t, A_rows, A_cols, A_vals, B, C, D, known, seed,
+                                   keep_outputs)
                 continue
             # one directional derivative per known (state or connected input): a column of
             # [d xdot / d known; d y / d known]
@@ -785,7 +876,7 @@ class Master:
         block_out_slots = {b.name: [self.slot_of[o] for o in b.outputs] for b in self.blocks}
         self._prepare_jacobian()
         self.J, self.J_time = None, -math.inf
-        self._solver = None
+        self._solver = self._radau = None
         self._t_left, self._tiny = np.inf, 0
         units = {name: self._unit(name) for name in record}
 
@@ -850,8 +941,12 @@ class Master:
                 if not self.nx:
                     t = t_end
                     continue
-                x, t, h_last = self._integrate(t, x, t_end, atol, h_last, t_out, k_out, data,
-                                               rec_slots)
+                if self.method == "radau":
+                    x, t = self._integrate_radau(t, x, t_end, atol, t_out, k_out, data,
+                                                 rec_slots)
+                else:
+                    x, t, h_last = self._integrate(t, x, t_end, atol, h_last, t_out, k_out,
+                                                   data, rec_slots)
                 k_out = int(np.searchsorted(t_out, t - 1e-12 * max(1.0, t), side="left"))
                 # t_out[< k_out] recorded; points equal to t recorded at the top of the loop
                 self.n_restarts += 1
@@ -861,10 +956,20 @@ class Master:
             if bar is not None:
                 bar.close()
         wall = _time.perf_counter() - started
+        if self._radau is not None:
+            r = self._radau
+            self.n_steps, self.n_lu = r.n_steps, r.n_lu
+            self.n_rejected = r.n_rejected + r.n_newton_failures
+            self.n_trial_failures = r.n_trial_failures
+            self.jac_reasons = dict(r.jac_reasons)
         signals = {name: data[:, i].copy() for i, name in enumerate(record)}
         stats = {"wall_time_s": wall, "rhs_calls": self.n_rhs, "jacobians": self.n_jac,
                  "jacobian_time_s": self.t_jac, "steps": self.n_steps,
-                 "restarts": self.n_restarts, "lu_factorizations": self.n_lu, "states": self.nx, "rtol": self.rtol}
+                 "restarts": self.n_restarts, "lu_factorizations": self.n_lu,
+                 "rejected_steps": getattr(self, "n_rejected", 0),
+                 "refused_trial_states": getattr(self, "n_trial_failures", 0),
+                 "jacobian_reasons": getattr(self, "jac_reasons", {}),
+                 "states": self.nx, "rtol": self.rtol, "method": self.method}
         return CosimResult(time_s=t_out, signals=signals, units=units, stats=stats)
 
     def _integrate(self, t0, x0, t_end, atol, h_last, t_out, k_out, data, rec_slots):
@@ -923,6 +1028,52 @@ class Master:
         self._t_left = np.inf
         h = solver.step_size if solver.step_size else h_last
         return solver.y.copy(), t_end, h
+
+    def _integrate_radau(self, t0, x0, t_end, atol, t_out, k_out, data, rec_slots):
+        """Radau IIA from t0 to t_end (no input discontinuity inside); records output points.
+        One solver for the whole run: step size, Jacobian and LUs carry over the instants."""
+        from lapcam.pipeline.cosim_linalg import BorderedBanded
+        from lapcam.pipeline.cosim_solver import Radau5
+        self._t_left = np.nextafter(t_end, -np.inf)  # left limits at the end (see _integrate)
+        if self._radau is None:
+            # Radau's error estimate is filtered through (I - h gamma J)^-1: it discounts
+            # errors in the stiff modes, and the contact penalty layer turns those into force
+            # errors 1000x larger (F_n = k_pen x gap). The step is therefore controlled to
+            # RADAU_TOLERANCE_FACTOR x rtol (measured on test_interaction's rig run, rtol 1e-6:
+            # tissue.F_n within 7e-6 relative of native CVODES at rtol 1e-8 after the speed
+            # step with the factor 0.3, 4e-6 with 0.1, 8e-4 with 1).
+            f = RADAU_TOLERANCE_FACTOR
+            self._radau = Radau5(self.rhs, self.jacobian, BorderedBanded, f * self.rtol,
+                                 f * atol, jac_partial=self.jacobian_partial)
+        solver = self._radau
+        solver.restart(t0, x0)
+        completing = [(f, a, n) for f, a, n in self.layout if f.needs_completed_step]
+
+        def on_step(dense):
+            t_new = solver.t
+            for f, a, n in completing:
+                self._set_states(t_new, solver.y)
+                enter, terminate = c_bool(), c_bool()
+                f.check(f._completed(f.c, c_bool(True), byref(enter), byref(terminate)),
+                        "fmi3CompletedIntegratorStep", t_new)
+                if enter.value or terminate.value:
+                    raise CosimError(f"FMU {f.name!r} requested an event or termination "
+                                     f"at t = {t_new:g} s (not supported)")
+
+        # Output points inside the interval are step ends (no restart there: the inputs are
+        # continuous), not interpolated: Radau's collocation polynomial is only third-order
+        # accurate between the step ends, the step ends fifth-order.
+        k = k_out
+        while k < len(t_out) and t_out[k] < t_end - 1e-12 * max(1.0, t_end):
+            tk = t_out[k]
+            if tk > t0 + 1e-12 * max(1.0, t0):
+                solver.advance(tk, on_step)
+                self._signals(tk, solver.y, extra=True)
+                data[k] = self.sig[rec_slots]
+            k += 1
+        solver.advance(t_end, on_step)
+        self._t_left = np.inf
+        return solver.y.copy(), t_end
 
     def _banded_lu(self, A):
         """Factorize scipy's BDF Newton matrix ``A = I - c J`` with the bordered-banded LU

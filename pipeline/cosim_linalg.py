@@ -16,14 +16,17 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import lu_factor, lu_solve
-from scipy.linalg.lapack import dgbtrf, dgbtrs
+from scipy.linalg.lapack import dgbtrf, dgbtrs, zgbtrf, zgbtrs
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.sparse.linalg import splu
 
 
 class _SuperLU:
     def __init__(self, A):
-        self.lu = splu(sp.csc_matrix(A))
+        A = sp.csc_matrix(A)
+        if not np.all(np.isfinite(A.data)):
+            raise np.linalg.LinAlgError("the Newton matrix has non-finite entries")
+        self.lu = splu(A)
 
     def solve(self, b):
         return self.lu.solve(b)
@@ -34,6 +37,7 @@ class BorderedBanded:
 
     def __init__(self, J: sp.spmatrix, max_border: int = 32):
         n = J.shape[0]
+        self.J = sp.csc_matrix(J)
         P = (sp.csr_matrix(J, copy=True) != 0).astype(np.int8) + sp.eye(n, dtype=np.int8,
                                                                           format="csr")
         P = P.tocsr()
@@ -62,6 +66,20 @@ class BorderedBanded:
         bpos = np.full(n, -1)
         bpos[self.B] = np.arange(len(self.B))
         self.bpos = bpos
+        # J's entries sorted into the interior band and the border blocks, once per J, so
+        # that factor_shifted(sigma) only fills arrays (no sparse-matrix work per LU)
+        Jc = sp.coo_matrix(J)
+        Jc.sum_duplicates()
+        r, c, v = Jc.row, Jc.col, Jc.data
+        pr, pc, br, bc = pos[r], pos[c], bpos[r], bpos[c]
+        m = (pr >= 0) & (pc >= 0)
+        self._band = (self.kl + self.ku + pr[m] - pc[m], pc[m], v[m])
+        m = (pr >= 0) & (bc >= 0)
+        self._IB = (pr[m], bc[m], v[m])
+        m = (br >= 0) & (pc >= 0)
+        self._BI = (br[m], pc[m], v[m])
+        m = (br >= 0) & (bc >= 0)
+        self._BB = (br[m], bc[m], v[m])
 
     def factor(self, A):
         if not self.ok:
@@ -70,37 +88,68 @@ class BorderedBanded:
         A.sum_duplicates()
         return _Factor(self, A)
 
+    def factor_shifted(self, sigma):
+        """Factorize ``sigma I - J`` (sigma real or complex) for J given at construction."""
+        if not self.ok:
+            return _SuperLU(sigma * sp.eye(self.n, format="csc") - self.J)
+        return _Factor(self, None, sigma)
+
 
 class _Factor:
-    def __init__(self, s: BorderedBanded, A: sp.coo_matrix):
+    """LU of A (a coo matrix with unique entries) or, with ``A=None``, of ``sigma I - J``."""
+
+    def __init__(self, s: BorderedBanded, A: sp.coo_matrix | None, sigma=None):
         self.s = s
         nI, nB, kl, ku = len(s.I), len(s.B), s.kl, s.ku
-        r, c, v = A.row, A.col, A.data
-        pr, pc = s.pos[r], s.pos[c]
-        br, bc = s.bpos[r], s.bpos[c]
-        ab = np.zeros((2 * kl + ku + 1, nI))
-        m = (pr >= 0) & (pc >= 0)
-        ab[kl + ku + pr[m] - pc[m], pc[m]] = v[m]  # (row, col) unique in a sparse matrix
-        A_IB = np.zeros((nI, nB))
-        m = (pr >= 0) & (bc >= 0)
-        A_IB[pr[m], bc[m]] = v[m]
-        self.A_BI = np.zeros((nB, nI))
-        m = (br >= 0) & (pc >= 0)
-        self.A_BI[br[m], pc[m]] = v[m]
-        A_BB = np.zeros((nB, nB))
-        m = (br >= 0) & (bc >= 0)
-        A_BB[br[m], bc[m]] = v[m]
-        self.lub, self.piv, info = dgbtrf(ab, kl, ku)
+        if A is None:
+            dtype = complex if isinstance(sigma, complex) else float
+            ab = np.zeros((2 * kl + ku + 1, nI), dtype=dtype)
+            A_IB = np.zeros((nI, nB), dtype=dtype)
+            self.A_BI = np.zeros((nB, nI), dtype=dtype)
+            A_BB = np.zeros((nB, nB), dtype=dtype)
+            for (i, j, v), M in ((s._band, ab), (s._IB, A_IB), (s._BI, self.A_BI),
+                                 (s._BB, A_BB)):
+                M[i, j] = -v
+            ab[kl + ku, :] += sigma
+            A_BB[np.arange(nB), np.arange(nB)] += sigma
+        else:
+            r, c, v = A.row, A.col, A.data
+            dtype = v.dtype
+            pr, pc = s.pos[r], s.pos[c]
+            br, bc = s.bpos[r], s.bpos[c]
+            ab = np.zeros((2 * kl + ku + 1, nI), dtype=dtype)
+            m = (pr >= 0) & (pc >= 0)
+            ab[kl + ku + pr[m] - pc[m], pc[m]] = v[m]  # (row, col) unique in a sparse matrix
+            A_IB = np.zeros((nI, nB), dtype=dtype)
+            m = (pr >= 0) & (bc >= 0)
+            A_IB[pr[m], bc[m]] = v[m]
+            self.A_BI = np.zeros((nB, nI), dtype=dtype)
+            m = (br >= 0) & (pc >= 0)
+            self.A_BI[br[m], pc[m]] = v[m]
+            A_BB = np.zeros((nB, nB), dtype=dtype)
+            m = (br >= 0) & (bc >= 0)
+            A_BB[br[m], bc[m]] = v[m]
+        # LAPACK's banded LU takes NaN/inf silently (info 0, NaN factors): refuse it here;
+        # the solver turns it into a rejected step or an error naming t
+        if not (np.all(np.isfinite(ab)) and np.all(np.isfinite(A_BB))
+                and np.all(np.isfinite(A_IB)) and np.all(np.isfinite(self.A_BI))):
+            raise np.linalg.LinAlgError("the Newton matrix has non-finite entries")
+        self.complex = np.iscomplexobj(ab)
+        gbtrf, self._gbtrs = (zgbtrf, zgbtrs) if self.complex else (dgbtrf, dgbtrs)
+        self.lub, self.piv, info = gbtrf(ab, kl, ku)
         if info != 0:
-            raise np.linalg.LinAlgError(f"banded LU failed (dgbtrf info {info})")
+            raise np.linalg.LinAlgError(f"banded LU failed (gbtrf info {info}: a singular "
+                                        f"Newton matrix)")
         if nB:
-            X, info = dgbtrs(self.lub, kl, ku, A_IB, self.piv)
+            X, info = self._gbtrs(self.lub, kl, ku, A_IB, self.piv)
             self.X = X
             self.S = lu_factor(A_BB - self.A_BI @ X, check_finite=False)
 
     def solve(self, b):
         s = self.s
-        y, info = dgbtrs(self.lub, s.kl, s.ku, b[s.I], self.piv)
+        if self.complex and not np.iscomplexobj(b):
+            b = b.astype(complex)
+        y, info = self._gbtrs(self.lub, s.kl, s.ku, b[s.I], self.piv)
         x = np.empty_like(b)
         if len(s.B):
             xb = lu_solve(self.S, b[s.B] - self.A_BI @ y, check_finite=False)

@@ -1,6 +1,9 @@
 """The paper's interaction experiments on the virtual balance rig (Sections IV-V, Fig. 4).
 
-Stage ``lapcam interaction --out results/interaction [--fmus fmus/] [--experiments DIR]``.
+Stage ``lapcam interaction --out results/interaction [--fmus fmus/] [--experiments DIR]
+[--workers N] [--rtol R] [--params params.yaml]``. The runs are independent: they execute on
+``interaction.workers`` processes (params.yaml, default 2; spawned, one BLAS thread each), the
+longest first; outputs are written in the files' run order.
 
 Each experiment file (``experiments/interaction/*.yaml``, see ``linear_speed.yaml`` for the
 keys) lists runs of the balance rig of :mod:`lapcam.models.rig`: a dead weight
@@ -518,6 +521,33 @@ def ensure_rig_fmu(fmus_dir: Path, out_dir: Path) -> Path:
     return local
 
 
+@dataclass(frozen=True)
+class InteractionConfig:
+    """The ``interaction:`` section of params.yaml.
+
+    ``workers``: processes running the runs in parallel (spawned, one BLAS thread each;
+    1 = in this process); ``rtol``: relative tolerance of the master's solver (absolute: rtol
+    x each state's nominal); ``native_rtol``: CVODES tolerances (relative and absolute) of
+    ``--backend native``.
+    """
+
+    workers: int = 2
+    rtol: float = 1.0e-6
+    native_rtol: float = 1.0e-8
+
+    def __post_init__(self):
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) \
+                or self.workers < 1:
+            raise ParameterError(f"interaction.workers must be a whole number >= 1, got "
+                                 f"{self.workers!r}")
+        for key in ("rtol", "native_rtol"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not 0 < value < 1:
+                raise ParameterError(f"interaction.{key} must be a number in (0, 1), got "
+                                     f"{value!r}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="results folder")
     parser.add_argument("--fmus", type=Path, default=Path("fmus"),
@@ -529,7 +559,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("master", "native"), default="master",
                         help="co-simulation master on the FMUs (default) or CasADi-native "
                              "integration of the composed model")
-    parser.add_argument("--rtol", type=float, default=1e-6, help="solver relative tolerance")
+    parser.add_argument("--rtol", type=float, default=None,
+                        help="master's relative tolerance (default: params.yaml "
+                             "interaction.rtol)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="parallel processes (default: params.yaml interaction.workers)")
+    parser.add_argument("--params", type=Path, default=Path("params.yaml"),
+                        help="parameter file; its `interaction:` section")
 
 
 def experiment_files(paths) -> list[Path]:
@@ -547,31 +583,93 @@ def experiment_files(paths) -> list[Path]:
     return files
 
 
-def run(args: argparse.Namespace) -> int:
+def simulate_run(run_: Run, backend: str, fmus_dir, rtol: float, native_rtol: float):
+    """One run (in a worker process or here): (series, wall time [s]); a failure of the
+    solver or an FMU becomes a LapcamError naming the run."""
+    t0 = time.perf_counter()
+    try:
+        if backend == "master":
+            series = run_master(run_, Path(fmus_dir), rtol=rtol)
+        else:
+            series = run_native(run_, rtol=native_rtol, atol=native_rtol)
+    except Exception as exc:  # name the run
+        raise LapcamError(f"{run_.experiment}/{run_.label}: {exc}") from exc
+    return series, time.perf_counter() - t0
+
+
+def simulate_all(runs: list[Run], backend: str, fmus_dir, rtol: float, native_rtol: float,
+                 workers: int, progress: bool = True) -> list[dict]:
+    """The series of every run, in the order of ``runs``, on ``workers`` processes (spawned,
+    one BLAS thread each; the longest runs first, so that the pool ends together)."""
+    import os
     from tqdm import tqdm
+    results: list = [None] * len(runs)
+    bar = tqdm(total=len(runs), desc="interaction runs", unit="run", disable=not progress)
+
+    def done(i, series, wall):
+        results[i] = series
+        log.info("%s/%s: %.1f s simulated in %.1f s wall", runs[i].experiment, runs[i].label,
+                 runs[i].stop_time_s, wall)
+        bar.update(1)
+
+    order = sorted(range(len(runs)), key=lambda i: -runs[i].stop_time_s)
+    try:
+        if workers <= 1 or len(runs) == 1:
+            for i in order:
+                done(i, *simulate_run(runs[i], backend, fmus_dir, rtol, native_rtol))
+        else:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+            import multiprocessing as mp
+            keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+            saved = {k: os.environ.get(k) for k in keys}
+            for k in keys:  # inherited by the spawned workers: no oversubscription
+                os.environ.setdefault(k, "1")
+            try:
+                with ProcessPoolExecutor(max_workers=min(workers, len(runs)),
+                                         mp_context=mp.get_context("spawn")) as pool:
+                    futures = {pool.submit(simulate_run, runs[i], backend,
+                                           None if fmus_dir is None else str(fmus_dir), rtol,
+                                           native_rtol): i for i in order}
+                    try:
+                        for fut in as_completed(futures):
+                            done(futures[fut], *fut.result())
+                    except BaseException:
+                        for fut in futures:
+                            fut.cancel()
+                        raise
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+    finally:
+        bar.close()
+    return results
+
+
+def run(args: argparse.Namespace) -> int:
+    from lapcam.pipeline.config import load_section
+    config = load_section(args.params, "interaction", InteractionConfig)
+    rtol = config.rtol if args.rtol is None else args.rtol
+    workers = config.workers if args.workers is None else args.workers
+    if not 0 < rtol < 1:
+        raise ParameterError(f"--rtol must be in (0, 1), got {rtol}")
+    if workers < 1:
+        raise ParameterError(f"--workers must be >= 1, got {workers}")
     runs = [r for f in experiment_files(args.experiments) for r in load_experiment(f)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fmus_dir = ensure_rig_fmu(Path(args.fmus), out) if args.backend == "master" else None
     results, summary, checks = [], [], []
     started = time.perf_counter()
-    for run_ in tqdm(runs, desc="interaction runs", unit="run"):
-        t0 = time.perf_counter()
-        try:
-            if args.backend == "master":
-                series = run_master(run_, fmus_dir, rtol=args.rtol)
-            else:
-                series = run_native(run_, rtol=min(args.rtol, 1e-8), atol=min(args.rtol, 1e-8))
-        except LapcamError:
-            raise
-        except Exception as exc:  # a solver or FMU failure: name the run
-            raise LapcamError(f"{run_.experiment}/{run_.label}: {exc}") from exc
+    native_rtol = min(rtol, config.native_rtol)
+    all_series = simulate_all(runs, args.backend, fmus_dir, rtol, native_rtol, workers)
+    for run_, series in zip(runs, all_series):
         row = summary_row(run_, series)
         results.append((run_, series))
         summary.append(row)
         checks += check_rows(run_, row, series)
-        log.info("%s/%s: %.1f s simulated in %.1f s wall", run_.experiment, run_.label,
-                 run_.stop_time_s, time.perf_counter() - t0)
     write_csv(out / "summary.csv", summary, SUMMARY_COLUMNS)
     write_csv(out / "steady_check.csv", checks,
               ("experiment", "run", "quantity", "simulated", "reference", "relative_deviation",
@@ -586,7 +684,8 @@ def run(args: argparse.Namespace) -> int:
     # not counted as a deviation
     worst = max((abs(c["relative_deviation"]) for c in checks
                  if c["quantity"] != "static_depth_m"), default=0.0)
-    print(f"{len(runs)} runs ({args.backend}) in {time.perf_counter() - started:.1f} s; "
+    print(f"{len(runs)} runs ({args.backend}, {workers} worker(s)) in "
+          f"{time.perf_counter() - started:.1f} s; "
           f"largest deviation from the independent references {worst:.2%}; wrote "
           f"{out / 'summary.csv'}, {out / 'steady_check.csv'}, {out / 'timeseries.h5'}, "
           f"{', '.join(f'{n}.png' for n in by_experiment)}")

@@ -154,3 +154,85 @@ run: {{stop_time_s: 0.2}}
         assert f["plant.F_c"].attrs["unit"] == "N" and f["controller.D"].attrs["unit"] == "m"
         np.testing.assert_array_equal(f["plant.F_c"][:], r["plant.F_c"])
     assert r.plot(tmp_path / "out" / "signals.png").stat().st_size > 1000
+
+
+# ---- robustness: refused trial states, stuck solves (issue 4) ---------------------------------
+
+def _tiny_models():
+    """Three one-state FMUs: a stiff cubic lag x' = k (r - x^3 / m^2) [k = 1e7 1/s] whose
+    output feeds a sink with a declared input range [-1, 1] m (z' = u - z), and x' = x^2
+    (a finite-time blow-up at t = 1/x0)."""
+    import casadi as ca
+    from lapcam.models.base import ComponentModel, Variable
+    x, r, k = ca.SX.sym("x"), ca.SX.sym("r"), ca.SX.sym("k")
+    lag = ComponentModel(
+        "Lag", x, r, k, k * (r - x ** 3), x,
+        (Variable("lag.x", "m", "lag state", start=0.0, nominal=1.0),),
+        (Variable("lag.r", "m", "reference", min=-10.0, max=10.0, start=0.0),),
+        (Variable("lag.k", "1/s", "rate", min=0.0, start=1e7),),
+        (Variable("lag.y", "m", "lag output"),))
+    z, u = ca.SX.sym("z"), ca.SX.sym("u")
+    sink = ComponentModel(
+        "Sink", z, u, ca.SX(0, 1), u - z, z,
+        (Variable("sink.z", "m", "sink state", start=0.0, nominal=1.0),),
+        (Variable("sink.u", "m", "input, declared range [-1, 1] m", min=-1.0, max=1.0,
+                  start=0.0),), (), (Variable("sink.y", "m", "sink output"),))
+    b = ca.SX.sym("b")
+    blow = ComponentModel(
+        "Blow", b, ca.SX(0, 1), ca.SX(0, 1), b * b, b,
+        (Variable("blow.x", "m", "blows up at t = 1/x0", start=1.0, nominal=1.0),),
+        (), (), (Variable("blow.y", "m", "the state"),))
+    return lag, sink, blow
+
+
+@pytest.fixture(scope="module")
+def tiny_fmus(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_fmus")
+    return {m.name: export_fmu(m, out) for m in _tiny_models()}
+
+
+def test_a_refused_trial_state_shrinks_the_step_instead_of_aborting(tiny_fmus):
+    """The lag's reference steps 0 -> 0.9 m at t = 0.1 s (a breakpoint). The solution rises
+    monotonically to 0.9^(1/3) = 0.965 m, inside the sink's input range [-1, 1] m. At x = 0
+    the lag's Jacobian is 0 (d(x^3)/dx), so Newton's first iterate after the jump is an
+    explicit step, x ~ h k 0.9 >> 1 m for any step above 1e-7 s: the Sink FMU refuses that
+    trial input (fmi3Error), which must only shrink the step, not abort the run."""
+    from scipy.integrate import solve_ivp
+
+    def r_of_t(t):
+        return 0.0 if t < 0.1 else 0.9
+    r_of_t.breakpoints_s = (0.1,)
+    system = System(fmus={"lag": tiny_fmus["Lag"], "sink": tiny_fmus["Sink"]},
+                    connections=[("lag.y", "sink.u")], inputs={"lag.r": r_of_t})
+    res = run(system, 0.2, output_interval_s=0.005, rtol=1e-8, progress=False)
+    # the path under test was taken (else the test proves nothing)
+    assert res.stats["refused_trial_states"] > 0
+    # independent reference: scipy's Radau on the same ODE after the step (x = 0 before it)
+    t = res.time_s
+    after = t >= 0.1
+    ref = solve_ivp(lambda tt, xx: 1e7 * (0.9 - xx ** 3), (0.1, 0.2), [0.0], method="Radau",
+                    t_eval=t[after], rtol=1e-11, atol=1e-13,
+                    jac=lambda tt, xx: [[-3e7 * xx[0] ** 2]])
+    np.testing.assert_array_equal(res["lag.y"][~after], 0.0)
+    # rtol 1e-8 with atol 1e-8 x nominal (1 m): 1e-6 m leaves a margin of 100 for the
+    # local errors accumulated over the transient
+    np.testing.assert_allclose(res["lag.y"][after], ref.y[0], rtol=0, atol=1e-6)
+    assert res["lag.y"][-1] == pytest.approx(0.9 ** (1 / 3), rel=1e-6)  # steady: x^3 = r
+    assert np.all(np.abs(res["sink.u"]) <= 1.0)
+
+
+def test_a_stuck_solve_is_an_error_naming_t_and_the_cause(tiny_fmus):
+    """x' = x^2 from x0 = 1 blows up at t = 1 s: the steps shrink to nothing there. The run
+    must stop with a CosimError naming the time and why (no hang, no silent garbage)."""
+    from lapcam.pipeline.cosim import CosimError
+    system = System(fmus={"blow": tiny_fmus["Blow"]})
+    with pytest.raises(CosimError) as info:
+        run(system, 2.0, output_interval_s=0.1, rtol=1e-6, progress=False)
+    message = str(info.value)
+    import re
+    t_named = float(re.search(r"t = ([0-9.eE+-]+) s", message).group(1))
+    # where it blows up: within 1e-3 s of t = 1 s (x = 1/(1 - t) is 1e3 there, the solver's
+    # relative error control cannot follow much further)
+    assert abs(t_named - 1.0) < 1e-3, message
+    assert re.search(r"cannot advance|collapsed", message), message       # what happened
+    assert re.search(r"error test|refused|not finite|Newton", message), message  # why

@@ -222,3 +222,37 @@ def test_stage_reports_a_bad_file_as_one_line(tmp_path, capsys):
                  "--experiments", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "motion must be one of" in err[0] and str(path) in err[0]
+
+
+def test_worker_pool_gives_the_serial_results_in_run_order(tmp_path):
+    """simulate_all on 2 processes == in-process, run for run (the pool sorts the runs by
+    length; the results must come back in the file's order), bit for bit."""
+    exp = write(tmp_path, """experiment: pool
+motion: linear
+indentation_s: 0.2
+output_interval_s: 0.02
+runs:
+  - {normal_force_N: 1.0, speed_m_per_s: 0.1, motion_s: 0.2}
+  - {normal_force_N: 2.0, speed_m_per_s: 0.1, motion_s: 0.4}
+""")
+    runs = it.load_experiment(exp)
+    serial = it.simulate_all(runs, "native", None, 1e-6, 1e-8, workers=1, progress=False)
+    pooled = it.simulate_all(runs, "native", None, 1e-6, 1e-8, workers=2, progress=False)
+    assert [s["time_s"][-1] for s in pooled] == pytest.approx([0.4, 0.6])  # the file's order
+    for a, b in zip(serial, pooled):
+        assert set(a) == set(b)
+        for name in a:
+            np.testing.assert_array_equal(a[name], b[name])
+
+
+def test_params_section_is_checked(tmp_path):
+    from lapcam.pipeline.config import load_section
+    from lapcam.pipeline.errors import ParameterError
+    path = tmp_path / "params.yaml"
+    path.write_text("interaction:\n  workers: 0\n")
+    with pytest.raises(ParameterError, match="interaction.workers"):
+        load_section(path, "interaction", it.InteractionConfig)
+    path.write_text("interaction:\n  worker: 2\n")
+    with pytest.raises(ParameterError, match="unknown key"):
+        load_section(path, "interaction", it.InteractionConfig)
+    assert load_section(ROOT / "params.yaml", "interaction", it.InteractionConfig).workers >= 1
