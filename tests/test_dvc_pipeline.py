@@ -205,15 +205,19 @@ def test_pipeline_reruns_only_what_changed(repo):
     params["design"]["phase_margin_spec_deg"] = params["design"]["phase_margin_spec_deg"] + 1.0
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     status = _run([DVC, "status"], repo).stdout
-    assert _changed(status) == {"design"}, status
+    # design, and estimation (it retunes with the design section); never the fit
+    changed = _changed(status)
+    assert "design" in changed and changed <= downstream_of("design"), status
     rerun = _run([DVC, "repro"], repo)
     ran = _ran(rerun.stdout)
     assert "design" in ran and ran <= downstream_of("design"), rerun.stdout[-3000:]
     assert not ran & {"bundled_data", "ingest", "fit", "fmus"}
 
-    # New raw data: ingest and everything downstream, nothing upstream.
+    # New raw data (the user's own set: the bundled tests minus one specimen's at one load):
+    # ingest and everything downstream, nothing upstream.
     bundled = sorted((repo / "data/bundled/creep").glob("*.csv"))
-    shutil.copy2(bundled[0], repo / "data/raw/creep" / "mine.csv")
+    for path in bundled[1:]:
+        shutil.copy2(path, repo / "data/raw/creep" / path.name)
     status = _run([DVC, "status"], repo).stdout
     assert _changed(status) == {"ingest"}, status
     rerun = _run([DVC, "repro"], repo)
@@ -222,7 +226,7 @@ def test_pipeline_reruns_only_what_changed(repo):
 
     # Malformed data: stops at ingest with its error; every output is left as it was.
     before = _digest(repo)
-    bad = (repo / "data/raw/creep" / "mine.csv").read_text().replace("displacement_mm",
+    bad = bundled[1].read_text().replace("displacement_mm",
                                                                        "displacment_mm", 1)
     (repo / "data/raw/creep" / "bad.csv").write_text(bad)
     failed = _run([DVC, "repro"], repo, check=False)
