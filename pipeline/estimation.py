@@ -968,3 +968,53 @@ def _json(v):
     if isinstance(v, float):
         return v if math.isfinite(v) else str(v)
     return str(v)
+
+
+def report_section(folder: str | Path) -> str:
+    """The tuning report's section (``lapcam report --estimation DIR``): accuracy against the
+    issue's limits, and on which patients the default controller fails the specs and why."""
+    import html
+    folder = Path(folder)
+    path = folder / "summary.csv"
+    if not path.is_file():
+        raise DataError("no estimation summary; run `lapcam estimate`", file=path)
+    frame = pd.read_csv(path)
+    e = html.escape
+
+    def flag(column):
+        return frame[column].astype(str).str.lower().eq("true") if column in frame \
+            else pd.Series(False, index=frame.index)
+
+    default_ok, retuned_ok = flag("default_meets_specs"), flag("retuned_meets_specs")
+    ind = pd.to_numeric(frame.get("indentation_error_pct"), errors="coerce").abs()
+    drag = pd.to_numeric(frame.get("drag_error_pct"), errors="coerce").abs()
+    comp = pd.to_numeric(frame.get("compute_s"), errors="coerce")
+    win = pd.to_numeric(frame.get("window_s"), errors="coerce")
+    n = len(frame)
+    parts = ["<h2>Online tissue estimation and retuning (Section VI.A)</h2>",
+             f"<p>{n} virtual patients. Static indentation at 2 N: worst |error| "
+             f"{ind.max():.2f} % (limit 10 %); steady drag at 20 mm/s: worst {drag.max():.2f} % "
+             f"(limit 15 %); window {win.max():g} s (limit 3 s); estimation compute worst "
+             f"{comp.max():.3f} s (limit 0.5 s).</p>",
+             f"<p><b>Default controller meets the specs on {int(default_ok.sum())} of {n} "
+             f"patients; the retuned one on {int(retuned_ok.sum())} of {n}.</b></p>"]
+    failing = frame[~default_ok]
+    if len(failing):
+        cols = [c for c in ("patient", "true_wall_thickness_mm", "true_stiffness_scale",
+                            "true_time_scale", "default_fails_because", "retuned_meets_specs",
+                            "retune_note") if c in failing]
+        rows = "".join("<tr>" + "".join(f"<td>{e(str(r[c]))}</td>" for c in cols) + "</tr>"
+                       for _, r in failing.iterrows())
+        parts.append("<h3>Patients on which the default controller fails</h3><table><tr>"
+                     + "".join(f"<th>{e(c)}</th>" for c in cols) + "</tr>" + rows + "</table>")
+    else:
+        parts.append("<p>The default controller meets the specs on every patient.</p>")
+    figure = folder / "estimation.png"
+    if figure.is_file():
+        import base64
+        data = base64.b64encode(figure.read_bytes()).decode("ascii")
+        parts.append(f'<figure><img alt="estimation against truth" style="width:100%" '
+                     f'src="data:image/png;base64,{data}"><figcaption>Estimated against true '
+                     f'scale factors; measured and fitted indentation of one patient'
+                     f'</figcaption></figure>')
+    return "".join(parts)

@@ -189,3 +189,18 @@ def test_configuration_errors(tmp_path):
     params.write_text("estimation:\n  windows_s: 2.0\n")
     with pytest.raises(ParameterError, match="windows_s"):
         load_section(params, "estimation", EstimationConfig)
+
+
+def test_report_section_names_the_patients_the_default_fails_on(tmp_path):
+    """The tuning report must show on which patients the default controller fails (issue 6)."""
+    from lapcam.pipeline.estimation import report_section
+    (tmp_path / "summary.csv").write_text(
+        "patient,true_wall_thickness_mm,indentation_error_pct,drag_error_pct,window_s,compute_s,"
+        "default_meets_specs,retuned_meets_specs,default_fails_because,retune_note\n"
+        "p_thin,20.0,1.0,-2.0,3.0,0.02,true,true,,\n"
+        "p_thick,44.0,-3.5,8.0,3.0,0.03,false,true,unreachable,set point lowered to 0.6 N\n")
+    page = report_section(tmp_path)
+    assert "on 1 of 2" in page and "the retuned one on 2 of 2" in page
+    failing = page[page.index("default controller fails"):]
+    assert "p_thick" in failing and "unreachable" in failing and "p_thin" not in failing
+    assert "worst |error| 3.50 %" in page and "worst 8.00 %" in page
