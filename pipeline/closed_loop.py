@@ -50,7 +50,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lapcam.models.parameters import VoigtChain
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.files import atomic_write, write_metrics_json
 from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
@@ -119,7 +118,6 @@ def _fmu_tissue_starts(system) -> dict:
 
 def _initial_rest_states(system, loop_name: str) -> dict:
     """State start values of the plant at rest for the scenario's start (module docstring)."""
-    from lapcam.pipeline.controller_design import PlantCase
     loop = next((b for b in system.blocks if b.name == loop_name), None)
     if loop is None:
         raise DataError(f"scenario has no block named {loop_name!r}", file=system.source)
@@ -132,19 +130,39 @@ def _initial_rest_states(system, loop_name: str) -> dict:
     D0 = loop.arm.D0
     key = (E, eta, D0, H0)
     if key not in _REST_CACHE:
-        if (E, eta) not in _CASE_CACHE:
-            _CASE_CACHE[(E, eta)] = PlantCase.build(VoigtChain(E, eta))
-        case = _CASE_CACHE[(E, eta)]
-        rest = case.rest(D0, H0)
-        if rest is None:
+        x = plant_rest_state(E, eta, D0, H0)
+        if x is None:
             raise DataError(f"no rest state at D = {D0 * 1e3:.1f} mm, H = {H0 * 1e3:.1f} mm: "
                             f"the capsule would fall at the start", file=system.source)
-        _REST_CACHE[key] = {v.name: float(x) for v, x in zip(case.plant.states, rest[0])}
+        plant = _CASE_CACHE["plant"].plant
+        _REST_CACHE[key] = {v.name: float(xi) for v, xi in zip(plant.states, x)}
     return dict(_REST_CACHE[key])
 
 
-# per process: the closed and open runs of a scenario, and scenarios sharing a tissue, start
-# from the same plant build and rest state (a worker runs many scenarios)
+def plant_rest_state(E, eta, D0_m: float, H0_m: float):
+    """The plant's rest state (state vector) on a tissue chain (E1..4 [N/m], eta1..4 [N s/m])
+    at gap D0 and wall H0, or None if the capsule falls.
+
+    The tissue's E and eta are run-time parameters of the plant (symbols, as in its FMU), so
+    one plant build per process serves every tissue: the rest state is solved with the
+    tissue's values in p, the same equations as on a plant built with that chain (whose p0
+    holds them; tests/test_sweep.py compares the two). Saves the plant build (~0.8 s) per
+    patient of a sweep."""
+    from lapcam.models.plant import rest_state
+    from lapcam.pipeline.controller_design import PlantCase
+    if "plant" not in _CASE_CACHE:
+        _CASE_CACHE["plant"] = PlantCase.build()
+    case = _CASE_CACHE["plant"]
+    p = case.plant.p0()
+    for i in range(4):
+        p[case.plant.index("parameters", f"tissue.E{i + 1}")] = float(E[i])
+        p[case.plant.index("parameters", f"tissue.eta{i + 1}")] = float(eta[i])
+    return rest_state(case.plant, case.tissue, case.magnet, u=case.inputs(D0_m, H0_m), p=p)
+
+
+# per process: one plant build for every tissue (see above); the closed and open runs of a
+# scenario, and scenarios sharing a tissue and start, share the rest state (a worker runs many
+# scenarios)
 _CASE_CACHE: dict = {}
 _REST_CACHE: dict = {}
 _FMU_STARTS: dict = {}

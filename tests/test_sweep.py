@@ -431,3 +431,26 @@ def test_summary_counts_rates_per_controller_and_pairs_patients():
     assert d["time_outside_band_s_mean"] == pytest.approx(0.06, abs=1e-15)
     assert comp["default_only_bad"] == 2 and comp["both_bad"] == 1 and comp["pairs"] == 10
     assert comp["default_bad_patients"] == ["p0", "p1", "p2"]
+
+
+def test_rest_state_on_the_shared_plant_is_the_rest_state_of_a_plant_built_for_the_tissue():
+    """Each worker builds the plant once and solves every patient's rest state with the
+    tissue's E, eta as parameter values (closed_loop.plant_rest_state); a plant built with the
+    patient's chain (the earlier per-patient build) must give the same state. Stiff and soft,
+    slow and fast tissues, thin and thick walls."""
+    from lapcam.models.parameters import VoigtChain
+    from lapcam.models.plant import default_plant_tissue
+    from lapcam.pipeline.closed_loop import plant_rest_state
+    from lapcam.pipeline.controller_design import PlantCase
+    chain = default_plant_tissue().chain
+    for s_E, s_eta, D0, H0 in [(2.1, 0.5, 0.004, 0.040), (0.5, 3.0, 0.020, 0.020)]:
+        E = tuple(s_E * k for k in chain.stiffness_N_per_m)
+        eta = tuple(s_eta * c for c in chain.viscosity_Ns_per_m)
+        ref = PlantCase.build(VoigtChain(E, eta)).rest(D0, H0)
+        x = plant_rest_state(E, eta, D0, H0)
+        assert ref is not None and x is not None
+        # the same equations and the same Newton/brentq sequence: equal up to rounding
+        # (measured bit-identical); 1e-12 relative to the largest state allows for a
+        # different summation order only
+        # (if p were ignored, x would be the default tissue's rest state, which is not ref's)
+        np.testing.assert_allclose(x, ref[0], rtol=0, atol=1e-12 * np.max(np.abs(ref[0])))
