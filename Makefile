@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed-stamp
 export PATH := $(abspath $(BIN)):$(PATH)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: run test venv fmus browser clean bench
+.PHONY: run test test-inputs venv fmus browser clean bench
 
 venv: $(STAMP)
 

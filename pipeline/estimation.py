@@ -986,10 +986,13 @@ def report_section(folder: str | Path) -> str:
             else pd.Series(False, index=frame.index)
 
     default_ok, retuned_ok = flag("default_meets_specs"), flag("retuned_meets_specs")
-    ind = pd.to_numeric(frame.get("indentation_error_pct"), errors="coerce").abs()
-    drag = pd.to_numeric(frame.get("drag_error_pct"), errors="coerce").abs()
-    comp = pd.to_numeric(frame.get("compute_s"), errors="coerce")
-    win = pd.to_numeric(frame.get("window_s"), errors="coerce")
+    def column(name):          # NaN where the summary lacks the column (the text says "nan")
+        if name not in frame:
+            return pd.Series(math.nan, index=frame.index, dtype=float)
+        return pd.to_numeric(frame[name], errors="coerce")
+
+    ind, drag = column("indentation_error_pct").abs(), column("drag_error_pct").abs()
+    comp, win = column("compute_s"), column("window_s")
     n = len(frame)
     parts = ["<h2>Online tissue estimation and retuning (Section VI.A)</h2>",
              f"<p>{n} virtual patients. Static indentation at 2 N: worst |error| "

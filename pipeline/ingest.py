@@ -308,7 +308,7 @@ def choose_raw_folder(raw: Path, bundled: Path | None) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    args.raw = choose_raw_folder(args.raw, args.bundled)
+    args.raw = choose_raw_folder(args.raw, getattr(args, "bundled", None))
     # Unit warnings become log lines (one per file), also when a later file stops the ingest.
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", DisplacementUnitWarning)

@@ -141,7 +141,8 @@ def test_optional_sections_appear_only_when_present(stage_outputs, tmp_path):
         est / "summary.csv", index=False)
     from dataclasses import replace
     with_est = build_html(replace(stage_outputs, estimation=est, sweep=tmp_path / "absent"))
-    assert 'id="estimation"' in with_est and "indentation_error_pct" in with_est
+    # the estimation stage's own section (estimation.report_section) states the worst error
+    assert 'id="estimation"' in with_est and "worst |error| 3.20 %" in with_est
     assert 'id="sweep"' not in with_est
     assert 'id="estimation"' not in build_html(stage_outputs)
 
