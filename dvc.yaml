@@ -117,6 +117,7 @@ stages:
       - pipeline/errors.py
       - pipeline/files.py
       - pipeline/interaction.py
+      - pipeline/parallel.py
     params:
       - interaction
     outs:
@@ -175,6 +176,7 @@ stages:
       - pipeline/cosim_yaml.py
       - pipeline/errors.py
       - pipeline/files.py
+      - pipeline/parallel.py
     params:
       - closed_loop
     outs:
@@ -201,6 +203,7 @@ stages:
       - pipeline/errors.py
       - pipeline/estimation.py
       - pipeline/files.py
+      - pipeline/parallel.py
       - pipeline/patients.py
     params:
       - estimation

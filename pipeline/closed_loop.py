@@ -305,8 +305,8 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
     Returns (rows in scenario/mode order, failures as text)."""
     import os
     import time
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    import multiprocessing as mp
+    from concurrent.futures import as_completed
+    from lapcam.pipeline.parallel import process_pool
     tasks = sorted(((p, m) for p in files for m in modes),
                    key=lambda pm: -_estimated_cost(pm[0]))
     rows, failures = [], []
@@ -329,28 +329,16 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
                 failures.append(f"{path.stem} {mode}: {exc}")
                 report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
     else:
-        keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-        saved = {k: os.environ.get(k) for k in keys}
-        for k in keys:                  # inherited by the spawned workers: no oversubscription
-            os.environ.setdefault(k, "1")
-        try:
-            with ProcessPoolExecutor(max_workers=workers,
-                                     mp_context=mp.get_context("spawn")) as pool:
-                futures = {pool.submit(_run_one, str(p), m, config, str(out_dir)): (p, m)
-                           for p, m in tasks}
-                for fut in as_completed(futures):
-                    path, mode = futures[fut]
-                    try:
-                        done(path, mode, fut.result())
-                    except LapcamError as exc:
-                        failures.append(f"{path.stem} {mode}: {exc}")
-                        report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+        with process_pool(workers) as pool:
+            futures = {pool.submit(_run_one, str(p), m, config, str(out_dir)): (p, m)
+                       for p, m in tasks}
+            for fut in as_completed(futures):
+                path, mode = futures[fut]
+                try:
+                    done(path, mode, fut.result())
+                except LapcamError as exc:
+                    failures.append(f"{path.stem} {mode}: {exc}")
+                    report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
     report(f"closed-loop: {len(rows)} runs on {workers} worker(s) in "
            f"{time.perf_counter() - start:.1f} s wall")
     return _ordered(rows), failures

@@ -873,9 +873,8 @@ def _each_patient(patients, config, design_config, default, workers):
         for p in patients:
             yield p, _patient_outcome(p, config, design_config, default)
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    from lapcam.pipeline.parallel import process_pool
+    with process_pool(workers) as pool:
         futures = [pool.submit(_patient_outcome, p, config, design_config, default)
                    for p in patients]
         for p, fut in zip(patients, futures):

@@ -618,31 +618,19 @@ def simulate_all(runs: list[Run], backend: str, fmus_dir, rtol: float, native_rt
             for i in order:
                 done(i, *simulate_run(runs[i], backend, fmus_dir, rtol, native_rtol))
         else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-            import multiprocessing as mp
-            keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-            saved = {k: os.environ.get(k) for k in keys}
-            for k in keys:  # inherited by the spawned workers: no oversubscription
-                os.environ.setdefault(k, "1")
-            try:
-                with ProcessPoolExecutor(max_workers=min(workers, len(runs)),
-                                         mp_context=mp.get_context("spawn")) as pool:
-                    futures = {pool.submit(simulate_run, runs[i], backend,
-                                           None if fmus_dir is None else str(fmus_dir), rtol,
-                                           native_rtol): i for i in order}
-                    try:
-                        for fut in as_completed(futures):
-                            done(futures[fut], *fut.result())
-                    except BaseException:
-                        for fut in futures:
-                            fut.cancel()
-                        raise
-            finally:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-                    else:
-                        os.environ[k] = v
+            from concurrent.futures import as_completed
+            from lapcam.pipeline.parallel import process_pool
+            with process_pool(min(workers, len(runs))) as pool:
+                futures = {pool.submit(simulate_run, runs[i], backend,
+                                       None if fmus_dir is None else str(fmus_dir), rtol,
+                                       native_rtol): i for i in order}
+                try:
+                    for fut in as_completed(futures):
+                        done(futures[fut], *fut.result())
+                except BaseException:
+                    for fut in futures:
+                        fut.cancel()
+                    raise
     finally:
         bar.close()
     return results
