@@ -28,6 +28,10 @@ run: $(STAMP)
 fmus: $(STAMP)
 	dvc repro fmus
 
+# What the tests run against: the pipeline's FMUs and its controller (data -> fit -> FMUs, design).
+test-inputs: $(STAMP)
+	dvc repro fmus design
+
 # The report's rendering test needs Debian's chromium: installed here when missing and possible
 # (root with apt-get, as on CI); otherwise that one test is skipped and says why.
 browser:
@@ -36,7 +40,7 @@ browser:
 	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }; } || \
 	  echo "make: chromium is not installed; the report rendering test will be skipped"
 
-test: fmus browser
+test: test-inputs browser
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
