@@ -216,6 +216,13 @@ COMPONENTS = (
 )
 
 
+#: Fields of a builder's parameter dataclass that one FMU sets away from the defaults (FMU name
+#: -> the builder module's attribute holding {field: value}): the Tissue FMU's stretched grid
+#: (issue 4: the 1 N contacts of the interaction experiments). The Plant's and PlantTissue's
+#: beds keep their own uniform meshes.
+PARAMETER_OVERRIDES = {"Tissue": "TISSUE_FMU_GRID"}
+
+
 def tissue_chain(parameters_csv: str | Path | None, nominal_load_N: float) -> VoigtChain:
     """The four-element chain at the nominal load: from a fit's parameters.csv, else Table I."""
     chains = read_fitted_parameters(parameters_csv) if parameters_csv else table1()
@@ -274,7 +281,10 @@ def build_components(chain: VoigtChain) -> dict[str, ComponentModel]:
         if fn is None:
             log.warning("%s: %s has no %s(); not exported", fmu_name, module_name, builder)
             continue
-        model = fn(*builder_arguments(fn, chain))
+        args = builder_arguments(fn, chain)
+        if fmu_name in PARAMETER_OVERRIDES:
+            args = (dataclasses.replace(args[0], **getattr(module, PARAMETER_OVERRIDES[fmu_name])),)
+        model = fn(*args)
         if model.name != fmu_name:
             raise FmuExportError(f"{module_name}.{builder}() returned a model named "
                                  f"{model.name!r}, expected {fmu_name!r}")

@@ -22,9 +22,11 @@ series with the bed (an explicit ODE, no algebraic loop)::
 
     p = k_pen * smooth_max(z_c - w, 0),     k_pen = penalty_factor / sum_i(1/k_i).
 
-Method of lines (finite volumes): ``n_cells`` uniform cells of width h = 2r/n_cells on [-r, r],
-the only place the capsule can touch, and ``n_outer_cells`` cells growing geometrically on each
-side out to [-S, S] (they carry the undisturbed tissue ahead and the recovery behind). Transport
+Method of lines (finite volumes): ``n_cells`` cells on [-r, r], the only place the capsule can
+touch, uniform of width h = 2r/n_cells (default) or stretched towards s = 0 by ``grid_stretch``
+(faces ``r sinh(beta xi)/sinh(beta)``, xi uniform; the Tissue FMU's grid ``TISSUE_FMU_GRID``),
+and ``n_outer_cells`` cells growing geometrically on each side out to [-S, S] (they carry the
+undisturbed tissue ahead and the recovery behind). Transport
 is upwind with the flux splitting ``v = v+ + v-``, ``v+- = (v +- sqrt(v^2 + v_0^2)) / 2`` (v_0 =
 1 nm/s), so both signs of v work::
 
@@ -87,6 +89,39 @@ F_MAX_N = 1e4
 STATE_SCALE_M = 1e-3
 
 
+#: Largest ``grid_stretch``: at beta = 8 the centre cell is 2 beta / sinh(beta) ~ 1/100 of the
+#: uniform width, far finer than any contact of the project (half-width >= 1 mm).
+MAX_GRID_STRETCH = 8.0
+
+#: Grid of the Tissue FMU and of the interaction experiments' native reference (issue 4).
+#: Stretched towards s = 0 (where every contact is centred): 60 cells with beta = 3 put cells of
+#: 0.125 mm at the centre, growing to ~ 2 beta / n_cells = 10 % of |s| beyond |s| ~ 1.3 mm, so
+#: the 1 N contact with Table I's eta read as tau (0.08 mm deep, front edge at 1.4 mm) spans 10
+#: cells from the centre instead of 3.5 (5 N: 22 instead of 13). Measured against the steady
+#: solver at 1 N, 50 mm/s: drag -3.9 % (uniform: -14.3 %); at 1-5 N, 10-100 mm/s, both eta
+#: readings, within 4 % (tests/test_tissue.py). Same number of states as the uniform 60 cells.
+#: The default of TissueParams stays uniform (the Plant's 40-cell bed uses it).
+TISSUE_FMU_GRID = {"n_cells": 60, "grid_stretch": 3.0}
+
+
+def inner_faces_m(radius_m: float, n_cells: int, stretch: float) -> np.ndarray:
+    """The ``n_cells + 1`` faces on [-r, r] [m]: uniform at ``stretch`` = 0, else
+    ``r sinh(beta xi) / sinh(beta)`` at uniform xi in [-1, 1] (beta = ``stretch``).
+
+    The sinh map is smooth and its cell widths vary by the factor ``exp(beta * 2/n)`` at most
+    from one cell to the next, so the second-order upwind scheme (linear extrapolation on the
+    actual non-uniform positions) keeps its order; the width is ~ ``(2 beta / n) *
+    sqrt(s^2 + (r / sinh beta)^2)``: uniform near the centre, proportional to |s| further out.
+    """
+    if stretch == 0:
+        return np.linspace(-radius_m, radius_m, n_cells + 1)
+    xi = np.linspace(-1.0, 1.0, n_cells + 1)
+    faces = radius_m * np.sinh(stretch * xi) / math.sinh(stretch)
+    faces = 0.5 * (faces - faces[::-1])            # exactly mirror-symmetric about s = 0
+    faces[0], faces[-1] = -radius_m, radius_m
+    return faces
+
+
 def _default_chain() -> VoigtChain:
     # The Table I row of the project's nominal normal force (params.yaml export_fmus: 2 N).
     return table1()[2.0]
@@ -101,9 +136,12 @@ class TissueParams:
     contact penalty stiffness over the bed's static stiffness ``1 / sum_i(1/k_i)``; the penalty
     layer's compliance adds ``1 / penalty_factor`` to the bed's static compliance.
 
-    Grid: ``n_cells`` uniform cells on [-r, r] (the default 60, h = 0.42 mm, keeps the depth for a
-    given normal force within 1 % and the pressure drag within 2.6 % of the steady solver for
-    1-5 N and 10-100 mm/s), plus ``n_outer_cells`` growing cells on each side out to
+    Grid: ``n_cells`` cells on [-r, r], uniform at ``grid_stretch`` = 0 (the default 60,
+    h = 0.42 mm, keeps the depth for a given normal force within 1 % and the pressure drag
+    within 2.6 % of the steady solver for 1-5 N and 10-100 mm/s with Table I's eta in kN.s/m,
+    but misses the 1 N drag by 14 % with eta read as tau in s, where the contact is 0.08 mm
+    deep), else stretched towards s = 0 (:func:`inner_faces_m`; ``TISSUE_FMU_GRID``, the Tissue
+    FMU's, is 60 cells at beta = 3), plus ``n_outer_cells`` growing cells on each side out to
     ``half_width_m`` = S. ``n_slices`` pan slices (1: linear motion only). ``upwind_order`` 2
     (default) or 1. ``friction_smoothing_speed_m_per_s`` is the speed of the static friction
     peak; ``contact_smoothing_Pa`` the pressure over which the penalty's max(., 0) is rounded.
@@ -124,6 +162,7 @@ class TissueParams:
     n_slices: int = 4
     contact_smoothing_Pa: float = 1.0
     upwind_order: int = 2
+    grid_stretch: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.chain, VoigtChain):
@@ -155,6 +194,11 @@ class TissueParams:
                     and value >= least):
                 raise ParameterError(f"TissueParams.{name} must be an integer >= {least}, "
                                      f"got {value!r}")
+        if isinstance(self.grid_stretch, bool) or not isinstance(self.grid_stretch, (int, float)) \
+                or not 0 <= self.grid_stretch <= MAX_GRID_STRETCH:
+            raise ParameterError(f"TissueParams.grid_stretch must be a number in [0, "
+                                 f"{MAX_GRID_STRETCH:g}] (0: uniform cells), got "
+                                 f"{self.grid_stretch!r}")
         if self.upwind_order not in (1, 2):
             raise ParameterError(f"TissueParams.upwind_order must be 1 or 2, got "
                                  f"{self.upwind_order!r}")
@@ -182,12 +226,13 @@ class TissueParams:
         return self.penalty_factor * self.static_bed_stiffness_Pa_per_m
 
     def cell_faces_m(self) -> np.ndarray:
-        """Faces of the grid on [-S, S] [m]: ``n_cells`` uniform cells on [-r, r] (where contact
-        can occur) and ``n_outer_cells`` cells on each side in (r, S], growing geometrically from
-        the inner width (they only carry the undisturbed tissue ahead and the recovery behind)."""
+        """Faces of the grid on [-S, S] [m]: ``n_cells`` cells on [-r, r] (where contact can
+        occur; uniform, or stretched by ``grid_stretch``, see :func:`inner_faces_m`) and
+        ``n_outer_cells`` cells on each side in (r, S], growing geometrically from the outermost
+        inner width (they only carry the undisturbed tissue ahead and the recovery behind)."""
         r, S, n, n_out = self.radius_m, self.half_width_m, self.n_cells, self.n_outer_cells
-        h = 2.0 * r / n
-        inner = np.linspace(-r, r, n + 1)
+        inner = inner_faces_m(r, n, self.grid_stretch)
+        h = 2.0 * r / n if self.grid_stretch == 0 else inner[-1] - inner[-2]
         span = S - r
         if abs(span - n_out * h) <= 1e-12 * S:
             widths = np.full(n_out, h)

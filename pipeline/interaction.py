@@ -56,7 +56,8 @@ from lapcam.models.parameters import ETA_READINGS, VoigtChain, chain_for_load, \
     read_fitted_parameters, table1
 from lapcam.models.rig import RigParams, build_rig, compose_rig_tissue, quasi_static_creep, \
     static_depth_m
-from lapcam.models.tissue import TissueParams, build_tissue, friction_coefficient
+from lapcam.models.tissue import TISSUE_FMU_GRID, TissueParams, build_tissue, \
+    friction_coefficient
 from lapcam.models.tissue_steady import delta_for_normal_force, steady_contact
 from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
 
@@ -294,8 +295,10 @@ def run_master(run: Run, fmus_dir: Path, rtol: float = 1e-6, progress: bool = Fa
 
 
 def native_model(run: Run, n_slices: int = 4, **tissue_options):
-    """Rig and tissue composed symbolically for CasADi-native integration (the reference)."""
-    tissue = build_tissue(TissueParams(chain=run.chain, n_slices=n_slices, **tissue_options))
+    """Rig and tissue composed symbolically for CasADi-native integration (the reference), on
+    the Tissue FMU's grid (``TISSUE_FMU_GRID``) unless ``tissue_options`` say otherwise."""
+    options = TISSUE_FMU_GRID | tissue_options
+    tissue = build_tissue(TissueParams(chain=run.chain, n_slices=n_slices, **options))
     return compose_rig_tissue(build_rig(RigParams(load_N=run.normal_force_N)), tissue)
 
 

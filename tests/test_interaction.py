@@ -41,6 +41,8 @@ CASES = [  # (file, run): the extremes of Fig. 4(a) and 4(b), both readings of T
     ("normal_force.yaml", {"normal_force_N": 1.0}),
     ("linear_speed_tau_s.yaml", {"speed_m_per_s": 0.100}),
     ("normal_force_tau_s.yaml", {"normal_force_N": 2.0}),
+    # the smallest contact of all (0.08 mm deep): what the Tissue FMU's stretched grid is for
+    ("normal_force_tau_s.yaml", {"normal_force_N": 1.0}),
 ]
 
 
@@ -73,11 +75,11 @@ def test_steady_values_within_5_percent_of_the_steady_solver(file, match):
 def test_pan_torque_within_5_percent_of_the_steady_slices():
     """Pan at pi rad/s under 2 N on a two-slice bed (slices at +-L/4 slide at +-omega L/4): the
     torque and depth against the steady solver's slices (one depth for the rigid capsule, its
-    F_n shared by the slices), within 5 %. Two slices and the plant's 40-cell grid (F_p within
-    0.9 % of the steady solver, models/plant.py) keep the runtime low; the reference uses the
-    same slice positions."""
+    F_n shared by the slices), within 5 %. Two slices and the plant's uniform 40-cell grid (F_p
+    within 0.9 % of the steady solver, models/plant.py) keep the runtime low; the reference uses
+    the same slice positions."""
     run = shipped("pan.yaml", omega_rad_per_s=math.pi)
-    model = it.native_model(run, n_slices=2, n_cells=40)
+    model = it.native_model(run, n_slices=2, n_cells=40, grid_stretch=0.0)
     series = it.run_native(run, model=model)
     row = it.summary_row(run, series)
     params = model.metadata["tissue"]["params"]

@@ -16,8 +16,8 @@ from scipy.optimize import brentq
 
 from lapcam.models.base import simulate
 from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain, table1
-from lapcam.models.tissue import (UPWIND_SMOOTHING_M_PER_S, TissueParams, build_tissue,
-                                  friction_coefficient, static_state)
+from lapcam.models.tissue import (TISSUE_FMU_GRID, UPWIND_SMOOTHING_M_PER_S, TissueParams,
+                                  build_tissue, friction_coefficient, inner_faces_m, static_state)
 from lapcam.models.tissue_steady import (delta_for_normal_force, static_normal_force_N,
                                          steady_contact)
 from lapcam.pipeline.errors import ParameterError
@@ -212,6 +212,121 @@ def test_default_grid_within_5_percent_of_steady_solver(models_by_load, F_n, v_m
     assert out["tissue.s_B"] == pytest.approx(ref.s_B_m, abs=2 * h)
 
 
+# (4b) the Tissue FMU's stretched grid (issue 4) ------------------------------------------------
+def test_stretched_faces():
+    """sinh faces: span [-r, r] exactly, mirror-symmetric, monotonic, finest at s = 0, and
+    neighbouring widths within the map's smooth ratio exp(2 beta / n); stretch 0 is the uniform
+    grid the Plant's bed relies on, face for face."""
+    r, n, beta = 0.0125, 60, 3.0
+    f = inner_faces_m(r, n, beta)
+    assert f[0] == -r and f[-1] == r and np.array_equal(f, -f[::-1])
+    w = np.diff(f)
+    assert (w > 0).all() and np.argmin(w) in (n // 2 - 1, n // 2)
+    # the centre cells span xi in [0, 2/n] (n even): r sinh(2 beta / n) / sinh(beta), 0.125 mm
+    assert w.min() == pytest.approx(r * math.sinh(2 * beta / n) / math.sinh(beta), rel=1e-12)
+    assert (w[1:] / w[:-1]).max() < math.exp(2 * beta / n) * (1 + 1e-9)
+    assert np.array_equal(inner_faces_m(r, n, 0.0), np.linspace(-r, r, n + 1))
+    params = TissueParams(**TISSUE_FMU_GRID)
+    faces = params.cell_faces_m()
+    assert len(faces) == TISSUE_FMU_GRID["n_cells"] + 2 * params.n_outer_cells + 1
+    assert faces[0] == -params.half_width_m and faces[-1] == params.half_width_m
+    outer = np.diff(faces)[-params.n_outer_cells - 1:]   # last inner cell, then the outer ones
+    assert (outer[1:] > outer[:-1]).all()                   # growing away from the capsule
+
+
+def test_stretched_grid_static_force_matches_closed_form():
+    """As test (1) on the stretched grid: the edge cells' quadrature bound with their own width."""
+    params = TissueParams(chain=CHAIN_2N, n_slices=1, **TISSUE_FMU_GRID)
+    model = build_tissue(params)
+    r = params.radius_m
+    s, dx = model.metadata["cell_centres_m"], model.metadata["cell_widths_m"]
+    for delta in (0.08e-3, 1e-3):
+        out = steady_outputs(model, delta, 0.0)
+        expected = static_normal_force_N(params, delta) / (1 + 1 / params.penalty_factor)
+        a = math.sqrt(r * r - (r - delta) ** 2)
+        area = r * r * math.asin(a / r) - a * (r - delta)
+        h = dx[np.argmin(np.abs(np.abs(s) - a))]         # width of the cells holding the edges
+        m = a / (r - delta)
+        assert out["tissue.F_n"] == pytest.approx(expected, rel=2 * m * h * h / 8 / area)
+        assert abs(out["tissue.F_p"]) < 1e-9 * out["tissue.F_n"]  # mirror-symmetric faces
+
+
+#: Fig. 4(b) at 50 mm/s under 1-5 N with both readings of Table I's eta, and the speed extremes
+#: of Fig. 4(a) at 5 N: the operating points of the interaction experiments (issue 4).
+FMU_GRID_CASES = [(reading, F, 50.0) for reading in ("tau_s", "kNs_per_m")
+                  for F in (1.0, 2.0, 3.0, 4.0, 5.0)] + \
+    [(reading, 5.0, v) for reading in ("tau_s", "kNs_per_m") for v in (10.0, 100.0)]
+
+
+@pytest.fixture(scope="module")
+def fmu_grid_model():
+    """The Tissue FMU's grid, one slice; the chain is a run-time parameter (p), as in the FMU."""
+    return build_tissue(TissueParams(chain=CHAIN_2N, n_slices=1, **TISSUE_FMU_GRID))
+
+
+def steady_at_force(model, chain, F_n, v):
+    """(depth, outputs) of the model's steady state at normal force F_n and speed v, and the
+    steady solver's contact for the same (F_n, v)."""
+    params = model.metadata["params"]
+    p = model.p0()
+    n = chain.n_elements
+    p[:n], p[n:2 * n] = chain.stiffness_N_per_m, chain.viscosity_Ns_per_m
+    ref = delta_for_normal_force(TissueParams(chain=chain), F_n, v)
+    t_end = 6 * params.half_width_m / abs(v)        # three transits (see steady_outputs)
+
+    def run(delta):
+        out = simulate(model, [0.0, 0.9 * t_end, t_end], lambda t: [delta, v, 0.0], p=p,
+                       x0=static_state(params, delta), rtol=1e-9, atol=1e-9)
+        return {name: values[-1] for name, values in out.items()} | {
+            "drift_F_n": out["tissue.F_n"][-1] - out["tissue.F_n"][-2]}
+
+    delta = brentq(lambda d: run(d)["tissue.F_n"] - F_n, 0.8 * ref.delta_m, 1.25 * ref.delta_m,
+                   xtol=1e-13, rtol=1e-11)
+    return delta, run(delta), ref
+
+
+@pytest.mark.parametrize("reading, F_n, v_mm_per_s", FMU_GRID_CASES)
+def test_fmu_grid_within_5_percent_of_steady_solver(fmu_grid_model, reading, F_n, v_mm_per_s):
+    """The Tissue FMU's grid: depth and pressure drag within 5 % (issue 4) at every operating
+    point of the interaction experiments. The uniform 60-cell grid fails this at 1 N with eta
+    read as tau (depth -4.7 %, drag -14.3 %): the contact is 0.08 mm deep, a ~ 1.4 mm wide."""
+    chain = table1(reading)[F_n]
+    delta, out, ref = steady_at_force(fmu_grid_model, chain, F_n, v_mm_per_s * 1e-3)
+    assert abs(out["drift_F_n"]) < 1e-6 * F_n        # it really is a steady state
+    dev_delta = delta / ref.delta_m - 1
+    dev_drag = out["tissue.F_p"] / ref.F_p_N - 1
+    print(f"{reading} F_n={F_n} N v={v_mm_per_s} mm/s: depth {dev_delta:+.2%}, "
+          f"drag {dev_drag:+.2%}")
+    assert abs(dev_delta) < 0.05                      # the issue's requirement
+    assert abs(dev_drag) < 0.05                       # the issue's requirement
+    # the edges within 2 local cell widths of the reference
+    s, dx = fmu_grid_model.metadata["cell_centres_m"], fmu_grid_model.metadata["cell_widths_m"]
+    for name, edge in (("tissue.s_F", ref.s_F_m), ("tissue.s_B", ref.s_B_m)):
+        assert out[name] == pytest.approx(edge, abs=2 * dx[np.argmin(np.abs(s - edge))])
+
+
+def test_stretched_grid_converges_at_1N():
+    """The 1 N contact with eta read as tau (0.08 mm deep): the drag error of the stretched grid
+    (beta = 3) falls at least 2x per doubling of n = 30, 60, 120 (measured 4.4x and 3.4x:
+    second order) and beats the uniform grid of the same n (measured 1.0 % against 11.2 % at
+    n = 60). penalty_factor = 1e5: the penalty layer's own compliance is a floor independent of
+    n (the bed is ~20x stiffer than statically over the 0.03 s contact transit), measured
+    ~2.7 % of this drag at the default 1e3 and ~0.3 % at 1e4, which would hide the grid's
+    convergence."""
+    chain, F_n, v = table1("tau_s")[1.0], 1.0, 0.05
+    beta = TISSUE_FMU_GRID["grid_stretch"]
+    errors = {}
+    for b, n in [(beta, 30), (beta, 60), (beta, 120), (0.0, 60), (0.0, 120)]:
+        model = build_tissue(TissueParams(chain=chain, n_cells=n, grid_stretch=b, n_slices=1,
+                                          penalty_factor=1e5))
+        _, out, ref = steady_at_force(model, chain, F_n, v)
+        errors[b, n] = abs(out["tissue.F_p"] / ref.F_p_N - 1)
+    print("1 N drag error (beta, n):", {k: f"{e:.2%}" for k, e in errors.items()})
+    assert errors[beta, 60] < errors[beta, 30] / 2 and errors[beta, 120] < errors[beta, 60] / 2
+    for n in (60, 120):
+        assert errors[beta, n] < errors[0.0, n]
+
+
 # (5) -------------------------------------------------------------------------------------------
 def test_reversing_v_mirrors_the_contact(linear_model):
     fwd = steady_outputs(linear_model, 1e-3, 0.05)
@@ -302,6 +417,7 @@ def test_variables_have_metadata_and_states_are_scaled(linear_model):
     ("penalty_factor", 49.0), ("n_cells", 2), ("n_cells", 10.5), ("n_slices", 0),
     ("radius_m", -0.01), ("length_m", 0.0), ("half_width_m", 0.01), ("mu_dynamic", 0.2),
     ("fluid_film_m", -1e-6), ("friction_smoothing_speed_m_per_s", 0.0),
+    ("grid_stretch", -1.0), ("grid_stretch", 9.0), ("grid_stretch", True),
 ])
 def test_bad_parameters_name_the_field(field, value):
     with pytest.raises(ParameterError, match=field):
