@@ -7,9 +7,11 @@ thickens by 4 mm at 1 s, the stator moves 20 mm at 10 mm/s from 0.5 s):
 2. the master with the single Plant FMU,
 3. CasADi-native CVODES on the composed model (lapcam.models.plant.build_plant), restarted at
    every 10 ms sample instant with the same zero-order-hold controller, in a Python loop.
-Prints wall times, the ratios and the real-time factors.  Usage:
-    .venv/bin/python benchmarks/bench_cosim.py [--stop-time 10] [--rtol 1e-6]
-        [--methods radau bdf] [--no-native]
+Prints wall times, the ratios and the real-time factors, and the accuracy of each master run
+against the native one at --native-rtol: F_c at the last sample instant and the largest
+deviation of F_c at the 10 ms instants over the run.  Usage:
+    .venv/bin/python benchmarks/bench_cosim.py [--stop-time 10] [--rtol 1e-6 [1e-4 ...]]
+        [--native-rtol 1e-6] [--methods radau bdf] [--no-native]
 """
 
 import argparse
@@ -62,39 +64,54 @@ def run_master(path, stop, rtol, method):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--stop-time", type=float, default=10.0)
-    ap.add_argument("--rtol", type=float, default=1e-6)
+    ap.add_argument("--rtol", type=float, nargs="+", default=[1e-6],
+                    help="master's relative tolerance(s); each is run and compared")
+    ap.add_argument("--native-rtol", type=float, default=None,
+                    help="tolerance of the native reference runs (default: the first --rtol)")
     ap.add_argument("--methods", nargs="+", default=["radau"], choices=["radau", "bdf"],
                     help="master's solver(s): radau (default, warm restarts) and/or bdf "
                          "(scipy's BDF restarted cold at every instant, the first version)")
     ap.add_argument("--no-native", action="store_true", help="skip the CasADi-native runs")
     args = ap.parse_args()
     stop = args.stop_time
-    times, finals = {}, {}
-    for method in args.methods:
-        for label, path, sig in (("master, 3 FMUs", "experiments/systems/components.yaml",
-                                  "tissue.F_n"),
-                                 ("master, Plant FMU", "experiments/systems/plant.yaml",
-                                  "plant.F_c")):
-            label = f"{label} ({method})"
-            r = run_master(path, stop, args.rtol, method)
-            times[label] = r.stats["wall_time_s"]
-            finals[label] = r[sig][-1]
-            print(f"{label:28s} {times[label]:8.2f} s wall for {stop:g} s  "
-                  f"(steps {r.stats['steps']}, rhs {r.stats['rhs_calls']}, Jacobians "
-                  f"{r.stats['jacobians']} taking {r.stats['jacobian_time_s']:.2f} s, LU "
-                  f"{r.stats['lu_factorizations']}, restarts {r.stats['restarts']}); "
-                  f"final F_c {finals[label]:.5f} N", flush=True)
+    times, series = {}, {}
+    for rtol in args.rtol:
+        for method in args.methods:
+            for label, path, sig in (("master, 3 FMUs", "experiments/systems/components.yaml",
+                                      "tissue.F_n"),
+                                     ("master, Plant FMU", "experiments/systems/plant.yaml",
+                                      "plant.F_c")):
+                label = f"{label} ({method}, rtol {rtol:g})"
+                r = run_master(path, stop, rtol, method)
+                times[label] = r.stats["wall_time_s"]
+                series[label] = np.asarray(r[sig])
+                st = r.stats
+                print(f"{label:40s} {times[label]:8.2f} s wall for {stop:g} s  (steps "
+                      f"{st['steps']}, rejected {st['rejected_steps']}, rhs {st['rhs_calls']}, "
+                      f"Jacobians {st['jacobians']} taking {st['jacobian_time_s']:.2f} s, LU "
+                      f"{st['lu_factorizations']}, restarts {st['restarts']}); final F_c "
+                      f"{series[label][-1]:.6f} N", flush=True)
+    native_rtol = args.native_rtol if args.native_rtol is not None else args.rtol[0]
+    F_ref = None
     for label, ls in (() if args.no_native else
                       (("native (lapacklu)", "lapacklu"), ("native (default)", None))):
-        t_n, F = native(stop, args.rtol, ls)
+        t_n, F = native(stop, native_rtol, ls)
+        label = f"{label} rtol {native_rtol:g}"
         times[label] = t_n
-        print(f"{label:20s} {t_n:8.2f} s wall; F_c at the last instant {F[-1]:.5f} N")
+        F_ref = F if F_ref is None else F_ref
+        print(f"{label:40s} {t_n:8.2f} s wall; F_c at the last instant {F[-1]:.6f} N",
+              flush=True)
     natives = [v for k, v in times.items() if k.startswith("native")]
     t_native = min(natives) if natives else math.nan
     for label, value in times.items():
-        print(f"{label:28s} ratio to fastest native {value / t_native:6.2f}   real-time "
-              f"factor {stop / value:6.2f}x")
-
+        line = (f"{label:40s} ratio to fastest native {value / t_native:6.2f}   real-time "
+                f"factor {stop / value:6.2f}x")
+        if F_ref is not None and label in series:
+            # the native F_c list holds the instants 0, dt, ..., stop - dt (before each step)
+            ours = series[label][:len(F_ref)]
+            line += (f"   F_c at {stop - 0.01:g} s {ours[-1] - F_ref[-1]:+.2e} N vs native, "
+                     f"max |dF_c| {np.max(np.abs(ours - F_ref)):.2e} N")
+        print(line)
 
 if __name__ == "__main__":
     main()

@@ -4,8 +4,10 @@ solver loop with time events. See :mod:`lapcam.pipeline.cosim` for the method.
 Signals live in one float array ``sig`` (one slot per signal). Per right-hand-side call the
 *plan* (a list of batched operations in topological order) sets the FMUs' connected inputs
 from the slots and reads the FMU outputs into slots; FMU calls go straight to the FMI C
-functions through ctypes with preallocated buffers (fmpy's FMU3Model loads and instantiates
-the FMU and does the initialization; its per-call Python wrappers are bypassed in the loop).
+functions with preallocated buffers (fmpy's FMU3Model loads and instantiates the FMU and does
+the initialization; its per-call Python wrappers are bypassed in the loop). With a C compiler
+the plan runs compiled (:mod:`lapcam.pipeline.cosim_native`: one C call per right-hand side,
+the Radau Newton iteration and the Newton-matrix LU in C); without one, through ctypes.
 """
 
 from __future__ import annotations
@@ -235,6 +237,8 @@ class Master:
         self.system, self.rtol = system, rtol
         self.workdir = Path(tempfile.mkdtemp(prefix="lapcam-cosim-"))
         self.fmus: dict[str, FmuInstance] = {}
+        self._native = None   # the compiled plan, set up per run (_setup_native)
+        self._memo = None     # the point of the last compiled evaluation (_native_eval)
         try:
             for name, path in system.fmus.items():
                 if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", name):
@@ -602,7 +606,110 @@ class Master:
         self.blocks = [by_name[n] for n in order]
 
     # -- evaluation ------------------------------------------------------------------------
+    def _setup_native(self) -> None:
+        """The compiled plan (:mod:`lapcam.pipeline.cosim_native`): one C call per RHS runs
+        every FMI call of the plan; None without a C compiler (the ctypes loop below)."""
+        from lapcam.pipeline.cosim_native import NativeFmus, library
+        lib = library()
+        self._native = self._memo = None
+        if lib is None:
+            return
+        nf = NativeFmus(lib, self.layout)
+        rhs_ops = nf.ops(self.rhs_ops)
+        extra_ops = nf.ops(self.extra_ops)
+        self._native = dict(lib=lib, fmus=nf, rhs=rhs_ops, extra=extra_ops,
+                            x=self.xbuf.ctypes.data, sig=self.sig.ctypes.data,
+                            dx=self.dx.ctypes.data)
+
+    def newton(self, t, y, h, Z0, scale, LU_real, LU_complex, faccon, maxiter, giveup_rate,
+               newton_tol):
+        """The solver's simplified Newton iteration in one C call (``lc_newton``, the loop of
+        :meth:`Radau5._collocation` with the RHS and both solves inside), or None when the
+        factors are not the compiled ones (the solver runs its Python loop then)."""
+        nat = self._native
+        if nat is None or not (hasattr(LU_real, "ref") and hasattr(LU_complex, "ref")):
+            return None
+        from lapcam.pipeline import cosim_solver as cs
+        n = y.shape[0]
+        if nat.get("coef") is None:
+            nat["coef"] = np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
+                                          [cs.MU_REAL, cs.MU_COMPLEX.real,
+                                           cs.MU_COMPLEX.imag]])
+            nat["work"] = np.zeros(14 * n)
+            nat["out"] = np.zeros(4)
+            nat["ext_slots"] = np.array([s for s, _ in self.external] or [0], dtype=np.int32)
+        if self.external:
+            t_left, ch = self._t_left, h * cs.C
+            ext = np.array([[fn(min(t + c, t_left)) for _, fn in self.external] for c in ch])
+        else:
+            ext = nat["out"]
+        if not (y.flags.c_contiguous and Z0.flags.c_contiguous and scale.flags.c_contiguous):
+            y, Z0, scale = (np.ascontiguousarray(a, dtype=float) for a in (y, Z0, scale))
+        Z = np.empty_like(Z0)
+        out = nat["out"]
+        self._memo = None   # the FMUs are left at a trial state
+        status = nat["lib"].lc_newton(
+            nat["fmus"].ref, nat["rhs"][1], LU_real.b.ref, LU_real.ref, LU_complex.ref, n,
+            t, y.ctypes.data, h, Z0.ctypes.data, scale.ctypes.data, nat["coef"].ctypes.data,
+            nat["ext_slots"].ctypes.data, len(self.external), ext.ctypes.data,
+            nat["sig"], nat["work"].ctypes.data, newton_tol, faccon, maxiter, giveup_rate,
+            Z.ctypes.data, out.ctypes.data)
+        n_iter, rate, faccon, evals = int(out[0]), float(out[1]), float(out[2]), int(out[3])
+        self.n_rhs += evals
+        rate = None if math.isnan(rate) else rate
+        cause = ""
+        if status == 1:
+            cause = f"Newton did not converge (rate {rate:.3g})"
+        elif status == 2:
+            cause = "the Newton iteration diverged (non-finite)"
+        elif status == 3:
+            cause = "non-finite derivatives at a trial state"
+        elif status == 4:
+            try:
+                nat["fmus"].raise_error(status, t)
+                cause = "a trial state was refused: an FMI call failed"
+            except CosimError as exc:
+                cause = f"a trial state was refused: {exc}"
+        elif status == 5:
+            cause = "Newton did not converge in time"
+        return status, n_iter, Z, rate, faccon, cause
+
+    def _native_eval(self, t: float, x: np.ndarray, extra: bool) -> None:
+        """Signals and derivatives at (t, x) in one C call. A repeated evaluation at the same
+        point (same t, state and external input values, block outputs unchanged: an
+        instant's events after the step that ended there, its record, the solver's restart)
+        is skipped, or only the extra reads are made: ``self._memo`` holds (t, extra,
+        external values) and ``xbuf`` the state of the last evaluation; whoever changes
+        ``sig`` or the FMUs otherwise sets ``_memo`` to None."""
+        nat = self._native
+        lib, nf = nat["lib"], nat["fmus"]
+        te = min(t, self._t_left)  # left limit at the end of an integration interval
+        ext = tuple(fn(te) for _, fn in self.external)
+        memo = self._memo
+        if memo is not None and memo[0] == t and memo[2] == ext \
+                and np.array_equal(self.xbuf, x):
+            if extra and not memo[1] and self.extra_ops:
+                status = lib.lc_run_ops(nf.ref, nat["extra"][1], nat["sig"])
+                if status:
+                    self._memo = None
+                    nf.raise_error(status, t)
+                self._memo = (t, True, ext)
+            return
+        self._memo = None
+        np.copyto(self.xbuf, x)
+        sig = self.sig
+        for (slot, _), value in zip(self.external, ext):
+            sig[slot] = value
+        # the derivatives always: the FMUs evaluated their model for the outputs already
+        status = lib.lc_rhs(nf.ref, nat["rhs"][1], t, nat["x"], nat["sig"], nat["dx"])
+        if status == 0 and extra and self.extra_ops:
+            status = lib.lc_run_ops(nf.ref, nat["extra"][1], nat["sig"])
+        if status:
+            nf.raise_error(status, t)
+        self._memo = (t, extra, ext)
+
     def _set_states(self, t: float, x: np.ndarray) -> None:
+        self._memo = None
         np.copyto(self.xbuf, x)
         for f, a, n in self.layout:
             f.check(f._setTime(f.c, t), "fmi3SetTime", t)
@@ -623,6 +730,9 @@ class Master:
                 sig[op.slots] = op.buf[:op.n]
 
     def _signals(self, t: float, x: np.ndarray, extra: bool = False) -> None:
+        if self._native is not None:
+            self._native_eval(t, x, extra)
+            return
         self._set_states(t, x)
         te = min(t, self._t_left)  # left limit at the end of an integration interval
         for slot, fn in self.external:
@@ -633,6 +743,9 @@ class Master:
 
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
         self.n_rhs += 1
+        if self._native is not None:
+            self._native_eval(t, x, False)
+            return self.dx.copy()
         self._signals(t, x)
         for f, a, n in self.layout:
             if n:
@@ -694,18 +807,22 @@ class Master:
         dd, c = f._dd, f.c
         sens = np.zeros(n)
         sptr = _ptr(sens)
-        vals = np.zeros((n, len(p["knowns"])))
+        # the entries of each group straight into coordinate lists (no dense n x n block:
+        # scanning it for nonzeros cost more than the FMU calls)
+        values = []
         for g in p["groups"]:
             f.check(dd(c, p["deriv_unknowns"], n, g["knowns"], g["nk"], g["seed"], g["nk"],
                        sptr, n), "fmi3GetDirectionalDerivative", t)
-            vals[g["rows"], g["cols"]] = sens[g["rows"]]
-        Ak = vals[:, :n]
-        r, cc = np.nonzero(Ak)
-        A_rows.append(a + r)
-        A_cols.append(a + cc)
-        A_vals.append(Ak[r, cc])
+            values.append(sens[g["rows"]])
+        rows, cols = p["group_rows"], p["group_cols"]
+        v = np.concatenate(values) if values else np.zeros(0)
+        state = (cols < n) & (v != 0.0)
+        A_rows.append(a + rows[state])
+        A_cols.append(a + cols[state])
+        A_vals.append(v[state])
         if p["u_idx"]:
-            B[np.ix_(np.arange(a, a + n), p["u_idx"])] = vals[:, n:]
+            inp = cols >= n
+            B[a + rows[inp], np.asarray(p["u_idx"])[cols[inp] - n]] = v[inp]
         ny = p["n_out"]
         if ny:
             # the output rows (dense in the states: one call per known) are the costly part;
@@ -722,9 +839,19 @@ class Master:
                 if status > 1:
                     f.check(status, "fmi3GetDirectionalDerivative", t)
             p["out_cache"] = out
-            C[np.ix_(p["y_idx"], np.arange(a, a + n))] = out[:n].T
-            if p["u_idx"]:
-                D[np.ix_(p["y_idx"], p["u_idx"])] = out[n:].T
+            n_y, dense = p["n_y"], p["dense_rows"]
+            if n_y:
+                C[np.ix_(p["y_idx"], np.arange(a, a + n))] = out[:n, :n_y].T
+                if p["u_idx"]:
+                    D[np.ix_(p["y_idx"], p["u_idx"])] = out[n:, :n_y].T
+            if dense.size:   # the dense derivative rows: their A entries and B columns
+                Ad = out[:n, n_y:].T                       # dense rows x states
+                r, cc = np.nonzero(Ad)
+                A_rows.append(a + dense[r])
+                A_cols.append(a + cc)
+                A_vals.append(Ad[r, cc])
+                if p["u_idx"]:
+                    B[np.ix_(a + dense, p["u_idx"])] = out[n:, n_y:].T
 
     @staticmethod
     def _coloring(f: FmuInstance, knowns: list[int], ys) -> dict:
@@ -737,11 +864,18 @@ class Master:
         if not n or any(f.derivative_deps.get(d.name) is None for d in f.derivatives):
             return {}
         col_of = {vr: j for j, vr in enumerate(knowns)}
+        deps_of_row = [[col_of[dep.valueReference] for dep in f.derivative_deps[d.name]
+                        if dep.valueReference in col_of] for d in f.derivatives]
+        # Derivative rows dense in the knowns (the composed Plant's capsule: its forces sum
+        # every cell) would put every column in its own group; they are taken like the
+        # output rows instead (one call per known, only these rows as unknowns), the rest
+        # of the rows are grouped.
+        dense_rows = [i for i, cols in enumerate(deps_of_row) if len(cols) > max(16, nk // 8)]
+        dense_set = set(dense_rows)
         rows_of = [[] for _ in range(nk)]
-        for i, d in enumerate(f.derivatives):
-            for dep in f.derivative_deps[d.name]:
-                j = col_of.get(dep.valueReference)
-                if j is not None:
+        for i, cols in enumerate(deps_of_row):
+            if i not in dense_set:
+                for j in cols:
                     rows_of[j].append(i)
         occupied, colors = [], []
         for j in range(nk):
@@ -767,17 +901,21 @@ class Master:
                                seed=(c_double * len(cols))(*([1.0] * len(cols))),
                                rows=r, cols=c))
         yvrs = [f.variables[y[1]].valueReference for y in ys]
-        return dict(groups=groups, deriv_unknowns=_vr_array([v.valueReference
-                                                             for v in f.derivatives]),
-                    out_unknowns=_vr_array(yvrs), n_out=len(yvrs))
+        dvrs = [f.derivatives[i].valueReference for i in dense_rows]
+        return dict(groups=groups,
+                    group_rows=np.concatenate([g["rows"] for g in groups]),
+                    group_cols=np.concatenate([g["cols"] for g in groups]),
+                    deriv_unknowns=_vr_array([v.valueReference for v in f.derivatives]),
+                    out_unknowns=_vr_array(yvrs + dvrs), n_out=len(yvrs) + len(dvrs),
+                    n_y=len(yvrs), dense_rows=np.array(dense_rows, dtype=int))
 
-    def jacobian_partial(self, t: float, x: np.ndarray) -> sp.csc_matrix:
+    def jacobian_partial(self, t: float, x: np.ndarray) -> sp.csr_matrix:
         """J with fresh state blocks A and input columns (B, D) but the output rows' state
         columns C of the last full J, for FMUs whose derivative rows are seeded in groups
         (the tissue bed: 23 calls instead of 1000); a modified-Newton refresh."""
         return self.jacobian(t, x, keep_outputs=True)
 
-    def jacobian(self, t: float, x: np.ndarray, keep_outputs: bool = False) -> sp.csc_matrix:
+    def jacobian(self, t: float, x: np.ndarray, keep_outputs: bool = False) -> sp.csr_matrix:
         self.n_jac += 1
         started = _time.perf_counter()
         self.rhs(t, x)  # sets states and inputs at (t, x)
@@ -820,18 +958,50 @@ class Master:
                 B[np.ix_(np.arange(a, a + n), p["u_idx"])] = cols[:n, n:]
                 if p["y_idx"]:
                     D[np.ix_(p["y_idx"], p["u_idx"])] = cols[n:, n:]
-        A = sp.csc_matrix((np.concatenate(A_vals) if A_vals else np.zeros(0),
-                           (np.concatenate(A_rows) if A_rows else np.zeros(0, int),
-                            np.concatenate(A_cols) if A_cols else np.zeros(0, int))),
-                          shape=(N, N))
         if nu:
             M = np.eye(nu) - self.Lu - self.L @ D
             G = np.linalg.solve(M, self.L @ C)            # du/dx, nu x N
-            BG = B @ G
-            BG[np.abs(BG) < 1e-300] = 0.0
-            J = (A + sp.csc_matrix(BG)).tocsc()
-        else:
-            J = A
+            # B G as a sum of outer products over the inputs, on their nonzeros only: an
+            # input of the tissue acts on every cell but depends on the capsule's few states,
+            # the capsule's inputs on every cell; the dense N x N product is mostly zeros
+            # Per FMU (its inputs act on its own state rows only): the block of B G on the
+            # nonzero rows and columns, dense, so that the blocks of different FMUs do not
+            # overlap and the conversion has few duplicates to sum
+            # (the round-off of the solve for G, ~1e-20, is dropped here with the threshold
+            # applied to J below, not carried as ~1e5 entries into the sparse conversion)
+            big = max((np.max(np.abs(v)) for v in A_vals if v.size), default=0.0)
+            blocks = []
+            for p in self.jac_parts:
+                if not p["u_idx"] or not p["n"]:
+                    continue
+                a, n, K = p["a"], p["n"], p["u_idx"]
+                Bk = B[a:a + n, K]
+                rk = np.flatnonzero(np.any(Bk != 0.0, axis=1))
+                if rk.size:
+                    Bk = Bk[rk]
+                    Gk = G[K]
+                    # columns where B G can exceed the drop threshold at all (bound
+                    # sum_k |B_rk| |G_kj|): the tissue's inputs act on 384 rows but depend
+                    # on 6 capsule states, the rest of their G rows is round-off
+                    bound = np.max(np.abs(Bk), axis=0) @ np.abs(Gk)
+                    blocks.append((a + rk, Bk, Gk, bound))
+            # big: the largest entry of A, at most that of J, so that nothing the drop below
+            # would keep is left out here
+            for rows, Bk, Gk, bound in blocks:
+                ck = np.flatnonzero(bound > 1e-12 * big)
+                if not ck.size:
+                    continue
+                block = Bk @ Gk[:, ck]
+                r, c = np.nonzero(np.abs(block) > 1e-12 * big)
+                A_rows.append(rows[r])
+                A_cols.append(ck[c])
+                A_vals.append(block[r, c])
+        # one coordinate list (duplicates summed by the conversion); CSR: the entries come
+        # in row blocks
+        J = sp.csr_matrix((np.concatenate(A_vals) if A_vals else np.zeros(0),
+                           (np.concatenate(A_rows) if A_rows else np.zeros(0, int),
+                            np.concatenate(A_cols) if A_cols else np.zeros(0, int))),
+                          shape=(N, N))
         # Drop round-off fill (exact zeros computed as 1e-20 through the feedthrough solve):
         # it only costs LU fill; Newton's convergence needs J to ~1e-3, not to 1e-12.
         big = np.max(np.abs(J.data)) if J.nnz else 0.0
@@ -873,6 +1043,7 @@ class Master:
         self._plan()
         self._require(rec_slots + [s for v in block_in_slots.values() for s in v])
         self.sig = np.zeros(self.n_slots)
+        self._setup_native()
         block_out_slots = {b.name: [self.slot_of[o] for o in b.outputs] for b in self.blocks}
         self._prepare_jacobian()
         self.J, self.J_time = None, -math.inf
@@ -915,6 +1086,7 @@ class Master:
                         raise CosimError(f"block {b.name!r} output {name!r} = {value} at "
                                          f"t = {t:g} s")
                     self.sig[s] = value
+                self._memo = None
                 counters[b.name] += 1
                 self._signals(t, x, extra=True)
 
@@ -1044,7 +1216,8 @@ class Master:
             # step with the factor 0.3, 4e-6 with 0.1, 8e-4 with 1).
             f = RADAU_TOLERANCE_FACTOR
             self._radau = Radau5(self.rhs, self.jacobian, BorderedBanded, f * self.rtol,
-                                 f * atol, jac_partial=self.jacobian_partial)
+                                 f * atol, jac_partial=self.jacobian_partial,
+                                 newton=self.newton if self._native is not None else None)
         solver = self._radau
         solver.restart(t0, x0)
         completing = [(f, a, n) for f, a, n in self.layout if f.needs_completed_step]

@@ -13,6 +13,8 @@ interior is not narrow-banded.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import lu_factor, lu_solve
@@ -32,45 +34,75 @@ class _SuperLU:
         return self.lu.solve(b)
 
 
+def _spectral_order(S: sp.csr_matrix, iterations: int = 30):
+    """Nodes sorted by the Fiedler vector of the graph Laplacian, component by component (a
+    bandwidth-reducing order for quasi one-dimensional graphs). The vector by inverse
+    iteration on L + 1e-3 I with the constant vector projected out, sparse LU (SuperLU): a
+    dense LAPACK eigensolver costs 30x more when OpenBLAS's threads compete with other
+    processes. Contraction per iteration (lambda_2 / lambda_3) ~ 1/4 on a chain."""
+    from scipy.sparse.csgraph import connected_components
+    from scipy.sparse.linalg import splu
+    ncomp, label = connected_components(S, directed=False)
+    rng = np.random.default_rng(0)
+    order = []
+    for c in range(ncomp):
+        idx = np.flatnonzero(label == c)
+        if len(idx) <= 2:
+            order.extend(idx)
+            continue
+        A = sp.csr_matrix(S[idx][:, idx], dtype=float)
+        A.setdiag(0.0)
+        A.eliminate_zeros()
+        A.data[:] = 1.0
+        L = sp.diags(np.asarray(A.sum(axis=1)).ravel()) - A
+        lu = splu(sp.csc_matrix(L + 1e-3 * sp.eye(len(idx))))
+        v = rng.standard_normal(len(idx))
+        for _ in range(iterations):
+            v -= v.mean()
+            v /= np.linalg.norm(v)
+            v = lu.solve(v)
+        order.extend(idx[np.argsort(v, kind="stable")])
+    return np.asarray(order, dtype=int)
+
+
+#: n -> the ordering of the last analysed J of that size (BorderedBanded.__init__)
+_LAST_ORDERING: dict[int, tuple] = {}
+
+
+def _cost(ordering) -> float:
+    """Flops of a factorization and ten solves, relative (see BorderedBanded._analyse)."""
+    kl, ku, ok = ordering[4], ordering[5], ordering[6]
+    return kl * (kl + ku) + 10 * (2 * kl + ku) if ok else math.inf
+
+
 class BorderedBanded:
     """Structure analysis of J, done once per Jacobian; ``factor(A)`` per Newton matrix."""
 
     def __init__(self, J: sp.spmatrix, max_border: int = 32):
         n = J.shape[0]
         self.J = sp.csc_matrix(J)
-        P = (sp.csr_matrix(J, copy=True) != 0).astype(np.int8) + sp.eye(n, dtype=np.int8,
-                                                                          format="csr")
-        P = P.tocsr()
-        row_nnz = np.diff(P.indptr)
-        col_nnz = np.diff(P.tocsc().indptr)
-        threshold = max(24, n // 10)
-        border = np.nonzero((row_nnz > threshold) | (col_nnz > threshold))[0]
+        self.native = False   # the C factorization, set up at the first factor_shifted
         self.n = n
-        self.ok = len(border) <= max_border
-        if not self.ok:
-            return
-        interior = np.setdiff1d(np.arange(n), border)
-        S = P[interior][:, interior]
-        perm = reverse_cuthill_mckee(sp.csr_matrix(S + S.T), symmetric_mode=True)
-        self.I = interior[perm]
-        self.B = border
-        pos = np.full(n, -1)
-        pos[self.I] = np.arange(len(self.I))
-        self.pos = pos
-        coo = P.tocoo()
-        inner = (pos[coo.row] >= 0) & (pos[coo.col] >= 0)
-        d = pos[coo.row[inner]] - pos[coo.col[inner]]
-        self.kl = int(max(d.max(), 0)) if d.size else 0
-        self.ku = int(max((-d).max(), 0)) if d.size else 0
-        self.ok = (self.kl + self.ku) < len(self.I) // 3
-        bpos = np.full(n, -1)
-        bpos[self.B] = np.arange(len(self.B))
-        self.bpos = bpos
-        # J's entries sorted into the interior band and the border blocks, once per J, so
-        # that factor_shifted(sigma) only fills arrays (no sparse-matrix work per LU)
         Jc = sp.coo_matrix(J)
         Jc.sum_duplicates()
+        # The ordering of the last J is kept while the new J's entries fit into its band
+        # and border (the contact set changes only a few entries): the LU is exact for any
+        # ordering whose band holds the entries, and the analysis (RCM) costs more than the
+        # factorization.
+        last = _LAST_ORDERING.get(n)
+        if last is None or not self._fits(last, Jc.row, Jc.col):
+            last = self._analyse(J, max_border)
+            if last is None:
+                self.ok = False
+                return
+            _LAST_ORDERING[n] = last
+        self.I, self.B, self.pos, self.bpos, self.kl, self.ku, self.ok = last
+        if not self.ok:
+            return
+        # J's entries sorted into the interior band and the border blocks, once per J, so
+        # that factor_shifted(sigma) only fills arrays (no sparse-matrix work per LU)
         r, c, v = Jc.row, Jc.col, Jc.data
+        pos, bpos = self.pos, self.bpos
         pr, pc, br, bc = pos[r], pos[c], bpos[r], bpos[c]
         m = (pr >= 0) & (pc >= 0)
         self._band = (self.kl + self.ku + pr[m] - pc[m], pc[m], v[m])
@@ -81,6 +113,68 @@ class BorderedBanded:
         m = (br >= 0) & (bc >= 0)
         self._BB = (br[m], bc[m], v[m])
 
+    @staticmethod
+    def _fits(ordering, rows, cols) -> bool:
+        I, B, pos, bpos, kl, ku, ok = ordering
+        if not ok:
+            return False
+        pr, pc = pos[rows], pos[cols]
+        inner = (pr >= 0) & (pc >= 0)
+        d = pr[inner] - pc[inner]
+        return bool(d.size == 0 or (d.max() <= kl and -d.min() <= ku))
+
+    @staticmethod
+    def _analyse(J, max_border):
+        """(I, B, pos, bpos, kl, ku, ok): border, RCM order of the interior, band widths;
+        None when the border is too large."""
+        n = J.shape[0]
+        P = (sp.csr_matrix(J, copy=True) != 0).astype(np.int8) + sp.eye(n, dtype=np.int8,
+                                                                          format="csr")
+        P = P.tocsr()
+        row_nnz = np.diff(P.indptr)
+        col_nnz = np.diff(P.tocsc().indptr)
+        threshold = max(24, n // 10)
+        border = np.nonzero((row_nnz > threshold) | (col_nnz > threshold))[0]
+        if len(border) > max_border:
+            return None
+        interior = np.setdiff1d(np.arange(n), border)
+        S = P[interior][:, interior]
+        S = sp.csr_matrix(S + S.T)
+        coo = P.tocoo()
+
+        def widths(I):
+            pos = np.full(n, -1)
+            pos[I] = np.arange(len(I))
+            inner = (pos[coo.row] >= 0) & (pos[coo.col] >= 0)
+            d = pos[coo.row[inner]] - pos[coo.col[inner]]
+            kl = int(max(d.max(), 0)) if d.size else 0
+            ku = int(max((-d).max(), 0)) if d.size else 0
+            return pos, kl, ku
+
+        # Candidate orders of the interior: reverse Cuthill-McKee, and the Fiedler vector of
+        # each connected component (on the sliding tissue bed, a ladder of 4 state chains per
+        # slice with upwind couplings, RCM gives kl = ku = 17, the spectral order 9 and 10: a
+        # factorization 3x, a solve 2x cheaper), each also reversed (kl and ku swap; the
+        # LU's fill is kl + ku above the diagonal). The cheapest by flops: a factorization
+        # ~ kl (kl + ku), a solve ~ 2 kl + ku, about ten solves per factorization.
+        perm = reverse_cuthill_mckee(S, symmetric_mode=True)
+        candidates = [interior[perm], interior[perm[::-1]]]
+        _, kl, ku = widths(candidates[0])
+        spectral = _spectral_order(S) if kl + ku > 6 else None   # RCM is good enough
+        if spectral is not None:
+            candidates += [interior[spectral], interior[spectral[::-1]]]
+        best = None
+        for I in candidates:
+            pos, kl, ku = widths(I)
+            cost = _cost((None, None, None, None, kl, ku, True))
+            if best is None or cost < best[0]:
+                best = (cost, I, pos, kl, ku)
+        _, I, pos, kl, ku = best
+        ok = (kl + ku) < len(I) // 3
+        bpos = np.full(n, -1)
+        bpos[border] = np.arange(len(border))
+        return I, border, pos, bpos, kl, ku, ok
+
     def factor(self, A):
         if not self.ok:
             return _SuperLU(A)
@@ -89,9 +183,18 @@ class BorderedBanded:
         return _Factor(self, A)
 
     def factor_shifted(self, sigma):
-        """Factorize ``sigma I - J`` (sigma real or complex) for J given at construction."""
+        """Factorize ``sigma I - J`` (sigma real or complex) for J given at construction:
+        in C (:mod:`lapcam.pipeline.cosim_native`, the same LAPACK routines) when the shim
+        is available, else with SciPy's LAPACK wrappers (:class:`_Factor`)."""
         if not self.ok:
             return _SuperLU(sigma * sp.eye(self.n, format="csc") - self.J)
+        if self.native is False:
+            from lapcam.pipeline.cosim_native import NativeBand, library
+            lib = library()
+            self.native = NativeBand(lib, self) if lib is not None and len(self.B) <= 64 \
+                else None
+        if self.native is not None:
+            return self.native.factor_shifted(sigma)
         return _Factor(self, None, sigma)
 
 

@@ -95,6 +95,11 @@ class Dense:
         x = (t - self.t_old) / self.h
         return self.y_old + self.Q @ np.array([x, x * x, x * x * x])
 
+    def at(self, ts: np.ndarray) -> np.ndarray:
+        """y at several times, one row each (one product instead of one per time)."""
+        x = (ts - self.t_old) / self.h
+        return self.y_old + (self.Q @ np.array([x, x * x, x * x * x])).T
+
 
 class Radau5:
     """Radau IIA order 5 with warm restarts (module docstring).
@@ -110,7 +115,10 @@ class Radau5:
     ``lu_cache``: LU pairs kept per J (steps of equal length reuse them); ``h_grid`` and
     ``lu_reuse``: step quantisation and approximate LU reuse (0 = off; measured without gain
     on the plant); the guards ``h_min_rel``/``max_tiny_steps``, ``max_rejections``,
-    ``max_steps_per_advance`` (module docstring).
+    ``max_steps_per_advance`` (module docstring); ``newton``: an optional compiled
+    replacement of :meth:`_collocation`'s iteration, called with its arguments, returning
+    (status, n_iter, Z, rate, faccon, cause) with status 0 when converged (4: a trial state
+    was refused), or None to run the Python loop.
     """
 
     def __init__(self, fun: Callable, jac: Callable, linear: Callable, rtol: float,
@@ -120,8 +128,9 @@ class Radau5:
                  lu_cache: int = 6, h_grid: float = 0.0, lu_reuse: float = 0.0,
                  jac_partial: Callable | None = None, max_partial: int = 4,
                  predictor: str = "jump", newton_maxiter: int = NEWTON_MAXITER,
-                 giveup_rate: float = 0.3):
+                 giveup_rate: float = 0.3, newton: Callable | None = None):
         self.fun, self.jac, self.linear = fun, jac, linear
+        self.newton = newton
         self.jac_partial, self.max_partial = jac_partial, max_partial
         self.predictor, self.newton_maxiter = predictor, newton_maxiter
         self.giveup_rate = giveup_rate
@@ -244,6 +253,19 @@ class Radau5:
         known (first iteration) the last step's faccon is used (raised to the power 0.8), so
         a step whose first update is already at rounding level is accepted instead of being
         judged on the ratio of two rounding errors."""
+        faccon = max(self.faccon, np.finfo(float).eps) ** 0.8
+        if self.newton is not None:
+            # the same iteration compiled (the caller's ``newton``), when it takes these factors
+            res = self.newton(t, y, h, Z0, scale, LU_real, LU_complex, faccon,
+                              self.newton_maxiter, self.giveup_rate, self.newton_tol)
+            if res is not None:
+                status, n_iter, Z, rate, faccon, cause = res
+                if status == 0:
+                    self.faccon = faccon
+                    return True, n_iter, Z, rate, ""
+                if status == 4:
+                    self.n_trial_failures += 1
+                return False, n_iter, Z, rate, cause
         n = y.shape[0]
         M_real, M_complex = MU_REAL / h, MU_COMPLEX / h
         W = TI @ Z0
@@ -252,7 +274,6 @@ class Radau5:
         ch = h * C
         dW = np.empty_like(W)
         dW_norm_old, rate = None, None
-        faccon = max(self.faccon, np.finfo(float).eps) ** 0.8
         maxiter = self.newton_maxiter
         for k in range(maxiter):
             try:
@@ -320,12 +341,13 @@ class Radau5:
             h_try = self._plan(t, h, t_end, 1.0 if rejections else 1.25)
             t_new = t_end if h_try == t_end - t else t + h_try
             h_try = t_new - t
-            Z0 = np.zeros((3, y.shape[0]))
             if self.dense is not None and (not first or (self.predictor == "jump"
                                                          and self.jump is not None)):
-                Z0 = np.array([self.dense(t + h_try * c) for c in C]) - y
+                Z0 = self.dense.at(t + h_try * C) - y
                 if first:
                     Z0 += np.outer(h_try * C, self.jump)
+            else:
+                Z0 = np.zeros((3, y.shape[0]))
             scale = self.atol + np.abs(y) * self.rtol
             while True:
                 try:
