@@ -79,6 +79,7 @@ sweep:                      # lapcam sweep: virtual-patient cohort sweeps on das
   bootstrap_samples: 2000   # percentile-bootstrap resamples of each mean
   bootstrap_seed: 0
   percentiles: [5, 50, 95]  # of min/max F_c, time outside the band, RMS error
+  table_interval_s: 2.0     # runs.h5 is rewritten at most this often while results arrive
 
 estimation:                 # lapcam estimate: tissue estimation at insertion, retune (issue 6)
   window_s: 3.0             # insertion test: D held this long after first touch

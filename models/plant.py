@@ -237,15 +237,8 @@ def rest_state(plant: ComponentModel, tissue: ComponentModel, magnet: ComponentM
     D, x_s, psi_s, H = (u[plant.index("inputs", n)] for n in
                         ("plant.D", "plant.x_s", "plant.psi_s", "plant.H"))
 
-    i_delta, i_Fn = tissue.index("inputs", "tissue.delta"), tissue.index("outputs", "tissue.F_n")
-    d_sym = ca.SX.sym("delta")
-    ut = ca.SX.zeros(tissue.u.numel())
-    ut[i_delta] = d_sym
-    xdot_t, y_t = tissue.function()(tissue.x, ut, ca.DM(pt))
-    bed = ca.rootfinder("plant_rest_bed", "newton",
-                        ca.Function("bed", [tissue.x, d_sym], [xdot_t]),
-                        {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
-    normal_force = ca.Function("F_n", [tissue.x, d_sym], [y_t[i_Fn]])
+    bed, normal_force, polish, f = _rest_solvers(plant, tissue)
+    i_delta = tissue.index("inputs", "tissue.delta")
     mag_f = magnet.function()
     i_h, i_Fy = magnet.index("inputs", "magnet.h"), magnet.index("outputs", "magnet.F_y")
 
@@ -255,10 +248,10 @@ def rest_state(plant: ComponentModel, tissue: ComponentModel, magnet: ComponentM
         return float(mag_f([], um, pm)[1][i_Fy])
 
     def bed_state(delta):
-        return np.array(bed(np.zeros(tissue.x.numel()), delta)).ravel()
+        return np.array(bed(np.zeros(tissue.x.numel()), np.r_[delta, pt])).ravel()
 
     def residual(delta):
-        return pull(delta) - m * g - float(normal_force(bed_state(delta), delta))
+        return pull(delta) - m * g - float(normal_force(bed_state(delta), delta, pt))
 
     r = float(tissue.inputs[i_delta].max) if math.isfinite(tissue.inputs[i_delta].max) \
         else 0.0125
@@ -274,15 +267,45 @@ def rest_state(plant: ComponentModel, tissue: ComponentModel, magnet: ComponentM
     x0[plant.index("states", "capsule.delta_mm")] = 1e3 * delta
     x0[plant.index("states", "capsule.psi_rad")] = psi_s
     x0[nc:] = bed_state(delta)
+    x = np.array(polish(x0, np.concatenate([u, p]))).ravel()
+    if not np.all(np.isfinite(x)) or np.max(np.abs(np.array(f(x, u, p)[0]))) > 1e-6:
+        return None
+    return x
+
+
+def _rest_solvers(plant: ComponentModel, tissue: ComponentModel) -> tuple:
+    """rest_state's CasADi functions for this plant: the bed's static state (Newton on the
+    tissue ODE at v = omega = 0) and its F_n, both with delta and the tissue parameters as
+    arguments, the Newton polish of the whole plant and the plant's function. Building the two
+    rootfinders costs ~0.3-0.6 s, more than solving them, and a sweep or a design asks for
+    rest states of one plant many times with other parameter values: built once per plant
+    (the cache holds the models, so an id is never reused while its entry exists)."""
+    key = (id(plant), id(tissue))
+    hit = _REST_SOLVERS.get(key)
+    if hit is not None and hit[0] is plant and hit[1] is tissue:
+        return hit[2]
+    i_delta, i_Fn = tissue.index("inputs", "tissue.delta"), tissue.index("outputs", "tissue.F_n")
+    d_sym = ca.SX.sym("delta")
+    pt_sym = ca.SX.sym("p_tissue", tissue.p.numel())
+    ut = ca.SX.zeros(tissue.u.numel())
+    ut[i_delta] = d_sym
+    xdot_t, y_t = tissue.function()(tissue.x, ut, pt_sym)
+    bed = ca.rootfinder("plant_rest_bed", "newton",
+                        ca.Function("bed", [tissue.x, ca.vertcat(d_sym, pt_sym)], [xdot_t]),
+                        {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
+    normal_force = ca.Function("F_n", [tissue.x, d_sym, pt_sym], [y_t[i_Fn]])
     polish = ca.rootfinder("plant_rest", "newton",
                            ca.Function("rest", [plant.x, ca.vertcat(plant.u, plant.p)],
                                        [plant.ode]),
                            {"abstol": 1e-12, "max_iter": 20, "error_on_fail": False})
-    x = np.array(polish(x0, np.concatenate([u, p]))).ravel()
-    f = plant.function()
-    if not np.all(np.isfinite(x)) or np.max(np.abs(np.array(f(x, u, p)[0]))) > 1e-6:
-        return None
-    return x
+    solvers = (bed, normal_force, polish, plant.function())
+    if len(_REST_SOLVERS) >= 16:          # a long-lived process building many plants
+        _REST_SOLVERS.pop(next(iter(_REST_SOLVERS)))
+    _REST_SOLVERS[key] = (plant, tissue, solvers)
+    return solvers
+
+
+_REST_SOLVERS: dict = {}
 
 
 def build_plant(params: PlantParams | None = None) -> ComponentModel:

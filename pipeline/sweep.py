@@ -61,9 +61,11 @@ be made (a ``LapcamError``: no rest state at the start, a solver failure) is a r
 ``error`` set: counted in ``n_errors``, left out of the rates; a task that raises anything
 else (or outlives ``allowed_failures``) is reported and retried on the next rerun.
 
-Outputs in ``DIR``: ``runs/*.json`` (one per run), ``controllers/*.json``, ``runs.csv`` (one
-row per run: patient parameters, ``scenario``, ``controller``, ``mode``, the closed-loop
-metrics), ``summary.csv`` and ``summary.json`` (per controller and scenario, and over all
+Outputs in ``DIR``: ``runs/*.json`` (one per run), ``controllers/*.json``, ``runs.h5`` (HDF5,
+one row per finished run, units as attributes: :func:`write_runs_table`; rewritten atomically
+while results arrive, at most every ``table_interval_s``, attribute ``complete`` False until
+the sweep ends) and ``runs.csv`` (the same rows: patient parameters, ``scenario``,
+``controller``, ``mode``, the closed-loop metrics), ``summary.csv`` and ``summary.json`` (per controller and scenario, and over all
 scenarios: fall, overload and band-violation rates with Wilson intervals, mean time outside the
 band with a percentile-bootstrap interval, percentiles; default against retuned, paired by
 patient), ``outcome_vs_patient.png`` (outcome against wall thickness and stiffness scale).
@@ -110,6 +112,7 @@ METRIC_COLUMNS = ["duration_s", "min_Fc_N", "max_Fc_N", "time_outside_band_s", "
                   "overload", "decoupled", "settling_s", "rms_error_N"]
 BOOL_COLUMNS = ("fall", "overload", "decoupled", "controller_is_default")
 FIGURE = "outcome_vs_patient.png"
+RUNS_TABLE = "runs.h5"
 SPEC_VERSION = 1              # part of every run's hash: bump when a run's meaning changes
 
 
@@ -130,6 +133,7 @@ class SweepConfig:
     bootstrap_samples: int = 2000      # percentile bootstrap of means
     bootstrap_seed: int = 0
     percentiles: tuple = (5.0, 50.0, 95.0)
+    table_interval_s: float = 2.0      # runs.h5 is rewritten at most this often while runs arrive
 
     def __post_init__(self):
         for name in ("workers", "threads_per_worker", "bootstrap_samples"):
@@ -140,6 +144,11 @@ class SweepConfig:
                 or self.allowed_failures < 0:
             raise ParameterError(f"sweep.allowed_failures must be a whole number >= 0, got "
                                  f"{self.allowed_failures!r}")
+        if isinstance(self.table_interval_s, bool) or \
+                not isinstance(self.table_interval_s, (int, float)) or \
+                not self.table_interval_s >= 0.0:
+            raise ParameterError(f"sweep.table_interval_s must be a number of seconds >= 0, got "
+                                 f"{self.table_interval_s!r}")
         if not 0.5 <= float(self.confidence_level) < 1.0:
             raise ParameterError(f"sweep.confidence_level must be in [0.5, 1), got "
                                  f"{self.confidence_level!r}")
@@ -807,6 +816,10 @@ def run_sweep(cohort: Cohort, out: str | Path, *, config: SweepConfig = SweepCon
     if n_skipped:
         log.info("%d of %d runs already finished in %s: skipped", n_skipped, len(runs), out)
     failures, n_estimated = [], 0
+    todo_keys = {r.key for r in todo}
+    done = [r for r in runs if r.key not in todo_keys]      # their rows start runs.h5
+    table = _RunsTable(out / RUNS_TABLE, dict(zip((r.key for r in done), collect_rows(out, done))),
+                       len(runs), config.table_interval_s)
     if todo:
         own = client is None
         cluster = None
@@ -815,14 +828,14 @@ def run_sweep(cohort: Cohort, out: str | Path, *, config: SweepConfig = SweepCon
         try:
             failures, n_estimated = _execute(client, cohort, todo, out, config, closed_loop,
                                              (estimation_config, design_config), progress,
-                                             as_completed, tqdm)
+                                             as_completed, tqdm, table)
         finally:
             if own:
                 client.close()
                 if cluster is not None:
                     cluster.close()
     rows = collect_rows(out, runs)
-    write_outputs(out, rows, cohort, closed_loop, config)
+    write_outputs(out, rows, cohort, closed_loop, config, n_planned=len(runs))
     run_failures = [f for f in failures if not f[0].startswith("estimate ")]
     return SweepOutcome(rows=rows, n_planned=len(runs), n_skipped=n_skipped,
                         n_run=len(todo) - len(run_failures), n_failed=len(run_failures),
@@ -831,7 +844,7 @@ def run_sweep(cohort: Cohort, out: str | Path, *, config: SweepConfig = SweepCon
 
 
 def _execute(client, cohort, todo, out, config, closed_loop, retune_configs, progress,
-             as_completed, tqdm) -> tuple[list, int]:
+             as_completed, tqdm, table: _RunsTable) -> tuple[list, int]:
     estimation_config, design_config = retune_configs
     shipment = FmuShipment({sha: Path(p).read_bytes() for sha, p in cohort.fmus.items()},
                            str(config.cache_dir()))
@@ -904,18 +917,20 @@ def _execute(client, cohort, todo, out, config, closed_loop, retune_configs, pro
             if r.variant == "retuned" and r.patient.name not in controllers:
                 pending_rows.append((r, res))
             else:
-                _save_run(out, r, res, controllers, estimates, cohort)
+                table.add(r.key, _save_run(out, r, res, controllers, estimates, cohort))
             bar.update(1)
         for r, res in pending_rows:
-            _save_run(out, r, res, controllers, estimates, cohort)
+            table.add(r.key, _save_run(out, r, res, controllers, estimates, cohort))
     finally:
         bar.close()
+        table.flush()
     for key, msg in failures:
         log.error("%s failed: %s", key, msg)
     return failures, len(est_futures)
 
 
-def _save_run(out, r: RunSpec, res: dict, controllers, estimates, cohort) -> None:
+def _save_run(out, r: RunSpec, res: dict, controllers, estimates, cohort) -> dict:
+    """Write the run's file (atomically) and return its row."""
     ctl = controllers.get(r.patient.name) if r.variant == "retuned" else cohort.default_controller
     est = estimates.get(r.patient.name) if r.variant == "retuned" else None
     doc = {"spec_sha256": r.spec_sha256,
@@ -926,6 +941,7 @@ def _save_run(out, r: RunSpec, res: dict, controllers, estimates, cohort) -> Non
     atomic_write(Path(out) / "runs" / f"{r.key}.json",
                  lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=1,
                                                              default=_json_default)))
+    return doc["row"]
 
 
 def collect_rows(out: str | Path, runs: list[RunSpec]) -> list[dict]:
@@ -1075,10 +1091,125 @@ def _clean(obj):
     return obj
 
 
+#: unit attribute of a runs.h5 column from its name's suffix (longest suffix first)
+_UNIT_SUFFIXES = (("_m_per_Ns", "m/(N s)"), ("_m_per_N", "m/N"), ("_m_per_s", "m/s"),
+                  ("_N_per_m", "N/m"), ("_Ns_per_m", "N s/m"), ("_pct", "%"), ("_N", "N"),
+                  ("_m", "m"), ("_s", "s"))
+
+
+def _column_unit(name: str) -> str:
+    for suffix, unit in _UNIT_SUFFIXES:
+        if name.endswith(suffix):
+            return unit
+    return ""
+
+
+def write_runs_table(path: str | Path, rows: list[dict], *, n_planned: int,
+                     complete: bool) -> None:
+    """``runs.h5``: one row per finished run, as runs.csv, in HDF5 (h5py), written atomically.
+
+    Group ``runs``: one 1-D dataset per column, in row order, with attributes ``unit`` (from
+    the column name's suffix: ``_m``, ``_N``, ``_s``, ``_m_per_N`` ...; "" for counts, flags,
+    text) and ``kind`` (``float``, ``int``, ``bool`` stored as 1.0/0.0 with NaN for "not
+    applicable", ``text``). File attributes: ``n_rows``, ``n_planned``, ``complete`` (False
+    while the sweep is still running). :func:`read_runs_table` reads it back."""
+    import h5py
+    frame = pd.DataFrame(rows)
+
+    def kind_of(values) -> str:
+        present = [v for v in values if v is not None and not (isinstance(v, float)
+                                                                and math.isnan(v))]
+        if present and all(isinstance(v, (bool, np.bool_)) for v in present):
+            return "bool"
+        if all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+               for v in present) and len(present) == len(values) and present:
+            return "int"
+        if all(isinstance(v, (int, float, np.integer, np.floating))
+               and not isinstance(v, (bool, np.bool_)) for v in present):
+            return "float"
+        return "text"
+
+    def write(tmp):
+        with h5py.File(tmp, "w") as f:
+            f.attrs["n_rows"], f.attrs["n_planned"] = len(frame), int(n_planned)
+            f.attrs["complete"] = bool(complete)
+            f.attrs["description"] = ("lapcam sweep: one row per finished run (runs.csv in "
+                                      "HDF5); SI units, see each column's 'unit'")
+            g = f.create_group("runs")
+            g.attrs["columns"] = [str(c) for c in frame.columns]   # HDF5 lists names sorted
+            for c in frame.columns:
+                values = list(frame[c])
+                kind = kind_of(values)
+                if kind == "text":
+                    data = np.array(["" if v is None or (isinstance(v, float) and math.isnan(v))
+                                     else str(v) for v in values], dtype=object)
+                    ds = g.create_dataset(c, data=data, dtype=h5py.string_dtype())
+                elif kind == "int":
+                    ds = g.create_dataset(c, data=np.array(values, dtype=np.int64))
+                else:
+                    data = np.array([math.nan if v is None else float(v) for v in values],
+                                    dtype=np.float64)
+                    ds = g.create_dataset(c, data=data)
+                ds.attrs["unit"], ds.attrs["kind"] = _column_unit(c), kind
+    atomic_write(Path(path), write)
+
+
+def read_runs_table(path: str | Path) -> pd.DataFrame:
+    """The rows of a ``runs.h5`` (:func:`write_runs_table`); flags as True/False/None."""
+    import h5py
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise DataError(f"not a readable runs table ({exc})", file=path) from exc
+    with f:
+        if "runs" not in f:
+            raise DataError("no group 'runs': not a lapcam sweep table", file=path)
+        columns = {}
+        g = f["runs"]
+        for c in g.attrs.get("columns", sorted(g)):
+            ds = g[c]
+            kind = ds.attrs.get("kind", "float")
+            if kind == "text":
+                columns[c] = [v.decode() if isinstance(v, bytes) else v for v in ds[()]]
+            elif kind == "bool":
+                columns[c] = [None if math.isnan(v) else bool(v) for v in ds[()]]
+            else:
+                columns[c] = ds[()]
+        return pd.DataFrame(columns)
+
+
+class _RunsTable:
+    """runs.h5 kept up to date while results arrive: rewritten (atomically) when a row arrived
+    and ``interval_s`` passed since the last write; :meth:`flush` writes what is pending."""
+
+    def __init__(self, path: Path, rows: dict, n_planned: int, interval_s: float):
+        import time
+        self.path, self.rows, self.n_planned, self.interval_s = path, dict(rows), n_planned, \
+            interval_s
+        self._clock, self._last, self._pending, self.writes = time.monotonic, -math.inf, \
+            False, 0
+
+    def add(self, key: str, row: dict) -> None:
+        self.rows[key] = row
+        self._pending = True
+        if self._clock() - self._last >= self.interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._pending:
+            write_runs_table(self.path, list(self.rows.values()), n_planned=self.n_planned,
+                             complete=False)
+            self._last, self._pending = self._clock(), False
+            self.writes += 1
+
+
 def write_outputs(out: Path, rows: list[dict], cohort: Cohort, closed_loop: ClosedLoopConfig,
-                  config: SweepConfig) -> None:
+                  config: SweepConfig, n_planned: int | None = None) -> None:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    write_runs_table(out / RUNS_TABLE, rows, n_planned=len(rows) if n_planned is None
+                     else n_planned, complete=n_planned is None or len(rows) == n_planned)
     if rows:
         frame = _csv_frame(rows)
         atomic_write(out / "runs.csv",

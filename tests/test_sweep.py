@@ -163,11 +163,63 @@ def test_two_workers_one_killed_mid_sweep_give_the_rows_of_one_worker(cohort, co
     # bitwise: the same inputs on the same code give the same floating-point numbers
     pd.testing.assert_frame_equal(_frame(res.rows), _frame(ref.rows), check_exact=True)
     assert (tmp_path / "runs.csv").read_text() == (ref_dir / "runs.csv").read_text()
+    _assert_table_is_the_csv(tmp_path)
     rows = _frame(ref.rows)
     # physics: every run starts at rest at the 2 N set point (set_point_gap_m from the static
     # closed form; run_scenario's rest state on the discretised bed), and max F_c is that start
     # value: the 3 % sensor gain error times the loop moves it by < 0.05 N before the step
     assert np.all(np.abs(rows["max_Fc_N"] - 2.0) < 0.05)
+
+
+def _assert_table_is_the_csv(out: Path) -> None:
+    """runs.h5 holds the rows of runs.csv (same columns, values to the CSV's 6 digits)."""
+    import h5py
+    table = sweep.read_runs_table(out / "runs.h5")
+    csv = pd.read_csv(out / "runs.csv", keep_default_na=False, na_values=[""])
+    assert list(table.columns) == list(csv.columns) and len(table) == len(csv)
+    for c in csv.columns:
+        if c in sweep.BOOL_COLUMNS:
+            assert [{True: "true", False: "false", None: ""}[v] for v in table[c]] == \
+                ["" if pd.isna(v) else str(v).lower() for v in csv[c]], c
+        elif pd.api.types.is_numeric_dtype(table[c]):
+            np.testing.assert_allclose(table[c].astype(float), csv[c].astype(float),
+                                       rtol=5e-6, equal_nan=True, err_msg=c)
+        else:
+            assert list(table[c]) == ["" if pd.isna(v) else str(v) for v in csv[c]], c  # text
+    with h5py.File(out / "runs.h5") as f:
+        assert bool(f.attrs["complete"]) and f.attrs["n_rows"] == len(csv)
+        assert f["runs/min_Fc_N"].attrs["unit"] == "N"
+        assert f["runs/time_outside_band_s"].attrs["unit"] == "s"
+
+
+def test_runs_table_is_rewritten_as_rows_arrive_and_marked_incomplete(tmp_path):
+    """While a sweep runs, runs.h5 holds every row that has arrived (throttled by interval_s),
+    flagged incomplete; the final write of the sweep flags it complete."""
+    import h5py
+    path = tmp_path / "runs.h5"
+    rows = [{"key": f"k{i}", "min_Fc_N": 1.5 + i, "fall": i == 1 or None, "patient_seed": i,
+             "kp_m_per_N": 2e-3, "error": "" if i else "no rest state"} for i in range(3)]
+    table = sweep._RunsTable(path, {}, n_planned=3, interval_s=0.0)
+    for i, row in enumerate(rows):
+        table.add(row["key"], row)
+        got = sweep.read_runs_table(path)
+        assert list(got["key"]) == [r["key"] for r in rows[:i + 1]]
+        with h5py.File(path) as f:
+            assert not f.attrs["complete"] and f.attrs["n_planned"] == 3
+    assert table.writes == 3
+    assert list(got["fall"]) == [None, True, None] and list(got["patient_seed"]) == [0, 1, 2]
+    assert list(got["error"]) == ["no rest state", "", ""]
+    with h5py.File(path) as f:
+        assert f["runs/kp_m_per_N"].attrs["unit"] == "m/N" and f["runs/fall"].attrs["unit"] == ""
+    slow = sweep._RunsTable(path, {}, n_planned=3, interval_s=3600.0)
+    slow.add("a", rows[0])          # the first row is written at once ...
+    slow.add("b", rows[1])          # ... the next waits for the interval or flush()
+    assert len(sweep.read_runs_table(path)) == 1
+    slow.flush()
+    assert len(sweep.read_runs_table(path)) == 2 and slow.writes == 2
+    with pytest.raises(DataError, match="bad.h5: not a readable runs table"):
+        (tmp_path / "bad.h5").write_text("not hdf5")
+        sweep.read_runs_table(tmp_path / "bad.h5")
 
 
 @needs_fmu
