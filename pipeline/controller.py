@@ -437,10 +437,11 @@ class HallSensor:
 
 class Arm:
     """Robot arm on the stator gap (DESIGN.md 2.5): ``D'' = w^2 (D_cmd - D) - 2 zeta w D'``
-    (4 Hz, zeta 0.8), stepped exactly over each sample interval (matrix exponential of the
-    linear dynamics with the command held), then the move over the interval and the speed
-    clipped to the rate limit and D kept in [D_min, D_max] (the limit acts per sample
-    interval: keep ``sample_time_s`` short against 1/w = 40 ms). Outputs ``<name>.D`` [m] and ``<name>.D_rate`` [m/s]."""
+    (4 Hz, zeta 0.8), the command held between steps: the exact linear response (closed form
+    of the matrix exponential), the move since the step clipped to the rate limit, the speed
+    to +-rate and D kept in [D_min, D_max] (the limits act from each step: keep
+    ``sample_time_s`` short against 1/w = 40 ms). Outputs ``<name>.D`` [m] and
+    ``<name>.D_rate`` [m/s] at the steps; :meth:`trajectory` gives them in between."""
 
     def __init__(self, name: str = "arm", sample_time_s: float = 0.001,
                  command_input: str = "controller.D_cmd", D0_m: float = 0.010,
@@ -458,30 +459,65 @@ class Arm:
             raise ParameterError(f"Arm: need D_min_m <= D0_m <= D_max_m, got {D_min_m}, {D0_m}, "
                                  f"{D_max_m}")
         self.D0, self.D_min, self.D_max = float(D0_m), float(D_min_m), float(D_max_m)
-        self._phi = {}
         self.reset()
 
     def reset(self):
         self.D, self.v, self._t, self._cmd = self.D0, 0.0, None, self.D0
 
-    def _transition(self, dt):
-        key = round(dt, 12)
-        if key not in self._phi:
-            from scipy.linalg import expm
-            A = np.array([[0.0, 1.0], [-self.wn ** 2, -2 * self.zeta * self.wn]])
-            self._phi[key] = expm(A * dt)
-        return self._phi[key]
+    def _free_response(self, e0: float, v0: float, s: float) -> tuple[float, float]:
+        """``(e(s), e'(s))`` of ``e'' + 2 zeta w e' + w^2 e = 0`` from ``(e0, v0)``: the closed
+        form (under-, critically or over-damped) of the matrix exponential of the arm's linear
+        dynamics, e = D - D_cmd with the command held."""
+        w, z = self.wn, self.zeta
+        decay = math.exp(-z * w * s)
+        if z < 1.0:
+            wd = w * math.sqrt(1.0 - z * z)
+            c, sn = math.cos(wd * s), math.sin(wd * s) / wd
+        elif z > 1.0:
+            wd = w * math.sqrt(z * z - 1.0)
+            c, sn = math.cosh(wd * s), math.sinh(wd * s) / wd
+        else:
+            c, sn = 1.0, s
+        return (decay * (e0 * c + (v0 + z * w * e0) * sn),
+                decay * (v0 * c - (w * w * e0 + z * w * v0) * sn))
+
+    def state_after(self, s: float, D: float | None = None, v: float | None = None,
+                    cmd: float | None = None) -> tuple[float, float]:
+        """``(D, D')`` a time ``s`` >= 0 after a step at state ``(D, v)`` (default: the last
+        step's) under the command ``cmd`` held since (default: the last one): the linear
+        response, its move clipped to +-rate * s and its speed to +-rate, D kept in
+        [D_min, D_max] (speed 0 there). Continuous in s (at s = 0 it is the state at the step),
+        so :meth:`trajectory` is a continuous signal; at s = the sample interval it is the
+        state the next step starts from."""
+        D = self.D if D is None else D
+        v = self.v if v is None else v
+        cmd = self._cmd if cmd is None else cmd
+        e, v = self._free_response(D - cmd, v, s)
+        move = min(max(cmd + e - D, -self.rate * s), self.rate * s)
+        D, v = D + move, min(max(v, -self.rate), self.rate)
+        if not self.D_min <= D <= self.D_max:
+            D, v = min(max(D, self.D_min), self.D_max), 0.0
+        return D, v
+
+    def trajectory(self) -> tuple:
+        """The arm's position [m] and speed [m/s] as functions of time ``t`` >= the last step,
+        under the command taken there, for the co-simulation master to evaluate until the next
+        step (the arm's exact continuous motion instead of a jump of D at every step, which
+        would make the stiff solver resolve a contact transient after every step)."""
+        t0 = self._t if self._t is not None else 0.0
+        D, v, cmd = self.D, self.v, self._cmd          # frozen: the arm steps on later
+        last = [None, None]
+
+        def state(t):
+            if last[0] != t:
+                last[0], last[1] = t, self.state_after(max(t - t0, 0.0), D, v, cmd)
+            return last[1]
+        return (lambda t: state(t)[0]), (lambda t: state(t)[1])
 
     def step(self, t_s, inputs):
         if self._t is not None and t_s > self._t:
             # the command held since the last step drives the arm over [t_prev, t]
-            dt = t_s - self._t
-            phi = self._transition(dt)
-            e = phi @ np.array([self.D - self._cmd, self.v])
-            step = min(max(self._cmd + e[0] - self.D, -self.rate * dt), self.rate * dt)
-            self.D, self.v = self.D + step, min(max(e[1], -self.rate), self.rate)
-            if not self.D_min <= self.D <= self.D_max:
-                self.D, self.v = min(max(self.D, self.D_min), self.D_max), 0.0
+            self.D, self.v = self.state_after(t_s - self._t)
         cmd = float(inputs[self.inputs[0]])
         if math.isfinite(cmd):
             self._cmd = cmd
@@ -520,6 +556,17 @@ class MotionPlan:
         tt = t_s if self.stopped_at is None else self.stopped_at
         return {self.outputs[0]: float(np.interp(tt, self.t, self.x)),
                 self.outputs[1]: float(np.interp(tt, self.t, self.psi))}
+
+    def trajectory(self) -> tuple:
+        """x_s [m] and psi_s [rad] as functions of time until the next step: the tables
+        themselves (the stator moves continuously), or constants once stopped."""
+        if self.stopped_at is not None:
+            x, psi = (float(np.interp(self.stopped_at, tab_t, tab)) for tab_t, tab in
+                      ((self.t, self.x), (self.t, self.psi)))
+            return (lambda t: x), (lambda t: psi)
+        tab_t, tab_x, tab_psi = self.t, self.x, self.psi
+        return (lambda t: float(np.interp(t, tab_t, tab_x))), \
+            (lambda t: float(np.interp(t, tab_t, tab_psi)))
 
 
 def _load_design(path) -> dict:
@@ -672,7 +719,12 @@ class ForceControlLoop:
     Keyword groups are passed to the parts: ``hall``, ``controller``, ``arm``, ``plan`` (dicts
     of their constructor arguments; the names and the signals between them are set here).
     Outputs: the controller's, ``<name>.h_meas``, ``<name>.D``, ``<name>.D_rate``,
-    ``<name>.x_s``, ``<name>.psi_s``.
+    ``<name>.x_s``, ``<name>.psi_s``. With ``continuous_motion`` (default) ``<name>.D``,
+    ``<name>.D_rate``, ``<name>.x_s`` and ``<name>.psi_s`` are trajectories until the next
+    tick (:meth:`Arm.trajectory`, :meth:`MotionPlan.trajectory`; the master evaluates them at
+    every solver stage), so the plant sees the arm and the stator move continuously, as they
+    do; without, they are held from tick to tick (D and x_s jump at every tick, and the stiff
+    solver resolves a contact transient after each jump: ~5x the steps).
     """
 
     def __init__(self, name: str = "loop", tick_s: float = 0.001, hall: dict | None = None,
@@ -680,8 +732,12 @@ class ForceControlLoop:
                  plan: dict | None = None, force_input: str = "force_sensor.F_c",
                  force_time_input: str = "force_sensor.t_sample",
                  distance_input: str = "plant.h", x_input: str = "plant.x",
-                 hold_gap: bool = False):
+                 hold_gap: bool = False, continuous_motion: bool = True):
         self.name = name
+        if not isinstance(continuous_motion, bool):
+            raise ParameterError(f"ForceControlLoop: continuous_motion must be true or false, "
+                                 f"got {continuous_motion!r}")
+        self.continuous_motion = continuous_motion
         self.sample_time_s = _positive("ForceControlLoop", "tick_s", tick_s)
         n = name
         self.hall = HallSensor(name=f"{n}_hall", distance_input=distance_input, **(hall or {}))
@@ -740,4 +796,7 @@ class ForceControlLoop:
         out.update({f"{n}.h_meas": sig.get(f"{n}_hall.h", math.nan),
                     f"{n}.D": sig[f"{n}_arm.D"], f"{n}.D_rate": sig[f"{n}_arm.D_rate"],
                     f"{n}.x_s": sig[f"{n}_plan.x_s"], f"{n}.psi_s": sig[f"{n}_plan.psi_s"]})
+        if self.continuous_motion:
+            out[f"{n}.D"], out[f"{n}.D_rate"] = self.arm.trajectory()
+            out[f"{n}.x_s"], out[f"{n}.psi_s"] = self.plan.trajectory()
         return out

@@ -76,6 +76,9 @@ class DiscreteBlock(Protocol):
     ``"plant.F_c"``, other blocks' outputs such as ``"sensor.F_c_meas"``, external signals);
     ``outputs`` are its own signals ``"<name>.<signal>"``, held constant between its samples
     (zero-order hold). ``step(t_s, inputs)`` returns {output name: value} for every output.
+    A value may instead be a function of time (a *trajectory*, e.g. an actuator's exact motion
+    under the command it just took): the master then evaluates it at every solver stage and
+    record until the block's next step, so the signal is continuous where the physics is.
     An optional attribute ``units: dict[str, str]`` gives the outputs' units.
     """
 

@@ -235,6 +235,7 @@ class Master:
         self.system, self.rtol = system, rtol
         self.workdir = Path(tempfile.mkdtemp(prefix="lapcam-cosim-"))
         self.fmus: dict[str, FmuInstance] = {}
+        self.trajectories: dict = {}
         try:
             for name, path in system.fmus.items():
                 if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", name):
@@ -627,6 +628,8 @@ class Master:
         te = min(t, self._t_left)  # left limit at the end of an integration interval
         for slot, fn in self.external:
             self.sig[slot] = fn(te)
+        for slot, fn in self.trajectories.items():
+            self.sig[slot] = fn(te)
         self._run_ops(self.rhs_ops, t)
         if extra and self.extra_ops:
             self._run_ops(self.extra_ops, t)
@@ -844,6 +847,7 @@ class Master:
     def simulate(self, stop: float, dt_out: float, record, progress: bool) -> CosimResult:
         system = self.system
         self.n_rhs = self.n_jac = self.n_steps = self.n_restarts = self.n_lu = 0
+        self.trajectories = {}     # block output slot -> function of time until its next step
         self.t_jac = 0.0
         started = _time.perf_counter()
         # initialization
@@ -910,7 +914,13 @@ class Master:
                     raise CosimError(f"block {b.name!r} step at t = {t:g} s returned {got}, "
                                      f"expected the outputs {list(b.outputs)}")
                 for name, s in zip(b.outputs, block_out_slots[b.name]):
-                    value = float(out[name])
+                    value = out[name]
+                    if callable(value):    # a trajectory until the block's next step
+                        self.trajectories[s] = value
+                        value = value(t)
+                    else:
+                        self.trajectories.pop(s, None)
+                    value = float(value)
                     if not math.isfinite(value):
                         raise CosimError(f"block {b.name!r} output {name!r} = {value} at "
                                          f"t = {t:g} s")

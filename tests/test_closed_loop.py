@@ -138,3 +138,43 @@ def test_config_validation():
         ClosedLoopConfig(workers=0)
     with pytest.raises(ParameterError, match="F_min_N < set_point_N"):
         ClosedLoopConfig(set_point_N=6.0)
+
+
+def test_continuous_motion_matches_a_finely_held_arm(tmp_path):
+    """The loop hands the master the arm's exact trajectory between ticks (continuous D)
+    instead of holding D from tick to tick. With a 1 ms tick the held D lags the exact one by
+    at most rate x tick = 0.03 mm, i.e. ~0.005 N at the magnet's ~0.16 N/mm near 2 N: the two
+    runs of a 10 mm thickening must agree to 0.01 N in F_c (and the metrics with them), while
+    the continuous run needs far fewer solver steps (no contact transient after each tick)."""
+    fmu = ROOT / "fmus" / "Plant.fmu"
+    if not fmu.exists():
+        pytest.skip("fmus/Plant.fmu not built (make fmus)")
+    results = {}
+    for continuous in (True, False):
+        path = tmp_path / f"step_{continuous}.yaml"
+        path.write_text(f"""
+system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
+fmus: {{plant: {fmu}}}
+inputs:
+  plant.H: {{step: {{time_s: 0.05, before: 0.026, after: 0.036}}}}
+blocks:
+  - class: lapcam.pipeline.controller:ForceSensor
+    name: force_sensor
+    force_input: plant.F_c
+    seed: 1
+  - class: lapcam.pipeline.controller:ForceControlLoop
+    name: loop
+    tick_s: 0.001
+    continuous_motion: {str(continuous).lower()}
+    controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
+                  h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
+run:
+  stop_time_s: 0.3
+""")
+        results[continuous] = run_scenario(path, "closed", CONFIG)
+    (cont, row_c), (held, row_h) = results[True], results[False]
+    assert np.max(np.abs(cont["plant.F_c"] - held["plant.F_c"])) < 0.01
+    assert abs(row_c["min_Fc_N"] - row_h["min_Fc_N"]) < 0.01
+    # the loop really moved the arm (else the comparison shows nothing): > 1 mm in 0.25 s
+    assert np.ptp(cont["loop.D"]) > 1e-3
+    assert cont.stats["steps"] < 0.5 * held.stats["steps"]

@@ -254,3 +254,52 @@ def test_arm_second_order_response_and_rate_limit():
     assert max(np.abs(v)) == pytest.approx(0.030)
     r = [big.step(1 + k * 1e-3, {"controller.D_cmd": 0.2})["arm.D"] for k in range(3000)]
     assert max(r) == 0.060
+
+
+@pytest.mark.parametrize("zeta", [0.8, 1.0, 1.5])
+def test_arm_trajectory_is_the_exact_motion_between_steps_and_continuous_at_them(zeta):
+    """Between steps the arm follows the exact solution of its linear ODE under the held
+    command (reference: scipy's matrix exponential), the trajectory a step hands out ends
+    exactly where the next step starts, and the rate and range limits hold along it."""
+    from scipy.linalg import expm
+    wn = 2 * math.pi * 4.0
+    arm = Arm(sample_time_s=5e-3, D0_m=0.010, damping=zeta)
+    A = np.array([[0.0, 1.0], [-wn ** 2, -2 * zeta * wn]])
+    arm.step(0.0, {"controller.D_cmd": 0.0101})      # 0.1 mm: the rate limit stays inactive
+    position, speed = arm.trajectory()
+    for s in (1e-4, 2.5e-3, 5e-3, 0.05, 0.3):
+        e = expm(A * s) @ np.array([0.010 - 0.0101, 0.0])     # e = D - D_cmd, e' = D'
+        assert position(s) == pytest.approx(0.0101 + e[0], abs=1e-15)
+        assert speed(s) == pytest.approx(e[1], abs=1e-13)
+    # continuity at the steps, with a command that changes every step
+    rng = np.random.default_rng(4)
+    t = 0.0
+    for _ in range(40):
+        position, speed = arm.trajectory()
+        t_next = t + 5e-3
+        arm.step(t_next, {"controller.D_cmd": float(0.010 + 2e-4 * rng.standard_normal())})
+        assert position(t_next) == arm.D and speed(t_next) == arm.v
+        t = t_next
+    # a large command: the move from the step is bounded by rate * elapsed time, D by the range
+    big = Arm(sample_time_s=5e-3, D0_m=0.059, damping=zeta)
+    big.step(0.0, {"controller.D_cmd": 0.2})
+    position, speed = big.trajectory()
+    s = np.linspace(0.0, 0.2, 401)
+    D = np.array([position(x) for x in s])
+    assert np.all(np.abs(D - 0.059) <= 0.030 * s + 1e-15) and D.max() == 0.060
+    assert max(abs(speed(x)) for x in s) <= 0.030
+
+
+def test_motion_plan_trajectory_is_the_table_until_it_stops():
+    """Between its steps the plan hands out the stator's motion itself (the tables), so x_s
+    is continuous; once the decoupling flag stops it, a constant at the stop position."""
+    plan = MotionPlan(time_s=[0.0, 0.5, 2.5], x_s_m=[0.0, 0.0, 0.1], psi_s_rad=[0.0, 0.2, 0.2],
+                      stop_input="c.decoupled")
+    plan.step(0.6, {"c.decoupled": 0.0})
+    x_s, psi_s = plan.trajectory()
+    for t in (0.6, 0.6049, 0.61):
+        assert x_s(t) == pytest.approx(0.05 * (t - 0.5), abs=1e-15)
+        assert psi_s(t) == pytest.approx(0.2, abs=1e-15)
+    out = plan.step(0.61, {"c.decoupled": 1.0})
+    x_s, psi_s = plan.trajectory()
+    assert x_s(0.61) == x_s(5.0) == out["plan.x_s"] == pytest.approx(0.0055, abs=1e-15)
