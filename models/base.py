@@ -105,6 +105,33 @@ class ComponentModel:
         raise KeyError(f"{self.name}: no {group[:-1]} named {name!r}")
 
 
+class SymbolicCache:
+    """CasADi functions built from models' symbolic expressions, kept for reuse.
+
+    Building a rootfinder, integrator or Jacobian of a 400-state model costs 0.1-0.6 s, more
+    than using it; a sweep or a design asks for the same ones on many copies of one model that
+    differ only in start values (``dataclasses.replace`` shares the expressions). Entries are
+    keyed by the identity of the expressions (x, u, p, ode, y of each model) plus ``extra``,
+    and hold references to them, so an id is never reused while its entry lives; the oldest
+    entry goes beyond ``size``. Parameter values must be arguments of what is built."""
+
+    def __init__(self, size: int = 16):
+        self.size, self._entries = size, {}
+
+    def get(self, models, extra, build):
+        refs = tuple(e for m in models for e in (m.x, m.u, m.p, m.ode, m.y))
+        key = tuple(map(id, refs)) + (extra,)
+        hit = self._entries.get(key)
+        if hit is None or any(a is not b for a, b in zip(hit[0], refs)):
+            if len(self._entries) >= self.size:
+                self._entries.pop(next(iter(self._entries)))
+            hit = self._entries[key] = (refs, build())
+        return hit[1]
+
+
+_INTEGRATORS = SymbolicCache()
+
+
 def simulate(model: ComponentModel, t_s, u_of_t=None, p=None, x0=None,
              rtol: float = 1e-10, atol: float = 1e-12,
              integrator_options: dict | None = None) -> dict[str, np.ndarray]:
@@ -127,8 +154,10 @@ def simulate(model: ComponentModel, t_s, u_of_t=None, p=None, x0=None,
     else:
         dae = {"x": model.x, "u": model.u, "p": model.p, "ode": model.ode}
         options = {"abstol": atol, "reltol": rtol, **(integrator_options or {})}
-        integrator = ca.integrator("simulate_" + model.name, "cvodes", dae, t_s[0], t_s[1:],
-                                   options)
+        integrator = _INTEGRATORS.get(
+            (model,), (t_s.tobytes(), repr(sorted(options.items()))),
+            lambda: ca.integrator("simulate_" + model.name, "cvodes", dae, t_s[0], t_s[1:],
+                                  options))
         X = np.column_stack([x0, np.array(integrator(x0=x0, p=p, u=U[:, :-1])["xf"])])
     Y = np.array(model.function().map(len(t_s))(X, U, np.tile(p[:, None], len(t_s)))[1])
     out = {"time": t_s}

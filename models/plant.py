@@ -42,7 +42,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.base import ComponentModel, SymbolicCache, Variable
 from lapcam.models.capsule import CapsuleParams, build_capsule
 from lapcam.models.magnet import MagnetParams, build_magnet
 from lapcam.models.tissue import TissueParams, build_tissue
@@ -279,33 +279,28 @@ def _rest_solvers(plant: ComponentModel, tissue: ComponentModel) -> tuple:
     arguments, the Newton polish of the whole plant and the plant's function. Building the two
     rootfinders costs ~0.3-0.6 s, more than solving them, and a sweep or a design asks for
     rest states of one plant many times with other parameter values: built once per plant
-    (the cache holds the models, so an id is never reused while its entry exists)."""
-    key = (id(plant), id(tissue))
-    hit = _REST_SOLVERS.get(key)
-    if hit is not None and hit[0] is plant and hit[1] is tissue:
-        return hit[2]
-    i_delta, i_Fn = tissue.index("inputs", "tissue.delta"), tissue.index("outputs", "tissue.F_n")
-    d_sym = ca.SX.sym("delta")
-    pt_sym = ca.SX.sym("p_tissue", tissue.p.numel())
-    ut = ca.SX.zeros(tissue.u.numel())
-    ut[i_delta] = d_sym
-    xdot_t, y_t = tissue.function()(tissue.x, ut, pt_sym)
-    bed = ca.rootfinder("plant_rest_bed", "newton",
-                        ca.Function("bed", [tissue.x, ca.vertcat(d_sym, pt_sym)], [xdot_t]),
-                        {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
-    normal_force = ca.Function("F_n", [tissue.x, d_sym, pt_sym], [y_t[i_Fn]])
-    polish = ca.rootfinder("plant_rest", "newton",
-                           ca.Function("rest", [plant.x, ca.vertcat(plant.u, plant.p)],
-                                       [plant.ode]),
-                           {"abstol": 1e-12, "max_iter": 20, "error_on_fail": False})
-    solvers = (bed, normal_force, polish, plant.function())
-    if len(_REST_SOLVERS) >= 16:          # a long-lived process building many plants
-        _REST_SOLVERS.pop(next(iter(_REST_SOLVERS)))
-    _REST_SOLVERS[key] = (plant, tissue, solvers)
-    return solvers
+    (and shared by its copies with other start values)."""
+    def build():
+        i_delta = tissue.index("inputs", "tissue.delta")
+        i_Fn = tissue.index("outputs", "tissue.F_n")
+        d_sym = ca.SX.sym("delta")
+        pt_sym = ca.SX.sym("p_tissue", tissue.p.numel())
+        ut = ca.SX.zeros(tissue.u.numel())
+        ut[i_delta] = d_sym
+        xdot_t, y_t = tissue.function()(tissue.x, ut, pt_sym)
+        bed = ca.rootfinder("plant_rest_bed", "newton",
+                            ca.Function("bed", [tissue.x, ca.vertcat(d_sym, pt_sym)], [xdot_t]),
+                            {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
+        normal_force = ca.Function("F_n", [tissue.x, d_sym, pt_sym], [y_t[i_Fn]])
+        polish = ca.rootfinder("plant_rest", "newton",
+                               ca.Function("rest", [plant.x, ca.vertcat(plant.u, plant.p)],
+                                           [plant.ode]),
+                               {"abstol": 1e-12, "max_iter": 20, "error_on_fail": False})
+        return bed, normal_force, polish, plant.function()
+    return _REST_SOLVERS.get((plant, tissue), None, build)
 
 
-_REST_SOLVERS: dict = {}
+_REST_SOLVERS = SymbolicCache()
 
 
 def build_plant(params: PlantParams | None = None) -> ComponentModel:

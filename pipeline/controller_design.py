@@ -81,7 +81,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import brentq
 
-from lapcam.models.base import ComponentModel, simulate
+from lapcam.models.base import ComponentModel, SymbolicCache, simulate
 from lapcam.models.magnet import build_magnet
 from lapcam.models.parameters import VoigtChain, table1
 from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue, rest_state
@@ -208,25 +208,18 @@ class Linearisation:
                      outputs=[n.replace("plant.", "") for n in outputs], name="plant")
 
 
-_JACOBIANS: dict = {}
+_JACOBIANS = SymbolicCache()
 
 
 def linearise(model: ComponentModel, x, u, p=None) -> Linearisation:
     """``A = df/dx``, ``B = df/du``, ``C = dg/dx``, ``D = dg/du`` by CasADi's algorithmic
     differentiation at (x, u, p). States keep the model's scaling (capsule mm, tissue mm).
-    The Jacobian function is built once per model object."""
+    The Jacobian function is built once per model (and its copies with other start values)."""
     p = model.p0() if p is None else np.asarray(p, dtype=float)
-    cached = _JACOBIANS.get(id(model))
-    if cached is None or cached[0] is not model:
-        jac = ca.Function("jacobians", [model.x, model.u, model.p],
-                          [ca.jacobian(model.ode, model.x), ca.jacobian(model.ode, model.u),
-                           ca.jacobian(model.y, model.x), ca.jacobian(model.y, model.u),
-                           model.y])
-        if len(_JACOBIANS) > 32:
-            _JACOBIANS.clear()
-        _JACOBIANS[id(model)] = (model, jac)
-    else:
-        jac = cached[1]
+    jac = _JACOBIANS.get((model,), None, lambda: ca.Function(
+        "jacobians", [model.x, model.u, model.p],
+        [ca.jacobian(model.ode, model.x), ca.jacobian(model.ode, model.u),
+         ca.jacobian(model.y, model.x), ca.jacobian(model.y, model.u), model.y]))
     A, B, C, D, y = (np.array(m, dtype=float) for m in jac(x, u, p))
     return Linearisation(A, B, C, D, np.asarray(x, float), np.asarray(u, float), y.ravel(),
                          tuple(v.name for v in model.inputs), tuple(v.name for v in model.outputs))
