@@ -239,6 +239,7 @@ class Master:
         self.fmus: dict[str, FmuInstance] = {}
         self._native = None   # the compiled plan, set up per run (_setup_native)
         self._memo = None     # the point of the last compiled evaluation (_native_eval)
+        self.trajectories: dict = {}   # block output slot -> function of time (see _timed)
         try:
             for name, path in system.fmus.items():
                 if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", name):
@@ -637,10 +638,11 @@ class Master:
                                            cs.MU_COMPLEX.imag]])
             nat["work"] = np.zeros(14 * n)
             nat["out"] = np.zeros(4)
-            nat["ext_slots"] = np.array([s for s, _ in self.external] or [0], dtype=np.int32)
-        if self.external:
+        timed = self._timed()
+        ext_slots = np.array([slot for slot, _ in timed] or [0], dtype=np.int32)
+        if timed:
             t_left, ch = self._t_left, h * cs.C
-            ext = np.array([[fn(min(t + c, t_left)) for _, fn in self.external] for c in ch])
+            ext = np.array([[fn(min(t + c, t_left)) for _, fn in timed] for c in ch])
         else:
             ext = nat["out"]
         if not (y.flags.c_contiguous and Z0.flags.c_contiguous and scale.flags.c_contiguous):
@@ -651,7 +653,7 @@ class Master:
         status = nat["lib"].lc_newton(
             nat["fmus"].ref, nat["rhs"][1], LU_real.b.ref, LU_real.ref, LU_complex.ref, n,
             t, y.ctypes.data, h, Z0.ctypes.data, scale.ctypes.data, nat["coef"].ctypes.data,
-            nat["ext_slots"].ctypes.data, len(self.external), ext.ctypes.data,
+            ext_slots.ctypes.data, len(timed), ext.ctypes.data,
             nat["sig"], nat["work"].ctypes.data, newton_tol, faccon, maxiter, giveup_rate,
             Z.ctypes.data, out.ctypes.data)
         n_iter, rate, faccon, evals = int(out[0]), float(out[1]), float(out[2]), int(out[3])
@@ -684,7 +686,8 @@ class Master:
         nat = self._native
         lib, nf = nat["lib"], nat["fmus"]
         te = min(t, self._t_left)  # left limit at the end of an integration interval
-        ext = tuple(fn(te) for _, fn in self.external)
+        timed = self._timed()
+        ext = tuple(fn(te) for _, fn in timed)
         memo = self._memo
         if memo is not None and memo[0] == t and memo[2] == ext \
                 and np.array_equal(self.xbuf, x):
@@ -698,7 +701,7 @@ class Master:
         self._memo = None
         np.copyto(self.xbuf, x)
         sig = self.sig
-        for (slot, _), value in zip(self.external, ext):
+        for (slot, _), value in zip(timed, ext):
             sig[slot] = value
         # the derivatives always: the FMUs evaluated their model for the outputs already
         status = lib.lc_rhs(nf.ref, nat["rhs"][1], t, nat["x"], nat["sig"], nat["dx"])
@@ -707,6 +710,14 @@ class Master:
         if status:
             nf.raise_error(status, t)
         self._memo = (t, extra, ext)
+
+    def _timed(self) -> list:
+        """(slot, function of time) of the external inputs and of the block outputs that are
+        trajectories until their block's next step (``DiscreteBlock``): both are evaluated at
+        every solver stage, the compiled Newton gets their values at its stage times."""
+        if not self.trajectories:
+            return self.external
+        return self.external + list(self.trajectories.items())
 
     def _set_states(self, t: float, x: np.ndarray) -> None:
         self._memo = None
@@ -735,7 +746,7 @@ class Master:
             return
         self._set_states(t, x)
         te = min(t, self._t_left)  # left limit at the end of an integration interval
-        for slot, fn in self.external:
+        for slot, fn in self._timed():
             self.sig[slot] = fn(te)
         self._run_ops(self.rhs_ops, t)
         if extra and self.extra_ops:
@@ -1014,6 +1025,7 @@ class Master:
     def simulate(self, stop: float, dt_out: float, record, progress: bool) -> CosimResult:
         system = self.system
         self.n_rhs = self.n_jac = self.n_steps = self.n_restarts = self.n_lu = 0
+        self.trajectories = {}     # block output slot -> function of time until its next step
         self.t_jac = 0.0
         started = _time.perf_counter()
         # initialization
@@ -1081,7 +1093,13 @@ class Master:
                     raise CosimError(f"block {b.name!r} step at t = {t:g} s returned {got}, "
                                      f"expected the outputs {list(b.outputs)}")
                 for name, s in zip(b.outputs, block_out_slots[b.name]):
-                    value = float(out[name])
+                    value = out[name]
+                    if callable(value):    # a trajectory until the block's next step
+                        self.trajectories[s] = value
+                        value = value(t)
+                    else:
+                        self.trajectories.pop(s, None)
+                    value = float(value)
                     if not math.isfinite(value):
                         raise CosimError(f"block {b.name!r} output {name!r} = {value} at "
                                          f"t = {t:g} s")
