@@ -1026,6 +1026,7 @@ class Master:
         system = self.system
         self.n_rhs = self.n_jac = self.n_steps = self.n_restarts = self.n_lu = 0
         self.trajectories = {}     # block output slot -> function of time until its next step
+        self._orderings = {}       # band orderings of this run's Jacobians (BorderedBanded)
         self.t_jac = 0.0
         started = _time.perf_counter()
         # initialization
@@ -1233,7 +1234,11 @@ class Master:
             # tissue.F_n within 7e-6 relative of native CVODES at rtol 1e-8 after the speed
             # step with the factor 0.3, 4e-6 with 0.1, 8e-4 with 1).
             f = RADAU_TOLERANCE_FACTOR
-            self._radau = Radau5(self.rhs, self.jacobian, BorderedBanded, f * self.rtol,
+            orderings = self._orderings
+
+            def linear(J):
+                return BorderedBanded(J, orderings=orderings)
+            self._radau = Radau5(self.rhs, self.jacobian, linear, f * self.rtol,
                                  f * atol, jac_partial=self.jacobian_partial,
                                  newton=self.newton if self._native is not None else None)
         solver = self._radau
@@ -1271,7 +1276,8 @@ class Master:
         (:mod:`lapcam.pipeline.cosim_linalg`); the structure analysis is redone per Jacobian."""
         from lapcam.pipeline.cosim_linalg import BorderedBanded
         if getattr(self, "_struct_J", None) is not self.J:
-            self._struct, self._struct_J = BorderedBanded(self.J), self.J
+            self._struct, self._struct_J = BorderedBanded(self.J, orderings=self._orderings), \
+                self.J
         self.n_lu += 1
         return self._struct.factor(A)
 

@@ -65,10 +65,6 @@ def _spectral_order(S: sp.csr_matrix, iterations: int = 30):
     return np.asarray(order, dtype=int)
 
 
-#: n -> the ordering of the last analysed J of that size (BorderedBanded.__init__)
-_LAST_ORDERING: dict[int, tuple] = {}
-
-
 def _cost(ordering) -> float:
     """Flops of a factorization and ten solves, relative (see BorderedBanded._analyse)."""
     kl, ku, ok = ordering[4], ordering[5], ordering[6]
@@ -78,7 +74,7 @@ def _cost(ordering) -> float:
 class BorderedBanded:
     """Structure analysis of J, done once per Jacobian; ``factor(A)`` per Newton matrix."""
 
-    def __init__(self, J: sp.spmatrix, max_border: int = 32):
+    def __init__(self, J: sp.spmatrix, max_border: int = 32, orderings: dict | None = None):
         n = J.shape[0]
         self.J = sp.csc_matrix(J)
         self.native = False   # the C factorization, set up at the first factor_shifted
@@ -88,14 +84,16 @@ class BorderedBanded:
         # The ordering of the last J is kept while the new J's entries fit into its band
         # and border (the contact set changes only a few entries): the LU is exact for any
         # ordering whose band holds the entries, and the analysis (RCM) costs more than the
-        # factorization.
-        last = _LAST_ORDERING.get(n)
+        # factorization. ``orderings`` (n -> the last analysed ordering) belongs to one run:
+        # shared across runs, a run's rounding would depend on what the process ran before.
+        orderings = {} if orderings is None else orderings
+        last = orderings.get(n)
         if last is None or not self._fits(last, Jc.row, Jc.col):
             last = self._analyse(J, max_border)
             if last is None:
                 self.ok = False
                 return
-            _LAST_ORDERING[n] = last
+            orderings[n] = last
         self.I, self.B, self.pos, self.bpos, self.kl, self.ku, self.ok = last
         if not self.ok:
             return
