@@ -9,9 +9,18 @@ thickens by 4 mm at 1 s, the stator moves 20 mm at 10 mm/s from 0.5 s):
    every 10 ms sample instant with the same zero-order-hold controller, in a Python loop.
 Prints wall times, the ratios and the real-time factors, and the accuracy of each master run
 against the native one at --native-rtol: F_c at the last sample instant and the largest
-deviation of F_c at the 10 ms instants over the run.  Usage:
+deviation of F_c at the 10 ms instants over the run.
+
+``--arm``: the same systems with the robot arm between the controller and D
+(experiments/systems/components_arm.yaml, plant_arm.yaml: the 100 Hz command drives the
+2nd-order arm of DESIGN.md 2.5, whose position reaches the plant as a continuous trajectory,
+as a real arm's does, instead of a jump of D at every sample). Its native reference integrates
+the plant with the arm's two states appended (D'' = w^2 (D_cmd - D) - 2 zeta w D', the command
+held over each interval) and the stator ramp x_s(t) exact inside each interval, so it is the
+same system as the master's; the arm's rate limit (30 mm/s) is never reached in this scenario
+(the script checks).  Usage:
     .venv/bin/python benchmarks/bench_cosim.py [--stop-time 10] [--rtol 1e-6 [1e-4 ...]]
-        [--native-rtol 1e-6] [--methods radau bdf] [--no-native]
+        [--native-rtol 1e-6] [--methods radau bdf] [--no-native] [--arm]
 """
 
 import argparse
@@ -26,29 +35,65 @@ from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim_blocks import ProportionalForceController
 
 
-def native(stop, rtol, linear_solver=None):
+def _x_s(t):
+    return 0.01 * (min(max(t, 0.5), 2.5) - 0.5)     # the systems' stator ramp [m]
+
+
+def native(stop, rtol, linear_solver=None, arm=False):
     plant = build_plant()
     ctrl = ProportionalForceController(force_input="plant.F_c")
     dt = ctrl.sample_time_s
-    integ = ca.integrator("bench", "cvodes", {"x": plant.x, "u": plant.u, "p": plant.p,
-                                              "ode": plant.ode}, 0.0, dt,
-                          {"abstol": rtol, "reltol": rtol,  # states scaled to nominal 1
-                           **({"linear_solver": linear_solver} if linear_solver else {})})
+    opts = {"abstol": rtol, "reltol": rtol,  # states scaled to nominal 1
+            **({"linear_solver": linear_solver} if linear_solver else {})}
     out = plant.function()
     x, p = plant.x0(), plant.p0()
     iF = plant.index("outputs", "plant.F_c")
+    iD, ixs = plant.index("inputs", "plant.D"), plant.index("inputs", "plant.x_s")
+    if arm:
+        # the arm's states appended, in mm and mm/s (nominal 1 like the plant's); inside an
+        # interval the input slot plant.D carries the held command and the x_s slot the
+        # ramp's slope, x_s = x_s(t_k) + slope * tau with tau the time since t_k
+        from lapcam.pipeline.controller import Arm
+        a = Arm()
+        D_mm, v_mm, tau = ca.SX.sym("arm_D_mm"), ca.SX.sym("arm_v_mm"), ca.SX.sym("tau")
+        x_s0 = ca.SX.sym("x_s0")
+        u_cmd = plant.u[iD]
+        ode = ca.substitute(plant.ode, ca.vertcat(plant.u[iD], plant.u[ixs]),
+                            ca.vertcat(1e-3 * D_mm, x_s0 + plant.u[ixs] * tau))
+        ode = ca.vertcat(ode, v_mm, a.wn ** 2 * (1e3 * u_cmd - D_mm) - 2 * a.zeta * a.wn * v_mm,
+                         1.0)
+        integ = ca.integrator("bench_arm", "cvodes",
+                              {"x": ca.vertcat(plant.x, D_mm, v_mm, tau), "u": plant.u,
+                               "p": ca.vertcat(plant.p, x_s0), "ode": ode}, 0.0, dt, opts)
+        x = np.concatenate([x, [1e3 * ctrl.D0, 0.0, 0.0]])
+        max_rate = 0.0
+    else:
+        integ = ca.integrator("bench", "cvodes", {"x": plant.x, "u": plant.u, "p": plant.p,
+                                                  "ode": plant.ode}, 0.0, dt, opts)
+    nx = plant.x.numel()
     F_c = []
     started = time.perf_counter()
     for k in range(int(round(stop / dt))):
         t = k * dt
         H = 0.026 if t < 1.0 else 0.030
-        x_s = 0.01 * (min(max(t, 0.5), 2.5) - 0.5)
-        u0 = np.array([0.010, x_s, 0.0, H])
-        F = float(out(x, u0, p)[1][iF])
+        D_now = 1e-3 * x[nx] if arm else 0.010
+        u0 = np.array([D_now, _x_s(t), 0.0, H])
+        F = float(out(x[:nx], u0, p)[1][iF])
         D = ctrl.step(t, {"plant.F_c": F})["controller.D"]
-        x = np.array(integ(x0=x, p=p, u=np.array([D, x_s, 0.0, H]))["xf"]).ravel()
+        if arm:
+            slope = (_x_s(t + dt) - _x_s(t)) / dt    # the ramp's kinks are at instants
+            x[nx + 2] = 0.0
+            x = np.array(integ(x0=x, p=np.r_[p, _x_s(t)],
+                               u=np.array([D, slope, 0.0, H]))["xf"]).ravel()
+            max_rate = max(max_rate, 1e-3 * abs(x[nx + 1]))
+        else:
+            x = np.array(integ(x0=x, p=p, u=np.array([D, _x_s(t), 0.0, H]))["xf"]).ravel()
         F_c.append(F)
-    return time.perf_counter() - started, np.array(F_c)
+    wall = time.perf_counter() - started
+    if arm and max_rate >= Arm().rate:
+        raise SystemExit(f"the arm reached its rate limit ({max_rate:.4f} m/s at a sample): the "
+                         f"native reference does not model the limit, so it differs")
+    return wall, np.array(F_c)
 
 
 def run_master(path, stop, rtol, method):
@@ -72,15 +117,20 @@ def main():
                     help="master's solver(s): radau (default, warm restarts) and/or bdf "
                          "(scipy's BDF restarted cold at every instant, the first version)")
     ap.add_argument("--no-native", action="store_true", help="skip the CasADi-native runs")
+    ap.add_argument("--arm", action="store_true",
+                    help="the systems with the robot arm on D (components_arm.yaml, "
+                         "plant_arm.yaml) and the native reference with the arm's states")
     args = ap.parse_args()
+    suffix = "_arm" if args.arm else ""
     stop = args.stop_time
     times, series = {}, {}
     for rtol in args.rtol:
         for method in args.methods:
-            for label, path, sig in (("master, 3 FMUs", "experiments/systems/components.yaml",
+            for label, path, sig in (("master, 3 FMUs",
+                                      f"experiments/systems/components{suffix}.yaml",
                                       "tissue.F_n"),
-                                     ("master, Plant FMU", "experiments/systems/plant.yaml",
-                                      "plant.F_c")):
+                                     ("master, Plant FMU",
+                                      f"experiments/systems/plant{suffix}.yaml", "plant.F_c")):
                 label = f"{label} ({method}, rtol {rtol:g})"
                 r = run_master(path, stop, rtol, method)
                 times[label] = r.stats["wall_time_s"]
@@ -95,7 +145,7 @@ def main():
     F_ref = None
     for label, ls in (() if args.no_native else
                       (("native (lapacklu)", "lapacklu"), ("native (default)", None))):
-        t_n, F = native(stop, native_rtol, ls)
+        t_n, F = native(stop, native_rtol, ls, arm=args.arm)
         label = f"{label} rtol {native_rtol:g}"
         times[label] = t_n
         F_ref = F if F_ref is None else F_ref

@@ -5,6 +5,8 @@
 * :class:`ProportionalForceController`: ``D_k = clip(D_0 + K_p (F_k - F_set), D_min, D_max)``
   [m] from the sampled contact force F_k [N] (a force above the set point pulls the stator
   away: D grows). The benchmark's closed-loop-sized block; the real controller is issue 5's.
+  With ``arm`` the command drives a robot arm (:class:`lapcam.pipeline.controller.Arm`) and
+  the output is the arm's position, handed to the master as its continuous trajectory.
 """
 
 from __future__ import annotations
@@ -35,12 +37,17 @@ class SampleHold:
 
 
 class ProportionalForceController:
-    """``D = clip(D_0 + gain_m_per_N (F - F_set), D_min, D_max)``, output ``<name>.D`` [m]."""
+    """``D = clip(D_0 + gain_m_per_N (F - F_set), D_min, D_max)``, output ``<name>.D`` [m].
+
+    ``arm``: None (D jumps to the command at every sample), or the keyword arguments of an
+    :class:`~lapcam.pipeline.controller.Arm` (``{}``: 4 Hz, damping 0.8, 30 mm/s) that the
+    command drives; ``<name>.D`` is then the arm's position as a trajectory between samples,
+    and ``<name>.D_cmd`` [m] and ``<name>.D_rate`` [m/s] are outputs too."""
 
     def __init__(self, name: str = "controller", sample_time_s: float = 0.01,
                  force_input: str = "plant.F_c", set_point_N: float = 2.0,
                  gain_m_per_N: float = 0.002, D0_m: float = 0.010, D_min_m: float = 0.0,
-                 D_max_m: float = 0.060):
+                 D_max_m: float = 0.060, arm: dict | None = None):
         for key, value in (("sample_time_s", sample_time_s), ("D0_m", D0_m)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ParameterError(f"ProportionalForceController.{key} must be > 0, got "
@@ -54,11 +61,28 @@ class ProportionalForceController:
         self.units = {f"{name}.D": "m"}
         self.set_point_N, self.gain = float(set_point_N), float(gain_m_per_N)
         self.D0, self.D_min, self.D_max = float(D0_m), float(D_min_m), float(D_max_m)
+        self.arm = None
+        if arm is not None:
+            from lapcam.pipeline.controller import Arm
+            if not isinstance(arm, dict):
+                raise ParameterError(f"ProportionalForceController.arm must be a mapping of "
+                                     f"Arm parameters, got {arm!r}")
+            self.arm = Arm(name=f"{name}_arm", sample_time_s=self.sample_time_s,
+                           command_input=f"{name}.D_cmd", D0_m=self.D0,
+                           **{"D_min_m": self.D_min, "D_max_m": self.D_max, **arm})
+            self.outputs += (f"{name}.D_cmd", f"{name}.D_rate")
+            self.units.update({f"{name}.D_cmd": "m", f"{name}.D_rate": "m/s"})
 
     def reset(self) -> None:
-        pass
+        if self.arm is not None:
+            self.arm.reset()
 
-    def step(self, t_s: float, inputs: dict[str, float]) -> dict[str, float]:
+    def step(self, t_s: float, inputs: dict[str, float]) -> dict:
         F = inputs[self.inputs[0]]
-        D = self.D0 + self.gain * (F - self.set_point_N)
-        return {self.outputs[0]: min(max(D, self.D_min), self.D_max)}
+        D = min(max(self.D0 + self.gain * (F - self.set_point_N), self.D_min), self.D_max)
+        if self.arm is None:
+            return {self.outputs[0]: D}
+        n = self.name
+        self.arm.step(t_s, {f"{n}.D_cmd": D})
+        position, speed = self.arm.trajectory()
+        return {f"{n}.D": position, f"{n}.D_cmd": D, f"{n}.D_rate": speed}

@@ -83,6 +83,71 @@ def test_components_equal_plant_fmu_and_native(fmus):
         np.testing.assert_allclose(single[theirs], native[theirs], rtol=0, atol=1e-4 * scale)
 
 
+class ArmStep:
+    """Commands D1 from D_STEP_S on to a robot arm and hands the master the arm's position as
+    its trajectory until the next sample (a block output that is a function of time)."""
+
+    def __init__(self):
+        from lapcam.pipeline.controller import Arm
+        self.name, self.sample_time_s, self.inputs, self.outputs = "cmd", 0.01, (), ("cmd.D",)
+        self.arm = Arm(name="cmd_arm", command_input="cmd.D_cmd", D0_m=D0_M)
+
+    def reset(self):
+        self.arm.reset()
+
+    def step(self, t_s, inputs):
+        self.arm.step(t_s, {"cmd.D_cmd": d_of_t(t_s)})
+        return {"cmd.D": self.arm.trajectory()[0]}
+
+
+def arm_step_D(t):
+    """The arm's step response from D0 to D1 at D_STEP_S (textbook closed form, 4 Hz, zeta
+    0.8; its peak speed, 19 mm/s, stays below the 30 mm/s limit)."""
+    wn, zeta = 2 * np.pi * 4.0, 0.8
+    wd, s = wn * np.sqrt(1 - zeta ** 2), np.maximum(np.asarray(t) - D_STEP_S, 0.0)
+    return D0_M + (D1_M - D0_M) * (1 - np.exp(-zeta * wn * s) * (np.cos(wd * s) + zeta * wn / wd
+                                                                  * np.sin(wd * s)))
+
+
+def test_a_block_trajectory_drives_the_fmus_continuously(fmus):
+    """A block output given as a function of time (the arm's motion between samples) reaches
+    the FMUs at every solver stage: three FMUs == Plant FMU == native integration with the
+    arm's closed-form D(t), to the issue's 1e-4."""
+    paths, plant = fmus
+    rtol = 1e-8
+    comp = run(System(**{**component_system(paths, "cmd.D").__dict__, "blocks": [ArmStep()]}),
+               STOP_S, output_interval_s=0.01, rtol=rtol, record=["tissue.F_n", "cmd.D"],
+               progress=False)
+    single = run(System(fmus={"plant": paths["Plant"]}, connections=[("cmd.D", "plant.D")],
+                        blocks=[ArmStep()]), STOP_S, output_interval_s=0.01, rtol=rtol,
+                 record=["plant.F_c"], progress=False)
+    np.testing.assert_allclose(comp["cmd.D"], arm_step_D(comp.time_s), rtol=0, atol=1e-12)
+    # native: the composed model with the arm's ODE appended (D'' = w^2 (D_cmd - D) - 2 zeta
+    # w D', in mm), the command held over each 10 ms interval: the same system, integrated by
+    # CVODES at 1e-10 -- the arm's motion is not taken from the block under test
+    import casadi as ca
+    wn, zeta = 2 * np.pi * 4.0, 0.8
+    iD = plant.index("inputs", "plant.D")
+    D_mm, v_mm = ca.SX.sym("D_mm"), ca.SX.sym("v_mm")
+    ode = ca.vertcat(ca.substitute(plant.ode, plant.u[iD], 1e-3 * D_mm), v_mm,
+                     wn ** 2 * (1e3 * plant.u[iD] - D_mm) - 2 * zeta * wn * v_mm)
+    t = comp.time_s
+    integ = ca.integrator("arm_native", "cvodes", {"x": ca.vertcat(plant.x, D_mm, v_mm),
+                                                   "u": plant.u, "p": plant.p, "ode": ode},
+                          0.0, 0.01, {"abstol": 1e-10, "reltol": 1e-10})
+    x, p0, out = np.r_[plant.x0(), 1e3 * D0_M, 0.0], plant.p0(), plant.function()
+    iF, nx = plant.index("outputs", "plant.F_c"), plant.x.numel()
+    F_native = []
+    for tk in t:
+        F_native.append(float(out(x[:nx], [1e-3 * x[nx], 0.0, 0.0, 0.026], p0)[1][iF]))
+        x = np.array(integ(x0=x, p=p0, u=[d_of_t(tk), 0.0, 0.0, 0.026])["xf"]).ravel()
+    F_native = np.array(F_native)
+    assert F_native[-1] < 1.75              # the capsule sank out with the arm
+    scale = np.max(np.abs(F_native))
+    np.testing.assert_allclose(comp["tissue.F_n"], F_native, rtol=0, atol=1e-4 * scale)
+    np.testing.assert_allclose(single["plant.F_c"], F_native, rtol=0, atol=1e-4 * scale)
+
+
 def test_sample_and_hold_changes_only_at_its_instants(fmus):
     paths, _ = fmus
     ts = 0.05
