@@ -74,13 +74,17 @@ run:
     assert np.max(np.abs(np.diff(res["loop.D"]) / np.diff(t))) <= 0.030 + 1e-9
 
 
-def _tiny_scenario(path: Path, H_after_m: float) -> Path:
+def _tiny_scenario(path: Path, H_after_m: float | None = None, *, H_input: str | None = None,
+                   tick_s: float = 0.005, loop_extra: str = "") -> Path:
+    """A short closed-loop scenario on Plant.fmu: the wall ramps from 26 mm to ``H_after_m``
+    over 0.1-0.3 s (or ``H_input``, a YAML input spec), explicit controller gains."""
     fmu = ROOT / "fmus" / "Plant.fmu"
+    H = H_input or f"{{table: {{time_s: [0.0, 0.1, 0.3], value: [0.026, 0.026, {H_after_m}]}}}}"
     path.write_text(f"""
 system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
 fmus: {{plant: {fmu}}}
 inputs:
-  plant.H: {{table: {{time_s: [0.0, 0.1, 0.3], value: [0.026, 0.026, {H_after_m}]}}}}
+  plant.H: {H}
 blocks:
   - class: lapcam.pipeline.controller:ForceSensor
     name: force_sensor
@@ -88,7 +92,8 @@ blocks:
     seed: 1
   - class: lapcam.pipeline.controller:ForceControlLoop
     name: loop
-    tick_s: 0.005
+    tick_s: {tick_s}
+    {loop_extra}
     controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
                   h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
 run:
@@ -151,26 +156,10 @@ def test_continuous_motion_matches_a_finely_held_arm(tmp_path):
         pytest.skip("fmus/Plant.fmu not built (make fmus)")
     results = {}
     for continuous in (True, False):
-        path = tmp_path / f"step_{continuous}.yaml"
-        path.write_text(f"""
-system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
-fmus: {{plant: {fmu}}}
-inputs:
-  plant.H: {{step: {{time_s: 0.05, before: 0.026, after: 0.036}}}}
-blocks:
-  - class: lapcam.pipeline.controller:ForceSensor
-    name: force_sensor
-    force_input: plant.F_c
-    seed: 1
-  - class: lapcam.pipeline.controller:ForceControlLoop
-    name: loop
-    tick_s: 0.001
-    continuous_motion: {str(continuous).lower()}
-    controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
-                  h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
-run:
-  stop_time_s: 0.3
-""")
+        path = _tiny_scenario(tmp_path / f"step_{continuous}.yaml",
+                              H_input="{step: {time_s: 0.05, before: 0.026, after: 0.036}}",
+                              tick_s=0.001,
+                              loop_extra=f"continuous_motion: {str(continuous).lower()}")
         results[continuous] = run_scenario(path, "closed", CONFIG)
     (cont, row_c), (held, row_h) = results[True], results[False]
     assert np.max(np.abs(cont["plant.F_c"] - held["plant.F_c"])) < 0.01
