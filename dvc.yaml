@@ -112,6 +112,7 @@ stages:
       - pipeline/cosim.py
       - pipeline/cosim_engine.py
       - pipeline/cosim_linalg.py
+      - pipeline/cosim_native.py
       - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
       - pipeline/errors.py
@@ -172,6 +173,7 @@ stages:
       - pipeline/cosim.py
       - pipeline/cosim_engine.py
       - pipeline/cosim_linalg.py
+      - pipeline/cosim_native.py
       - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
       - pipeline/errors.py
