@@ -303,6 +303,17 @@ def _rest_solvers(plant: ComponentModel, tissue: ComponentModel) -> tuple:
 _REST_SOLVERS = SymbolicCache()
 
 
+def static_bed_force_N(plant: ComponentModel, tissue: ComponentModel, delta_m: float,
+                       p_tissue=None) -> float:
+    """Static normal force F_n [N] of the plant's (discretised) bed at indentation delta: the
+    tissue ODE solved for its steady state at v = omega = 0, the solve :func:`rest_state`
+    makes (the same shared rootfinder). ``p_tissue`` defaults to the tissue's start values."""
+    bed, normal_force, _, _ = _rest_solvers(plant, tissue)
+    pt = tissue.p0() if p_tissue is None else np.asarray(p_tissue, dtype=float)
+    x = bed(np.zeros(tissue.x.numel()), np.r_[delta_m, pt])
+    return float(normal_force(x, delta_m, pt))
+
+
 def build_plant(params: PlantParams | None = None) -> ComponentModel:
     """The "Plant" model from the capsule, tissue and magnet builders (module docstring)."""
     params = PlantParams() if params is None else params

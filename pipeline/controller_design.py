@@ -84,7 +84,8 @@ from scipy.optimize import brentq
 from lapcam.models.base import ComponentModel, SymbolicCache, simulate
 from lapcam.models.magnet import build_magnet
 from lapcam.models.parameters import VoigtChain, table1
-from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue, rest_state
+from lapcam.models.plant import (PlantParams, build_plant, default_plant_tissue, rest_state,
+                                 static_bed_force_N)
 from lapcam.models.tissue import build_tissue
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.files import atomic_write, write_metrics_json
@@ -279,20 +280,8 @@ class PlantCase:
     def bed_force_N(self, delta_m: float) -> float:
         """Static normal force F_n [N] of the plant's own (discretised) bed at indentation delta:
         the tissue model's ODE solved for its steady state at v = omega = 0 (Newton, the same
-        solve ``rest_state`` makes), its F_n output. The rootfinder is built once per case."""
-        if getattr(self, "_bed", None) is None:
-            t = self.tissue
-            i_delta = t.index("inputs", "tissue.delta")
-            d = ca.SX.sym("delta")
-            ut = ca.SX.zeros(t.u.numel())
-            ut[i_delta] = d
-            xdot, y = t.function()(t.x, ut, ca.DM(t.p0()))
-            solver = ca.rootfinder("design_bed", "newton", ca.Function("bed", [t.x, d], [xdot]),
-                                   {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
-            F_n = ca.Function("F_n", [t.x, d], [y[t.index("outputs", "tissue.F_n")]])
-            x0 = np.zeros(t.x.numel())
-            self._bed = lambda delta: float(F_n(solver(x0, delta), delta))
-        return self._bed(delta_m)
+        solve ``rest_state`` makes, with its shared rootfinder), its F_n output."""
+        return static_bed_force_N(self.plant, self.tissue, delta_m)
 
     def gap_for_force_m(self, F_target_N: float, H_m: float) -> tuple[float, float, float]:
         """The rest state's gap for a contact force, exactly and with no range limit:
