@@ -42,7 +42,7 @@ from pathlib import Path
 import casadi as ca
 
 from lapcam.fmus import model_description as md
-from lapcam.fmus.wrapper import patch_wrapper, strip_adjoint
+from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoint
 from lapcam.models.base import ComponentModel
 from lapcam.models.parameters import VoigtChain, chain_for_load, read_fitted_parameters, table1
 from lapcam.pipeline.config import load_section
@@ -106,14 +106,19 @@ def build_dae(model: ComponentModel) -> ca.DaeBuilder:
 _OPTIMISE_BELOW_BYTES = 2_000_000
 
 
-def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path) -> None:
+def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
+             optimised_bytes: int | None = None) -> None:
+    """``optimised_bytes``: the size of the code that is compiled with optimisation (default:
+    all of ``sources``; less when a section is marked unoptimised, the adjoint)."""
     compiler = os.environ.get("CC", "gcc")
     if shutil.which(compiler) is None:
         raise FmuExportError(f"C compiler {compiler!r} not found (set CC or install gcc)")
     # gcc's time and memory grow faster than linearly with the size of CasADi's straight-line
     # functions: the 1000-state tissue bed's 6 MB source takes about 60 s at -O1 and 15 s at -O0
     # (measured on this project's 2-core machine); large sources are compiled without optimisation.
-    optimisation = "-O1" if sum(s.stat().st_size for s in sources) < _OPTIMISE_BELOW_BYTES else "-O0"
+    if optimised_bytes is None:
+        optimised_bytes = sum(s.stat().st_size for s in sources)
+    optimisation = "-O1" if optimised_bytes < _OPTIMISE_BELOW_BYTES else "-O0"
     command = [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
                *[str(s) for s in sources], "-o", str(library), "-lm"]
     result = subprocess.run(command, cwd=cwd, capture_output=True, text=True)
@@ -129,7 +134,9 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
 
     ``adjoint_derivatives=False`` leaves CasADi's adjoint derivative code out (see
     :func:`lapcam.fmus.wrapper.strip_adjoint`: it dominates the compile time of large models);
-    forward directional derivatives are always included.
+    ``True`` keeps it, compiled without optimisation
+    (:func:`lapcam.fmus.wrapper.adjoint_unoptimised`); forward directional derivatives are
+    always included.
 
     Raises :class:`FmuExportError` when generation, compilation or FMPy's validation of the
     result fails; nothing is written to ``out_dir`` then.
@@ -156,14 +163,20 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         wrap, model_c = build / f"{name}_wrap.c", build / f"{name}.c"
         wrapper_text = patch_wrapper(wrap.read_text(), name, md.variable_table(root),
                                      root.get("instantiationToken"))
-        if not adjoint_derivatives:
-            model_text, wrapper_text = strip_adjoint(model_c.read_text(), wrapper_text, name)
-            model_c.write_text(model_text)
+        model_text, unoptimised = model_c.read_text(), 0
+        if adjoint_derivatives:
+            model_text, unoptimised = adjoint_unoptimised(model_text, name)
+            root.find("ModelExchange").set("providesAdjointDerivatives", "true")
+        else:
+            model_text, wrapper_text = strip_adjoint(model_text, wrapper_text, name)
             root.find("ModelExchange").set("providesAdjointDerivatives", "false")
+        model_c.write_text(model_text)
         wrap.write_text(wrapper_text)
+        # the code compiled with optimisation: all but the unoptimised adjoint section
+        optimised = len(model_text.encode()) + len(wrapper_text.encode()) - unoptimised
         (build / "modelDescription.xml").write_text(md.to_text(root))
         library = build / f"{name}{suffix}"
-        _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build)
+        _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build, optimised)
 
         staged = Path(tmp) / f"{name}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
@@ -214,6 +227,15 @@ COMPONENTS = (
     # the Plant's tissue bed as its own FMU, for the co-simulation master (issue 4)
     ("PlantTissue", "lapcam.models.plant_tissue", "build_plant_tissue"),
 )
+
+
+#: FMUs exported with adjoint derivatives (the others without: see :func:`export_fmu`): the
+#: plant's tissue beds, whose force outputs (and the Plant's capsule rows) depend on every cell,
+#: so that the co-simulation master takes those Jacobian rows with one adjoint call each
+#: instead of one forward call per state (issue 4). Not the Tissue FMU of the interaction
+#: experiments: with its 1088 states the adjoint took 114 s and 10 GB to build (measured),
+#: against 24 s for PlantTissue.
+ADJOINT_FMUS = frozenset({"Plant", "PlantTissue"})
 
 
 #: Fields of a builder's parameter dataclass that one FMU sets away from the defaults (FMU name
@@ -310,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
     for name, model in build_components(chain).items():
         started = time.perf_counter()
         try:
-            path = export_fmu(model, args.out)
+            path = export_fmu(model, args.out, adjoint_derivatives=name in ADJOINT_FMUS)
         except LapcamError:
             raise
         except Exception as exc:  # CasADi or the compiler failed in an unexpected way

@@ -17,7 +17,13 @@ What they add to the generated wrapper:
   code returns 1 for every state);
 * defect (f): ``fmi3GetEventIndicators`` returns ``fmi3OK`` when there are no event indicators
   (the generated code returns ``fmi3Fatal``, which stops FMPy's Euler solver);
-* ``fmi3InstantiateModelExchange`` checks the instantiation token.
+* ``fmi3InstantiateModelExchange`` checks the instantiation token;
+* defect (g): ``fmi3GetDirectionalDerivative`` and ``fmi3GetAdjointDerivative`` clear the whole
+  derivative buffer after each call. The generated code writes the sensitivities of *every*
+  derivative and output (forward) or of every state, input and parameter (adjoint) into that
+  buffer and clears only the requested ones; the next call of the other kind reads the rest
+  as seeds, so a forward call with a subset of unknowns followed by an adjoint call (or the
+  reverse) returned wrong derivatives.
 """
 
 from __future__ import annotations
@@ -233,7 +239,48 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
                          "#else\n  // lapcam: no event indicators, nothing to do\n"
                          "  (void)instance;\n  (void)eventIndicators;\n  (void)nEventIndicators;\n"
                          "  return fmi3OK;\n#endif\n", "event indicators")
+
+    # defect (g): stale sensitivities in the derivative buffer (module docstring)
+    for api in ("fmi3GetDirectionalDerivative", "fmi3GetAdjointDerivative"):
+        start = _function_start(text, f"fmi3Status {api}(")
+        text = _replace_once(text, "  // Clear derivative seeds\n",
+                             "  // lapcam: every sensitivity the evaluation left, not only the "
+                             "requested ones\n  memset(m->d, 0, sizeof(m->d));\n"
+                             "  // Clear derivative seeds\n", api, start)
     return text
+
+
+def _adjoint_section(model_c: str, name: str) -> tuple[int, int]:
+    """(begin, end) of the adjoint code (``adj1_<name>`` and its helpers) in ``<name>.c``: from
+    the end of the fwd1_<name> API to the closing extern "C"."""
+    anchor = model_c.find(f"CASADI_SYMBOL_EXPORT int fwd1_{name}_work_bytes(")
+    begin = model_c.find("\n}\n", anchor) + 3 if anchor >= 0 else -1
+    end = model_c.rfind('\n#ifdef __cplusplus\n} /* extern "C" */')
+    if anchor < 0 or end < begin:
+        raise FmuExportError(f"locating the adjoint in {name}.c: generated layout not recognised")
+    removed, kept = model_c[begin:end], model_c[:begin] + model_c[end:]
+    kept_code = "\n".join(line for line in kept.splitlines() if not line.startswith("#define "))
+    defined = set(re.findall(r"static int (casadi_f[0-9]+)\(", removed))
+    if (f"adj1_{name}(" not in removed or f"fwd1_{name}" in removed or f"adj1_{name}" in kept
+            or any(re.search(rf"\b{f}\b", kept_code) for f in defined)):
+        raise FmuExportError(f"locating the adjoint in {name}.c: adjoint code is not a "
+                             f"separate section of the generated file")
+    return begin, end
+
+
+def adjoint_unoptimised(model_c: str, name: str) -> tuple[str, int]:
+    """``<name>.c`` with its adjoint section compiled without optimisation, and the size of
+    that section in bytes (GCC's
+    ``optimize`` pragma; clang ignores it and optimises everything): the adjoint is about as
+    large as the model and its forward derivatives together, and gcc's optimisation time
+    grows faster than linearly with such straight-line code (PlantTissue: 36 s at -O1 for
+    everything, 15 s with the adjoint at -O0, 8 s without it). The adjoint is used for a few
+    rows of the master's Jacobian (dense output rows: one call per row instead of one forward
+    call per state), so its speed matters little."""
+    begin, end = _adjoint_section(model_c, name)
+    return (model_c[:begin] + "\n#pragma GCC push_options\n#pragma GCC optimize (\"O0\")\n"
+            + model_c[begin:end] + "\n#pragma GCC pop_options\n" + model_c[end:],
+            len(model_c[begin:end].encode()))
 
 
 def strip_adjoint(model_c: str, wrapper_c: str, name: str) -> tuple[str, str]:
@@ -245,19 +292,7 @@ def strip_adjoint(model_c: str, wrapper_c: str, name: str) -> tuple[str, str]:
     ``providesAdjointDerivatives="false"`` and ``fmi3GetAdjointDerivative`` returns ``fmi3Error``
     with a log message; forward directional derivatives are kept.
     """
-    # the adjoint section runs from the end of the fwd1_<name> API to the closing extern "C"
-    anchor = model_c.find(f"CASADI_SYMBOL_EXPORT int fwd1_{name}_work_bytes(")
-    begin = model_c.find("\n}\n", anchor) + 3 if anchor >= 0 else -1
-    end = model_c.rfind('\n#ifdef __cplusplus\n} /* extern "C" */')
-    if anchor < 0 or end < begin:
-        raise FmuExportError(f"stripping the adjoint from {name}.c: generated layout not recognised")
-    removed, kept = model_c[begin:end], model_c[:begin] + model_c[end:]
-    kept_code = "\n".join(line for line in kept.splitlines() if not line.startswith("#define "))
-    defined = set(re.findall(r"static int (casadi_f[0-9]+)\(", removed))
-    if (f"adj1_{name}(" not in removed or f"fwd1_{name}" in removed or f"adj1_{name}" in kept
-            or any(re.search(rf"\b{f}\b", kept_code) for f in defined)):
-        raise FmuExportError(f"stripping the adjoint from {name}.c: adjoint code is not a "
-                             f"separate section of the generated file")
+    begin, end = _adjoint_section(model_c, name)
     model_c = model_c[:begin] + "\n/* lapcam.fmus.wrapper: adjoint derivatives removed */\n" + model_c[end:]
     start = _function_start(wrapper_c, "int evaluate_adjoint(casadi_fmi_memory* m) {")
     stop = wrapper_c.index("\n}\n", start) + 3

@@ -91,6 +91,9 @@ class FmuInstance:
         self._get = fn["fmi3GetFloat64"]
         self._set = fn["fmi3SetFloat64"]
         self._dd = fn.get("fmi3GetDirectionalDerivative")
+        # adjoint derivatives: a Jacobian row in one call (the master's dense output rows)
+        self._adj = (fn.get("fmi3GetAdjointDerivative")
+                     if md.modelExchange.providesAdjointDerivatives else None)
         self._completed = fn["fmi3CompletedIntegratorStep"]
         self.variables = {v.name: v for v in md.modelVariables}
         self.states = [d.variable.derivative for d in md.derivatives]
@@ -632,30 +635,37 @@ class Master:
             return None
         from lapcam.pipeline import cosim_solver as cs
         n = y.shape[0]
-        if nat.get("coef") is None:
-            nat["coef"] = np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
-                                          [cs.MU_REAL, cs.MU_COMPLEX.real,
-                                           cs.MU_COMPLEX.imag]])
-            nat["work"] = np.zeros(14 * n)
-            nat["out"] = np.zeros(4)
-        timed = self._timed()
-        ext_slots = np.array([slot for slot, _ in timed] or [0], dtype=np.int32)
+        buf = nat.get("newton")
+        if buf is None:
+            # persistent arrays and their addresses: taking ``.ctypes.data`` costs ~1 us per
+            # array and call, copying 390 values into a kept buffer a quarter of that
+            buf = dict(coef=np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
+                                            [cs.MU_REAL, cs.MU_COMPLEX.real,
+                                             cs.MU_COMPLEX.imag]]),
+                       work=np.zeros(14 * n), out=np.zeros(4), y=np.zeros(n),
+                       Z0=np.zeros((3, n)), scale=np.zeros(n), Z=np.zeros((3, n)), C=cs.C)
+            buf["ptr"] = {k: v.ctypes.data for k, v in buf.items() if isinstance(v, np.ndarray)}
+            nat["newton"] = buf
+        ptr = buf["ptr"]
+        timed, ext_slots = self._stage_signals()
         if timed:
-            t_left, ch = self._t_left, h * cs.C
-            ext = np.array([[fn(min(t + c, t_left)) for _, fn in timed] for c in ch])
+            t_left = self._t_left
+            ext = np.array([[fn(min(t + c * h, t_left)) for _, fn in timed] for c in buf["C"]])
+            ext_ptr = ext.ctypes.data
         else:
-            ext = nat["out"]
-        if not (y.flags.c_contiguous and Z0.flags.c_contiguous and scale.flags.c_contiguous):
-            y, Z0, scale = (np.ascontiguousarray(a, dtype=float) for a in (y, Z0, scale))
-        Z = np.empty_like(Z0)
-        out = nat["out"]
+            ext_ptr = ptr["out"]
+        np.copyto(buf["y"], y)
+        np.copyto(buf["Z0"], Z0)
+        np.copyto(buf["scale"], scale)
+        out = buf["out"]
         self._memo = None   # the FMUs are left at a trial state
         status = nat["lib"].lc_newton(
             nat["fmus"].ref, nat["rhs"][1], LU_real.b.ref, LU_real.ref, LU_complex.ref, n,
-            t, y.ctypes.data, h, Z0.ctypes.data, scale.ctypes.data, nat["coef"].ctypes.data,
-            ext_slots.ctypes.data, len(timed), ext.ctypes.data,
-            nat["sig"], nat["work"].ctypes.data, newton_tol, faccon, maxiter, giveup_rate,
-            Z.ctypes.data, out.ctypes.data)
+            t, ptr["y"], h, ptr["Z0"], ptr["scale"], ptr["coef"],
+            ext_slots[1], len(timed), ext_ptr,
+            nat["sig"], ptr["work"], newton_tol, faccon, maxiter, giveup_rate,
+            ptr["Z"], ptr["out"])
+        Z = buf["Z"].copy()
         n_iter, rate, faccon, evals = int(out[0]), float(out[1]), float(out[2]), int(out[3])
         self.n_rhs += evals
         rate = None if math.isnan(rate) else rate
@@ -678,38 +688,41 @@ class Master:
 
     def _native_eval(self, t: float, x: np.ndarray, extra: bool) -> None:
         """Signals and derivatives at (t, x) in one C call. A repeated evaluation at the same
-        point (same t, state and external input values, block outputs unchanged: an
-        instant's events after the step that ended there, its record, the solver's restart)
-        is skipped, or only the extra reads are made: ``self._memo`` holds (t, extra,
-        external values) and ``xbuf`` the state of the last evaluation; whoever changes
-        ``sig`` or the FMUs otherwise sets ``_memo`` to None."""
+        point (same t, state and left-limit time, block outputs unchanged: an instant's
+        events after the step that ended there, its record, the solver's restart) is
+        skipped, or only the extra reads are made: ``self._memo`` holds (t, extra, te) and
+        ``xbuf`` the state of the last evaluation (the timed signals are functions of te,
+        and their set changes only at events, which set ``_memo`` to None, as does whoever
+        changes ``sig`` or the FMUs otherwise). Without ``extra`` only the timed signals the
+        derivatives read are evaluated (:meth:`_stage_signals`)."""
         nat = self._native
         lib, nf = nat["lib"], nat["fmus"]
         te = min(t, self._t_left)  # left limit at the end of an integration interval
-        timed = self._timed()
-        ext = tuple(fn(te) for _, fn in timed)
+        sig = self.sig
         memo = self._memo
-        if memo is not None and memo[0] == t and memo[2] == ext \
+        if memo is not None and memo[0] == t and memo[2] == te \
                 and np.array_equal(self.xbuf, x):
-            if extra and not memo[1] and self.extra_ops:
-                status = lib.lc_run_ops(nf.ref, nat["extra"][1], nat["sig"])
-                if status:
-                    self._memo = None
-                    nf.raise_error(status, t)
-                self._memo = (t, True, ext)
+            if extra and not memo[1]:
+                for slot, fn in self._timed():   # the signals the derivatives do not read
+                    sig[slot] = fn(te)
+                if self.extra_ops:
+                    status = lib.lc_run_ops(nf.ref, nat["extra"][1], nat["sig"])
+                    if status:
+                        self._memo = None
+                        nf.raise_error(status, t)
+                self._memo = (t, True, te)
             return
         self._memo = None
         np.copyto(self.xbuf, x)
-        sig = self.sig
-        for (slot, _), value in zip(timed, ext):
-            sig[slot] = value
+        for slot, fn in (self._timed() if extra else self._stage_signals()[0]):
+            sig[slot] = fn(te)
         # the derivatives always: the FMUs evaluated their model for the outputs already
         status = lib.lc_rhs(nf.ref, nat["rhs"][1], t, nat["x"], nat["sig"], nat["dx"])
         if status == 0 and extra and self.extra_ops:
             status = lib.lc_run_ops(nf.ref, nat["extra"][1], nat["sig"])
         if status:
             nf.raise_error(status, t)
-        self._memo = (t, extra, ext)
+        self._memo = (t, extra, te)
 
     def _timed(self) -> list:
         """(slot, function of time) of the external inputs and of the block outputs that are
@@ -718,6 +731,42 @@ class Master:
         if not self.trajectories:
             return self.external
         return self.external + list(self.trajectories.items())
+
+    def _stage_signals(self) -> tuple[list, tuple]:
+        """The timed signals evaluated at each solver stage, and (int32 array of their slots,
+        its address): those the RHS plan reads (a recorded block output that drives no FMU
+        input is evaluated only at output points and events), less those constant over
+        the current integration interval (:meth:`_begin_interval`). Cached until the
+        trajectories or the interval change."""
+        cached = self._stage_cache
+        if cached is None:
+            timed = [(slot, fn) for slot, fn in self._timed()
+                     if slot in self.rhs_slots and slot not in self._interval_constant]
+            slots = np.array([slot for slot, _ in timed] or [0], dtype=np.int32)
+            cached = self._stage_cache = (timed, (slots, slots.ctypes.data))
+        return cached
+
+    def _begin_interval(self, t0: float, t_end: float) -> None:
+        """Before integrating [t0, t_end] (no instant inside): the external functions are
+        taken as left limits at t_end (a step exactly at t_end belongs to the next interval,
+        as the blocks' outputs do), and those that are constant between their breakpoints
+        (``piecewise_constant``: steps, constants) are set once instead of at every stage."""
+        self._t_left = np.nextafter(t_end, -np.inf)
+        mid = 0.5 * (t0 + t_end)
+        self._interval_constant = set()
+        for slot, fn in self._timed():
+            if getattr(fn, "piecewise_constant", False):
+                value = fn(mid)
+                if value != self.sig[slot]:
+                    self._memo = None
+                self.sig[slot] = value
+                self._interval_constant.add(slot)
+        self._stage_cache = None
+
+    def _end_interval(self) -> None:
+        self._t_left = np.inf
+        self._interval_constant = set()
+        self._stage_cache = None
 
     def _set_states(self, t: float, x: np.ndarray) -> None:
         self._memo = None
@@ -807,7 +856,14 @@ class Master:
                         y_idx=[y_index[y] for y in ys], knowns=knowns,
                         unknowns=_vr_array(unknowns), n_unknowns=len(unknowns))
             part.update(self._coloring(f, knowns, ys))
+            part["known_array"] = _vr_array(knowns)
             self.jac_parts.append(part)
+        # A partial refresh keeps the output rows' state columns, saving one forward call per
+        # state of an FMU without adjoints; it converges worse than a full J (stale coupling:
+        # measured 47 vs 40 Jacobians, 54 vs 36 rejected steps on components_arm.yaml), so it
+        # is used only where that saving is large (a tissue bed, not a 6-state capsule).
+        self.partial_jacobian_useful = any(p.get("n_out") and p["fmu"]._adj is None
+                                           and p["n"] > 32 for p in self.jac_parts)
         if any(p["fmu"]._dd is None and (p["n"] or p["u_idx"]) for p in self.jac_parts):
             missing = [p["fmu"].name for p in self.jac_parts if p["fmu"]._dd is None]
             raise ParameterError(f"FMU instances {missing} provide no directional derivatives")
@@ -835,7 +891,19 @@ class Master:
             inp = cols >= n
             B[a + rows[inp], np.asarray(p["u_idx"])[cols[inp] - n]] = v[inp]
         ny = p["n_out"]
-        if ny:
+        if ny and f._adj is not None:
+            # the output rows (dense in the states) with one adjoint call each
+            nk = len(p["knowns"])
+            rows_out = np.zeros((ny, nk))
+            base = rows_out.ctypes.data
+            for r in range(ny):
+                known[0] = p["out_unknowns"][r]
+                status = f._adj(c, known, 1, p["known_array"], nk, seed, 1,
+                                ctypes.cast(base + 8 * r * nk, _DBL), nk)
+                if status > 1:
+                    f.check(status, "fmi3GetAdjointDerivative", t)
+            out = rows_out.T
+        elif ny:
             # the output rows (dense in the states: one call per known) are the costly part;
             # a partial refresh (keep_outputs) recomputes only their input columns (D)
             cached = p.get("out_cache") if keep_outputs else None
@@ -850,6 +918,7 @@ class Master:
                 if status > 1:
                     f.check(status, "fmi3GetDirectionalDerivative", t)
             p["out_cache"] = out
+        if ny:
             n_y, dense = p["n_y"], p["dense_rows"]
             if n_y:
                 C[np.ix_(p["y_idx"], np.arange(a, a + n))] = out[:n, :n_y].T
@@ -1062,6 +1131,7 @@ class Master:
         self.J, self.J_time = None, -math.inf
         self._solver = self._radau = None
         self._t_left, self._tiny = np.inf, 0
+        self._interval_constant, self._stage_cache = set(), None
         units = {name: self._unit(name) for name in record}
 
         n_out = int(math.floor(stop / dt_out + 1e-9)) + 1
@@ -1100,6 +1170,7 @@ class Master:
                         value = value(t)
                     else:
                         self.trajectories.pop(s, None)
+                    self._stage_cache = None
                     value = float(value)
                     if not math.isfinite(value):
                         raise CosimError(f"block {b.name!r} output {name!r} = {value} at "
@@ -1166,9 +1237,7 @@ class Master:
     def _integrate(self, t0, x0, t_end, atol, h_last, t_out, k_out, data, rec_slots):
         """BDF from t0 to t_end (no input discontinuity inside); records output points."""
         self._fresh = 0  # a fresh solver (restart) at every sample instant: the inputs jump
-        # inside [t0, t_end] external functions are evaluated at t < t_end: a step exactly at
-        # t_end (an instant) belongs to the next interval, as the blocks' outputs do
-        self._t_left = np.nextafter(t_end, -np.inf)
+        self._begin_interval(t0, t_end)
 
         def jac(t, x):
             # A solver restart gets the last Jacobian; a repeated request (Newton
@@ -1216,7 +1285,7 @@ class Master:
                         self._signals(tk, dense(tk), extra=True)
                         data[k_out] = self.sig[rec_slots]
                     k_out += 1
-        self._t_left = np.inf
+        self._end_interval()
         h = solver.step_size if solver.step_size else h_last
         return solver.y.copy(), t_end, h
 
@@ -1225,7 +1294,7 @@ class Master:
         One solver for the whole run: step size, Jacobian and LUs carry over the instants."""
         from lapcam.pipeline.cosim_linalg import BorderedBanded
         from lapcam.pipeline.cosim_solver import Radau5
-        self._t_left = np.nextafter(t_end, -np.inf)  # left limits at the end (see _integrate)
+        self._begin_interval(t0, t_end)
         if self._radau is None:
             # Radau's error estimate is filtered through (I - h gamma J)^-1: it discounts
             # errors in the stiff modes, and the contact penalty layer turns those into force
@@ -1239,7 +1308,9 @@ class Master:
             def linear(J):
                 return BorderedBanded(J, orderings=orderings)
             self._radau = Radau5(self.rhs, self.jacobian, linear, f * self.rtol,
-                                 f * atol, jac_partial=self.jacobian_partial,
+                                 f * atol, jac_partial=(self.jacobian_partial
+                                                        if self.partial_jacobian_useful
+                                                        else None),
                                  newton=self.newton if self._native is not None else None)
         solver = self._radau
         solver.restart(t0, x0)
@@ -1268,7 +1339,7 @@ class Master:
                 data[k] = self.sig[rec_slots]
             k += 1
         solver.advance(t_end, on_step)
-        self._t_left = np.inf
+        self._end_interval()
         return solver.y.copy(), t_end
 
     def _banded_lu(self, A):

@@ -88,10 +88,12 @@ def _merged(path: Path, seen=()) -> tuple[dict, Path]:
 
 class TimeFunction:
     """``f(t)`` with the times of its kinks and jumps (``breakpoints_s``): the master restarts
-    its solver there, as at a block's sample instant."""
+    its solver there, as at a block's sample instant. ``piecewise_constant``: constant between
+    breakpoints (a step, a constant), so the master sets it once per integration interval."""
 
-    def __init__(self, fn, breakpoints_s=(), text=""):
+    def __init__(self, fn, breakpoints_s=(), text="", piecewise_constant=False):
         self.fn, self.breakpoints_s, self.text = fn, tuple(breakpoints_s), text
+        self.piecewise_constant = bool(piecewise_constant)
 
     def __call__(self, t):
         return self.fn(t)
@@ -104,14 +106,15 @@ def time_function(spec, where: str):
     """A function of time from a YAML value: number, {step}, {ramp}, {table}."""
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
         value = float(spec)
-        return lambda t: value
+        return TimeFunction(lambda t: value, (), str(spec), piecewise_constant=True)
     if isinstance(spec, dict) and len(spec) == 1:
         (kind, p), = spec.items()
         p = p or {}
         try:
             if kind == "step":
                 t_s, before, after = float(p["time_s"]), float(p["before"]), float(p["after"])
-                return TimeFunction(lambda t: before if t < t_s else after, (t_s,), str(spec))
+                return TimeFunction(lambda t: before if t < t_s else after, (t_s,), str(spec),
+                                    piecewise_constant=True)
             if kind == "ramp":
                 start, slope = float(p.get("start_s", 0.0)), float(p["slope_per_s"])
                 initial = float(p.get("initial", 0.0))

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from lapcam.fmus.export import export_fmu, tissue_chain
+from lapcam.fmus.export import export_fmu, tissue_chain, with_chain
 from lapcam.models.base import simulate
 from lapcam.models.capsule import build_capsule
 from lapcam.models.magnet import MagnetParams, build_magnet
@@ -32,8 +32,9 @@ def fmus(tmp_path_factory):
     out = tmp_path_factory.mktemp("fmus")
     chain = tissue_chain(None, 2.0)
     plant = build_plant(PlantParams(tissue=default_plant_tissue()))
-    paths = {"Plant": export_fmu(plant, out),
-             "PlantTissue": export_fmu(build_plant_tissue(chain), out),
+    # with adjoint derivatives, as the pipeline exports them (fmus/export.py ADJOINT_FMUS)
+    paths = {"Plant": export_fmu(plant, out, adjoint_derivatives=True),
+             "PlantTissue": export_fmu(build_plant_tissue(chain), out, adjoint_derivatives=True),
              "Capsule": export_fmu(build_capsule(), out),
              "Magnet": export_fmu(build_magnet(), out)}
     return paths, plant
@@ -81,6 +82,68 @@ def test_components_equal_plant_fmu_and_native(fmus):
         np.testing.assert_allclose(comp[ours], single[theirs], rtol=0, atol=1e-4 * scale)
         np.testing.assert_allclose(comp[ours], native[theirs], rtol=0, atol=1e-4 * scale)
         np.testing.assert_allclose(single[theirs], native[theirs], rtol=0, atol=1e-4 * scale)
+
+
+@pytest.mark.parametrize("system", ["components", "plant"])
+@pytest.mark.parametrize("output_rows", ["adjoint", "forward"])
+def test_master_jacobian_equals_casadi_jacobian_of_the_composed_plant(fmus, system, output_rows):
+    """The master's Jacobian from the FMUs' derivatives (connections eliminated: J = A +
+    B (I - L D)^-1 L C; the dense output rows, and the Plant FMU's capsule rows, by one adjoint
+    call per row, or by one forward call per state when the FMU offers no adjoint) equals
+    CasADi's symbolic Jacobian of the composed Plant model at the same state, in contact after
+    the gap step. Tolerance 1e-10 of the largest entry: exact derivatives on both sides,
+    rounding through the elimination's solve, entries below 1e-12 of the largest dropped."""
+    import casadi as ca
+    from lapcam.pipeline.cosim_engine import Master
+    paths, plant = fmus
+    sys_ = component_system(paths) if system == "components" else \
+        System(fmus={"plant": paths["Plant"]}, inputs={"plant.D": d_of_t})
+    master = Master(sys_, rtol=1e-6)
+    try:
+        master.simulate(0.15, 0.01, None, False)
+        t, x = master._radau.t, master._radau.y.copy()
+        if output_rows == "forward":
+            for part in master.jac_parts:
+                part["fmu"]._adj = None
+        assert any(p["fmu"]._adj is not None for p in master.jac_parts) == (output_rows == "adjoint")
+        J = master.jacobian(t, x).toarray()
+        names = [v.name for f, _, _ in master.layout for v in f.states]
+    finally:
+        master.close()
+    if system == "components":
+        # the composed model of the same pieces: PlantTissue's chain from tissue_chain, whose
+        # elements 2 and 3 come in the other order than in default_plant_tissue (the same
+        # chain in series, so the trajectories agree, but the u2/u3 states swap)
+        plant = build_plant(with_chain(PlantParams(tissue=default_plant_tissue()),
+                                       tissue_chain(None, 2.0)))
+    order = [names.index(v.name) for v in plant.states]   # master state index per plant state
+    J_ref = np.array(ca.Function("J", [plant.x, plant.u, plant.p],
+                                 [ca.jacobian(plant.ode, plant.x)])(
+        x[order], np.array([d_of_t(t), 0.0, 0.0, 0.026]), plant.p0()))
+    big = np.max(np.abs(J_ref))
+    np.testing.assert_allclose(J[np.ix_(order, order)], J_ref, rtol=0, atol=1e-10 * big)
+
+
+def test_a_step_input_set_once_per_interval_equals_one_evaluated_at_every_stage(fmus):
+    """Inputs constant between their breakpoints (YAML steps and constants) are set once per
+    integration interval instead of at every solver stage: the same numbers, bit for bit,
+    as the same step given as an opaque function of time (evaluated at every stage)."""
+    from lapcam.pipeline.cosim_yaml import TimeFunction, time_function
+    paths, _ = fmus
+    step = time_function({"step": {"time_s": D_STEP_S, "before": D0_M, "after": D1_M}},
+                         "stator.D")
+    opaque = TimeFunction(lambda t: step(t), step.breakpoints_s)
+    assert step.piecewise_constant and not opaque.piecewise_constant
+    results = []
+    for fn in (step, opaque):
+        system = component_system(paths)
+        system.inputs["stator.D"] = fn
+        results.append(run(system, 0.3, output_interval_s=0.01, rtol=1e-6,
+                           record=["tissue.F_n", "capsule.delta"], progress=False))
+    once, every = results
+    assert once.stats["steps"] == every.stats["steps"] > 0
+    for name in ("tissue.F_n", "capsule.delta"):
+        np.testing.assert_array_equal(once[name], every[name])
 
 
 class ArmStep:

@@ -5,6 +5,7 @@ Every FMU is exported once per session into a temporary folder (fixture ``export
 """
 
 import contextlib
+import ctypes
 import math
 import subprocess
 import sys
@@ -514,6 +515,65 @@ def test_directional_derivatives_kept_adjoint_refused_with_message(exported, tmp
         with pytest.raises(FMICallException):
             instance.getAdjointDerivative([vr["der(specimen.u1)"]], [vr["specimen.F"]], [1.0])
         assert any(b"no adjoint derivatives" in m for m in messages)
+    finally:
+        instance.freeInstance()
+
+
+def test_adjoint_rows_equal_casadi_jacobian_also_between_forward_calls(models, tmp_path):
+    """An FMU exported with adjoint derivatives (the Plant and PlantTissue FMUs are, for the
+    master's dense Jacobian rows): every row from fmi3GetAdjointDerivative and every column
+    from fmi3GetDirectionalDerivative equals CasADi's symbolic Jacobian of (ode, y) by (x, u),
+    also when the two kinds of call alternate with partial unknown/known lists (defect (g):
+    the generated code left the other sensitivities in its seed buffer, and the next call of
+    the other kind read them as seeds). Tolerance 1e-12 relative: both are exact
+    derivatives, evaluated by different code (generated C vs CasADi's virtual machine)."""
+    model = models["Capsule"]   # 6 states, 6 inputs, 6 outputs: small, with feedthrough
+    fmu = ex.export_fmu(model, tmp_path / "adj", adjoint_derivatives=True)
+    with zipfile.ZipFile(fmu) as archive:
+        me = ET.fromstring(archive.read("modelDescription.xml")).find("ModelExchange")
+    assert me.get("providesAdjointDerivatives") == "true"
+    rng = np.random.default_rng(3)
+    x = model.x0() + 0.1 * rng.standard_normal(model.x.numel()) * np.maximum(
+        np.abs(model.x0()), 1e-3)
+    u = np.array([0.2, 0.5, 1e-4, 1.0, 0.05, 1e-5])[:model.u.numel()]
+    ref = np.array(ca.Function("J", [model.x, model.u, model.p],
+                               [ca.jacobian(ca.vertcat(model.ode, model.y),
+                                            ca.vertcat(model.x, model.u))])(x, u, model.p0()))
+    description = fmpy.read_model_description(str(fmu))
+    vr = {v.name: v.valueReference for v in description.modelVariables}
+    knowns = [vr[v.name] for v in model.states + model.inputs]
+    unknowns = [vr[f"der({v.name})"] for v in model.states] + [vr[v.name] for v in model.outputs]
+    unzipped = fmpy.extract(str(fmu), unzipdir=str(tmp_path / "unzipped"))
+    instance = fmpy.instantiate_fmu(unzipped, description, "ModelExchange")
+    try:
+        instance.enterInitializationMode()
+        instance.exitInitializationMode()
+        instance.setContinuousStates((ctypes.c_double * len(x))(*x), len(x))
+        instance.setFloat64([vr[v.name] for v in model.inputs], list(u))
+        scale = np.max(np.abs(ref))
+
+        def close(got, want):
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * scale)
+
+        def adjoint_row(unknown, over):
+            # nSensitivity given: FMPy 0.3.32's default is len(unknowns), but an adjoint call
+            # returns one value per known (FMI 3.0 spec), so the default buffer overflows
+            return instance.getAdjointDerivative([unknown], over, [1.0], nSensitivity=len(over))
+
+        forward = np.column_stack([instance.getDirectionalDerivative(unknowns, [k], [1.0])
+                                   for k in knowns])
+        adjoint = np.vstack([adjoint_row(w, knowns) for w in unknowns])
+        close(forward, ref)
+        close(adjoint, ref)
+        n_x = len(model.states)
+        for i in range(len(unknowns)):
+            # a forward call for the outputs only, then an adjoint call for one row
+            instance.getDirectionalDerivative(unknowns[n_x:], [knowns[i % len(knowns)]], [1.0])
+            close(adjoint_row(unknowns[i], knowns), ref[i])
+            # an adjoint call over the states only, then a forward call for one column
+            adjoint_row(unknowns[i], knowns[:n_x])
+            j = len(knowns) - 1 - i % len(knowns)
+            close(instance.getDirectionalDerivative(unknowns, [knowns[j]], [1.0]), ref[:, j])
     finally:
         instance.freeInstance()
 
