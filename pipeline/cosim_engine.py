@@ -47,6 +47,28 @@ def _vr_array(vrs) -> ctypes.Array:
     return (c_uint32 * max(len(vrs), 1))(*vrs)
 
 
+def _csr_summed(rows: list, cols: list, vals: list, n: int) -> sp.csr_matrix:
+    """The n x n CSR matrix of coordinate lists, entries at one position summed (a state
+    block's entry and the coupling B G on it), sorted, round-off fill dropped: entries at or
+    below 1e-12 of the largest (exact zeros computed as 1e-20 through the feedthrough solve
+    only cost LU fill; Newton's convergence needs J to ~1e-3, not to 1e-12). Built directly
+    (sort by position, sum runs) instead of through SciPy's COO conversion, which took
+    0.7 ms per Jacobian of the 390-state plant."""
+    if not vals:
+        return sp.csr_matrix((n, n))
+    r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    position = r.astype(np.int64) * n + c
+    order = np.argsort(position, kind="stable")
+    position, v = position[order], v[order]
+    first = np.flatnonzero(np.concatenate(([True], position[1:] != position[:-1])))
+    data, position = np.add.reduceat(v, first), position[first]
+    big = np.max(np.abs(data)) if data.size else 0.0
+    keep = np.abs(data) > 1e-12 * big
+    data, position = data[keep], position[keep]
+    indptr = np.searchsorted(position // n, np.arange(n + 1)).astype(np.int32)
+    return sp.csr_matrix((data, (position % n).astype(np.int32), indptr), shape=(n, n))
+
+
 class FmuInstance:
     """One instantiated model-exchange FMU with fast access to its Float64 variables."""
 
@@ -1076,17 +1098,7 @@ class Master:
                 A_rows.append(rows[r])
                 A_cols.append(ck[c])
                 A_vals.append(block[r, c])
-        # one coordinate list (duplicates summed by the conversion); CSR: the entries come
-        # in row blocks
-        J = sp.csr_matrix((np.concatenate(A_vals) if A_vals else np.zeros(0),
-                           (np.concatenate(A_rows) if A_rows else np.zeros(0, int),
-                            np.concatenate(A_cols) if A_cols else np.zeros(0, int))),
-                          shape=(N, N))
-        # Drop round-off fill (exact zeros computed as 1e-20 through the feedthrough solve):
-        # it only costs LU fill; Newton's convergence needs J to ~1e-3, not to 1e-12.
-        big = np.max(np.abs(J.data)) if J.nnz else 0.0
-        J.data[np.abs(J.data) <= 1e-12 * big] = 0.0
-        J.eliminate_zeros()
+        J = _csr_summed(A_rows, A_cols, A_vals, N)
         self.t_jac += _time.perf_counter() - started
         return J
 

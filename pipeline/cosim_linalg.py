@@ -76,11 +76,16 @@ class BorderedBanded:
 
     def __init__(self, J: sp.spmatrix, max_border: int = 32, orderings: dict | None = None):
         n = J.shape[0]
-        self.J = sp.csc_matrix(J)
+        self.J = J            # for the SuperLU fallback (converted there)
         self.native = False   # the C factorization, set up at the first factor_shifted
         self.n = n
-        Jc = sp.coo_matrix(J)
-        Jc.sum_duplicates()
+        if sp.isspmatrix_csr(J) and J.has_canonical_format:
+            # the master's J: sorted, no duplicates; its COO form is too (row-major order)
+            Jc = J.tocoo()
+            Jc.has_canonical_format = True
+        else:
+            Jc = sp.coo_matrix(J)
+            Jc.sum_duplicates()
         # The ordering of the last J is kept while the new J's entries fit into its band
         # and border (the contact set changes only a few entries): the LU is exact for any
         # ordering whose band holds the entries, and the analysis (RCM) costs more than the
@@ -185,7 +190,7 @@ class BorderedBanded:
         in C (:mod:`lapcam.pipeline.cosim_native`, the same LAPACK routines) when the shim
         is available, else with SciPy's LAPACK wrappers (:class:`_Factor`)."""
         if not self.ok:
-            return _SuperLU(sigma * sp.eye(self.n, format="csc") - self.J)
+            return _SuperLU(sigma * sp.eye(self.n, format="csc") - sp.csc_matrix(self.J))
         if self.native is False:
             from lapcam.pipeline.cosim_native import NativeBand, library
             lib = library()
