@@ -20,7 +20,7 @@ held over each interval) and the stator ramp x_s(t) exact inside each interval, 
 same system as the master's; the arm's rate limit (30 mm/s) is never reached in this scenario
 (the script checks).  Usage:
     .venv/bin/python benchmarks/bench_cosim.py [--stop-time 10] [--rtol 1e-6 [1e-4 ...]]
-        [--native-rtol 1e-6] [--methods radau bdf] [--no-native] [--arm]
+        [--native-rtol 1e-6] [--methods radau bdf] [--no-native] [--arm] [--repeat 5]
 """
 
 import argparse
@@ -117,6 +117,10 @@ def main():
                     help="master's solver(s): radau (default, warm restarts) and/or bdf "
                          "(scipy's BDF restarted cold at every instant, the first version)")
     ap.add_argument("--no-native", action="store_true", help="skip the CasADi-native runs")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per master configuration (after one warm-up run): the fastest "
+                         "is reported with the median, since a shared or virtual machine's "
+                         "speed varies from run to run")
     ap.add_argument("--arm", action="store_true",
                     help="the systems with the robot arm on D (components_arm.yaml, "
                          "plant_arm.yaml) and the native reference with the arm's states")
@@ -132,11 +136,18 @@ def main():
                                      ("master, Plant FMU",
                                       f"experiments/systems/plant{suffix}.yaml", "plant.F_c")):
                 label = f"{label} ({method}, rtol {rtol:g})"
-                r = run_master(path, stop, rtol, method)
-                times[label] = r.stats["wall_time_s"]
+                if args.repeat > 1:
+                    run_master(path, min(stop, 1.0), rtol, method)   # warm-up (compiled kernel)
+                walls = []
+                for _ in range(max(args.repeat, 1)):
+                    r = run_master(path, stop, rtol, method)
+                    walls.append(r.stats["wall_time_s"])
+                times[label] = min(walls)
                 series[label] = np.asarray(r[sig])
                 st = r.stats
-                print(f"{label:40s} {times[label]:8.2f} s wall for {stop:g} s  (steps "
+                spread = (f" (fastest of {len(walls)}, median {np.median(walls):.2f} s)"
+                          if len(walls) > 1 else "")
+                print(f"{label:40s} {times[label]:8.2f} s wall for {stop:g} s{spread}  (steps "
                       f"{st['steps']}, rejected {st['rejected_steps']}, rhs {st['rhs_calls']}, "
                       f"Jacobians {st['jacobians']} taking {st['jacobian_time_s']:.2f} s, LU "
                       f"{st['lu_factorizations']}, restarts {st['restarts']}); final F_c "

@@ -344,6 +344,68 @@ done:
     out[1] = rate; out[2] = faccon; out[3] = evals;
     return status;
 }
+
+/* ---- one step attempt of cosim_solver.Radau5.step: the predictor, the Newton iteration
+   (lc_newton), the embedded error estimate and, when it passes, the derivative at the
+   step's end, in one call.
+   dense: NULL (Newton starts from Z0 = 0) or [t_old, h_old, y_old (n), Q (n x 3, row-major)],
+   the last step's collocation polynomial y(t) = y_old + Q (x, x^2, x^3), x = (t - t_old)/h_old;
+   jump: NULL or n values (after a restart: Z0_i += h C_i jump). EP: E (3) then P (3 x 3).
+   ext_vals: 4 rows of n_ext values: the three stages, then the step's end t_new.
+   work: 19 n doubles. Outputs: Z, y_new = y + Z_3, err_vec = the error estimate
+   (I/(h gamma) - J)^-1 (f + Z^T E / h), ZE = Z^T E / h, Q_new = Z^T P, f_new (only when the
+   error norm is <= 1). out: n_iter, rate, faccon, evaluations, error norm, f_new status
+   (0 evaluated, -1 not attempted, > 0 an FMI call failed). Returns lc_newton's status. */
+int lc_attempt(const Fmus *F, const Ops *O, const Band *b, const Fac *LR, const Fac *LC,
+               int n, double t, const double *y, const double *f, double h, double t_new,
+               const double *dense, const double *jump, const double *atol, double rtol,
+               const double *coef, const double *EP, const int *ext_slots, int n_ext,
+               const double *ext_vals, double *sig, double *work, double newton_tol,
+               double faccon, int maxiter, double giveup_rate, double *Z, double *y_new,
+               double *f_new, double *err_vec, double *ZE, double *Q_new, double *out) {
+    const double *Cc = coef, *E = EP, *P = EP + 3;
+    double *Z0 = work + 14 * n, *scale = work + 17 * n, *tmp = work + 18 * n;
+    if (dense) {
+        double t_old = dense[0], h_old = dense[1];
+        const double *y_old = dense + 2, *Q = dense + 2 + n;
+        for (int i = 0; i < 3; i++) {
+            double x = (t + h * Cc[i] - t_old) / h_old, x2 = x * x, x3 = x2 * x;
+            for (int m = 0; m < n; m++) {
+                double z = y_old[m] + (Q[3 * m] * x + Q[3 * m + 1] * x2 + Q[3 * m + 2] * x3) - y[m];
+                Z0[i * n + m] = jump ? z + h * Cc[i] * jump[m] : z;
+            }
+        }
+    } else {
+        memset(Z0, 0, sizeof(double) * 3 * (size_t)n);
+    }
+    for (int m = 0; m < n; m++) scale[m] = atol[m] + fabs(y[m]) * rtol;
+    int status = lc_newton(F, O, b, LR, LC, n, t, y, h, Z0, scale, coef, ext_slots, n_ext,
+                           ext_vals, sig, work, newton_tol, faccon, maxiter, giveup_rate, Z, out);
+    out[4] = NAN; out[5] = -1;
+    if (status) return status;
+    for (int m = 0; m < n; m++) {
+        double z0 = Z[m], z1 = Z[n + m], z2 = Z[2 * n + m];
+        y_new[m] = y[m] + z2;
+        ZE[m] = (z0 * E[0] + z1 * E[1] + z2 * E[2]) / h;
+        tmp[m] = f[m] + ZE[m];
+        for (int j = 0; j < 3; j++) Q_new[3 * m + j] = z0 * P[j] + z1 * P[3 + j] + z2 * P[6 + j];
+    }
+    lc_solve_real(b, LR, tmp, err_vec);
+    double ss = 0.0;
+    for (int m = 0; m < n; m++) {
+        double a = fabs(y[m]), c = fabs(y_new[m]);
+        double e = err_vec[m] / (atol[m] + (a > c ? a : c) * rtol);
+        ss += e * e;
+    }
+    double err = n ? sqrt(ss / n) : 0.0;
+    out[4] = err;
+    if (err <= 1.0) {
+        for (int e = 0; e < n_ext; e++) sig[ext_slots[e]] = ext_vals[3 * n_ext + e];
+        out[5] = lc_rhs(F, O, t_new, y_new, sig, f_new);
+        out[3] += 1;
+    }
+    return 0;
+}
 """
 
 _INT = POINTER(c_int)
@@ -429,6 +491,13 @@ def library() -> ctypes.CDLL | None:
     lib.lc_factor_real.restype = c_int
     lib.lc_factor_complex_parts.argtypes = [POINTER(Band), POINTER(Fac), c_double, c_double]
     lib.lc_factor_complex_parts.restype = c_int
+    lib.lc_attempt.restype = c_int
+    lib.lc_attempt.argtypes = [POINTER(Fmus), POINTER(Ops), POINTER(Band), POINTER(Fac),
+                               POINTER(Fac), c_int, c_double, c_void_p, c_void_p, c_double,
+                               c_double, c_void_p, c_void_p, c_void_p, c_double, c_void_p,
+                               c_void_p, c_void_p, c_int, c_void_p, c_void_p, c_void_p,
+                               c_double, c_double, c_int, c_double, c_void_p, c_void_p,
+                               c_void_p, c_void_p, c_void_p, c_void_p, c_void_p]
     lib.lc_newton.restype = c_int
     lib.lc_newton.argtypes = [POINTER(Fmus), POINTER(Ops), POINTER(Band), POINTER(Fac),
                               POINTER(Fac), c_int, c_double, c_void_p, c_double, c_void_p,

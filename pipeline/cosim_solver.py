@@ -87,9 +87,9 @@ class Dense:
 
     __slots__ = ("t_old", "h", "y_old", "Q")
 
-    def __init__(self, t_old, h, y_old, Z):
+    def __init__(self, t_old, h, y_old, Z, Q=None):
         self.t_old, self.h, self.y_old = t_old, h, y_old
-        self.Q = Z.T @ P
+        self.Q = Z.T @ P if Q is None else Q
 
     def __call__(self, t: float) -> np.ndarray:
         x = (t - self.t_old) / self.h
@@ -118,7 +118,9 @@ class Radau5:
     ``max_steps_per_advance`` (module docstring); ``newton``: an optional compiled
     replacement of :meth:`_collocation`'s iteration, called with its arguments, returning
     (status, n_iter, Z, rate, faccon, cause) with status 0 when converged (4: a trial state
-    was refused), or None to run the Python loop.
+    was refused), or None to run the Python loop; ``attempt``: an optional compiled
+    replacement of a whole step attempt (predictor, Newton, error estimate, the derivative at
+    the step's end; :meth:`_attempt`), or None.
     """
 
     def __init__(self, fun: Callable, jac: Callable, linear: Callable, rtol: float,
@@ -128,9 +130,10 @@ class Radau5:
                  lu_cache: int = 6, h_grid: float = 0.0, lu_reuse: float = 0.0,
                  jac_partial: Callable | None = None, max_partial: int = 4,
                  predictor: str = "jump", newton_maxiter: int = NEWTON_MAXITER,
-                 giveup_rate: float = 0.3, newton: Callable | None = None):
+                 giveup_rate: float = 0.3, newton: Callable | None = None,
+                 attempt: Callable | None = None):
         self.fun, self.jac, self.linear = fun, jac, linear
-        self.newton = newton
+        self.newton, self.attempt = newton, attempt
         self.jac_partial, self.max_partial = jac_partial, max_partial
         self.predictor, self.newton_maxiter = predictor, newton_maxiter
         self.giveup_rate = giveup_rate
@@ -245,6 +248,28 @@ class Radau5:
                                  f"{t_end:.9g} s (now t = {self.t:.9g} s, step {self.h:.3g} "
                                  f"s): the system is stuck; check its inputs and parameters")
 
+    def _attempt(self, t, y, h, t_new, predict, first, LU_real, LU_complex):
+        """A whole step attempt by the compiled ``attempt`` (the same predictor, Newton
+        iteration and error estimate as the Python path; the derivative at t_new when the
+        estimate passes) -> (converged, n_iter, Z, rate, cause, (y_new, err, error, Z^T E / h,
+        f_new or None, Q)), or None when there is none or it does not take these factors."""
+        if self.attempt is None:
+            return None
+        faccon = max(self.faccon, np.finfo(float).eps) ** 0.8
+        res = self.attempt(t, y, self.f, h, t_new, self.dense if predict else None,
+                           self.jump if predict and first else None, LU_real, LU_complex,
+                           faccon, self.newton_maxiter, self.giveup_rate, self.newton_tol,
+                           self.atol, self.rtol)
+        if res is None:
+            return None
+        status, n_iter, Z, rate, faccon, cause, err, y_new, f_new, error, ZE, Q = res
+        if status == 0:
+            self.faccon = faccon
+            return True, n_iter, Z, rate, "", (y_new, err, error, ZE, f_new, Q)
+        if status == 4:
+            self.n_trial_failures += 1
+        return False, n_iter, Z, rate, cause, None
+
     def _collocation(self, t, y, h, Z0, scale, LU_real, LU_complex):
         """Simplified Newton on the collocation system -> (converged, n_iter, Z, rate, cause).
 
@@ -341,19 +366,28 @@ class Radau5:
             h_try = self._plan(t, h, t_end, 1.0 if rejections else 1.25)
             t_new = t_end if h_try == t_end - t else t + h_try
             h_try = t_new - t
-            if self.dense is not None and (not first or (self.predictor == "jump"
-                                                         and self.jump is not None)):
-                Z0 = self.dense.at(t + h_try * C) - y
-                if first:
-                    Z0 += np.outer(h_try * C, self.jump)
-            else:
-                Z0 = np.zeros((3, y.shape[0]))
-            scale = self.atol + np.abs(y) * self.rtol
+            predict = self.dense is not None and (not first or (self.predictor == "jump"
+                                                                and self.jump is not None))
+            Z0 = scale = None   # the Python path's predictor and scale, made when needed
             while True:
                 try:
                     LU_real, LU_complex = self._lu(h_try)
-                    converged, n_iter, Z, rate, why = self._collocation(
-                        t, y, h_try, Z0, scale, LU_real, LU_complex)
+                    done = self._attempt(t, y, h_try, t_new, predict, first, LU_real,
+                                         LU_complex)
+                    if done is not None:
+                        converged, n_iter, Z, rate, why, estimate = done
+                    else:
+                        if Z0 is None:
+                            if predict:
+                                Z0 = self.dense.at(t + h_try * C) - y
+                                if first:
+                                    Z0 += np.outer(h_try * C, self.jump)
+                            else:
+                                Z0 = np.zeros((3, y.shape[0]))
+                            scale = self.atol + np.abs(y) * self.rtol
+                        converged, n_iter, Z, rate, why = self._collocation(
+                            t, y, h_try, Z0, scale, LU_real, LU_complex)
+                        estimate = None
                 except np.linalg.LinAlgError as exc:
                     self.lus.pop(h_try, None)
                     converged, why = False, f"the Newton matrix could not be factorized ({exc})"
@@ -373,16 +407,22 @@ class Radau5:
                 cause = why
                 h = self._quantize(0.5 * h_try)
                 continue
-            y_new = y + Z[-1]
-            ZE = Z.T @ E / h_try
-            error = LU_real.solve(f + ZE)
-            scale = self.atol + np.maximum(np.abs(y), np.abs(y_new)) * self.rtol
-            err = _rms(error / scale)
+            if estimate is not None:   # computed with the attempt (the same formulas)
+                y_new, err, error, ZE, f_new, Q = estimate
+            else:
+                y_new = y + Z[-1]
+                ZE = Z.T @ E / h_try
+                error = LU_real.solve(f + ZE)
+                scale = self.atol + np.maximum(np.abs(y), np.abs(y_new)) * self.rtol
+                err = _rms(error / scale)
+                f_new = Q = None
             safety = 0.9 * (2 * self.newton_maxiter + 1) / (2 * self.newton_maxiter + n_iter)
             if (rejections or first) and err > 1:
+                scale = self.atol + np.maximum(np.abs(y), np.abs(y_new)) * self.rtol
                 try:  # Hairer's improved estimate for the first and rejected steps
                     error = LU_real.solve(self.fun(t, y + error) + ZE)
                     err = _rms(error / scale)
+                    f_new = None   # evaluated with the first estimate's verdict only
                 except CosimError:
                     pass
             if err > 1:
@@ -393,7 +433,8 @@ class Radau5:
                 cause = f"the error test failed (error norm {err:.3g})"
                 continue
             try:
-                f_new = self.fun(t_new, y_new)
+                if f_new is None:
+                    f_new = self.fun(t_new, y_new)
             except CosimError as exc:  # the new point itself is refused: a smaller step
                 self.n_trial_failures += 1
                 rejections += 1
@@ -416,6 +457,6 @@ class Radau5:
             h_next = max(h_next, h)   # the end of the interval cut the step, not the error
         self.h_old, self.err_old = h_try, err
         self.h = h_next
-        self.dense = Dense(t, h_try, y, Z)
+        self.dense = Dense(t, h_try, y, Z, Q)
         self.t, self.y, self.f = t_new, y_new, f_new
         self.first = False

@@ -113,14 +113,18 @@ def test_master_on_the_fmus_equals_native_integration(fmu_dir):
     # 0.5 s of motion at 100 mm/s (50 mm: over three transits of the 2 N contact, 2a = 9 mm)
     run = it.Run("check", "linear", 2.0, 0.1, 0.0, 0.3, 0.5, 0.01,
                  shipped("normal_force.yaml", normal_force_N=2.0).chain, "kNs_per_m")
-    master = it.run_master(run, fmu_dir, rtol=1e-6)
+    master = it.run_master(run, fmu_dir, rtol=1e-7)
     native = it.run_native(run)
     np.testing.assert_allclose(master["time_s"], native["time_s"], atol=1e-12)
     for name in ("rig.delta", "tissue.F_n", "tissue.F_p", "tissue.F_x"):
         scale = np.max(np.abs(native[name]))
         diff = np.max(np.abs(master[name] - native[name]))
-        # the master's requirement (issue 4): the same trajectories within 1e-4 relative; the
-        # master runs at rtol 1e-6 (measured 4e-5 on the indentation transient)
+        # the master's requirement (issue 4): the same trajectories within 1e-4 relative. The
+        # master runs at rtol 1e-7: F_n at t = 0.01 s (the indentation transient, where the
+        # penalty layer turns state errors into force errors ~1000x larger) is off by 1.0-1.3e-5
+        # of its peak at 1e-7, but by 2.2e-5 to 1.2e-4 at 1e-6 depending on rounding-level
+        # differences of the step sequence (measured with the Python and the compiled step,
+        # tolerance factors 0.29-0.31): 1e-6 sits at the requirement's edge
         assert diff <= 1e-4 * scale, f"{name}: {diff:.3g} against {scale:.3g}"
     row = it.summary_row(run, master)
     checks = {c["quantity"]: c for c in it.check_rows(run, row, master)}
