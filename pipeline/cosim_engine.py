@@ -36,6 +36,12 @@ _DBL = POINTER(c_double)
 #: The Radau solver's tolerances are this factor times the run's rtol and atol (see
 #: Master._integrate_radau).
 RADAU_TOLERANCE_FACTOR = 0.3
+#: A step within this relative distance of one whose LU pair is cached reuses that pair (the
+#: Newton matrix need not be exact: modified Newton converges with it, to the same tolerance).
+#: Measured on components.yaml, 10 s at rtol 1e-6 (D jumps every 10 ms, 4,400 steps): LU
+#: pairs 2,674 -> 828, 1.96 -> 1.40 s; F_c at the end equal to 8 digits; neutral to slightly
+#: faster on the other benchmark systems (bench_cosim.py) and on an interaction run.
+LU_REUSE = 0.05
 _STATUS = ("OK", "Warning", "Discard", "Error", "Fatal")
 
 
@@ -1397,7 +1403,7 @@ class Master:
             def linear(J):
                 return BorderedBanded(J, orderings=orderings)
             self._radau = Radau5(self.rhs, self.jacobian, linear, f * self.rtol,
-                                 f * atol, jac_partial=(self.jacobian_partial
+                                 f * atol, lu_reuse=LU_REUSE, jac_partial=(self.jacobian_partial
                                                         if self.partial_jacobian_useful
                                                         else None),
                                  newton=self.newton if self._native is not None else None,

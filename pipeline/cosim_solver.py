@@ -113,8 +113,8 @@ class Radau5:
     not stopped early on a pessimistic forecast; ``predictor``: "jump" (the first guess
     after a restart continues the last polynomial plus the derivative's jump) or "zero";
     ``lu_cache``: LU pairs kept per J (steps of equal length reuse them); ``h_grid`` and
-    ``lu_reuse``: step quantisation and approximate LU reuse (0 = off; measured without gain
-    on the plant); the guards ``h_min_rel``/``max_tiny_steps``, ``max_rejections``,
+    ``lu_reuse``: step quantisation and approximate LU reuse (0 = off; the master reuses
+    within 5 %: ``cosim_engine.LU_REUSE``); the guards ``h_min_rel``/``max_tiny_steps``, ``max_rejections``,
     ``max_steps_per_advance`` (module docstring); ``newton``: an optional compiled
     replacement of :meth:`_collocation`'s iteration, called with its arguments, returning
     (status, n_iter, Z, rate, faccon, cause) with status 0 when converged (4: a trial state
