@@ -75,6 +75,14 @@ def _csr_summed(rows: list, cols: list, vals: list, n: int) -> sp.csr_matrix:
     return sp.csr_matrix((data, (position % n).astype(np.int32), indptr), shape=(n, n))
 
 
+def _radau_coefficients() -> np.ndarray:
+    """Radau IIA's C, T, TI and the eigenvalues MU of the compiled Newton iteration's
+    ``coef`` argument (cosim_native.lc_newton)."""
+    from lapcam.pipeline import cosim_solver as cs
+    return np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
+                           [cs.MU_REAL, cs.MU_COMPLEX.real, cs.MU_COMPLEX.imag]])
+
+
 class FmuInstance:
     """One instantiated model-exchange FMU with fast access to its Float64 variables."""
 
@@ -667,10 +675,7 @@ class Master:
         if buf is None:
             # persistent arrays and their addresses: taking ``.ctypes.data`` costs ~1 us per
             # array and call, copying 390 values into a kept buffer a quarter of that
-            buf = dict(coef=np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
-                                            [cs.MU_REAL, cs.MU_COMPLEX.real,
-                                             cs.MU_COMPLEX.imag]]),
-                       work=np.zeros(14 * n), out=np.zeros(4), y=np.zeros(n),
+            buf = dict(coef=_radau_coefficients(), work=np.zeros(14 * n), out=np.zeros(4), y=np.zeros(n),
                        Z0=np.zeros((3, n)), scale=np.zeros(n), Z=np.zeros((3, n)), C=cs.C)
             buf["ptr"] = {k: v.ctypes.data for k, v in buf.items() if isinstance(v, np.ndarray)}
             nat["newton"] = buf
@@ -714,9 +719,7 @@ class Master:
         n = y.shape[0]
         buf = nat.get("attempt")
         if buf is None or buf["atol"] is not atol:
-            buf = dict(coef=np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
-                                            [cs.MU_REAL, cs.MU_COMPLEX.real,
-                                             cs.MU_COMPLEX.imag]]),
+            buf = dict(coef=_radau_coefficients(),
                        EP=np.concatenate([cs.E, cs.P.ravel()]), work=np.zeros(19 * n),
                        out=np.zeros(6), y=np.zeros(n), f=np.zeros(n),
                        dense=np.zeros(2 + 4 * n), jump=np.zeros(n),
