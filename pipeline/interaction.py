@@ -43,8 +43,6 @@ import csv
 import dataclasses
 import logging
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +58,7 @@ from lapcam.models.tissue import TISSUE_FMU_GRID, TissueParams, build_tissue, \
     friction_coefficient
 from lapcam.models.tissue_steady import delta_for_normal_force, steady_contact
 from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
+from lapcam.pipeline.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -408,34 +407,23 @@ def check_rows(run: Run, row: dict, series: dict, tissue_params=None) -> list[di
 
 # ---- outputs ---------------------------------------------------------------------------------
 
-def _atomic_path(path: Path):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
-
-
 def write_csv(path: Path, rows: list[dict], columns) -> Path:
-    tmp = _atomic_path(path)
-    try:
+    def write(tmp):
         with open(tmp, "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=list(columns))
             writer.writeheader()
             for row in rows:
                 writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v)
                                  for k, v in row.items()})
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, write)
     return path
 
 
 def write_timeseries(path: Path, results: list[tuple[Run, dict]], backend: str) -> Path:
     """``/<experiment>/<run>/time_s`` first, then every signal; ``unit`` attributes."""
     import h5py
-    tmp = _atomic_path(path)
-    try:
+
+    def write(tmp):
         with h5py.File(tmp, "w", track_order=True) as h5:
             h5.attrs["backend"] = backend
             for run, series in results:
@@ -449,10 +437,7 @@ def write_timeseries(path: Path, results: list[tuple[Run, dict]], backend: str) 
                 g.create_dataset("time_s", data=series["time_s"]).attrs["unit"] = "s"
                 for name, unit in RECORDED.items():
                     g.create_dataset(name, data=series[name]).attrs["unit"] = unit
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, write)
     return path
 
 
@@ -491,13 +476,8 @@ def plot_experiment(path: Path, runs_results: list[tuple[Run, dict]]) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    tmp = _atomic_path(path.with_suffix(".png"))
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     finally:
         plt.close(fig)
     return path

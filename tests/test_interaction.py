@@ -219,7 +219,7 @@ runs:
         assert float(rows[0]["horizontal_force_N"]) == pytest.approx(g["tissue.F_x"][-1])
     for name in ("small.png", "small_creep.png", "steady_check.csv"):
         assert (out / name).stat().st_size > 0
-    assert not list(out.glob(".*.part"))                  # written atomically
+    assert not list(out.glob("*.tmp*"))        # written atomically (pipeline.files.atomic_write)
 
 
 def test_stage_reports_a_bad_file_as_one_line(tmp_path, capsys):
