@@ -234,7 +234,7 @@ COMPONENTS = (
 #: so that the co-simulation master takes those Jacobian rows with one adjoint call each
 #: instead of one forward call per state (issue 4). Not the Tissue FMU of the interaction
 #: experiments: with its 1088 states the adjoint took 114 s and 10 GB to build (measured),
-#: against 24 s for PlantTissue.
+#: against 16 s for PlantTissue (export with adjoint, in the pipeline's fmus stage).
 ADJOINT_FMUS = frozenset({"Plant", "PlantTissue"})
 
 

@@ -76,8 +76,8 @@ def _csr_summed(rows: list, cols: list, vals: list, n: int) -> sp.csr_matrix:
 
 
 def _radau_coefficients() -> np.ndarray:
-    """Radau IIA's C, T, TI and the eigenvalues MU of the compiled Newton iteration's
-    ``coef`` argument (cosim_native.lc_newton)."""
+    """Radau IIA's C, T, TI and the eigenvalues MU: the ``coef`` argument of the compiled
+    step attempt (cosim_native.lc_attempt)."""
     from lapcam.pipeline import cosim_solver as cs
     return np.concatenate([cs.C, cs.T.ravel(), cs.TI.ravel(),
                            [cs.MU_REAL, cs.MU_COMPLEX.real, cs.MU_COMPLEX.imag]])
@@ -661,57 +661,15 @@ class Master:
                             x=self.xbuf.ctypes.data, sig=self.sig.ctypes.data,
                             dx=self.dx.ctypes.data)
 
-    def newton(self, t, y, h, Z0, scale, LU_real, LU_complex, faccon, maxiter, giveup_rate,
-               newton_tol):
-        """The solver's simplified Newton iteration in one C call (``lc_newton``, the loop of
-        :meth:`Radau5._collocation` with the RHS and both solves inside), or None when the
-        factors are not the compiled ones (the solver runs its Python loop then)."""
-        nat = self._native
-        if nat is None or not (hasattr(LU_real, "ref") and hasattr(LU_complex, "ref")):
-            return None
-        from lapcam.pipeline import cosim_solver as cs
-        n = y.shape[0]
-        buf = nat.get("newton")
-        if buf is None:
-            # persistent arrays and their addresses: taking ``.ctypes.data`` costs ~1 us per
-            # array and call, copying 390 values into a kept buffer a quarter of that
-            buf = dict(coef=_radau_coefficients(), work=np.zeros(14 * n), out=np.zeros(4), y=np.zeros(n),
-                       Z0=np.zeros((3, n)), scale=np.zeros(n), Z=np.zeros((3, n)), C=cs.C)
-            buf["ptr"] = {k: v.ctypes.data for k, v in buf.items() if isinstance(v, np.ndarray)}
-            nat["newton"] = buf
-        ptr = buf["ptr"]
-        timed, ext_slots = self._stage_signals()
-        if timed:
-            t_left = self._t_left
-            ext = np.array([[fn(min(t + c * h, t_left)) for _, fn in timed] for c in buf["C"]])
-            ext_ptr = ext.ctypes.data
-        else:
-            ext_ptr = ptr["out"]
-        np.copyto(buf["y"], y)
-        np.copyto(buf["Z0"], Z0)
-        np.copyto(buf["scale"], scale)
-        out = buf["out"]
-        self._memo = None   # the FMUs are left at a trial state
-        status = nat["lib"].lc_newton(
-            nat["fmus"].ref, nat["rhs"][1], LU_real.b.ref, LU_real.ref, LU_complex.ref, n,
-            t, ptr["y"], h, ptr["Z0"], ptr["scale"], ptr["coef"],
-            ext_slots[1], len(timed), ext_ptr,
-            nat["sig"], ptr["work"], newton_tol, faccon, maxiter, giveup_rate,
-            ptr["Z"], ptr["out"])
-        Z = buf["Z"].copy()
-        n_iter, rate, faccon, evals = int(out[0]), float(out[1]), float(out[2]), int(out[3])
-        self.n_rhs += evals
-        rate = None if math.isnan(rate) else rate
-        cause = "" if status == 0 else self._newton_cause(status, rate, t)
-        return status, n_iter, Z, rate, faccon, cause
-
     def attempt(self, t, y, f, h, t_new, dense, jump, LU_real, LU_complex, faccon, maxiter,
                 giveup_rate, newton_tol, atol, rtol):
         """One step attempt of :meth:`Radau5.step` in one C call (``lc_attempt``: the
         predictor from the last step's polynomial ``dense``, Newton, the error estimate and,
         when its norm is <= 1, the derivative at t_new), or None when the factors are not the
         compiled ones. Returns (status, n_iter, Z, rate, faccon, cause, err, y_new, f_new or
-        None, error vector, Z^T E / h, Q of the new polynomial); status as :meth:`newton`."""
+        None, error vector, Z^T E / h, Q of the new polynomial); status 0 converged, 1 too
+        slow, 2/3 non-finite increments/derivatives, 4 an FMI call failed, 5 no convergence
+        in maxiter (:meth:`_newton_cause`)."""
         nat = self._native
         if nat is None or not (hasattr(LU_real, "ref") and hasattr(LU_complex, "ref")):
             return None
@@ -779,7 +737,7 @@ class Master:
         return status, n_iter, Z, rate, faccon, cause, err, y_new, f_new, error, ZE, Q
 
     def _newton_cause(self, status: int, rate, t: float) -> str:
-        """The message of a compiled Newton iteration's failure status."""
+        """The message of a failure status of the compiled Newton iteration (lc_attempt)."""
         if status == 1:
             return f"Newton did not converge (rate {rate:.3g})"
         if status == 2:
@@ -1409,7 +1367,6 @@ class Master:
                                  f * atol, lu_reuse=LU_REUSE, jac_partial=(self.jacobian_partial
                                                         if self.partial_jacobian_useful
                                                         else None),
-                                 newton=self.newton if self._native is not None else None,
                                  attempt=self.attempt if self._native is not None else None)
         solver = self._radau
         solver.restart(t0, x0)

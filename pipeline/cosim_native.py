@@ -279,7 +279,7 @@ int lc_factor_complex_parts(const Band *b, Fac *f, double re, double im) {
    work: 14 n doubles. out: n_iter, rate (NaN before one is known), faccon, evaluations.
    Returns 0 converged, 1 rate too slow, 2 dW not finite, 3 F not finite, 4 an FMI call
    failed (F->err), 5 no convergence in maxiter. */
-int lc_newton(const Fmus *F, const Ops *O, const Band *b, const Fac *LR, const Fac *LC,
+static int lc_newton(const Fmus *F, const Ops *O, const Band *b, const Fac *LR, const Fac *LC,
               int n, double t, const double *y, double h, const double *Z0,
               const double *scale, const double *coef, const int *ext_slots, int n_ext,
               const double *ext_vals, double *sig, double *work, double newton_tol,
@@ -498,12 +498,6 @@ def library() -> ctypes.CDLL | None:
                                c_void_p, c_void_p, c_int, c_void_p, c_void_p, c_void_p,
                                c_double, c_double, c_int, c_double, c_void_p, c_void_p,
                                c_void_p, c_void_p, c_void_p, c_void_p, c_void_p]
-    lib.lc_newton.restype = c_int
-    lib.lc_newton.argtypes = [POINTER(Fmus), POINTER(Ops), POINTER(Band), POINTER(Fac),
-                              POINTER(Fac), c_int, c_double, c_void_p, c_double, c_void_p,
-                              c_void_p, c_void_p, c_void_p, c_int, c_void_p, c_void_p,
-                              c_void_p, c_double, c_double, c_int, c_double, c_void_p,
-                              c_void_p]
     for name in ("lc_solve_real", "lc_solve_cplx"):
         getattr(lib, name).argtypes = [POINTER(Band), POINTER(Fac), c_void_p, c_void_p]
         getattr(lib, name).restype = None

@@ -114,13 +114,10 @@ class Radau5:
     after a restart continues the last polynomial plus the derivative's jump) or "zero";
     ``lu_cache``: LU pairs kept per J (steps of equal length reuse them); ``h_grid`` and
     ``lu_reuse``: step quantisation and approximate LU reuse (0 = off; the master reuses
-    within 5 %: ``cosim_engine.LU_REUSE``); the guards ``h_min_rel``/``max_tiny_steps``, ``max_rejections``,
-    ``max_steps_per_advance`` (module docstring); ``newton``: an optional compiled
-    replacement of :meth:`_collocation`'s iteration, called with its arguments, returning
-    (status, n_iter, Z, rate, faccon, cause) with status 0 when converged (4: a trial state
-    was refused), or None to run the Python loop; ``attempt``: an optional compiled
-    replacement of a whole step attempt (predictor, Newton, error estimate, the derivative at
-    the step's end; :meth:`_attempt`), or None.
+    within 5 %: ``cosim_engine.LU_REUSE``); the guards ``h_min_rel``/``max_tiny_steps``,
+    ``max_rejections``, ``max_steps_per_advance`` (module docstring); ``attempt``: an
+    optional compiled replacement of a whole step attempt (predictor, Newton, error
+    estimate, the derivative at the step's end; :meth:`_attempt`), or None.
     """
 
     def __init__(self, fun: Callable, jac: Callable, linear: Callable, rtol: float,
@@ -130,10 +127,9 @@ class Radau5:
                  lu_cache: int = 6, h_grid: float = 0.0, lu_reuse: float = 0.0,
                  jac_partial: Callable | None = None, max_partial: int = 4,
                  predictor: str = "jump", newton_maxiter: int = NEWTON_MAXITER,
-                 giveup_rate: float = 0.3, newton: Callable | None = None,
-                 attempt: Callable | None = None):
+                 giveup_rate: float = 0.3, attempt: Callable | None = None):
         self.fun, self.jac, self.linear = fun, jac, linear
-        self.newton, self.attempt = newton, attempt
+        self.attempt = attempt
         self.jac_partial, self.max_partial = jac_partial, max_partial
         self.predictor, self.newton_maxiter = predictor, newton_maxiter
         self.giveup_rate = giveup_rate
@@ -279,18 +275,6 @@ class Radau5:
         a step whose first update is already at rounding level is accepted instead of being
         judged on the ratio of two rounding errors."""
         faccon = max(self.faccon, np.finfo(float).eps) ** 0.8
-        if self.newton is not None:
-            # the same iteration compiled (the caller's ``newton``), when it takes these factors
-            res = self.newton(t, y, h, Z0, scale, LU_real, LU_complex, faccon,
-                              self.newton_maxiter, self.giveup_rate, self.newton_tol)
-            if res is not None:
-                status, n_iter, Z, rate, faccon, cause = res
-                if status == 0:
-                    self.faccon = faccon
-                    return True, n_iter, Z, rate, ""
-                if status == 4:
-                    self.n_trial_failures += 1
-                return False, n_iter, Z, rate, cause
         n = y.shape[0]
         M_real, M_complex = MU_REAL / h, MU_COMPLEX / h
         W = TI @ Z0

@@ -128,7 +128,7 @@ def test_compiled_step_attempt_equals_the_python_step(fmus_for_attempt):
         y_new, err, error, ZE, f_new, Q = (np.array(v) if isinstance(v, np.ndarray) else v
                                            for v in estimate)
         Z = Z.copy()
-        solver.faccon, solver.newton, solver.attempt = faccon, None, None   # the Python path
+        solver.faccon, solver.attempt = faccon, None   # the Python path
         Z0 = solver.dense.at(t + h * cs.C) - y
         ok, n_py, Z_py, _, why = solver._collocation(t, y, h, Z0, solver.atol + np.abs(y)
                                                      * solver.rtol, LR, LC)
