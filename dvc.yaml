@@ -16,7 +16,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/creep_data.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
     params:
       - make_creep_data
@@ -36,7 +36,7 @@ stages:
       - pipeline/config.py
       - pipeline/creep_data.py
       - pipeline/creep_store.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
       - pipeline/ingest.py
     outs:
@@ -54,7 +54,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/creep_store.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
       - pipeline/fit.py
     params:
@@ -78,7 +78,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - pipeline/errors.py
+      - models/errors.py
     params:
       - export_fmus
     outs:
@@ -115,7 +115,7 @@ stages:
       - pipeline/cosim_native.py
       - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
       - pipeline/interaction.py
       - pipeline/parallel.py
@@ -142,7 +142,7 @@ stages:
       - pipeline/config.py
       - pipeline/controller.py
       - pipeline/controller_design.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
     params:
       - design
@@ -176,7 +176,7 @@ stages:
       - pipeline/cosim_native.py
       - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
       - pipeline/parallel.py
     params:
@@ -202,7 +202,7 @@ stages:
       - pipeline/config.py
       - pipeline/controller.py
       - pipeline/controller_design.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/estimation.py
       - pipeline/files.py
       - pipeline/parallel.py
@@ -223,7 +223,7 @@ stages:
       - results/estimation
       - pipeline/__init__.py
       - pipeline/cli.py
-      - pipeline/errors.py
+      - models/errors.py
       - pipeline/files.py
       - pipeline/report.py
     outs:

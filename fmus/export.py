@@ -46,7 +46,7 @@ from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoin
 from lapcam.models.base import ComponentModel
 from lapcam.models.parameters import VoigtChain, chain_for_load, read_fitted_parameters, table1
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.errors import FmuExportError, LapcamError, ParameterError
+from lapcam.models.errors import FmuExportError, LapcamError, ParameterError
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ import xml.etree.ElementTree as ET
 
 from lapcam.fmus.units import BASE, derivative_unit, parse_unit
 from lapcam.models.base import ComponentModel, Variable
-from lapcam.pipeline.errors import FmuExportError
+from lapcam.models.errors import FmuExportError
 
 #: Schema order of the children of fmiModelDescription (FMI 3.0 fmi3ModelDescription.xsd).
 _CHILD_ORDER = ("ModelExchange", "CoSimulation", "ScheduledExecution", "UnitDefinitions",

@@ -13,7 +13,7 @@ import math
 import re
 from dataclasses import dataclass
 
-from lapcam.pipeline.errors import FmuExportError
+from lapcam.models.errors import FmuExportError
 
 BASE = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import re
 
-from lapcam.pipeline.errors import FmuExportError
+from lapcam.models.errors import FmuExportError
 
 
 def _c_double(value: float) -> str:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 # FMI 3.0 structured naming: dot-separated identifiers, optional [i] / [i,j] subscripts.
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\[[0-9]+(,[0-9]+)*\])?"

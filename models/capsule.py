@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import casadi as ca
 
 from lapcam.models.base import ComponentModel, Variable
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 
 @dataclass(frozen=True)

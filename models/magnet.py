@@ -42,7 +42,7 @@ import casadi as ca
 import numpy as np
 
 from lapcam.models.base import ComponentModel, Variable
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 #: Vacuum permeability [T.m/A = N/A^2]; 4 pi 1e-7 (the SI-2019 value differs by 5e-10 relative).
 MU0_N_PER_A2 = 4.0e-7 * math.pi

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lapcam.pipeline.errors import DataError, ParameterError
+from lapcam.models.errors import DataError, ParameterError
 
 #: Cross-section of the paper's creep specimens, 20 mm x 20 mm [m^2] (DESIGN.md section 1).
 SPECIMEN_AREA_M2 = 4.0e-4

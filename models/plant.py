@@ -46,7 +46,7 @@ from lapcam.models.base import ComponentModel, SymbolicCache, Variable
 from lapcam.models.capsule import CapsuleParams, build_capsule
 from lapcam.models.magnet import MagnetParams, build_magnet
 from lapcam.models.tissue import TissueParams, build_tissue
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 #: Mesh of the plant's default tissue bed, kept small because the plant is exported and
 #: integrated in closed loop: 40 cells on [-r, r] (0.625 mm, about 16 cells in contact at

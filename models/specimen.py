@@ -26,7 +26,7 @@ import casadi as ca
 
 from lapcam.models.base import ComponentModel, Variable
 from lapcam.models.parameters import VoigtChain
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 #: Declared range of the input force [N]: compression only (the creep test); Table I covers
 #: 0.5..6 N, the linear chain is declared usable up to 10 N.

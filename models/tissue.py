@@ -74,7 +74,7 @@ from scipy.optimize import brentq
 
 from lapcam.models.base import ComponentModel, Variable
 from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain, table1
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 #: Speed [m/s] that smooths the upwind flux splitting at v = 0 (v+ >= 0 >= v- for every v, so
 #: the split stays dissipative). At rest it leaves a numerical dissipation of rate ~v_0/h ~ 2e-6

@@ -35,7 +35,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from lapcam.models.parameters import SPECIMEN_AREA_M2
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import logging
 import sys
 import time
 
-from lapcam.pipeline.errors import LapcamError
+from lapcam.models.errors import LapcamError
 
 # (subcommand, module, one-line help). The order is the order of the pipeline.
 STAGES = [

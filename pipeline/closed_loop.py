@@ -52,7 +52,7 @@ import pandas as pd
 
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.files import atomic_write, write_metrics_json
-from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
+from lapcam.models.errors import DataError, LapcamError, ParameterError
 
 log = logging.getLogger(__name__)
 

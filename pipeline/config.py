@@ -7,7 +7,7 @@ from pathlib import Path
 
 import yaml
 
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 
 def load_section(path: str | Path, section: str, config_cls):

@@ -51,7 +51,7 @@ from scipy.optimize import brentq, minimize_scalar
 
 from lapcam.models.capsule import CapsuleParams
 from lapcam.models.magnet import MagnetParams, build_magnet
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 
 # --------------------------------------------------------------------------------------------
@@ -574,7 +574,7 @@ def _load_design(path) -> dict:
     from pathlib import Path
     p = Path(path)
     if not p.is_file():
-        from lapcam.pipeline.errors import DataError
+        from lapcam.models.errors import DataError
         raise DataError("controller design not found; run `lapcam design` first", file=str(p))
     return json.loads(p.read_text())
 

@@ -89,7 +89,7 @@ from lapcam.models.plant import (PlantParams, build_plant, default_plant_tissue,
 from lapcam.models.tissue import build_tissue
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.files import atomic_write, write_metrics_json
-from lapcam.pipeline.errors import FitError, ParameterError
+from lapcam.models.errors import FitError, ParameterError
 
 log = logging.getLogger(__name__)
 

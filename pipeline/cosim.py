@@ -59,7 +59,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from lapcam.pipeline.files import atomic_write
-from lapcam.pipeline.errors import LapcamError, ParameterError
+from lapcam.models.errors import LapcamError, ParameterError
 
 
 class CosimError(LapcamError):

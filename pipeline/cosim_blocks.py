@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 
 class SampleHold:

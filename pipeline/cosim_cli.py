@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lapcam.pipeline.errors import ParameterError
+    from lapcam.models.errors import ParameterError
     system = System.from_yaml(args.system)
     settings = system.run_settings
     stop = args.stop_time if args.stop_time is not None else settings.get("stop_time_s")

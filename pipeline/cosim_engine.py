@@ -28,7 +28,7 @@ import scipy.sparse as sp
 from scipy.integrate import BDF
 
 from lapcam.pipeline.cosim import CosimError, CosimResult, System, _unknown
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 log = logging.getLogger(__name__)
 

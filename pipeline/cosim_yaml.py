@@ -40,7 +40,7 @@ import numpy as np
 import yaml
 
 from lapcam.pipeline.cosim import System
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 
 KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
         "system", "description"}

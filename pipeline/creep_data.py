@@ -41,7 +41,7 @@ import pandas as pd
 from lapcam.models.parameters import VoigtChain, table1
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.files import atomic_write
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 #: Columns of the raw creep CSV format (DESIGN.md section 3), in file order.
 RAW_COLUMNS = ("time_s", "displacement_mm", "load_N", "specimen", "repeat")

@@ -21,7 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 from lapcam.pipeline.files import atomic_write
 
 FORMAT = "lapcam-creep/1"

@@ -82,7 +82,7 @@ from lapcam.models.tissue import TissueParams, build_tissue
 from lapcam.models.magnet import build_magnet
 from lapcam.models.tissue_steady import delta_for_normal_force
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.errors import DataError, FitError, LapcamError, ParameterError
+from lapcam.models.errors import DataError, FitError, LapcamError, ParameterError
 from lapcam.pipeline.files import atomic_write
 from lapcam.pipeline.patients import CohortConfig, Patient, load_patient, load_patients, \
     sample_cohort, save_patient

@@ -62,7 +62,7 @@ from lapcam.models.parameters import VoigtChain
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.creep_store import CreepTest, read_store
 from lapcam.pipeline.files import atomic_write
-from lapcam.pipeline.errors import DataError, FitError, ParameterError
+from lapcam.models.errors import DataError, FitError, ParameterError
 
 log = logging.getLogger(__name__)
 

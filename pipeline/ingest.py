@@ -46,7 +46,7 @@ import pandas as pd
 
 from lapcam.pipeline.creep_data import RAW_COLUMNS
 from lapcam.pipeline.creep_store import CreepTest, write_store
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 
 log = logging.getLogger(__name__)
 

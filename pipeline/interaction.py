@@ -57,7 +57,7 @@ from lapcam.models.rig import RigParams, build_rig, compose_rig_tissue, quasi_st
 from lapcam.models.tissue import TISSUE_FMU_GRID, TissueParams, build_tissue, \
     friction_coefficient
 from lapcam.models.tissue_steady import delta_for_normal_force, steady_contact
-from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
+from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.files import atomic_write
 
 log = logging.getLogger(__name__)

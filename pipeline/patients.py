@@ -37,7 +37,7 @@ import numpy as np
 import yaml
 
 from lapcam.models.parameters import VoigtChain, chain_for_load, table1
-from lapcam.pipeline.errors import DataError, ParameterError
+from lapcam.models.errors import DataError, ParameterError
 from lapcam.pipeline.files import atomic_write
 
 #: FlexiForce A101 pair on the shell (DESIGN.md 2.5): full scale of the summed reading [N] and

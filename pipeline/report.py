@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 from lapcam.pipeline.files import atomic_write
 
 log = logging.getLogger(__name__)

@@ -80,7 +80,7 @@ def imported_modules(module: str, experiment_dirs: tuple[Path, ...] = ()) -> set
 def stage_code_deps(module: str, experiment_dirs: tuple[Path, ...] = ()) -> list[str]:
     """Repository-relative paths of the code and package data the stage ``module`` runs."""
     modules = imported_modules(module, experiment_dirs) | {"lapcam.pipeline.cli"}
-    modules |= {"lapcam.pipeline.errors"}          # the CLI's error printing
+    modules |= {"lapcam.models.errors"}          # the CLI's error printing
     files = {module_file(m).relative_to(ROOT).as_posix() for m in modules}
     for m in modules:
         files.update(PACKAGE_DATA.get(m, []))

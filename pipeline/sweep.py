@@ -94,7 +94,7 @@ import yaml
 
 from lapcam.pipeline.closed_loop import ClosedLoopConfig
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.errors import DataError, LapcamError, ParameterError
+from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.files import atomic_write
 
 log = logging.getLogger(__name__)

@@ -7,7 +7,7 @@ import pytest
 
 from lapcam.models.base import simulate
 from lapcam.models.capsule import CapsuleParams, build_capsule
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 M, L, R, G = 0.050, 0.080, 0.0125, 9.81
 INPUTS = ("F_mx", "F_my", "T_m", "F_n", "F_x", "T_t")

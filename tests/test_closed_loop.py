@@ -11,7 +11,7 @@ import pytest
 from lapcam.pipeline.closed_loop import (ClosedLoopConfig, load_trace, run_all, run_scenario,
                                          summarise)
 from lapcam.pipeline.cosim import CosimResult
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ClosedLoopConfig()

@@ -10,7 +10,7 @@ import pytest
 from lapcam.pipeline.controller import (
     Arm, ForceController, ForceSensor, HallSensor, MagnetModel, MotionPlan, PidGains, PidLaw,
     SafetyConfig, SafetyLayer)
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 MU0 = 4e-7 * math.pi
 WEIGHT_N = 0.050 * 9.81

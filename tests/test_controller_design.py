@@ -17,7 +17,7 @@ from lapcam.pipeline.controller_design import (
     DesignConfig, PlantCase, actuator_and_sensor, balanced_truncation, build_loop, dc_gain_check,
     design_gains, evaluate, find_operating_point, margins_from_response, settling_time_s,
     step_check, step_feasibility)
-from lapcam.pipeline.errors import FitError, ParameterError
+from lapcam.models.errors import FitError, ParameterError
 
 CONFIG = DesignConfig()
 

@@ -17,7 +17,7 @@ from lapcam.pipeline.cosim import CosimResult, System, run
 from lapcam.pipeline.cosim_blocks import SampleHold
 from lapcam.models.plant_tissue import build_plant_tissue
 from lapcam.pipeline.cosim_yaml import state_starts
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 STOP_S = 0.5
 D_STEP_S, D0_M, D1_M = 0.1, 0.010, 0.012   # stator gap step: the capsule sinks out

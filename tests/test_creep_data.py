@@ -17,7 +17,7 @@ import pytest
 from lapcam.models.parameters import table1
 from lapcam.pipeline import creep_data
 from lapcam.pipeline.creep_data import RAW_COLUMNS, generate_creep_frame, specimen_chains
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 SEED = 20180601
 N_SAMPLES = 3001  # 20 s at 150 frames/s, both ends included

@@ -18,7 +18,7 @@ from lapcam.models.tissue import TissueParams
 from lapcam.models.tissue_steady import static_normal_force_N
 from lapcam.pipeline.cli import main
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 from lapcam.pipeline.estimation import (EstimationConfig, estimate_from_window,
                                         indentation_from_arc_m, measure_window, plant_case,
                                         scaled_chain, segment_area_from_arc_m2, truth_checks,

@@ -21,7 +21,7 @@ from lapcam.pipeline import cli
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.creep_data import CreepDataConfig, generate_creep_frame
 from lapcam.pipeline.creep_store import CreepTest, write_store
-from lapcam.pipeline.errors import DataError, FitError, ParameterError
+from lapcam.models.errors import DataError, FitError, ParameterError
 from lapcam.pipeline.fit import (FitConfig, _intervals, creep_model_functions, fit_store,
                                  fit_tests, pool_tests, write_outputs)
 

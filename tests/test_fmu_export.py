@@ -28,7 +28,7 @@ from lapcam.fmus.units import parse_unit
 from lapcam.models.base import ComponentModel, Variable, simulate
 from lapcam.models.parameters import VoigtChain, table1
 from lapcam.models.specimen import build_creep_specimen
-from lapcam.pipeline.errors import FmuExportError
+from lapcam.models.errors import FmuExportError
 
 TABLE1 = table1()
 NOMINAL_LOAD_N = 2.0

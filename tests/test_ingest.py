@@ -13,7 +13,7 @@ from lapcam.models.parameters import table1
 from lapcam.pipeline import ingest as ingest_stage
 from lapcam.pipeline.creep_data import generate_creep_frame, write_raw_folder
 from lapcam.pipeline.creep_store import read_store
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 from lapcam.pipeline.ingest import DisplacementUnitWarning, ingest
 
 HEADER = "time_s,displacement_mm,load_N,specimen,repeat"

@@ -21,7 +21,7 @@ from lapcam.fmus.export import export_fmu
 from lapcam.models.rig import build_rig
 from lapcam.pipeline import interaction as it
 from lapcam.pipeline.cli import main
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = ROOT / "experiments" / "interaction"
@@ -253,7 +253,7 @@ runs:
 
 def test_params_section_is_checked(tmp_path):
     from lapcam.pipeline.config import load_section
-    from lapcam.pipeline.errors import ParameterError
+    from lapcam.models.errors import ParameterError
     path = tmp_path / "params.yaml"
     path.write_text("interaction:\n  workers: 0\n")
     with pytest.raises(ParameterError, match="interaction.workers"):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lapcam.models.magnet import MagnetParams, build_magnet
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 MU0 = 4e-7 * math.pi
 

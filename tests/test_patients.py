@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lapcam.pipeline.errors import DataError, ParameterError
+from lapcam.models.errors import DataError, ParameterError
 from lapcam.pipeline.patients import (CohortConfig, Patient, load_patient, load_patients,
                                       sample_cohort, save_patient)
 

@@ -25,7 +25,7 @@ from lapcam.models.parameters import SPECIMEN_AREA_M2
 from lapcam.models.plant import PlantParams, build_plant, rest_state
 from lapcam.models.tissue import build_tissue, friction_coefficient
 from lapcam.models.tissue_steady import steady_contact
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 MU0 = 4e-7 * math.pi
 D, H = 0.010, 0.026          # stator gap and wall thickness of the default case [m]

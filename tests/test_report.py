@@ -20,7 +20,7 @@ import pytest
 
 from lapcam.pipeline.cli import main
 from lapcam.pipeline.cosim import CosimResult
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 from lapcam.pipeline.report import ReportInputs, build_html
 
 CHROMIUM = Path("/usr/bin/chromium")

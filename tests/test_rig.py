@@ -20,7 +20,7 @@ from lapcam.models.rig import (RigParams, build_rig, compose_rig_tissue, quasi_s
                                ringing_margin, static_depth_m)
 from lapcam.models.tissue import TissueParams, build_tissue, static_state
 from lapcam.models.tissue_steady import static_normal_force_N
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 
 def composed(load_N, eta_reading="kNs_per_m"):

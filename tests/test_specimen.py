@@ -6,7 +6,7 @@ import pytest
 from lapcam.models.base import simulate
 from lapcam.models.parameters import VoigtChain, table1
 from lapcam.models.specimen import build_creep_specimen
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 TABLE1 = table1()
 

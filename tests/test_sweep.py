@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 
 from lapcam.pipeline import sweep
-from lapcam.pipeline.errors import DataError
+from lapcam.models.errors import DataError
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANT_FMU = ROOT / "fmus" / "Plant.fmu"

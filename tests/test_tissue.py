@@ -20,7 +20,7 @@ from lapcam.models.tissue import (TISSUE_FMU_GRID, UPWIND_SMOOTHING_M_PER_S, Tis
                                   build_tissue, friction_coefficient, inner_faces_m, static_state)
 from lapcam.models.tissue_steady import (delta_for_normal_force, static_normal_force_N,
                                          steady_contact)
-from lapcam.pipeline.errors import ParameterError
+from lapcam.models.errors import ParameterError
 
 CHAIN_2N = table1()[2.0]
 
