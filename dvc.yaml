@@ -10,14 +10,18 @@ stages:
     cmd: lapcam make-creep-data --out data/bundled/creep
     deps:
       - models/__init__.py
+      - models/errors.py
       - models/parameters.py
       - models/table1_creep_parameters.csv
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - pipeline/creep_data.py
-      - models/errors.py
+      - pipeline/creep/__init__.py
+      - pipeline/creep/raw_format.py
+      - pipeline/creep/synthetic.py
       - pipeline/files.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/make_creep_data.py
     params:
       - make_creep_data
     outs:
@@ -29,16 +33,16 @@ stages:
       - data/raw/creep
       - data/bundled/creep
       - models/__init__.py
-      - models/parameters.py
-      - models/table1_creep_parameters.csv
+      - models/errors.py
       - pipeline/__init__.py
       - pipeline/cli.py
-      - pipeline/config.py
-      - pipeline/creep_data.py
-      - pipeline/creep_store.py
-      - models/errors.py
+      - pipeline/creep/__init__.py
+      - pipeline/creep/ingest.py
+      - pipeline/creep/raw_format.py
+      - pipeline/creep/store.py
       - pipeline/files.py
-      - pipeline/ingest.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/ingest.py
     outs:
       - data/processed/creep.h5:
           persist: true
@@ -48,15 +52,18 @@ stages:
     deps:
       - data/processed/creep.h5
       - models/__init__.py
+      - models/errors.py
       - models/parameters.py
       - models/table1_creep_parameters.csv
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - pipeline/creep_store.py
-      - models/errors.py
+      - pipeline/creep/__init__.py
+      - pipeline/creep/fit.py
+      - pipeline/creep/store.py
       - pipeline/files.py
-      - pipeline/fit.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/fit.py
     params:
       - fit
     outs:
@@ -73,12 +80,21 @@ stages:
       - fmus/wrapper.py
       - models/__init__.py
       - models/base.py
+      - models/capsule.py
+      - models/errors.py
+      - models/geometry.py
+      - models/magnet.py
       - models/parameters.py
+      - models/plant.py
+      - models/plant_tissue.py
+      - models/specimen.py
       - models/table1_creep_parameters.csv
+      - models/tissue.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - models/errors.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/export_fmus.py
     params:
       - export_fmus
     outs:
@@ -101,8 +117,15 @@ stages:
       - fmus/wrapper.py
       - models/__init__.py
       - models/base.py
+      - models/capsule.py
+      - models/errors.py
+      - models/geometry.py
+      - models/magnet.py
       - models/parameters.py
+      - models/plant.py
+      - models/plant_tissue.py
       - models/rig.py
+      - models/specimen.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
       - models/tissue_steady.py
@@ -115,10 +138,12 @@ stages:
       - pipeline/cosim_native.py
       - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
-      - models/errors.py
       - pipeline/files.py
-      - pipeline/interaction.py
       - pipeline/parallel.py
+      - pipeline/scenarios/__init__.py
+      - pipeline/scenarios/interaction.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/interaction.py
     params:
       - interaction
     outs:
@@ -131,19 +156,30 @@ stages:
       - models/__init__.py
       - models/base.py
       - models/capsule.py
+      - models/errors.py
+      - models/geometry.py
       - models/magnet.py
+      - models/magnet_statics.py
       - models/parameters.py
       - models/plant.py
+      - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - pipeline/controller.py
-      - pipeline/controller_design.py
-      - models/errors.py
+      - pipeline/control/__init__.py
+      - pipeline/control/controller_file.py
+      - pipeline/control/design.py
+      - pipeline/control/design_config.py
+      - pipeline/control/law.py
+      - pipeline/control/linearisation.py
+      - pipeline/control/loop.py
+      - pipeline/control/operating_points.py
       - pipeline/files.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/design.py
     params:
       - design
     outs:
@@ -158,29 +194,44 @@ stages:
       - models/__init__.py
       - models/base.py
       - models/capsule.py
+      - models/errors.py
+      - models/geometry.py
       - models/magnet.py
+      - models/magnet_statics.py
       - models/parameters.py
       - models/plant.py
+      - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
-      - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
-      - pipeline/closed_loop.py
       - pipeline/config.py
-      - pipeline/controller.py
-      - pipeline/controller_design.py
+      - pipeline/control/__init__.py
+      - pipeline/control/arguments.py
+      - pipeline/control/arm.py
+      - pipeline/control/controller_file.py
+      - pipeline/control/design_config.py
+      - pipeline/control/force_control.py
+      - pipeline/control/law.py
+      - pipeline/control/safety.py
+      - pipeline/control/sensors.py
       - pipeline/cosim.py
       - pipeline/cosim_engine.py
       - pipeline/cosim_linalg.py
       - pipeline/cosim_native.py
       - pipeline/cosim_solver.py
       - pipeline/cosim_yaml.py
-      - models/errors.py
       - pipeline/files.py
       - pipeline/parallel.py
+      - pipeline/scenarios/__init__.py
+      - pipeline/scenarios/closed_loop.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/closed_loop.py
     params:
       - closed_loop
+      - design.set_point_N      # the force band the loop is judged on is the design's
+      - design.F_min_N
+      - design.F_max_N
     outs:
       - results/closed_loop
   estimation:
@@ -191,22 +242,40 @@ stages:
       - models/__init__.py
       - models/base.py
       - models/capsule.py
+      - models/errors.py
+      - models/geometry.py
       - models/magnet.py
+      - models/magnet_statics.py
       - models/parameters.py
       - models/plant.py
+      - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - pipeline/controller.py
-      - pipeline/controller_design.py
-      - models/errors.py
-      - pipeline/estimation.py
+      - pipeline/control/__init__.py
+      - pipeline/control/arguments.py
+      - pipeline/control/controller_file.py
+      - pipeline/control/design.py
+      - pipeline/control/design_config.py
+      - pipeline/control/law.py
+      - pipeline/control/linearisation.py
+      - pipeline/control/loop.py
+      - pipeline/control/operating_points.py
+      - pipeline/control/sensors.py
+      - pipeline/estimation/__init__.py
+      - pipeline/estimation/config.py
+      - pipeline/estimation/estimator.py
+      - pipeline/estimation/insertion.py
+      - pipeline/estimation/patients.py
+      - pipeline/estimation/results.py
+      - pipeline/estimation/retune.py
       - pipeline/files.py
       - pipeline/parallel.py
-      - pipeline/patients.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/estimate.py
     params:
       - estimation
       - design
@@ -221,11 +290,58 @@ stages:
       - results/controller
       - results/closed_loop
       - results/estimation
+      - models/__init__.py
+      - models/base.py
+      - models/capsule.py
+      - models/errors.py
+      - models/geometry.py
+      - models/magnet.py
+      - models/magnet_statics.py
+      - models/parameters.py
+      - models/plant.py
+      - models/plant_statics.py
+      - models/table1_creep_parameters.csv
+      - models/tissue.py
+      - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
-      - models/errors.py
+      - pipeline/config.py
+      - pipeline/control/__init__.py
+      - pipeline/control/arguments.py
+      - pipeline/control/controller_file.py
+      - pipeline/control/design.py
+      - pipeline/control/design_config.py
+      - pipeline/control/law.py
+      - pipeline/control/linearisation.py
+      - pipeline/control/loop.py
+      - pipeline/control/operating_points.py
+      - pipeline/control/sensors.py
+      - pipeline/cosim.py
+      - pipeline/cosim_engine.py
+      - pipeline/cosim_linalg.py
+      - pipeline/cosim_native.py
+      - pipeline/cosim_solver.py
+      - pipeline/cosim_yaml.py
+      - pipeline/estimation/__init__.py
+      - pipeline/estimation/config.py
+      - pipeline/estimation/estimator.py
+      - pipeline/estimation/insertion.py
+      - pipeline/estimation/patients.py
+      - pipeline/estimation/results.py
+      - pipeline/estimation/retune.py
       - pipeline/files.py
-      - pipeline/report.py
+      - pipeline/scenarios/__init__.py
+      - pipeline/scenarios/closed_loop.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/report.py
+      - pipeline/sweep/__init__.py
+      - pipeline/sweep/cohort.py
+      - pipeline/sweep/config.py
+      - pipeline/sweep/fmu_cache.py
+      - pipeline/sweep/outputs.py
+      - pipeline/sweep/runs.py
+      - pipeline/sweep/runs_table.py
+      - pipeline/sweep/statistics.py
     outs:
       - reports
 metrics:

@@ -24,9 +24,9 @@ fit:
   min_tests_per_load: 2     # a load with fewer tests (repeats) is a data error
 
 export_fmus:
-  nominal_load_N: 2.0       # tissue parameters are taken at this normal force (DESIGN.md 1)
+  nominal_load_N: 2.0       # tissue parameters are taken at this normal force (docs/models.md 1)
 
-design:                     # lapcam design: force controller (DESIGN.md 2.5-2.6, issue 5)
+design:                     # lapcam design: force controller (docs/models.md 2.5-2.6)
   set_point_N: 2.0          # contact-force set point
   F_min_N: 0.5              # fall limit of the band
   F_max_N: 5.0              # damage limit of the band
@@ -58,10 +58,7 @@ design:                     # lapcam design: force controller (DESIGN.md 2.5-2.6
   margin_buffer_dB: 1.0     # ... and the GM spec (model error)
   step_duration_s: 3.0      # length of the simulated disturbance responses
 
-closed_loop:                # lapcam closed-loop: scenario metrics (issue 5)
-  set_point_N: 2.0
-  F_min_N: 0.5              # band of time_outside_band_s
-  F_max_N: 5.0              # overload above
+closed_loop:                # lapcam closed-loop: scenario metrics (set point and band: design)
   fall_force_N: 0.01        # contact lost below (the pull no longer carries the weight)
   decoupling_offset_m: 0.010  # |x_s - x| above: capsule left behind
   settling_tolerance_N: 0.1 # settled: |F_c - F_final| within this
@@ -69,7 +66,7 @@ closed_loop:                # lapcam closed-loop: scenario metrics (issue 5)
   workers: 2                # processes running the scenario x mode runs in parallel (1: serial)
   max_outside_band_fraction: 0.02  # closed-loop acceptance: <= 2 % of a run outside [F_min, F_max]
 
-sweep:                      # lapcam sweep: virtual-patient cohort sweeps on dask (issue 8)
+sweep:                      # lapcam sweep: virtual-patient cohort sweeps on dask
   workers: 2                # local cluster: worker processes without --workers
   threads_per_worker: 1     # the master is single-threaded Python: one thread per process
   allowed_failures: 3       # a task whose worker died is rescheduled this often, then fails
@@ -81,13 +78,13 @@ sweep:                      # lapcam sweep: virtual-patient cohort sweeps on das
   percentiles: [5, 50, 95]  # of min/max F_c, time outside the band, RMS error
   table_interval_s: 2.0     # runs.h5 is rewritten at most this often while results arrive
 
-estimation:                 # lapcam estimate: tissue estimation at insertion, retune (issue 6)
+estimation:                 # lapcam estimate: tissue estimation at insertion, retune
   window_s: 3.0             # insertion test: D held this long after first touch
   sample_time_s: 0.01       # force sensor and ribbon potentiometers, 100 Hz
   n_potentiometers: 2       # ribbon potentiometers, each reading the contact arc; mean used
   anchoring_force_N: 2.0    # the held gap aims at this force on the template tissue
   n_hall_at_touch: 10       # Hall readings averaged at first touch to see the wall
-  hall_sample_time_s: 0.007 # Hall-effect distance estimate, one per 7 ms (DESIGN.md 2.5)
+  hall_sample_time_s: 0.007 # Hall-effect distance estimate, one per 7 ms (docs/models.md 2.5)
   truth_rtol: 1.0e-6        # CVODES tolerances of the true plant's window
   truth_atol: 1.0e-8
   template_load_N: 2.0      # Table I row the estimator scales
@@ -109,7 +106,7 @@ estimation:                 # lapcam estimate: tissue estimation at insertion, r
   cohort_seed: 0            # ... sampled with this seed
   workers: 2                # processes estimating patients in parallel
 
-interaction:                # lapcam interaction: the paper's rig experiments (Fig. 4, issue 4)
+interaction:                # lapcam interaction: the paper's rig experiments (Fig. 4)
   workers: 2                # processes running the runs in parallel (1 = in the stage's process)
   rtol: 1.0e-6              # master's relative tolerance (absolute: rtol x each state's nominal)
   native_rtol: 1.0e-8       # CVODES rtol = atol of --backend native (min with rtol)

@@ -1,4 +1,4 @@
-"""Compute time of the insertion-test estimation per patient (issue 6: under 0.5 s).
+"""Compute time of the insertion-test estimation per patient (under 0.5 s).
 
 Simulates the insertion window of each patient (the truth, not timed), then times the
 estimation alone (force calibration, Gauss-Newton fit with exact sensitivities, intervals,
@@ -12,11 +12,11 @@ import sys
 import time
 
 import numpy as np
-
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.estimation import EstimationConfig, estimate_from_window, measure_window, \
-    window_model
-from lapcam.pipeline.patients import sample_cohort
+from lapcam.pipeline.estimation.config import EstimationConfig
+from lapcam.pipeline.estimation.estimator import estimate_from_window, window_model
+from lapcam.pipeline.estimation.insertion import measure_window
+from lapcam.pipeline.estimation.patients import sample_cohort
 
 
 def main(argv=None) -> int:

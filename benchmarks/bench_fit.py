@@ -22,13 +22,18 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from scipy import optimize
-
 from lapcam.models.parameters import VoigtChain, table1
 from lapcam.pipeline.config import load_section
-from lapcam.pipeline.creep_data import CreepDataConfig, generate_creep_frame
-from lapcam.pipeline.creep_store import CreepTest, read_store
-from lapcam.pipeline.fit import FitConfig, fit_tests, group_by_load, pool_tests, starting_points
+from lapcam.pipeline.creep.fit import (
+    FitConfig,
+    fit_tests,
+    group_by_load,
+    pool_tests,
+    starting_points,
+)
+from lapcam.pipeline.creep.store import CreepTest, read_store
+from lapcam.pipeline.creep.synthetic import CreepDataConfig, generate_creep_frame
+from scipy import optimize
 
 T_CHECK = np.linspace(0.0, 20.0, 4001)
 

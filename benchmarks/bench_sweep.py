@@ -30,10 +30,11 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-
-from lapcam.pipeline import sweep
-from lapcam.pipeline.closed_loop import ClosedLoopConfig
 from lapcam.pipeline.config import load_section
+from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
+from lapcam.pipeline.sweep.cohort import load_cohort
+from lapcam.pipeline.sweep.config import VARIANTS, SweepConfig
+from lapcam.pipeline.sweep.execute import run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,22 +45,22 @@ def main():
     ap.add_argument("--patients", type=int, default=200, help="patients (first N of the seed)")
     ap.add_argument("--stop-time", type=float, default=None,
                     help="simulated seconds per run (default: the scenarios' own)")
-    ap.add_argument("--controllers", nargs="+", default=None, choices=sweep.VARIANTS,
+    ap.add_argument("--controllers", nargs="+", default=None, choices=VARIANTS,
                     help="controller variants (default: the cohort file's)")
     ap.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     ap.add_argument("--params", type=Path, default=ROOT / "params.yaml")
     args = ap.parse_args()
 
-    config = load_section(args.params, "sweep", sweep.SweepConfig)
+    config = load_section(args.params, "sweep", SweepConfig)
     closed_loop = load_section(args.params, "closed_loop", ClosedLoopConfig)
-    cohort = sweep.load_cohort(args.cohort)
+    cohort = load_cohort(args.cohort)
     patients = cohort.patients[:args.patients]
     if len(patients) < args.patients:
         spec = yaml.safe_load(args.cohort.read_text()).get("cohort")
         if not isinstance(spec, dict):
             raise SystemExit(f"{args.cohort}: {len(cohort.patients)} patient files, fewer than "
                              f"--patients {args.patients}")
-        from lapcam.pipeline.patients import CohortConfig, sample_cohort
+        from lapcam.pipeline.estimation.patients import CohortConfig, sample_cohort
         patients = tuple(sample_cohort(args.patients, spec.get("seed", 0),
                                        CohortConfig(**(spec.get("config") or {}))))
         print(f"{args.cohort.name} samples {len(cohort.patients)} patients: sampled "
@@ -74,8 +75,8 @@ def main():
                                  controllers=tuple(args.controllers or cohort.controllers))
     retune = {}
     if "retuned" in cohort.controllers:
-        from lapcam.pipeline.controller_design import DesignConfig
-        from lapcam.pipeline.estimation import EstimationConfig
+        from lapcam.pipeline.control.design_config import DesignConfig
+        from lapcam.pipeline.estimation.config import EstimationConfig
         retune = {"estimation_config": load_section(args.params, "estimation",
                                                     EstimationConfig),
                   "design_config": load_section(args.params, "design", DesignConfig)}
@@ -89,7 +90,7 @@ def main():
         load = os.getloadavg()
         with tempfile.TemporaryDirectory(prefix=f"bench_sweep_{n}w_") as out:
             t0 = time.perf_counter()
-            res = sweep.run_sweep(cohort, out, config=config, closed_loop=closed_loop,
+            res = run_sweep(cohort, out, config=config, closed_loop=closed_loop,
                                   workers=n, progress=False, **retune)
             times[n] = time.perf_counter() - t0
             if res.n_failed:

@@ -1,4 +1,4 @@
-# The design cohort of issue 8: 200 virtual patients (lapcam.pipeline.patients, default
+# The design cohort: 200 virtual patients (lapcam.pipeline.estimation.patients, default
 # CohortConfig: stiffness and time scale log-normal, 95 % within a factor 2 of Table I's 2 N row;
 # wall 18-46 mm, mean 26 mm; FlexiForce gain error and hysteresis per patient). Each patient
 # starts at rest at the 2 N gap of its own wall (clipped to the arm's range) and goes through

@@ -1,4 +1,4 @@
-# The quick check of `lapcam sweep` (issue 8): 8 virtual patients (lapcam.pipeline.patients,
+# The quick check of `lapcam sweep`: 8 virtual patients (lapcam.pipeline.estimation.patients,
 # default CohortConfig: stiffness and time scale log-normal, factor 2; wall 18-46 mm, mean
 # 26 mm), one short scenario: the 10 mm wall-thickness step of closed_loop/thickness_step.yaml
 # moved to 0.1 s and cut at 0.5 s (the dip and the start of the recovery). The step starts from

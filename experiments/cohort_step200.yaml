@@ -1,4 +1,4 @@
-# 200 virtual patients through cohort_small's short scenario (lapcam.pipeline.patients, default
+# 200 virtual patients through cohort_small's short scenario (lapcam.pipeline.estimation.patients, default
 # CohortConfig; seed 8 as cohort_small, so its 8 patients are a different draw): the 10 mm
 # wall-thickness step of closed_loop/thickness_step.yaml moved to 0.1 s and cut at 0.5 s, from
 # each patient's own wall; default and retuned controller: 400 runs + 200 estimations, about

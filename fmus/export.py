@@ -20,10 +20,8 @@ parameters from the fit (at ``export_fmus.nominal_load_N``) or from Table I.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
-import importlib
 import inspect
 import logging
 import os
@@ -32,7 +30,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 import typing
 import zipfile
 from dataclasses import dataclass
@@ -40,15 +37,25 @@ from importlib import resources
 from pathlib import Path
 
 import casadi as ca
-
 from lapcam.fmus import model_description as md
 from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoint
 from lapcam.models.base import ComponentModel
-from lapcam.models.parameters import VoigtChain, chain_for_load, read_fitted_parameters, table1
-from lapcam.pipeline.config import load_section
-from lapcam.models.errors import FmuExportError, LapcamError, ParameterError
+from lapcam.models.capsule import build_capsule
+from lapcam.models.errors import FmuExportError, ParameterError
+from lapcam.models.magnet import build_magnet
+from lapcam.models.parameters import (
+    VoigtChain,
+    chain_for_load,
+    read_fitted_parameters,
+    table1,
+)
+from lapcam.models.plant import build_plant
+from lapcam.models.plant_tissue import build_plant_tissue
+from lapcam.models.specimen import build_creep_specimen
+from lapcam.models.tissue import TISSUE_FMU_GRID, build_tissue
 
 log = logging.getLogger(__name__)
+
 
 _CAUSALITY = {"states": ("local", "continuous"), "inputs": ("input", "continuous"),
               "parameters": ("parameter", "tunable"), "outputs": ("output", "continuous")}
@@ -203,8 +210,6 @@ def _validate(fmu: Path) -> None:
         raise FmuExportError(f"{fmu.name} fails FMPy's validation: " + "; ".join(problems))
 
 
-# ---- the stage -----------------------------------------------------------------------------
-
 @dataclass(frozen=True)
 class ExportFmusConfig:
     """params.yaml section ``export_fmus``."""
@@ -217,32 +222,32 @@ class ExportFmusConfig:
                                  f"got {self.nominal_load_N!r}")
 
 
-#: (FMU name, module, builder): exported in this order, when the module exists.
+#: (FMU name, builder): exported in this order. Imported statically, so that the stage's DVC
+#: dependencies (computed from imports) include every model module the FMUs are built from.
 COMPONENTS = (
-    ("CreepSpecimen", "lapcam.models.specimen", "build_creep_specimen"),
-    ("Tissue", "lapcam.models.tissue", "build_tissue"),
-    ("Capsule", "lapcam.models.capsule", "build_capsule"),
-    ("Magnet", "lapcam.models.magnet", "build_magnet"),
-    ("Plant", "lapcam.models.plant", "build_plant"),
-    # the Plant's tissue bed as its own FMU, for the co-simulation master (issue 4)
-    ("PlantTissue", "lapcam.models.plant_tissue", "build_plant_tissue"),
+    ("CreepSpecimen", build_creep_specimen),
+    ("Tissue", build_tissue),
+    ("Capsule", build_capsule),
+    ("Magnet", build_magnet),
+    ("Plant", build_plant),
+    # the Plant's tissue bed as its own FMU, for the co-simulation master
+    ("PlantTissue", build_plant_tissue),
 )
 
 
 #: FMUs exported with adjoint derivatives (the others without: see :func:`export_fmu`): the
 #: plant's tissue beds, whose force outputs (and the Plant's capsule rows) depend on every cell,
 #: so that the co-simulation master takes those Jacobian rows with one adjoint call each
-#: instead of one forward call per state (issue 4). Not the Tissue FMU of the interaction
+#: instead of one forward call per state. Not the Tissue FMU of the interaction
 #: experiments: with its 1088 states the adjoint took 114 s and 10 GB to build (measured),
 #: against 16 s for PlantTissue (export with adjoint, in the pipeline's fmus stage).
 ADJOINT_FMUS = frozenset({"Plant", "PlantTissue"})
 
 
 #: Fields of a builder's parameter dataclass that one FMU sets away from the defaults (FMU name
-#: -> the builder module's attribute holding {field: value}): the Tissue FMU's stretched grid
-#: (issue 4: the 1 N contacts of the interaction experiments). The Plant's and PlantTissue's
-#: beds keep their own uniform meshes.
-PARAMETER_OVERRIDES = {"Tissue": "TISSUE_FMU_GRID"}
+#: -> {field: value}): the Tissue FMU's stretched grid (the 1 N contacts of the interaction
+#: experiments). The Plant's and PlantTissue's beds keep their own uniform meshes.
+PARAMETER_OVERRIDES = {"Tissue": TISSUE_FMU_GRID}
 
 
 def tissue_chain(parameters_csv: str | Path | None, nominal_load_N: float) -> VoigtChain:
@@ -288,56 +293,16 @@ def builder_arguments(fn, chain: VoigtChain) -> tuple:
 
 
 def build_components(chain: VoigtChain) -> dict[str, ComponentModel]:
-    """{FMU name: model} of every component whose builder module exists."""
+    """{FMU name: model} of every component, with the tissue chain put in."""
     models = {}
-    for fmu_name, module_name, builder in COMPONENTS:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            log.warning("%s: %s does not exist yet; %s.fmu not exported", fmu_name, module_name,
-                        fmu_name)
-            continue
-        fn = getattr(module, builder, None)
-        if fn is None:
-            log.warning("%s: %s has no %s(); not exported", fmu_name, module_name, builder)
-            continue
+    for fmu_name, fn in COMPONENTS:
         args = builder_arguments(fn, chain)
         if fmu_name in PARAMETER_OVERRIDES:
-            args = (dataclasses.replace(args[0], **getattr(module, PARAMETER_OVERRIDES[fmu_name])),)
+            args = (dataclasses.replace(args[0], **PARAMETER_OVERRIDES[fmu_name]),)
         model = fn(*args)
         if model.name != fmu_name:
-            raise FmuExportError(f"{module_name}.{builder}() returned a model named "
+            raise FmuExportError(f"{fn.__module__}.{fn.__name__}() returned a model named "
                                  f"{model.name!r}, expected {fmu_name!r}")
         models[fmu_name] = model
     return models
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True, help="folder for the .fmu files")
-    parser.add_argument("--parameters", type=Path, default=None,
-                        help="parameters.csv of `lapcam fit` (default: the paper's Table I)")
-    parser.add_argument("--params", type=Path, default=Path("params.yaml"),
-                        help="params.yaml with an export_fmus section (default: ./params.yaml)")
-
-
-def run(args: argparse.Namespace) -> int:
-    config = load_section(args.params, "export_fmus", ExportFmusConfig)
-    chain = tissue_chain(args.parameters, config.nominal_load_N)
-    source = args.parameters or "Table I"
-    log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,
-             source, [round(e, 1) for e in chain.stiffness_N_per_m],
-             [round(t, 4) for t in chain.retardation_time_s])
-    for name, model in build_components(chain).items():
-        started = time.perf_counter()
-        try:
-            path = export_fmu(model, args.out, adjoint_derivatives=name in ADJOINT_FMUS)
-        except LapcamError:
-            raise
-        except Exception as exc:  # CasADi or the compiler failed in an unexpected way
-            raise FmuExportError(f"{name}: {exc}") from exc
-        print(f"{path}: {model.x.numel()} states, {model.u.numel()} inputs, "
-              f"{model.p.numel()} parameters, {model.y.numel()} outputs, exported in "
-              f"{time.perf_counter() - started:.2f} s")
-    return 0

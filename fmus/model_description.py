@@ -1,6 +1,6 @@
 """Repairs of the modelDescription.xml that CasADi 3.8.2's (experimental) FMU exporter writes.
 
-Each function fixes one known defect of the generated file (issue 3) and is tested on its own:
+Each function fixes one known defect of the generated file and is tested on its own:
 
 a) :func:`remove_helper_variables`: CasADi lists internal helpers named ``__assign__der(x)__``;
    they are not structured names (FMI 3.0, 2.4.7.5) and nothing references them.

@@ -1,4 +1,4 @@
-"""CasADi model builders, one module per physical component (DESIGN.md section 2).
+"""CasADi model builders, one module per physical component (docs/models.md 2).
 
 Each builder is a pure function from a frozen parameter object to a
 :class:`lapcam.models.base.ComponentModel`; the same object feeds the native CasADi

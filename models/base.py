@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 
 # FMI 3.0 structured naming: dot-separated identifiers, optional [i] / [i,j] subscripts.

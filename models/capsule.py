@@ -1,4 +1,4 @@
-"""The capsule camera (rotor) as a rigid body: the paper's Eq. (5) plus yaw (DESIGN.md 2.3).
+"""The capsule camera (rotor) as a rigid body: the paper's Eq. (5) plus yaw (docs/models.md 2.3).
 
 World frame: x horizontal along the motion, y vertical positive up (into the abdominal wall),
 y = 0 the undeformed wall surface, so the capsule's height y is its indentation delta. Forces
@@ -24,14 +24,13 @@ import math
 from dataclasses import dataclass
 
 import casadi as ca
-
 from lapcam.models.base import ComponentModel, Variable
 from lapcam.models.errors import ParameterError
 
 
 @dataclass(frozen=True)
 class CapsuleParams:
-    """Capsule rigid body (DESIGN.md 2.3): mass [kg], length and radius [m], gravity [m/s^2].
+    """Capsule rigid body (docs/models.md 2.3): mass [kg], length and radius [m], gravity [m/s^2].
 
     m = 50 g and L = 80 mm are the paper's; r = 12.5 mm is an assumption (no diameter given).
     """
@@ -138,7 +137,7 @@ def build_capsule(params: CapsuleParams | None = None) -> ComponentModel:
     return ComponentModel(
         name="Capsule", x=xs, u=u, p=ca.vertcat(m, g), ode=ode, y=y,
         states=states, inputs=inputs, parameters=parameters, outputs=outputs,
-        description=("Capsule camera rigid body (paper Eq. 5 with yaw, DESIGN.md 2.3): "
+        description=("Capsule camera rigid body (paper Eq. 5 with yaw, docs/models.md 2.3): "
                      "m x'' = F_mx - F_x, m y'' = F_my - m g - F_n, I psi'' = T_m - T_t, "
                      f"I = m (3 r^2 + L^2)/12 with r = {params.radius_m} m, "
                      f"L = {params.length_m} m."),

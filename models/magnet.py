@@ -1,4 +1,4 @@
-"""Magnetic coupling between the external stator and the capsule's rotor magnet (DESIGN.md 2.4).
+"""Magnetic coupling between the external stator and the capsule's rotor magnet (docs/models.md 2.4).
 
 Both magnets are point dipoles with moments along the vertical axis y (positive up, towards
 the stator). ``r = (dx, h)`` is the vector from the rotor to the stator: ``dx = x_s - x`` is the
@@ -16,7 +16,7 @@ the rotor's position. With both moments along y it reduces to (rho = |r|)
     F_y = -3 mu0 m_r m_s h (3 - 5 h^2/rho^2) / (4 pi rho^5)    (coaxial: 3 mu0 m_r m_s/(2 pi h^4))
 
 Those are the rotor-side terms ``F_mx``, ``F_my`` of the paper's Eq. (5). Yaw (assumption of
-DESIGN.md 2.4): a torsional coupling ``T = T_max(h) sin(psi_s - psi)`` with
+docs/models.md 2.4): a torsional coupling ``T = T_max(h) sin(psi_s - psi)`` with
 ``T_max(h) = T_ref (h_ref / h)^3``, T_ref = 15 mN.m at h_ref = 51 mm.
 
 A measured stator replaces the dipole: with a table of the coaxial attraction F(h) the vertical
@@ -40,7 +40,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-
 from lapcam.models.base import ComponentModel, Variable
 from lapcam.models.errors import ParameterError
 
@@ -58,7 +57,7 @@ H_MAX_DIPOLE_M = 1.0
 
 @dataclass(frozen=True)
 class MagnetParams:
-    """Stator/rotor magnet pair (DESIGN.md 2.4). SI units; lengths in m.
+    """Stator/rotor magnet pair (docs/models.md 2.4). SI units; lengths in m.
 
     ``e_r_m``/``e_s_m``: depth of the rotor's/stator's magnet centre in its housing (used by the
     plant: ``h = H + D + e_s + e_r - delta``, and as the least possible h, housings touching).
@@ -225,6 +224,6 @@ def build_magnet(params: MagnetParams | None = None) -> ComponentModel:
         y=ca.vertcat(F_x, F_y, T),
         states=(), inputs=inputs, parameters=tuple(parameters), outputs=outputs,
         description="Stator-rotor magnetic coupling (static): " + force_note
-                    + "; yaw torque T_ref (h_ref/h)^3 sin(dpsi). DESIGN.md 2.4.",
+                    + "; yaw torque T_ref (h_ref/h)^3 sin(dpsi). docs/models.md 2.4.",
         metadata={"force_model": "table" if params.has_table else "dipole"},
     )

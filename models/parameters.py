@@ -1,6 +1,6 @@
 """Tissue parameters: the paper's Table I, fitted parameter files, and the chain for a load.
 
-Units (DESIGN.md section 1): Table I prints E_i in kN/m and eta_i with the unit "(s)"; the
+Units (docs/models.md 1): Table I prints E_i in kN/m and eta_i with the unit "(s)"; the
 project reads eta_i in kN*s/m, so the retardation time is ``tau_i = eta_i / E_i``. Inside the
 project everything is SI: E in N/m, eta in N*s/m, tau in s.
 """
@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
 from lapcam.models.errors import DataError, ParameterError
 
-#: Cross-section of the paper's creep specimens, 20 mm x 20 mm [m^2] (DESIGN.md section 1).
+#: Cross-section of the paper's creep specimens, 20 mm x 20 mm [m^2] (docs/models.md 1).
 SPECIMEN_AREA_M2 = 4.0e-4
 
 #: How eta in Table I is read: "kNs_per_m" (the project's reading) or "tau_s" (eta printed in
@@ -114,7 +113,7 @@ def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float,
 
 
 def chain_for_load(load_N: float, chains: dict[float, VoigtChain]) -> VoigtChain:
-    """The chain for a nominal normal force (DESIGN.md section 1, quasi-linear viscoelasticity).
+    """The chain for a nominal normal force (docs/models.md 1, quasi-linear viscoelasticity).
 
     Between tabulated loads, compliance 1/E_i and retardation time tau_i are interpolated
     linearly, element by element (elements sorted by tau first); outside the table the nearest

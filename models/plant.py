@@ -1,4 +1,4 @@
-"""The composed plant: capsule + tissue + magnet as one explicit ODE (DESIGN.md 2.2-2.4).
+"""The composed plant: capsule + tissue + magnet as one explicit ODE (docs/models.md 2.2-2.4).
 
 Inputs are what the robot arm and the patient give it, outputs what the sensors see:
 
@@ -40,13 +40,13 @@ from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import brentq
-
 from lapcam.models.base import ComponentModel, SymbolicCache, Variable
 from lapcam.models.capsule import CapsuleParams, build_capsule
+from lapcam.models.errors import ParameterError
+from lapcam.models.geometry import centre_distance_m
 from lapcam.models.magnet import MagnetParams, build_magnet
 from lapcam.models.tissue import TissueParams, build_tissue
-from lapcam.models.errors import ParameterError
+from scipy.optimize import brentq
 
 #: Mesh of the plant's default tissue bed, kept small because the plant is exported and
 #: integrated in closed loop: 40 cells on [-r, r] (0.625 mm, about 16 cells in contact at
@@ -133,7 +133,7 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
     ut[tissue.index("inputs", "tissue.omega")] = omega
     xdot_t, yt = tis_f(xt, ut, pt)
 
-    h = H + D + e_s + e_r - delta
+    h = centre_distance_m(H, D, e_s, e_r, delta)
     um = ca.SX.zeros(magnet.u.numel())
     um[magnet.index("inputs", "magnet.dx")] = x_s - x
     um[magnet.index("inputs", "magnet.h")] = h
@@ -199,7 +199,7 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
         p=ca.vertcat(pc, pt, pm, e_s, e_r), ode=ca.vertcat(xdot_c, xdot_t), y=y,
         states=capsule.states + tissue.states, inputs=inputs, parameters=parameters,
         outputs=outputs,
-        description=description or "Capsule, tissue and magnet composed (DESIGN.md 2.2-2.4)",
+        description=description or "Capsule, tissue and magnet composed (docs/models.md 2.2-2.4)",
         metadata={"components": [capsule.name, tissue.name, magnet.name]},
     )
     x_rest = rest_state(plant, tissue, magnet)
@@ -326,5 +326,5 @@ def build_plant(params: PlantParams | None = None) -> ComponentModel:
         description=("Magnetically anchored capsule camera on the abdominal wall: capsule rigid "
                      "body (Eq. 5), viscoelastic Winkler bed tissue (Eqs. 2-4) with "
                      f"{params.tissue.n_cells} cells x {params.tissue.n_slices} slices, "
-                     "stator-rotor magnetic coupling (DESIGN.md 2.2-2.4). Inputs: stator gap D, "
+                     "stator-rotor magnetic coupling (docs/models.md 2.2-2.4). Inputs: stator gap D, "
                      "stator x and yaw, wall thickness H."))

@@ -55,14 +55,13 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from scipy.integrate import solve_ivp
-from scipy.optimize import brentq
-
 from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import SPECIMEN_AREA_M2
 from lapcam.models.tissue import F_MAX_N as TISSUE_F_MAX_N
 from lapcam.models.tissue_steady import static_normal_force_N
-from lapcam.models.errors import ParameterError
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
 
 #: Declared range of the load and force inputs [N]: the Tissue model's declared range of
 #: tissue.F_n (lapcam.models.tissue.F_MAX_N), so that every value the tissue may output is

@@ -1,4 +1,4 @@
-"""Creep specimen: Kelvin-Voigt elements in series under an input force (DESIGN.md 2.1, Eq. 1).
+"""Creep specimen: Kelvin-Voigt elements in series under an input force (docs/models.md 2.1, Eq. 1).
 
 Element i is a spring E_i [N/m] in parallel with a dashpot eta_i [N*s/m]; all elements carry the
 force F [N]; the specimen's deflection is the sum of the element deflections:
@@ -23,10 +23,9 @@ parameters and outputs stay SI.
 from __future__ import annotations
 
 import casadi as ca
-
 from lapcam.models.base import ComponentModel, Variable
-from lapcam.models.parameters import VoigtChain
 from lapcam.models.errors import ParameterError
+from lapcam.models.parameters import VoigtChain
 
 #: Declared range of the input force [N]: compression only (the creep test); Table I covers
 #: 0.5..6 N, the linear chain is declared usable up to 10 N.

@@ -1,4 +1,4 @@
-"""Abdominal-wall tissue under the capsule: a viscoelastic Winkler bed (DESIGN.md 2.2, Eqs. 2-4).
+"""Abdominal-wall tissue under the capsule: a viscoelastic Winkler bed (docs/models.md 2.2, Eqs. 2-4).
 
 Physics
 -------
@@ -70,11 +70,10 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import brentq
-
 from lapcam.models.base import ComponentModel, Variable
-from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain, table1
 from lapcam.models.errors import ParameterError
+from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain, table1
+from scipy.optimize import brentq
 
 #: Speed [m/s] that smooths the upwind flux splitting at v = 0 (v+ >= 0 >= v- for every v, so
 #: the split stays dissipative). At rest it leaves a numerical dissipation of rate ~v_0/h ~ 2e-6
@@ -93,7 +92,7 @@ STATE_SCALE_M = 1e-3
 #: uniform width, far finer than any contact of the project (half-width >= 1 mm).
 MAX_GRID_STRETCH = 8.0
 
-#: Grid of the Tissue FMU and of the interaction experiments' native reference (issue 4).
+#: Grid of the Tissue FMU and of the interaction experiments' native reference.
 #: Stretched towards s = 0 (where every contact is centred): 60 cells with beta = 3 put cells of
 #: 0.125 mm at the centre, growing to ~ 2 beta / n_cells = 10 % of |s| beyond |s| ~ 1.3 mm, so
 #: the 1 N contact with Table I's eta read as tau (0.08 mm deep, front edge at 1.4 mm) spans 10
@@ -129,7 +128,7 @@ def _default_chain() -> VoigtChain:
 
 @dataclass(frozen=True)
 class TissueParams:
-    """Parameters of the tissue bed under the capsule (SI units; DESIGN.md 2.2).
+    """Parameters of the tissue bed under the capsule (SI units; docs/models.md 2.2).
 
     ``chain`` is the specimen chain (E_i [N/m], eta_i [N.s/m] as fitted on the 20 mm x 20 mm
     specimens); the bed uses ``k_i = E_i / A0``, ``c_i = eta_i / A0``. ``penalty_factor`` is the
@@ -312,8 +311,132 @@ def static_state(params: TissueParams, delta_m: float) -> np.ndarray:
     return np.tile(one_slice, params.n_slices)
 
 
+def chain_parameter_names(n_elements: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The FMI names of the chain's parameters, ``(tissue.E1.., tissue.eta1..)`` [N/m], [N.s/m]:
+    the Tissue model's, the Plant's and their FMUs'."""
+    return (tuple(f"tissue.E{i}" for i in range(1, n_elements + 1)),
+            tuple(f"tissue.eta{i}" for i in range(1, n_elements + 1)))
+
+
+def chain_start_values(chain: VoigtChain) -> dict[str, float]:
+    """``{"tissue.E1": .., "tissue.eta1": ..}`` [N/m], [N.s/m]: the start values that put
+    ``chain`` into a Tissue or Plant model or FMU."""
+    E_names, eta_names = chain_parameter_names(chain.n_elements)
+    values = {n: float(E) for n, E in zip(E_names, chain.stiffness_N_per_m)}
+    values.update({n: float(eta) for n, eta in zip(eta_names, chain.viscosity_Ns_per_m)})
+    return values
+
+
+
+def _upwind_weights(s, dx, faces):
+    """Weights of the second-order upwind (MUSCL kappa = -1) face values on the non-uniform
+    grid: the face value is the upwind cell's value extrapolated linearly from the next upwind
+    cell. Ghost cells (two at each end, the end width repeated) hold u = 0: undisturbed tissue
+    far ahead. Returns (beta_R for v > 0, beta_L for v < 0), one per face."""
+    N = len(s)
+    xg = np.concatenate([[s[0] - 2 * dx[0], s[0] - dx[0]], s, [s[-1] + dx[-1], s[-1] + 2 * dx[-1]]])
+    fidx = np.arange(N + 1)                         # face f lies between cells f-1 and f
+    # v > 0: upwind cell of face f is cell f (padded index f+2), next upwind f+1 (f+3)
+    beta_R = (xg[fidx + 2] - faces) / (xg[fidx + 3] - xg[fidx + 2])
+    # v < 0: upwind cell of face f is cell f-1 (padded f+1), next upwind f-2 (padded f)
+    beta_L = (faces - xg[fidx + 1]) / (xg[fidx + 1] - xg[fidx])
+    return beta_R, beta_L
+
+
+def _contact_edges(s, gap_in, in_reach):
+    """Front and back contact edges (s_F, s_B) [m] of one slice: where the gap g = z_c - w
+    changes sign between neighbouring cells. In contact g ~ p/k_pen ~ 0, so the zero is found
+    by extrapolating the open gap linearly from the two cells outside contact (exact for the
+    flat surface ahead, clamped to the pair of cells that brackets the edge)."""
+    sF, sB = ca.SX(0), ca.SX(0)
+    reach = [j for j in range(len(s)) if in_reach[j]]
+    for n_pair in range(len(reach) - 1):     # left to right: the last front edge wins
+        a, b = reach[n_pair], reach[n_pair + 1]
+        ga, gb = gap_in[a], gap_in[b]
+        cross = s[a] + (s[b] - s[a]) * ga / (ga - gb + 1e-300)
+        if n_pair + 2 < len(reach):
+            gc = gap_in[reach[n_pair + 2]]
+            den = gc - gb
+            extra = s[b] - gb * (s[reach[n_pair + 2]] - s[b]) / ca.if_else(den < 0, den, -1.0)
+            cross = ca.if_else(den < 0, ca.fmax(s[a], ca.fmin(s[b], extra)), cross)
+        sF = ca.if_else(ca.logic_and(ga > 0, gb <= 0), cross, sF)
+    for n_pair in reversed(range(len(reach) - 1)):  # right to left: the last back edge wins
+        a, b = reach[n_pair], reach[n_pair + 1]
+        ga, gb = gap_in[a], gap_in[b]
+        cross = s[a] + (s[b] - s[a]) * ga / (ga - gb - 1e-300)
+        if n_pair >= 1:
+            gz = gap_in[reach[n_pair - 1]]
+            den = gz - ga
+            extra = s[a] + ga * (s[a] - s[reach[n_pair - 1]]) / ca.if_else(den < 0, den, -1.0)
+            cross = ca.if_else(den < 0, ca.fmax(s[a], ca.fmin(s[b], extra)), cross)
+        sB = ca.if_else(ca.logic_and(ga <= 0, gb > 0), cross, sB)
+    # contact reaching the outermost cells under the capsule: the edge is that cell
+    g_first, g_last = gap_in[reach[0]], gap_in[reach[-1]]
+    sF = ca.if_else(g_last > 0, s[reach[-1]], sF)
+    sB = ca.if_else(g_first > 0, s[reach[0]], sB)
+    return sF, sB
+
+
+def _tissue_variables(params: TissueParams):
+    """The Tissue model's inputs, parameters and outputs (names, units, ranges, starts)."""
+    n_el = params.chain.n_elements
+    r, L = params.radius_m, params.length_m
+    inputs = (
+        Variable("tissue.delta", "m", "indentation of the capsule into the wall: capsule top "
+                 "above the undeformed wall surface", min=-r, max=r, start=0.0),
+        Variable("tissue.v", "m/s", "sliding speed of the capsule relative to the tissue, "
+                 "positive in +s", min=-1.0, max=1.0, start=0.0),
+        Variable("tissue.omega", "rad/s", "pan rate of the capsule about the wall normal",
+                 min=-20.0, max=20.0, start=0.0),
+    )
+    E_names, eta_names = chain_parameter_names(n_el)
+    pars = tuple(
+        Variable(E_names[i], "N/m", f"spring stiffness E{i + 1} of Voigt element {i + 1} "
+                 f"(specimen value; per area E/A0 with A0 = {SPECIMEN_AREA_M2} m2)",
+                 min=1.0, max=1e9, start=params.chain.stiffness_N_per_m[i])
+        for i in range(n_el)) + tuple(
+        Variable(eta_names[i], "N.s/m", f"dashpot viscosity eta{i + 1} of Voigt element "
+                 f"{i + 1} (specimen value; per area eta/A0)",
+                 min=1e-3, max=1e9, start=params.chain.viscosity_Ns_per_m[i])
+        for i in range(n_el)) + (
+        Variable("tissue.mu_static", "1", "static (peak) Coulomb friction coefficient",
+                 min=0.0, max=2.0, start=params.mu_static),
+        Variable("tissue.mu_dynamic", "1", "dynamic (sliding) Coulomb friction coefficient",
+                 min=0.0, max=2.0, start=params.mu_dynamic),
+        Variable("tissue.mu_f", "Pa.s", "viscosity of the peritoneal fluid film (Eq. 3)",
+                 min=0.0, max=10.0, start=params.fluid_viscosity_Pa_s),
+        Variable("tissue.h_f", "m", "thickness of the peritoneal fluid film (Eq. 3)",
+                 min=1e-9, max=1e-2, start=params.fluid_film_m),
+    )
+    outputs = (
+        Variable("tissue.F_n", "N", "normal force of the tissue on the capsule (Eq. 4, y)",
+                 min=0.0, max=F_MAX_N),
+        Variable("tissue.F_p", "N", "pressure drag (Eq. 4, x), positive against motion in +s",
+                 min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.F_f", "N", "Coulomb friction, smoothed at v = 0, positive against "
+                 "motion in +s", min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.F_s", "N", "fluid shear of the peritoneal film (Eq. 3), positive "
+                 "against motion in +s", min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.F_x", "N", "total horizontal resisting force F_p + F_f + F_s, "
+                 "positive against motion in +s", min=-F_MAX_N, max=F_MAX_N),
+        Variable("tissue.T", "N.m", "pan torque of the tissue on the capsule, sum over slices "
+                 "of l * F_x, positive against omega > 0", min=-F_MAX_N * L, max=F_MAX_N * L),
+        Variable("tissue.s_F", "m", "front (+s) contact edge, mean over pan slices",
+                 min=-r, max=r),
+        Variable("tissue.s_B", "m", "back (-s) contact edge, mean over pan slices",
+                 min=-r, max=r),
+        Variable("tissue.theta_F", "rad", "front contact angle asin(s_F/r)",
+                 min=-math.pi / 2, max=math.pi / 2),
+        Variable("tissue.theta_B", "rad", "back contact angle asin(-s_B/r)",
+                 min=-math.pi / 2, max=math.pi / 2),
+        Variable("tissue.arc", "m", "contact arc length r (theta_F + theta_B), what the ribbon "
+                 "potentiometers measure", min=-math.pi * r, max=math.pi * r),
+    )
+    return inputs, pars, outputs
+
+
 def build_tissue(params: TissueParams | None = None) -> ComponentModel:
-    """The tissue bed under the capsule as an explicit ODE (DESIGN.md 2.2); see the module doc."""
+    """The tissue bed under the capsule as an explicit ODE (docs/models.md 2.2); see the module doc."""
     params = TissueParams() if params is None else params
     n_el = params.chain.n_elements
     M = params.n_slices
@@ -325,12 +448,7 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
     # second-order upwind (MUSCL kappa = -1) on the non-uniform grid: the face value is the
     # upwind cell's value extrapolated linearly from the next upwind cell. Ghost cells (two at
     # each end, the end width repeated) hold u = 0: undisturbed tissue far ahead.
-    xg = np.concatenate([[s[0] - 2 * dx[0], s[0] - dx[0]], s, [s[-1] + dx[-1], s[-1] + 2 * dx[-1]]])
-    fidx = np.arange(N + 1)                         # face f lies between cells f-1 and f
-    # v > 0: upwind cell of face f is cell f (padded index f+2), next upwind f+1 (f+3)
-    beta_R = (xg[fidx + 2] - faces) / (xg[fidx + 3] - xg[fidx + 2])
-    # v < 0: upwind cell of face f is cell f-1 (padded f+1), next upwind f-2 (padded f)
-    beta_L = (faces - xg[fidx + 1]) / (xg[fidx + 1] - xg[fidx])
+    beta_R, beta_L = _upwind_weights(s, dx, faces)
     # inputs
     delta = ca.SX.sym("delta")
     v = ca.SX.sym("v")
@@ -397,36 +515,7 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
 
         Fn = L_slice * ca.dot(P, ca.DM(dx))
         Fp = -L_slice * ca.dot(P, ca.DM(slope_int))
-        # contact edges: where the gap g = z_c - w changes sign between neighbouring cells. In
-        # contact g ~ p/k_pen ~ 0, so the zero is found by extrapolating the open gap linearly
-        # from the two cells outside contact (exact for the flat surface ahead, clamped to the
-        # pair of cells that brackets the edge).
-        sF, sB = ca.SX(0), ca.SX(0)
-        reach = [j for j in range(N) if in_reach[j]]
-        for n_pair in range(len(reach) - 1):     # left to right: the last front edge wins
-            a, b = reach[n_pair], reach[n_pair + 1]
-            ga, gb = gap_in[a], gap_in[b]
-            cross = s[a] + (s[b] - s[a]) * ga / (ga - gb + 1e-300)
-            if n_pair + 2 < len(reach):
-                gc = gap_in[reach[n_pair + 2]]
-                den = gc - gb
-                extra = s[b] - gb * (s[reach[n_pair + 2]] - s[b]) / ca.if_else(den < 0, den, -1.0)
-                cross = ca.if_else(den < 0, ca.fmax(s[a], ca.fmin(s[b], extra)), cross)
-            sF = ca.if_else(ca.logic_and(ga > 0, gb <= 0), cross, sF)
-        for n_pair in reversed(range(len(reach) - 1)):  # right to left: the last back edge wins
-            a, b = reach[n_pair], reach[n_pair + 1]
-            ga, gb = gap_in[a], gap_in[b]
-            cross = s[a] + (s[b] - s[a]) * ga / (ga - gb - 1e-300)
-            if n_pair >= 1:
-                gz = gap_in[reach[n_pair - 1]]
-                den = gz - ga
-                extra = s[a] + ga * (s[a] - s[reach[n_pair - 1]]) / ca.if_else(den < 0, den, -1.0)
-                cross = ca.if_else(den < 0, ca.fmax(s[a], ca.fmin(s[b], extra)), cross)
-            sB = ca.if_else(ca.logic_and(ga <= 0, gb > 0), cross, sB)
-        # contact reaching the outermost cells under the capsule: the edge is that cell
-        g_first, g_last = gap_in[reach[0]], gap_in[reach[-1]]
-        sF = ca.if_else(g_last > 0, s[reach[-1]], sF)
-        sB = ca.if_else(g_first > 0, s[reach[0]], sB)
+        sF, sB = _contact_edges(s, gap_in, in_reach)
         thF = ca.asin(sF / r)
         thB = ca.asin(-sB / r)
         Ff = friction_coefficient(v_m, mu_s, mu_d, params.friction_smoothing_speed_m_per_s) * Fn
@@ -450,61 +539,12 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
     x = ca.vertcat(*x_blocks)
     ode = ca.vertcat(*ode_blocks)
 
-    inputs = (
-        Variable("tissue.delta", "m", "indentation of the capsule into the wall: capsule top "
-                 "above the undeformed wall surface", min=-r, max=r, start=0.0),
-        Variable("tissue.v", "m/s", "sliding speed of the capsule relative to the tissue, "
-                 "positive in +s", min=-1.0, max=1.0, start=0.0),
-        Variable("tissue.omega", "rad/s", "pan rate of the capsule about the wall normal",
-                 min=-20.0, max=20.0, start=0.0),
-    )
-    pars = tuple(
-        Variable(f"tissue.E{i + 1}", "N/m", f"spring stiffness E{i + 1} of Voigt element {i + 1} "
-                 f"(specimen value; per area E/A0 with A0 = {SPECIMEN_AREA_M2} m2)",
-                 min=1.0, max=1e9, start=params.chain.stiffness_N_per_m[i])
-        for i in range(n_el)) + tuple(
-        Variable(f"tissue.eta{i + 1}", "N.s/m", f"dashpot viscosity eta{i + 1} of Voigt element "
-                 f"{i + 1} (specimen value; per area eta/A0)",
-                 min=1e-3, max=1e9, start=params.chain.viscosity_Ns_per_m[i])
-        for i in range(n_el)) + (
-        Variable("tissue.mu_static", "1", "static (peak) Coulomb friction coefficient",
-                 min=0.0, max=2.0, start=params.mu_static),
-        Variable("tissue.mu_dynamic", "1", "dynamic (sliding) Coulomb friction coefficient",
-                 min=0.0, max=2.0, start=params.mu_dynamic),
-        Variable("tissue.mu_f", "Pa.s", "viscosity of the peritoneal fluid film (Eq. 3)",
-                 min=0.0, max=10.0, start=params.fluid_viscosity_Pa_s),
-        Variable("tissue.h_f", "m", "thickness of the peritoneal fluid film (Eq. 3)",
-                 min=1e-9, max=1e-2, start=params.fluid_film_m),
-    )
-    outputs = (
-        Variable("tissue.F_n", "N", "normal force of the tissue on the capsule (Eq. 4, y)",
-                 min=0.0, max=F_MAX_N),
-        Variable("tissue.F_p", "N", "pressure drag (Eq. 4, x), positive against motion in +s",
-                 min=-F_MAX_N, max=F_MAX_N),
-        Variable("tissue.F_f", "N", "Coulomb friction, smoothed at v = 0, positive against "
-                 "motion in +s", min=-F_MAX_N, max=F_MAX_N),
-        Variable("tissue.F_s", "N", "fluid shear of the peritoneal film (Eq. 3), positive "
-                 "against motion in +s", min=-F_MAX_N, max=F_MAX_N),
-        Variable("tissue.F_x", "N", "total horizontal resisting force F_p + F_f + F_s, "
-                 "positive against motion in +s", min=-F_MAX_N, max=F_MAX_N),
-        Variable("tissue.T", "N.m", "pan torque of the tissue on the capsule, sum over slices "
-                 "of l * F_x, positive against omega > 0", min=-F_MAX_N * L, max=F_MAX_N * L),
-        Variable("tissue.s_F", "m", "front (+s) contact edge, mean over pan slices",
-                 min=-r, max=r),
-        Variable("tissue.s_B", "m", "back (-s) contact edge, mean over pan slices",
-                 min=-r, max=r),
-        Variable("tissue.theta_F", "rad", "front contact angle asin(s_F/r)",
-                 min=-math.pi / 2, max=math.pi / 2),
-        Variable("tissue.theta_B", "rad", "back contact angle asin(-s_B/r)",
-                 min=-math.pi / 2, max=math.pi / 2),
-        Variable("tissue.arc", "m", "contact arc length r (theta_F + theta_B), what the ribbon "
-                 "potentiometers measure", min=-math.pi * r, max=math.pi * r),
-    )
+    inputs, pars, outputs = _tissue_variables(params)
     return ComponentModel(
         name="Tissue", x=x, u=u_sym, p=p_sym, ode=ode, y=y, states=tuple(states), inputs=inputs,
         parameters=pars, outputs=outputs,
         description="Viscoelastic Winkler bed of abdominal-wall tissue under a sliding and "
-                    "panning capsule (DESIGN.md 2.2; Eqs. 2-4 of the seed paper)",
+                    "panning capsule (docs/models.md 2.2; Eqs. 2-4 of the seed paper)",
         metadata={"params": params, "cell_centres_m": s, "cell_widths_m": dx,
                   "slice_positions_m": ls, "state_scale_m": STATE_SCALE_M,
                   "state_layout": "slice-major, then element-major, then cell"},

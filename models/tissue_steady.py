@@ -1,4 +1,4 @@
-"""Independent steady-state reference for the tissue bed under a sliding capsule (DESIGN.md 2.2).
+"""Independent steady-state reference for the tissue bed under a sliding capsule (docs/models.md 2.2).
 
 Written separately from :mod:`lapcam.models.tissue` (it shares only the parameter object): no
 penalty layer, no grid, rigid contact.
@@ -31,11 +31,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from lapcam.models.errors import ParameterError
+from lapcam.models.parameters import SPECIMEN_AREA_M2
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
-
-from lapcam.models.parameters import SPECIMEN_AREA_M2
-from lapcam.models.errors import ParameterError
 
 
 @dataclass(frozen=True)

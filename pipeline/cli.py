@@ -16,27 +16,27 @@ from lapcam.models.errors import LapcamError
 
 # (subcommand, module, one-line help). The order is the order of the pipeline.
 STAGES = [
-    ("make-creep-data", "lapcam.pipeline.creep_data",
+    ("make-creep-data", "lapcam.pipeline.stages.make_creep_data",
      "generate the bundled creep data set (seeded) from Table I"),
-    ("ingest", "lapcam.pipeline.ingest",
+    ("ingest", "lapcam.pipeline.stages.ingest",
      "validate raw creep CSV files and store them in HDF5"),
-    ("fit", "lapcam.pipeline.fit",
+    ("fit", "lapcam.pipeline.stages.fit",
      "fit 1- to 4-element Voigt chains (Eq. 1) to the creep tests of each load"),
-    ("export-fmus", "lapcam.fmus.export",
+    ("export-fmus", "lapcam.pipeline.stages.export_fmus",
      "export the component models and the composed plant as FMI 3.0 FMUs"),
-    ("interaction", "lapcam.pipeline.interaction",
+    ("interaction", "lapcam.pipeline.stages.interaction",
      "the paper's rig experiments (Fig. 4): linear motion, normal force, pan, creep"),
-    ("design", "lapcam.pipeline.controller_design",
+    ("design", "lapcam.pipeline.stages.design",
      "design the contact-force controller (PI, margins, settling) on linearised plants"),
     ("cosim", "lapcam.pipeline.cosim_cli",
      "co-simulate a system of FMUs and discrete blocks (experiments/systems/*.yaml)"),
-    ("closed-loop", "lapcam.pipeline.closed_loop",
+    ("closed-loop", "lapcam.pipeline.stages.closed_loop",
      "run every closed-loop scenario with the controller and with D held (open loop)"),
-    ("estimate", "lapcam.pipeline.estimation",
+    ("estimate", "lapcam.pipeline.stages.estimate",
      "virtual patients: tissue estimation at insertion, controller retuned and judged"),
-    ("sweep", "lapcam.pipeline.sweep",
+    ("sweep", "lapcam.pipeline.stages.sweep",
      "virtual-patient cohort sweep of the closed loop on dask.distributed"),
-    ("report", "lapcam.pipeline.report", "the tuning report: one self-contained HTML page"),
+    ("report", "lapcam.pipeline.stages.report", "the tuning report: one self-contained HTML page"),
 ]
 
 

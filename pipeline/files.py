@@ -1,10 +1,14 @@
-"""Atomic file output: every stage writes through here, so no reader ever sees half a file."""
+"""Atomic file output (every stage writes through here, so no reader ever sees half a file),
+and reading the project's YAML input files with one error for every reader."""
 
 from __future__ import annotations
 
 import os
 import tempfile
 from pathlib import Path
+
+import yaml
+from lapcam.models.errors import DataError
 
 
 def atomic_write(path: str | Path, write) -> None:
@@ -53,3 +57,17 @@ def write_metrics_json(path: str | Path, rows: list[dict], keys: list[str],
             node = node.setdefault(str(row[k]), {})
         node[str(row[keys[-1]])] = {v: plain(row.get(v)) for v in values}
     atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2) + "\n"))
+
+
+def read_yaml(path: str | Path, what: str):
+    """The YAML document of ``path`` (a ``what``: "cohort file", "patient file", ...).
+
+    A missing file and a YAML syntax error are :class:`DataError` naming the file (one line:
+    the parser's message has its newlines folded)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{what} not found", file=str(path))
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise DataError(f"not valid YAML: {exc}".replace("\n", " "), file=str(path)) from None

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"lapcam.models": "models", "lapcam.pipeline": "pipeline", "lapcam.fmus": "fmus"}
 # Package data read at run time by a module: module -> files.
 PACKAGE_DATA = {"lapcam.models.parameters": ["models/table1_creep_parameters.csv"]}
-# Blocks named in experiment files ("lapcam.pipeline.controller:ForceControlLoop").
+# Blocks named in experiment files ("lapcam.pipeline.control.force_control:ForceControlLoop").
 _BLOCK_CLASS = re.compile(r"(lapcam\.[A-Za-z_][\w.]*):[A-Za-z_]\w*")
 
 

@@ -9,7 +9,7 @@
 # (75 mm of travel) leave no trace of the indentation step (checked by the stage: the drift of
 # the horizontal force over the last 10 % of the motion is reported in steady_check.csv).
 # Tissue parameters: the Table I row of each run's normal force (chain_for_load), with eta
-# read here as a retardation time in s (DESIGN.md 1: kept for this sensitivity check only); they are set as start values of tissue.E1.., tissue.eta1.. .
+# read here as a retardation time in s (docs/models.md 1: kept for this sensitivity check only); they are set as start values of tissue.E1.., tissue.eta1.. .
 experiment: linear_speed_tau_s
 motion: linear            # linear (speed_m_per_s) | pan (omega_rad_per_s) | creep (neither)
 tissue_parameters: table1 # table1, or the path of a `lapcam fit` parameters.csv

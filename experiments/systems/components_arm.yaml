@@ -4,7 +4,7 @@
 # does, instead of a jump of D at every sample. benchmarks/bench_cosim.py --arm.
 # Capsule, tissue (on the Plant's mesh) and magnet FMUs connected as inside Plant.fmu
 # (lapcam.models.plant): the same system as plant.yaml, wired by the master.
-# The stator geometry h = H + D + e_s + e_r - delta (DESIGN.md 2.4; e_s = 10 mm, e_r = 6 mm)
+# The stator geometry h = H + D + e_s + e_r - delta (docs/models.md 2.4; e_s = 10 mm, e_r = 6 mm)
 # is a linear combination in the connection list.
 description: Capsule + PlantTissue + Magnet, the proportional controller driving a robot arm on D
 fmus:

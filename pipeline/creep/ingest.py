@@ -1,0 +1,310 @@
+"""Stage `ingest`: validate raw creep CSV files and store the tests in HDF5.
+
+Raw format (docs/models.md 3): CSV files, comma-separated, header line
+``time_s,displacement_mm,load_N,specimen,repeat`` (any column order), one row per sample.
+Any number of files in a folder (``*.csv``, read in sorted order) and any number of tests per
+file. A *test* is a contiguous block of rows with the same (specimen, repeat): a constant
+load ``load_N`` [N] held on one specimen from t = 0 while the displacement ``displacement_mm``
+[mm] creeps (Eq. 1). The store (:mod:`lapcam.pipeline.creep.store`) holds SI units:
+displacement in m.
+
+Every check below stops with a :class:`DataError` that names the file, the row (the line number
+in the CSV file, header = line 1) and the column, says what was expected, and writes nothing:
+
+- columns: missing, extra (a probable typo is named with the column it should be renamed to),
+  duplicated, empty header fields, not comma-separated; rows with the wrong number of fields;
+- values: non-numeric, empty, NaN or infinite; ``repeat`` not a whole number >= 0; empty
+  ``specimen`` or one containing "/";
+- each test: at least 2 samples; time strictly increasing; first time within
+  ``TIME_START_TOLERANCE_INTERVALS`` median sample intervals of 0; load > 0 and constant
+  within ``LOAD_TOLERANCE_REL`` of the test's first load value;
+- tests: the same (specimen, repeat, load) twice, in one file or two (both places are named);
+- files: zero bytes, header only; a folder without CSV files.
+
+Blank lines at the end of a file are ignored (a blank line inside is an empty-cell error).
+A test's stored load is the median of its ``load_N`` values; its ``source_file`` is the file
+name and ``source_first_row`` the line of its first sample.
+
+A displacement that looks like the wrong unit by orders of magnitude (max |displacement| of a
+file below ``METRES_BELOW_MM`` or above ``MICROMETRES_ABOVE_MM``) is a warning
+(:class:`DisplacementUnitWarning`) with the evidence, not an error.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import logging
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from lapcam.models.errors import DataError
+from lapcam.pipeline.creep.raw_format import RAW_COLUMNS
+from lapcam.pipeline.creep.store import CreepTest, write_store
+
+log = logging.getLogger(__name__)
+
+
+NUMERIC_COLUMNS = ("time_s", "displacement_mm", "load_N", "repeat")
+
+
+#: The first time of a test must lie within this many median sample intervals of 0.
+TIME_START_TOLERANCE_INTERVALS = 2.0
+
+
+#: The load within a test must stay within this fraction of the test's first load value.
+LOAD_TOLERANCE_REL = 0.01
+
+
+#: Unit plausibility (Section II: 0.5-6 N on 20 mm specimens gives about 0.05-10 mm of creep).
+METRES_BELOW_MM = 0.01
+
+
+MICROMETRES_ABOVE_MM = 50.0
+
+
+TYPICAL_RANGE = "typical 0.05-10 mm"
+
+
+_ROW_NOTE = "(row = line number in the file, header = line 1)"
+
+
+_EXPECTED = ", ".join(RAW_COLUMNS)
+
+
+class DisplacementUnitWarning(UserWarning):
+    """Displacements whose magnitude suggests metres or micrometres where mm are expected."""
+
+
+@dataclass(frozen=True)
+class IngestSummary:
+    """What an ingest read: counts, loads and samples (printed by the stage)."""
+
+    n_files: int
+    n_tests: int
+    n_samples: int
+    loads_N: tuple[float, ...]
+    tests_per_load: dict[float, int]
+
+
+def _line(index: int) -> int:
+    """CSV line number of data row ``index`` (0-based): the header is line 1."""
+    return int(index) + 2
+
+
+def _check_header(path: Path) -> list[str]:
+    with path.open(newline="", encoding="utf-8-sig") as fh:
+        header = next(csv.reader(fh), None)
+    names = [name.strip() for name in header] if header else []
+    if not any(names):
+        raise DataError(f"line 1 is empty; expected the header '{','.join(RAW_COLUMNS)}' "
+                        f"{_ROW_NOTE}", file=path, row=1)
+    if len(names) == 1 and any(sep in names[0] for sep in ";\t"):
+        raise DataError(f"header '{names[0]}' is not comma-separated; expected the columns "
+                        f"{_EXPECTED} separated by ',' {_ROW_NOTE}", file=path, row=1)
+    seen = set()
+    for position, name in enumerate(names, start=1):
+        if name == "":
+            raise DataError(f"header field {position} is empty (a trailing or doubled comma?); "
+                            f"expected the columns {_EXPECTED} {_ROW_NOTE}", file=path, row=1)
+        if name in seen:
+            raise DataError(f"column '{name}' appears twice in the header; expected each of "
+                            f"{_EXPECTED} once {_ROW_NOTE}", file=path, row=1, column=name)
+        seen.add(name)
+    missing = [c for c in RAW_COLUMNS if c not in seen]
+    extra = [c for c in names if c not in RAW_COLUMNS]
+    for name in extra:
+        close = difflib.get_close_matches(name, missing, n=1, cutoff=0.6) \
+            or difflib.get_close_matches(name, RAW_COLUMNS, n=1, cutoff=0.6)
+        if close:
+            raise DataError(f"unexpected column '{name}': probably a typo for '{close[0]}'; "
+                            f"rename it to '{close[0]}' (expected columns: {_EXPECTED}) "
+                            f"{_ROW_NOTE}", file=path, row=1, column=name)
+    if extra:
+        raise DataError(f"unexpected column '{extra[0]}'; expected exactly the columns "
+                        f"{_EXPECTED}: remove it {_ROW_NOTE}", file=path, row=1, column=extra[0])
+    if missing:
+        raise DataError(f"missing column '{missing[0]}'; expected the columns {_EXPECTED} "
+                        f"{_ROW_NOTE}", file=path, row=1, column=missing[0])
+    return names
+
+
+def _numeric(frame: pd.DataFrame, column: str, path: Path) -> np.ndarray:
+    values = frame[column]
+    if not pd.api.types.is_numeric_dtype(values):
+        converted = pd.to_numeric(values.str.strip(), errors="coerce")
+        bad = np.flatnonzero(converted.isna().to_numpy())
+        if bad.size:
+            raw = str(values.iloc[bad[0]]).strip()
+            what = "empty cell" if raw == "" else (
+                f"NaN value '{raw}'" if raw.lower() in ("nan", "na", "n/a", "null", "none")
+                else f"non-numeric value '{raw}'")
+            raise DataError(f"{what}; expected a number {_ROW_NOTE}", file=path,
+                            row=_line(bad[0]), column=column)
+        values = converted
+    array = values.to_numpy(dtype=float)
+    bad = np.flatnonzero(~np.isfinite(array))
+    if bad.size:
+        raise DataError(f"value {array[bad[0]]} is not finite; expected a number {_ROW_NOTE}",
+                        file=path, row=_line(bad[0]), column=column)
+    return array
+
+
+def _read_frame(path: Path) -> pd.DataFrame:
+    try:
+        frame = pd.read_csv(path, encoding="utf-8-sig", skipinitialspace=True,
+                            skip_blank_lines=False, na_filter=False, dtype={"specimen": str})
+    except pd.errors.ParserError as exc:
+        match = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
+        if match:
+            raise DataError(f"{match.group(3)} fields, expected {match.group(1)} ({_EXPECTED}; "
+                            f"a decimal comma? write decimals with '.') {_ROW_NOTE}",
+                            file=path, row=int(match.group(2))) from None
+        raise DataError(f"not a readable CSV file: {exc}", file=path) from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    # Editors often leave blank lines at the end of a file: drop those (and only those).
+    n_keep = len(frame)
+    while n_keep and all(str(v).strip() == "" for v in frame.iloc[n_keep - 1]):
+        n_keep -= 1
+    return frame.iloc[:n_keep]
+
+
+def read_raw_file(path: str | Path) -> list[CreepTest]:
+    """Validate one raw CSV file and return its tests (displacement in m); see module docstring."""
+    path = Path(path)
+    if path.stat().st_size == 0:
+        raise DataError(f"empty file (0 bytes); expected a header line '{','.join(RAW_COLUMNS)}' "
+                        f"and data rows {_ROW_NOTE}", file=path, row=1)
+    _check_header(path)
+    frame = _read_frame(path)
+    if len(frame) == 0:
+        raise DataError(f"the file has a header but no data rows; expected rows of "
+                        f"{_EXPECTED} from line 2 {_ROW_NOTE}", file=path, row=2)
+    cols = {c: _numeric(frame, c, path) for c in NUMERIC_COLUMNS}
+    codes, names = pd.factorize(frame["specimen"].astype(str))
+    specimen = np.array([name.strip() for name in names], dtype=object)[codes]
+    for index in np.flatnonzero((specimen == "") | np.array(["/" in s for s in specimen])):
+        raise DataError(f"specimen name {specimen[index]!r}: expected a non-empty name without "
+                        f"'/' (e.g. S1) {_ROW_NOTE}", file=path, row=_line(index),
+                        column="specimen")
+    repeat = cols["repeat"]
+    bad = np.flatnonzero((repeat != np.round(repeat)) | (repeat < 0))
+    if bad.size:
+        raise DataError(f"repeat {repeat[bad[0]]:g}: expected a whole number >= 0 {_ROW_NOTE}",
+                        file=path, row=_line(bad[0]), column="repeat")
+    repeat = repeat.astype(np.int64)
+    time, disp_mm, load = cols["time_s"], cols["displacement_mm"], cols["load_N"]
+    bad = np.flatnonzero(load <= 0)
+    if bad.size:
+        raise DataError(f"load {load[bad[0]]:g} N: expected a positive force in N {_ROW_NOTE}",
+                        file=path, row=_line(bad[0]), column="load_N")
+
+    change = np.ones(len(frame), bool)
+    change[1:] = (specimen[1:] != specimen[:-1]) | (repeat[1:] != repeat[:-1])
+    starts = np.flatnonzero(change)
+    stops = np.append(starts[1:], len(frame))
+    tests = []
+    for a, b in zip(starts, stops):
+        name = f"test (specimen {specimen[a]}, repeat {repeat[a]}, lines {_line(a)}-{_line(b - 1)})"
+        if b - a < 2:
+            raise DataError(f"{name} has 1 sample; expected at least 2 {_ROW_NOTE}",
+                            file=path, row=_line(a), column="time_s")
+        t = time[a:b]
+        dt = np.diff(t)
+        bad = np.flatnonzero(dt <= 0)
+        if bad.size:
+            j = a + bad[0] + 1
+            raise DataError(f"time {time[j]:g} s is not greater than the previous row's "
+                            f"{time[j - 1]:g} s; expected time strictly increasing within the "
+                            f"{name} (a new test needs its own specimen or repeat) {_ROW_NOTE}",
+                            file=path, row=_line(j), column="time_s")
+        interval = float(np.median(dt))
+        tolerance = TIME_START_TOLERANCE_INTERVALS * interval
+        if abs(t[0]) > tolerance:
+            raise DataError(f"{name} starts at t = {t[0]:g} s; expected the load step at t = 0 "
+                            f"(first time within {TIME_START_TOLERANCE_INTERVALS:g} sample "
+                            f"intervals = {tolerance:.3g} s of 0) {_ROW_NOTE}",
+                            file=path, row=_line(a), column="time_s")
+        F = load[a:b]
+        bad = np.flatnonzero(np.abs(F - F[0]) > LOAD_TOLERANCE_REL * F[0])
+        if bad.size:
+            j = a + bad[0]
+            raise DataError(f"load {load[j]:g} N differs from the {name}'s first load "
+                            f"{F[0]:g} N; expected a constant load within "
+                            f"{LOAD_TOLERANCE_REL:.0%} ({LOAD_TOLERANCE_REL * F[0]:.3g} N) "
+                            f"{_ROW_NOTE}", file=path, row=_line(j), column="load_N")
+        tests.append(CreepTest(load_N=float(np.median(F)), specimen=str(specimen[a]),
+                               repeat=int(repeat[a]), time_s=t.copy(),
+                               displacement_m=disp_mm[a:b] * 1e-3, source_file=path.name,
+                               source_first_row=_line(a)))
+    _check_units(path, disp_mm)
+    return tests
+
+
+def _check_units(path: Path, disp_mm: np.ndarray) -> None:
+    peak = float(np.max(np.abs(disp_mm)))
+    if peak == 0.0:
+        message = (f"every displacement_mm value in file {path} is 0: no creep recorded? "
+                   f"expected mm, {TYPICAL_RANGE}")
+    elif peak < METRES_BELOW_MM:
+        message = (f"max |displacement| {peak:.3g} in file {path}: looks like metres; "
+                   f"expected mm, {TYPICAL_RANGE} (multiply by 1000)")
+    elif peak > MICROMETRES_ABOVE_MM:
+        message = (f"max |displacement| {peak:.3g} in file {path}: looks like micrometres; "
+                   f"expected mm, {TYPICAL_RANGE} (divide by 1000)")
+    else:
+        return
+    warnings.warn(message, DisplacementUnitWarning, stacklevel=3)
+
+
+def read_raw_folder(raw_dir: str | Path) -> tuple[list[CreepTest], int]:
+    """Validate every ``*.csv`` in ``raw_dir`` (sorted); returns (tests, number of files)."""
+    raw_dir = Path(raw_dir)
+    if not raw_dir.is_dir():
+        raise DataError("no such folder; expected a folder of raw creep CSV files", file=raw_dir)
+    files = sorted(p for p in raw_dir.glob("*.csv") if p.is_file())
+    if not files:
+        others = sorted(p.name for p in raw_dir.iterdir())[:5]
+        raise DataError(f"no *.csv files in this folder (it holds {others or 'nothing'}); "
+                        f"expected CSV files with the columns {_EXPECTED}", file=raw_dir)
+    tests, first_seen = [], {}
+    for path in files:
+        for test in read_raw_file(path):
+            where = (path, test.source_first_row)
+            if test.test_id in first_seen:
+                other_path, other_row = first_seen[test.test_id]
+                raise DataError(
+                    f"duplicated test (specimen {test.specimen}, repeat {test.repeat}, load "
+                    f"{test.load_N:g} N): the same test already starts at line {other_row} of "
+                    f"{other_path}; expected each (specimen, repeat, load) once: renumber the "
+                    f"repeat or remove one copy {_ROW_NOTE}",
+                    file=path, row=test.source_first_row, column="repeat")
+            first_seen[test.test_id] = where
+            tests.append(test)
+    return tests, len(files)
+
+
+def ingest(raw_dir: str | Path, out: str | Path) -> IngestSummary:
+    """Validate ``raw_dir`` and write the HDF5 store ``out`` (nothing is written on an error)."""
+    tests, n_files = read_raw_folder(raw_dir)
+    write_store(out, tests)
+    per_load: dict[float, int] = {}
+    for test in tests:
+        per_load[test.load_N] = per_load.get(test.load_N, 0) + 1
+    return IngestSummary(n_files=n_files, n_tests=len(tests),
+                         n_samples=sum(len(t.time_s) for t in tests),
+                         loads_N=tuple(sorted(per_load)),
+                         tests_per_load=dict(sorted(per_load.items())))
+
+
+def choose_raw_folder(raw: Path, bundled: Path | None) -> Path:
+    """The user's folder if it holds any CSV file, else the bundled data set (DVC pipeline)."""
+    if bundled is None or (raw.is_dir() and any(p.is_file() for p in raw.glob("*.csv"))):
+        return raw
+    log.info("no CSV files in %s: using the bundled data set in %s", raw, bundled)
+    return bundled
+

@@ -1,0 +1,92 @@
+"""The HDF5 store of validated creep tests: the interface between `ingest` and `fit`.
+
+Layout (format ``lapcam-creep/1``)::
+
+    /                      attrs: format, n_tests
+    /tests/<test_id>/      attrs: load_N, specimen, repeat, source_file, source_first_row
+        time_s             float64 [n], attr unit = "s"
+        displacement_m     float64 [n], attr unit = "m"  (SI inside; the raw CSV is in mm)
+    /summary               compound table, one row per test: test_id, load_N, specimen, repeat,
+                           n_samples, duration_s, final_displacement_m, source_file
+
+Files are written atomically (a temporary file beside the target, then renamed), so a failed
+ingest never leaves a half-written store.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+from lapcam.models.errors import DataError
+from lapcam.pipeline.files import atomic_write
+
+FORMAT = "lapcam-creep/1"
+
+
+@dataclass(frozen=True)
+class CreepTest:
+    """One creep test: a constant load held on one specimen, displacement sampled over time."""
+
+    load_N: float
+    specimen: str
+    repeat: int
+    time_s: np.ndarray
+    displacement_m: np.ndarray
+    source_file: str = ""
+    source_first_row: int = 0
+
+    @property
+    def test_id(self) -> str:
+        load = f"{self.load_N:g}".replace(".", "p")
+        return f"load_{load}N__specimen_{self.specimen}__repeat_{self.repeat}"
+
+
+def write_store(path: str | Path, tests: list[CreepTest]) -> None:
+    """Write ``tests`` to an HDF5 store at ``path`` atomically (see module docstring)."""
+    def write(tmp):
+        with h5py.File(tmp, "w") as h5:
+            h5.attrs["format"] = FORMAT
+            h5.attrs["n_tests"] = len(tests)
+            group = h5.create_group("tests")
+            for test in tests:
+                g = group.create_group(test.test_id)
+                g.attrs.update(load_N=float(test.load_N), specimen=str(test.specimen),
+                               repeat=int(test.repeat), source_file=str(test.source_file),
+                               source_first_row=int(test.source_first_row))
+                g.create_dataset("time_s", data=np.asarray(test.time_s, float)).attrs["unit"] = "s"
+                g.create_dataset("displacement_m",
+                                 data=np.asarray(test.displacement_m, float)).attrs["unit"] = "m"
+            summary = np.array(
+                [(t.test_id, t.load_N, str(t.specimen), t.repeat, len(t.time_s),
+                  float(t.time_s[-1] - t.time_s[0]), float(t.displacement_m[-1]), str(t.source_file))
+                 for t in tests],
+                dtype=[("test_id", h5py.string_dtype()), ("load_N", "f8"),
+                       ("specimen", h5py.string_dtype()), ("repeat", "i8"), ("n_samples", "i8"),
+                       ("duration_s", "f8"), ("final_displacement_m", "f8"),
+                       ("source_file", h5py.string_dtype())])
+            ds = h5.create_dataset("summary", data=summary)
+            ds.attrs["units"] = "load_N: N, duration_s: s, final_displacement_m: m"
+
+    atomic_write(path, write)
+
+
+def read_store(path: str | Path) -> list[CreepTest]:
+    """Read every test of an HDF5 store written by :func:`write_store`, ordered by load."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError("no such creep store; run `lapcam ingest` first", file=path)
+    with h5py.File(path, "r") as h5:
+        if h5.attrs.get("format") != FORMAT:
+            raise DataError(f"not a lapcam creep store (format attribute "
+                            f"{h5.attrs.get('format')!r}, expected {FORMAT!r})", file=path)
+        tests = []
+        for test_id, g in h5["tests"].items():
+            tests.append(CreepTest(load_N=float(g.attrs["load_N"]), specimen=str(g.attrs["specimen"]),
+                                   repeat=int(g.attrs["repeat"]), time_s=g["time_s"][()],
+                                   displacement_m=g["displacement_m"][()],
+                                   source_file=str(g.attrs["source_file"]),
+                                   source_first_row=int(g.attrs["source_first_row"])))
+    return sorted(tests, key=lambda t: (t.load_N, t.specimen, t.repeat))

@@ -1,0 +1,174 @@
+"""The controller retuned on the estimated plant, and every controller judged on the patient's true plant.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+from lapcam.models.errors import FitError
+from lapcam.models.parameters import VoigtChain
+from lapcam.models.tissue import TissueParams
+from lapcam.models.tissue_steady import delta_for_normal_force
+from lapcam.pipeline.control.design import judge
+from lapcam.pipeline.estimation.config import EstimationConfig
+from lapcam.pipeline.estimation.estimator import EstimationResult, estimate_from_window
+from lapcam.pipeline.estimation.insertion import _base_case, measure_window, plant_case
+from lapcam.pipeline.estimation.patients import Patient
+
+
+def operating_point(name: str, chain: VoigtChain, wall_m: float, F_target_N: float,
+                    design_config, load_row_N: float = 2.0):
+    """``controller_design.find_operating_point`` on the one-slice plant (fast; the same
+    vertical physics), then the linearisation of the design's two-slice plant at the same rest
+    state (both slices' states are the one slice's)."""
+    from lapcam.pipeline.control.linearisation import linearise
+    from lapcam.pipeline.control.operating_points import (
+        OperatingPoint,
+        find_operating_point,
+    )
+    c1, c2 = plant_case(chain, 1), plant_case(chain, 2)
+    op1 = find_operating_point(name, c1, load_row_N, wall_m, F_target_N, design_config.D_min_m,
+                               design_config.D_max_m)
+    nc = c1.plant.x.numel() - c1.tissue.x.numel()      # the capsule's states come first
+    x1 = op1.lin.x
+    x2 = np.concatenate([x1[:nc], x1[nc:], x1[nc:]])
+    u2 = c2.inputs(op1.D_m, wall_m)
+    xdot = np.array(c2.plant.function()(x2, u2, c2.plant.p0())[0]).ravel()
+    if x2.size != c2.plant.x.numel() or np.max(np.abs(xdot)) > 1e-6:
+        raise FitError(f"operating point {name}: the one-slice rest state is not a rest state "
+                       f"of the two-slice plant (max |dx/dt| {np.max(np.abs(xdot)):.2e})")
+    # the base plant object with the chain's parameter vector: its Jacobian function is cached
+    lin = linearise(_base_case(2).plant, x2, u2, p=c2.plant.p0())
+    return OperatingPoint(name, load_row_N, wall_m, op1.D_m, F_target_N, op1.F_c_N, op1.h_m,
+                          op1.delta_m, op1.reachable, lin, c2)
+
+
+def _feasible_set_point(chain, wall_m, design_config, config) -> tuple[float, bool]:
+    """The set point the retune uses: the design's, unless the arm cannot hold it with
+    ``D_margin_m`` of its range to spare (module docstring)."""
+    c1 = plant_case(chain, 1)
+    F = design_config.set_point_N
+    lo, hi = design_config.D_min_m + config.D_margin_m, design_config.D_max_m - config.D_margin_m
+    F_at_lo, F_at_hi = c1.rest_force_N(lo, wall_m), c1.rest_force_N(hi, wall_m)
+    step = config.set_point_step_N
+    floor = design_config.F_min_N + design_config.settling_tolerance_N
+    if F_at_lo < F:                       # even the smallest gap gives too little force
+        F_new = math.floor(F_at_lo / step + 1e-9) * step
+        return (max(F_new, floor), F_new >= floor)
+    if F_at_hi > F:                       # even the largest gap gives too much force
+        F_new = math.ceil(F_at_hi / step - 1e-9) * step
+        ceiling = design_config.F_max_N - design_config.settling_tolerance_N
+        return (min(F_new, ceiling), F_new <= ceiling)
+    return F, True
+
+
+def retune(result: EstimationResult, design_config, config: EstimationConfig) -> dict:
+    """Design the controller for the estimated plant (fills ``result.controller``)."""
+    from lapcam.models.magnet_statics import MagnetModel
+    from lapcam.pipeline.control.controller_file import controller_json
+    from lapcam.pipeline.control.design import design_gains
+    from lapcam.pipeline.control.loop import build_loop
+    started = time.perf_counter()
+    magnet = MagnetModel()
+    F_set, feasible = design_config.set_point_N, True
+    op = operating_point("estimated", result.chain, result.wall_thickness_m, F_set,
+                         design_config, config.template_load_N)
+    lo = design_config.D_min_m + config.D_margin_m
+    hi = design_config.D_max_m - config.D_margin_m
+    if not (op.reachable and lo <= op.D_m <= hi):
+        F_set, feasible = _feasible_set_point(result.chain, result.wall_thickness_m,
+                                              design_config, config)
+        op = operating_point("estimated", result.chain, result.wall_thickness_m, F_set,
+                             replace(design_config, set_point_N=F_set), config.template_load_N)
+    cfg = replace(design_config, set_point_N=F_set)
+    note = ""
+    if F_set != design_config.set_point_N:
+        note = (f"set point {F_set:g} N: {design_config.set_point_N:g} N needs D outside "
+                f"[{lo * 1e3:g}, {hi * 1e3:g}] mm on this wall")
+    if not feasible:
+        note = (f"no set point >= F_min + settling tolerance is reachable with D in "
+                f"[{lo * 1e3:g}, {hi * 1e3:g}] mm: this magnet cannot anchor the capsule with "
+                f"a margin on this wall; kept at {F_set:g} N")
+    loop = build_loop(op, cfg, magnet, op.h_m)
+    gains, search = design_gains([loop], replace(cfg, n_grid=int(config.retune_n_grid)))
+    row = judge(gains, loop, cfg)      # the design's own judge: the same rules everywhere
+    doc = controller_json({"gains": gains, "rows": [row], "search": search, "ref": op,
+                           "magnet": magnet}, cfg,
+                          {"note": "retuned on the plant estimated at insertion "
+                                   "(lapcam estimate); judged on the estimated plant"})
+    doc["estimation"] = {"patient": result.patient,
+                         "stiffness_scale": result.stiffness_scale,
+                         "time_scale": result.time_scale,
+                         "wall_thickness_m": result.wall_thickness_m,
+                         "template_load_N": config.template_load_N,
+                         "set_point_feasible": feasible,
+                         "design_set_point_N": design_config.set_point_N}
+    result.controller, result.set_point_N, result.set_point_feasible = doc, F_set, feasible
+    result.retune_note = note
+    doc["estimation"]["note"] = note
+    result.retune_s = time.perf_counter() - started
+    return doc
+
+
+def gains_of(controller: dict):
+    """PidGains and the schedule's h_ref [m] of a controller.json-style dict."""
+    from lapcam.pipeline.control.law import PidGains
+    c = controller["controller"]
+    return (PidGains(float(c["kp_m_per_N"]), float(c["ki_m_per_Ns"]), float(c["kd_m_s_per_N"]),
+                     float(c["derivative_filter_s"]), float(c["sample_time_s"])),
+            float(c["gain_schedule"]["h_ref_m"]))
+
+
+def judge_on_truth(patient: Patient, controllers: dict, design_config,
+                   config: EstimationConfig) -> dict:
+    """Each controller (name -> controller.json dict) on the patient's true plant at the
+    controller's own set point: the design stage's spec verdict and its figures."""
+    from lapcam.models.magnet_statics import MagnetModel
+    from lapcam.pipeline.control.loop import build_loop
+    magnet = MagnetModel()
+    loops, out = {}, {}
+    for name, doc in controllers.items():
+        gains, h_ref = gains_of(doc)
+        F_set = float(doc["set_point_N"])
+        if F_set not in loops:
+            op = operating_point(f"{patient.name}_true", patient.chain(), patient.wall_thickness_m,
+                                 F_set, replace(design_config, set_point_N=F_set),
+                                 patient.template_load_N)
+            loops[F_set] = build_loop(op, design_config, magnet, op.h_m)
+        lp = loops[F_set]
+        lp = replace(lp, schedule=magnet.stiffness_N_per_m(h_ref)
+                     / magnet.stiffness_N_per_m(lp.op.h_m))
+        out[name] = judge(gains, lp, replace(design_config, set_point_N=F_set))
+    return out
+
+
+def truth_checks(true_chain: VoigtChain, est_chain: VoigtChain, config: EstimationConfig) -> dict:
+    """Static indentation at ``check_force_N`` (closed form) and steady pressure drag at
+    ``check_speed_m_per_s`` (tissue_steady's marching solver) with the true and estimated chains."""
+    out = {}
+    for label, chain in (("true", true_chain), ("estimated", est_chain)):
+        tp = TissueParams(chain=chain)
+        out[f"indentation_{label}_m"] = delta_for_normal_force(tp, config.check_force_N,
+                                                               0.0).delta_m
+        out[f"drag_{label}_N"] = delta_for_normal_force(tp, config.check_force_N,
+                                                        config.check_speed_m_per_s).F_p_N
+    out["indentation_error_pct"] = 100 * (out["indentation_estimated_m"]
+                                          / out["indentation_true_m"] - 1)
+    out["drag_error_pct"] = 100 * (out["drag_estimated_N"] / out["drag_true_N"] - 1)
+    return out
+
+
+def estimate_patient(patient: Patient, config: EstimationConfig, design_config=None) -> \
+        EstimationResult:
+    """Insertion test on ``patient`` (simulated truth, noisy sensors), estimation, retune."""
+    if design_config is None:
+        from lapcam.pipeline.control.design_config import DesignConfig
+        design_config = DesignConfig()
+    window = measure_window(patient, config, (design_config.D_min_m, design_config.D_max_m))
+    result = estimate_from_window(window, config, patient.name)
+    retune(result, design_config, config)
+    return result
+

@@ -1,0 +1,1 @@
+"""Scenarios run on the co-simulation runtime: the closed-loop scenarios and the interaction (rig) experiments."""

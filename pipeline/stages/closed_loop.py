@@ -1,0 +1,177 @@
+"""Stage `lapcam closed-loop`: every closed-loop scenario with the controller and with D held.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from lapcam.models.errors import DataError, LapcamError, ParameterError
+from lapcam.pipeline.config import add_params_argument
+from lapcam.pipeline.files import atomic_write, write_metrics_json
+from lapcam.pipeline.scenarios.closed_loop import (
+    SUMMARY_COLUMNS,
+    ClosedLoopConfig,
+    load_trace,
+    run_scenario,
+    scenario_files,
+)
+
+
+def write_summary(rows: list[dict], path: Path) -> None:
+    frame = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
+    for c in ("fall", "overload", "decoupled"):
+        frame[c] = frame[c].map(lambda b: "true" if b else "false")
+    atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
+    # The same table for `dvc metrics show/diff` (DVC reads JSON, not CSV).
+    write_metrics_json(Path(path).with_suffix(".json"), rows, ["scenario", "mode"],
+                       SUMMARY_COLUMNS[2:])
+
+
+def plot_run(runs: dict, scenario: str, config: ClosedLoopConfig, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), dpi=100, sharex=True)
+    for mode, label, c in (("closed", "closed loop", "tab:blue"), ("open", "D held (open)", "tab:red")):
+        if mode not in runs:
+            continue
+        res = runs[mode]
+        a.plot(res.time_s, res["plant.F_c"], color=c, lw=1, label=label)
+        b.plot(res.time_s, np.asarray(res[f"{config.loop_block}.D"]) * 1e3, color=c, lw=1)
+    a.axhspan(config.F_min_N, config.F_max_N, color="g", alpha=0.08)
+    a.axhline(config.set_point_N, color="k", lw=0.5, ls=":")
+    a.set_ylabel("F_c [N]")
+    b.set_ylabel("D [mm]")
+    b.set_xlabel("time [s]")
+    a.legend(fontsize=8)
+    a.set_title(f"{scenario}: contact force, band [F_min, F_max]", fontsize=9)
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    finally:
+        plt.close(fig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenarios", type=Path, default=Path("experiments/closed_loop"),
+                        help="folder of scenario files (default: experiments/closed_loop)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="output folder: summary.csv (every scenario x mode), "
+                             "<scenario>_<mode>.h5, <scenario>.png")
+    parser.add_argument("--only", nargs="*", default=None, help="scenario names to run")
+    parser.add_argument("--modes", nargs="+", default=["closed", "open"],
+                        choices=["closed", "open"], help="which runs (default: both)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="parallel processes (default: params.yaml closed_loop.workers)")
+    add_params_argument(parser, "closed_loop", "design")
+
+
+def _run_one(path: str, mode: str, config: ClosedLoopConfig, out_dir: str) -> dict:
+    """One run in a worker process: simulate, write ``<scenario>_<mode>.h5``, return the row
+    and the wall times (the whole run, and the master's integration alone)."""
+    import time
+    t0 = time.perf_counter()
+    res, row = run_scenario(Path(path), mode, config)
+    res.to_hdf5(Path(out_dir) / f"{Path(path).stem}_{mode}.h5")
+    return {"row": row, "wall_s": time.perf_counter() - t0,
+            "master_wall_s": float(res.stats.get("wall_time_s", math.nan))}
+
+
+def _estimated_cost(path: Path) -> float:
+    """Simulated time of a scenario (longest first balances the pool)."""
+    from lapcam.pipeline.cosim import System
+    try:
+        return float(System.from_yaml(path).run_settings.get("stop_time_s", 2.0))
+    except LapcamError:
+        return 0.0
+
+
+def _ordered(rows: list[dict]) -> list[dict]:
+    order = {"closed": 0, "open": 1}
+    return sorted(rows, key=lambda r: (r["scenario"], order.get(r["mode"], 2)))
+
+
+def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
+            workers: int, report=print) -> tuple[list[dict], list[str]]:
+    """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each); the
+    summary is rewritten after every finished run, so an interrupted stage keeps what ran.
+    Returns (rows in scenario/mode order, failures as text)."""
+    import time
+    from concurrent.futures import as_completed
+
+    from lapcam.pipeline.parallel import process_pool
+    tasks = sorted(((p, m) for p in files for m in modes),
+                   key=lambda pm: -_estimated_cost(pm[0]))
+    rows, failures = [], []
+    start = time.perf_counter()
+
+    def done(path, mode, out):
+        rows.append(out["row"])
+        r = out["row"]
+        report(f"{r['scenario']:<18} {mode:<6} {out['wall_s']:6.1f} s wall (master "
+               f"{out['master_wall_s']:.1f} s): F_c {r['min_Fc_N']:.3f}..{r['max_Fc_N']:.3f} N, "
+               f"outside band {r['time_outside_band_s']:.2f} s, fall {r['fall']}, overload "
+               f"{r['overload']}, decoupled {r['decoupled']}")
+        write_summary(_ordered(rows), out_dir / "summary.csv")
+
+    if workers <= 1:
+        for path, mode in tasks:
+            try:
+                done(path, mode, _run_one(str(path), mode, config, str(out_dir)))
+            except LapcamError as exc:
+                failures.append(f"{path.stem} {mode}: {exc}")
+                report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
+    else:
+        with process_pool(workers) as pool:
+            futures = {pool.submit(_run_one, str(p), m, config, str(out_dir)): (p, m)
+                       for p, m in tasks}
+            for fut in as_completed(futures):
+                path, mode = futures[fut]
+                try:
+                    done(path, mode, fut.result())
+                except LapcamError as exc:
+                    failures.append(f"{path.stem} {mode}: {exc}")
+                    report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
+    report(f"closed-loop: {len(rows)} runs on {workers} worker(s) in "
+           f"{time.perf_counter() - start:.1f} s wall")
+    return _ordered(rows), failures
+
+
+def run_stage(args: argparse.Namespace) -> int:
+    config = ClosedLoopConfig.from_params(args.params)
+    workers = config.workers if args.workers is None else int(args.workers)
+    if workers < 1:
+        raise ParameterError(f"--workers must be >= 1, got {workers}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    files = [p for p in scenario_files(args.scenarios) if not args.only or p.stem in args.only]
+    if args.only:
+        unknown = sorted(set(args.only) - {p.stem for p in files})
+        if unknown:
+            raise DataError(f"no scenario file(s) named {unknown}", file=str(args.scenarios))
+    rows, failures = run_all(files, args.modes, config, args.out, workers)
+    for path in files:
+        runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes
+                if (args.out / f"{path.stem}_{m}.h5").is_file()}
+        if runs:
+            plot_run(runs, path.stem, config, args.out / f"{path.stem}.png")
+    limit = config.max_outside_band_fraction
+    for r in rows:
+        if r["mode"] == "closed":
+            frac = r["time_outside_band_s"] / r["duration_s"]
+            ok = not r["fall"] and not r["overload"] and frac <= limit
+            print(f"  {r['scenario']:<18} closed loop: {'meets' if ok else 'FAILS'} no fall / "
+                  f"no overload / <= {100 * limit:g} % outside the band ({100 * frac:.2f} %)")
+    if failures:
+        raise LapcamError(f"{len(failures)} run(s) failed (the summary holds the others): "
+                          + "; ".join(failures))
+    return 0
+
+
+run = run_stage
+

@@ -1,0 +1,174 @@
+"""Stage `lapcam estimate`: virtual patients, tissue estimation at insertion, controller retuned and judged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+from lapcam.models.errors import DataError, FitError, LapcamError
+from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.estimation.config import EstimationConfig
+from lapcam.pipeline.estimation.estimator import EstimationResult
+from lapcam.pipeline.estimation.patients import (
+    Patient,
+    load_patient,
+    load_patients,
+    sample_cohort,
+    save_patient,
+)
+from lapcam.pipeline.estimation.results import (
+    _json,
+    plot_results,
+    summary_row,
+    write_cohort_metrics,
+    write_summary,
+)
+from lapcam.pipeline.estimation.retune import (
+    estimate_patient,
+    gains_of,
+    judge_on_truth,
+    truth_checks,
+)
+from lapcam.pipeline.files import atomic_write
+
+log = logging.getLogger(__name__)
+
+
+def run_patient(patient: Patient, config: EstimationConfig, design_config,
+                default_controller: dict) -> tuple[dict, EstimationResult]:
+    """Estimate, retune, and judge both controllers on the truth: (summary row, result)."""
+    result = estimate_patient(patient, config, design_config)
+    checks = truth_checks(patient.chain(), result.chain, config)
+    verdicts = judge_on_truth(patient, {"default": default_controller,
+                                        "retuned": result.controller}, design_config, config)
+    return summary_row(patient, result, checks, verdicts), result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--patient", type=Path, help="one patient file (experiments/patients/*.yaml)")
+    what.add_argument("--patients", type=Path, help="a folder of patient files")
+    what.add_argument("--cohort", type=int, nargs="?", const=0, metavar="N",
+                      help="a sampled cohort of N patients (without N: estimation.cohort_size)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="cohort seed (default: estimation.cohort_seed)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="parallel processes (default: estimation.workers)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="output folder: summary.csv, estimation.png, controllers/*.json "
+                             "(and patients/*.yaml for a sampled cohort)")
+    parser.add_argument("--controller", type=Path,
+                        default=Path("results/controller/controller.json"),
+                        help="the default controller (lapcam design's controller.json)")
+    add_params_argument(parser, "estimation", "design")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _patient_outcome(patient, config, design_config, default):
+    """run_patient, with a LapcamError returned (not raised) so the pool keeps going."""
+    try:
+        return run_patient(patient, config, design_config, default)
+    except LapcamError as exc:
+        return exc
+
+
+def _each_patient(patients, config, design_config, default, workers):
+    """(patient, (row, result) or LapcamError) in the patients' order; a process pool if workers > 1.
+
+    Each patient is independent (its own truth simulation, estimate and retune), so the
+    cohort splits over processes; results are taken in order, so the summary does not depend
+    on the number of workers.
+    """
+    if workers == 1:
+        for p in patients:
+            yield p, _patient_outcome(p, config, design_config, default)
+        return
+    from lapcam.pipeline.parallel import process_pool
+    with process_pool(workers) as pool:
+        futures = [pool.submit(_patient_outcome, p, config, design_config, default)
+                   for p in patients]
+        for p, fut in zip(patients, futures):
+            yield p, fut.result()
+
+
+def run(args: argparse.Namespace) -> int:
+    from lapcam.pipeline.control.design_config import DesignConfig
+    from tqdm import tqdm
+    config = load_section(args.params, "estimation", EstimationConfig)
+    design_config = load_section(args.params, "design", DesignConfig)
+    if not args.controller.is_file():
+        raise DataError("default controller not found; run `lapcam design` first",
+                        file=args.controller)
+    try:
+        default = json.loads(args.controller.read_text())
+        gains_of(default)
+        float(default["set_point_N"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise DataError(f"not a controller.json of `lapcam design` ({exc})",
+                        file=args.controller) from None
+    if args.patient is not None:
+        patients = [load_patient(args.patient)]
+    elif args.patients is not None:
+        patients = load_patients(args.patients)
+    else:
+        patients = sample_cohort(args.cohort or config.cohort_size,
+                                 config.cohort_seed if args.seed is None else args.seed,
+                                 config.cohort_config())
+    started = time.perf_counter()
+    rows, results = [], []
+    failed = []
+    workers = max(1, min(args.workers or config.workers, len(patients)))
+    for p, outcome in tqdm(_each_patient(patients, config, design_config, default, workers),
+                           total=len(patients), desc="patients", unit="patient",
+                           disable=args.no_progress):
+        try:
+            if isinstance(outcome, BaseException):
+                raise outcome
+            row, result = outcome
+        except LapcamError as exc:      # one patient's failure is a row, not the end of the run
+            log.error("%s: %s", p.name, exc)
+            failed.append(p.name)
+            rows.append({"patient": p.name, "true_stiffness_scale": p.stiffness_scale,
+                         "true_time_scale": p.time_scale,
+                         "true_wall_thickness_mm": 1e3 * p.wall_thickness_m,
+                         "default_meets_specs": False, "retuned_meets_specs": False,
+                         "error": str(exc)})
+            continue
+        row["error"] = ""
+        rows.append(row)
+        results.append(result)
+        log.info("%s: s_E %.3f (true %.3f), s_t %.3f (true %.3f), wall %.1f mm (true %.1f), "
+                 "indentation %+.1f %%, drag %+.1f %%, compute %.3f s, default %s, retuned %s",
+                 p.name, row["est_stiffness_scale"], p.stiffness_scale, row["est_time_scale"],
+                 p.time_scale, row["est_wall_thickness_mm"], row["true_wall_thickness_mm"],
+                 row["indentation_error_pct"], row["drag_error_pct"], row["compute_s"],
+                 row["default_meets_specs"], row["retuned_meets_specs"])
+    out = Path(args.out)
+    if args.patient is None and args.patients is None:   # the sampled patients, as files
+        for p in patients:
+            save_patient(p, out / "patients" / f"{p.name}.yaml")
+    frame = write_summary(rows, out / "summary.csv")
+    write_cohort_metrics(frame, out / "metrics.json")
+    if not results:
+        raise FitError(f"every patient failed ({', '.join(failed)}); see summary.csv")
+    for r in results:
+        atomic_write(out / "controllers" / f"{r.patient}.json",
+                     lambda tmp, r=r: Path(tmp).write_text(json.dumps(r.controller, indent=2,
+                                                                      default=_json) + "\n"))
+    example = max(results, key=lambda r: abs(r.stiffness_scale - 1) + abs(r.time_scale - 1)) \
+        if len(results) > 1 else results[0]
+    atomic_write(out / "estimation.png", lambda tmp: plot_results(frame, example, tmp))
+    log.info("%d patients in %.1f s; |indentation error| max %.1f %%, |drag error| max %.1f %%, "
+             "compute max %.3f s; default meets the specs on %d, retuned on %d",
+             len(rows), time.perf_counter() - started, frame["indentation_error_pct"].abs().max(),
+             frame["drag_error_pct"].abs().max(), frame["compute_s"].max(),
+             int(frame["default_meets_specs"].sum()), int(frame["retuned_meets_specs"].sum()))
+    if failed:
+        log.error("%d patient(s) failed: %s", len(failed), ", ".join(failed))
+        return 1
+    return 0
+

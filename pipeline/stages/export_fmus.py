@@ -1,0 +1,50 @@
+"""Stage `lapcam export-fmus`: the component models and the composed plant as FMI 3.0 FMUs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+from lapcam.fmus.export import (
+    ADJOINT_FMUS,
+    ExportFmusConfig,
+    build_components,
+    export_fmu,
+    tissue_chain,
+)
+from lapcam.models.errors import FmuExportError, LapcamError
+from lapcam.pipeline.config import add_params_argument, load_section
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="folder for the .fmu files")
+    parser.add_argument("--parameters", type=Path, default=None,
+                        help="parameters.csv of `lapcam fit` (default: the paper's Table I)")
+    add_params_argument(parser, "export_fmus")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_section(args.params, "export_fmus", ExportFmusConfig)
+    chain = tissue_chain(args.parameters, config.nominal_load_N)
+    source = args.parameters or "Table I"
+    log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,
+             source, [round(e, 1) for e in chain.stiffness_N_per_m],
+             [round(t, 4) for t in chain.retardation_time_s])
+    for name, model in build_components(chain).items():
+        started = time.perf_counter()
+        try:
+            path = export_fmu(model, args.out, adjoint_derivatives=name in ADJOINT_FMUS)
+        except LapcamError:
+            raise
+        except Exception as exc:  # CasADi or the compiler failed in an unexpected way
+            raise FmuExportError(f"{name}: {exc}") from exc
+        print(f"{path}: {model.x.numel()} states, {model.u.numel()} inputs, "
+              f"{model.p.numel()} parameters, {model.y.numel()} outputs, exported in "
+              f"{time.perf_counter() - started:.2f} s")
+    return 0
+

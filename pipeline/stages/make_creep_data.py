@@ -1,0 +1,45 @@
+"""Stage `lapcam make-creep-data`: the bundled creep data set, seeded, from Table I.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lapcam.models.parameters import table1
+from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.creep.synthetic import (
+    CreepDataConfig,
+    generate_creep_frame,
+    write_raw_folder,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path,
+                        help="folder for the raw CSV files (one per specimen and load)")
+    add_params_argument(parser, "make_creep_data")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_section(args.params, "make_creep_data", CreepDataConfig)
+    frame = generate_creep_frame(
+        table1(), seed=config.seed, n_specimens=config.n_specimens, n_repeats=config.n_repeats,
+        duration_s=config.duration_s, frame_rate_Hz=config.frame_rate_Hz,
+        resolution_mm=config.resolution_mm, reading_noise_mm=config.reading_noise_mm,
+        specimen_compliance_cv=config.specimen_compliance_cv,
+        specimen_tau_cv=config.specimen_tau_cv, repeat_amplitude_cv=config.repeat_amplitude_cv)
+    written = write_raw_folder(frame, args.out)
+    for path, n_tests, n_rows in written:
+        print(f"wrote {path} ({n_tests} tests, {n_rows} rows)")
+    names = {path.name for path, _, _ in written}
+    stale = sorted(p.name for p in Path(args.out).glob("*.csv") if p.name not in names)
+    if stale:
+        print(f"note: {args.out} also holds {len(stale)} CSV file(s) this run did not write "
+              f"(ingest reads them too): {', '.join(stale[:5])}{' ...' if len(stale) > 5 else ''}")
+    n_tests = sum(w[1] for w in written)
+    print(f"make-creep-data: {len(written)} files, {n_tests} tests, "
+          f"{frame['load_N'].nunique()} loads, {len(frame)} samples, seed {config.seed} "
+          f"-> {args.out}")
+    return 0
+

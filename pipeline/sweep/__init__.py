@@ -1,0 +1,1 @@
+"""Virtual-patient cohort sweeps of the closed loop on dask.distributed."""

@@ -1,0 +1,250 @@
+"""Cohort files: patients, scenarios and their overrides, resolved into run specifications.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from lapcam.models.errors import DataError, LapcamError
+from lapcam.pipeline.files import read_yaml
+from lapcam.pipeline.sweep.config import (
+    COHORT_KEYS,
+    SCENARIO_KEYS,
+    STARTS,
+    VARIANTS,
+    WALLS,
+)
+from lapcam.pipeline.sweep.fmu_cache import sha256_bytes, sha256_file
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One scenario, flattened (system file merged in), FMUs named by their SHA-256."""
+
+    name: str
+    source: str
+    system: dict               # the merged experiment (``fmus``/``initial_states_from``: sha256)
+    start: str = "set_point"   # initial gap: the patient's set-point gap, or the scenario's D0
+    wall: str = "shift"        # plant.H: the profile shifted to the patient's wall, or as is
+
+    def sha256(self) -> str:
+        return _hash(self.system)
+
+
+@dataclass(frozen=True)
+class Cohort:
+    source: str
+    description: str
+    patients: tuple
+    scenarios: tuple
+    controllers: tuple
+    default_controller: dict
+    default_controller_path: str
+    fmus: dict                 # sha256 -> path on the client
+
+
+def _hash(obj) -> str:
+    return sha256_bytes(json.dumps(obj, sort_keys=True, default=_json_default).encode())
+
+
+def _json_default(o):
+    if dataclasses.is_dataclass(o):
+        return dataclasses.asdict(o)
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, (tuple, set)):
+        return list(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not serialisable: {o!r}")
+
+
+def _read_yaml(path: Path, what: str) -> dict:
+    data = read_yaml(path, what)
+    if not isinstance(data, dict):
+        raise DataError(f"a {what} must be a mapping", file=str(path))
+    return data
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """Experiment-file semantics (lapcam.pipeline.cosim_yaml): mappings merged, lists appended."""
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = {**out[key], **copy.deepcopy(value)}
+        elif isinstance(value, list) and isinstance(out.get(key), list):
+            out[key] = out[key] + copy.deepcopy(value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def flatten_scenario(path: Path, seen: tuple = ()) -> dict:
+    """A scenario file with its ``system:`` chain merged in and FMU paths made absolute."""
+    path = Path(path).resolve()
+    data = _read_yaml(path, "scenario file")
+    if isinstance(data.get("fmus"), dict):
+        data["fmus"] = {k: str((path.parent / v).resolve()) for k, v in data["fmus"].items()}
+    if data.get("initial_states_from"):
+        data["initial_states_from"] = str((path.parent / data["initial_states_from"]).resolve())
+    if "system" not in data:
+        return data
+    base_path = (path.parent / str(data.pop("system"))).resolve()
+    if base_path in seen:
+        raise DataError(f"system files include each other: {base_path}", file=str(path))
+    return _merge(flatten_scenario(base_path, seen + (base_path,)), data)
+
+
+def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
+                   design_path: str) -> ScenarioSpec:
+    where = f"scenarios[{index}]"
+    if isinstance(entry, str):
+        entry = {"path": entry}
+    if not isinstance(entry, dict) or "path" not in entry:
+        raise DataError(f"{where}: expected a scenario file path or {{path, name, overrides}}, "
+                        f"got {entry!r}", file=str(cohort_file))
+    unknown = set(entry) - SCENARIO_KEYS
+    if unknown:
+        raise DataError(f"{where}: unknown keys {sorted(unknown)}; expected some of "
+                        f"{sorted(SCENARIO_KEYS)}", file=str(cohort_file))
+    path = (cohort_file.parent / str(entry["path"])).resolve()
+    if not path.is_file():
+        raise DataError(f"{where}: scenario file {path} not found", file=str(cohort_file))
+    name = str(entry.get("name") or path.stem)
+    start = entry.get("start", "set_point")
+    if start not in STARTS:
+        raise DataError(f"{where}: start must be one of {list(STARTS)}, got {start!r}",
+                        file=str(cohort_file))
+    wall = entry.get("wall", "shift")
+    if wall not in WALLS:
+        raise DataError(f"{where}: wall must be one of {list(WALLS)}, got {wall!r}",
+                        file=str(cohort_file))
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise DataError(f"{where}: scenario name {name!r}: use letters, digits, _ . - only",
+                        file=str(cohort_file))
+    system = flatten_scenario(path)
+    overrides = entry.get("overrides") or {}
+    if not isinstance(overrides, dict):
+        raise DataError(f"{where}: overrides must be a mapping (keys of a system file)",
+                        file=str(cohort_file))
+    system = _merge(system, overrides)
+    # validate it as the master will read it (fmus, blocks, inputs), on the client, now; a
+    # design path in the scenario is relative to the working directory: the run replaces it
+    from lapcam.pipeline.cosim_yaml import load_system
+    probe_system = copy.deepcopy(system)
+    for block in probe_system.get("blocks") or []:
+        if isinstance(block, dict) and isinstance(block.get("controller"), dict):
+            block["controller"]["design"] = design_path
+    with tempfile.TemporaryDirectory() as tmp:
+        probe = Path(tmp) / f"{name}.yaml"
+        probe.write_text(yaml.safe_dump(probe_system, sort_keys=False))
+        try:
+            load_system(probe)
+        except LapcamError as exc:
+            raise DataError(f"{where} ({path}): {exc}", file=str(cohort_file)) from None
+    shipped = dict(system)
+    shipped["fmus"] = {}
+    for inst, fmu in system["fmus"].items():
+        data = Path(fmu).read_bytes()
+        sha = sha256_bytes(data)
+        fmus[sha] = fmu
+        shipped["fmus"][inst] = sha
+    if system.get("initial_states_from"):
+        p = system["initial_states_from"]
+        sha = sha256_file(Path(p))
+        fmus[sha] = p
+        shipped["initial_states_from"] = sha
+    return ScenarioSpec(name=name, source=str(path), system=shipped, start=start, wall=wall)
+
+
+def load_cohort(path: str | Path) -> Cohort:
+    """Read and check a cohort file (module docstring); sample or load its patients."""
+    from lapcam.pipeline.estimation import patients as patients_mod
+    path = Path(path)
+    data = _read_yaml(path, "cohort file")
+    file = str(path)
+    unknown = set(data) - COHORT_KEYS
+    if unknown:
+        raise DataError(f"unknown keys {sorted(unknown)}; expected some of {sorted(COHORT_KEYS)}",
+                        file=file)
+    if ("cohort" in data) == ("patients" in data):
+        raise DataError("give exactly one of 'cohort: {n_patients, seed, config}' and "
+                        "'patients: [files]'", file=file)
+    if "cohort" in data:
+        spec = data["cohort"]
+        if not isinstance(spec, dict):
+            raise DataError("cohort must be a mapping {n_patients, seed, config}", file=file)
+        bad = set(spec) - {"n_patients", "seed", "config"}
+        if bad:
+            raise DataError(f"cohort: unknown keys {sorted(bad)}; expected n_patients, seed, "
+                            f"config", file=file)
+        n, seed = spec.get("n_patients"), spec.get("seed", 0)
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise DataError(f"cohort.n_patients must be a whole number >= 1, got {n!r}",
+                            file=file)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise DataError(f"cohort.seed must be a whole number >= 0, got {seed!r}", file=file)
+        overrides = spec.get("config") or {}
+        if not isinstance(overrides, dict):
+            raise DataError("cohort.config must be a mapping of CohortConfig fields", file=file)
+        fields = {f.name for f in dataclasses.fields(patients_mod.CohortConfig)}
+        bad = set(overrides) - fields
+        if bad:
+            raise DataError(f"cohort.config: unknown keys {sorted(bad)}; expected some of "
+                            f"{sorted(fields)}", file=file)
+        try:
+            config = patients_mod.CohortConfig(**overrides)
+        except (TypeError, ValueError, LapcamError) as exc:
+            raise DataError(f"cohort.config: {exc}", file=file) from None
+        patients = tuple(patients_mod.sample_cohort(n, seed, config))
+    else:
+        files = data["patients"]
+        if not isinstance(files, list) or not files:
+            raise DataError("patients must be a non-empty list of patient files", file=file)
+        patients = tuple(patients_mod.load_patient((path.parent / str(f)).resolve())
+                         for f in files)
+    names = [p.name for p in patients]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise DataError(f"patient names must be unique, repeated: {dup}", file=file)
+    for n in names:
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", n):
+            raise DataError(f"patient name {n!r}: use letters, digits, _ . - only", file=file)
+
+    ctl = data.get("controllers", ["default", "retuned"])
+    if not isinstance(ctl, list) or not ctl or any(c not in VARIANTS for c in ctl) \
+            or len(set(ctl)) != len(ctl):
+        raise DataError(f"controllers must be a list of distinct names out of {list(VARIANTS)}, "
+                        f"got {ctl!r}", file=file)
+    dc = (path.parent / str(data.get("default_controller",
+                                     "../results/controller/controller.json"))).resolve()
+    if not dc.is_file():
+        raise DataError(f"default_controller {dc} not found (run `lapcam design`)", file=file)
+    try:
+        doc = json.loads(dc.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"not valid JSON: {exc}", file=str(dc)) from None
+    if not isinstance(doc, dict) or "controller" not in doc:
+        raise DataError("a controller design needs a 'controller' mapping (lapcam design "
+                        "output)", file=str(dc))
+    scen = data.get("scenarios")
+    if not isinstance(scen, list) or not scen:
+        raise DataError("scenarios must be a non-empty list of scenario files", file=file)
+    fmus: dict = {}
+    scenarios = tuple(_load_scenario(e, i, path, fmus, str(dc)) for i, e in enumerate(scen))
+    snames = [s.name for s in scenarios]
+    if len(set(snames)) != len(snames):
+        raise DataError(f"scenario names must be unique (give 'name:'), got {snames}", file=file)
+
+    return Cohort(source=file, description=str(data.get("description", "")), patients=patients,
+                  scenarios=scenarios, controllers=tuple(ctl), default_controller=doc,
+                  default_controller_path=str(dc), fmus=fmus)
+

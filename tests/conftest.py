@@ -1,0 +1,61 @@
+"""Fixtures shared across the test packages.
+
+The pipeline's FMUs (``fmus/*.fmu``) and controller (``results/controller``) are built once per
+``make test`` run, before pytest starts (``make test-inputs``: the DVC stages fmus and design);
+tests that need them take the fixtures below, which skip with the reason when they are missing
+(a bare ``pytest`` without ``make``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _built(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"{path.relative_to(ROOT)} not built: run `make test-inputs` (make test does)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def plant_fmu() -> Path:
+    """The pipeline's Plant.fmu (the fitted tissue)."""
+    return _built(ROOT / "fmus" / "Plant.fmu")
+
+
+@pytest.fixture(scope="session")
+def tissue_fmu() -> Path:
+    """The pipeline's Tissue.fmu (the interaction experiments' grid)."""
+    return _built(ROOT / "fmus" / "Tissue.fmu")
+
+
+@pytest.fixture(scope="session")
+def wall_step_scenario():
+    """Writes a closed-loop scenario file: Plant.fmu with the FlexiForce block and the force
+    control loop, the wall thickening by 10 mm at ``step_time_s``; ``controller`` is the YAML
+    flow mapping of the loop's controller options, ``sensor`` extra sensor options."""
+
+    def write(path: Path, fmu: Path, *, step_time_s: float, controller: str, stop_time_s: float,
+              sensor: str = "") -> Path:
+        path.write_text(f"""
+system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
+fmus: {{plant: {fmu}}}
+inputs:
+  plant.H: {{step: {{time_s: {step_time_s}, before: 0.026, after: 0.036}}}}
+blocks:
+  - class: lapcam.pipeline.control.sensors:ForceSensor
+    name: force_sensor
+    force_input: plant.F_c
+    seed: 1{sensor}
+  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+    name: loop
+    tick_s: 0.005
+    controller: {controller}
+run: {{stop_time_s: {stop_time_s}}}
+""")
+        return path
+
+    return write

@@ -1,0 +1,312 @@
+"""Stage ingest: every kind of bad raw input is a DataError naming file, row and column, and
+nothing is written; good input round-trips through the HDF5 store in SI units."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+import numpy as np
+import pytest
+from lapcam.models.errors import DataError
+from lapcam.models.parameters import table1
+from lapcam.pipeline.creep.ingest import DisplacementUnitWarning, ingest
+from lapcam.pipeline.creep.store import read_store
+from lapcam.pipeline.creep.synthetic import generate_creep_frame, write_raw_folder
+from lapcam.pipeline.stages import ingest as ingest_stage
+
+HEADER = "time_s,displacement_mm,load_N,specimen,repeat"
+N_ROWS = 16  # samples per test in the hand-made files: 0.1 s at 150 frames/s
+
+
+def test_rows(specimen="S1", repeat=1, load=2.0, t0=0.0, scale=1.0, n=N_ROWS):
+    """CSV data lines of one plausible test: creep of about 1 mm, 150 frames/s."""
+    t = t0 + np.arange(n) / 150.0
+    d = scale * (1.0 - np.exp(-t / 0.05))
+    return [f"{ti:.6f},{di:.6f},{load:g},{specimen},{repeat}" for ti, di in zip(t, d)]
+
+
+test_rows.__test__ = False  # a helper, not a test
+
+
+def write(path, lines):
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def two_tests():
+    """Header + S1 repeat 1 (lines 2-17) + S1 repeat 2 (lines 18-33)."""
+    return [HEADER] + test_rows(repeat=1) + test_rows(repeat=2)
+
+
+def replace_cell(lines, line_number, column, value):
+    """Set one cell; line_number is the 1-based line in the file (header = 1)."""
+    lines = list(lines)
+    cells = lines[line_number - 1].split(",")
+    cells[HEADER.split(",").index(column)] = value
+    lines[line_number - 1] = ",".join(cells)
+    return lines
+
+
+# Each case: builds files in a folder, and the (file name, row, column, text) the error must name.
+def case_typo(d):
+    write(d / "a.csv", [HEADER.replace("displacement_mm", "displacment_mm")] + test_rows())
+    return "a.csv", 1, "displacment_mm", "rename it to 'displacement_mm'"
+
+
+def case_missing_column(d):
+    write(d / "a.csv", ["time_s,displacement_mm,specimen,repeat"]
+          + [",".join(r.split(",")[i] for i in (0, 1, 3, 4)) for r in test_rows()])
+    return "a.csv", 1, "load_N", "missing column 'load_N'"
+
+
+def case_extra_column(d):
+    write(d / "a.csv", [HEADER + ",temperature_C"] + [r + ",37" for r in test_rows()])
+    return "a.csv", 1, "temperature_C", "unexpected column 'temperature_C'"
+
+
+def case_duplicated_column(d):
+    write(d / "a.csv", [HEADER + ",load_N"] + [r + ",2" for r in test_rows()])
+    return "a.csv", 1, "load_N", "appears twice"
+
+
+def case_non_numeric(d):
+    write(d / "a.csv", replace_cell(two_tests(), 7, "displacement_mm", "0.5mm"))
+    return "a.csv", 7, "displacement_mm", "non-numeric value '0.5mm'; expected a number"
+
+
+def case_empty_cell(d):
+    write(d / "a.csv", replace_cell(two_tests(), 20, "time_s", ""))
+    return "a.csv", 20, "time_s", "empty cell; expected a number"
+
+
+def case_nan(d):
+    write(d / "a.csv", replace_cell(two_tests(), 11, "load_N", "NaN"))
+    return "a.csv", 11, "load_N", "NaN value 'NaN'"
+
+
+def case_blank_line_inside(d):
+    lines = two_tests()
+    write(d / "a.csv", lines[:9] + [""] + lines[9:])
+    return "a.csv", 10, "time_s", "empty cell"
+
+
+def case_wrong_field_count(d):
+    write(d / "a.csv", replace_cell(two_tests(), 5, "displacement_mm", "0,31"))  # decimal comma
+    return "a.csv", 5, None, "6 fields, expected 5"
+
+
+def case_time_not_increasing(d):
+    lines = two_tests()
+    lines[24 - 1], lines[25 - 1] = lines[25 - 1], lines[24 - 1]  # swap two samples of repeat 2
+    write(d / "a.csv", lines)
+    return "a.csv", 25, "time_s", "expected time strictly increasing"
+
+
+def case_time_not_starting_at_zero(d):
+    write(d / "a.csv", [HEADER] + test_rows(repeat=1) + test_rows(repeat=2, t0=1.0))
+    return "a.csv", 18, "time_s", "within 2 sample intervals = 0.0133 s of 0"
+
+
+def case_load_not_constant(d):
+    write(d / "a.csv", replace_cell(two_tests(), 9, "load_N", "2.05"))
+    return "a.csv", 9, "load_N", "expected a constant load within 1% (0.02 N)"
+
+
+def case_load_not_positive(d):
+    write(d / "a.csv", [HEADER] + test_rows(repeat=1) + test_rows(repeat=2, load=-2.0))
+    return "a.csv", 18, "load_N", "expected a positive force"
+
+
+def case_repeat_not_whole(d):
+    write(d / "a.csv", [HEADER] + test_rows(repeat=1) + test_rows(repeat=1.5))
+    return "a.csv", 18, "repeat", "expected a whole number"
+
+
+def case_specimen_with_slash(d):
+    write(d / "a.csv", [HEADER] + test_rows(specimen="pig1/S1"))
+    return "a.csv", 2, "specimen", "without '/'"
+
+
+def case_duplicate_in_same_file(d):
+    # S1 r1, S1 r2, S1 r1 again (same load): the third block repeats the first.
+    write(d / "a.csv", two_tests() + test_rows(repeat=1))
+    return "a.csv", 34, "repeat", "already starts at line 2 of"
+
+
+def case_duplicate_in_other_file(d):
+    write(d / "a.csv", two_tests())
+    write(d / "b.csv", [HEADER] + test_rows(repeat=3) + test_rows(repeat=2))
+    return "b.csv", 18, "repeat", "a.csv"
+
+
+def case_zero_bytes(d):
+    write(d / "a.csv", two_tests())
+    (d / "b.csv").write_bytes(b"")
+    return "b.csv", 1, None, "empty file (0 bytes)"
+
+
+def case_header_only(d):
+    write(d / "a.csv", [HEADER])
+    return "a.csv", 2, None, "header but no data rows"
+
+
+def case_semicolons(d):
+    write(d / "a.csv", [HEADER.replace(",", ";")] + [r.replace(",", ";") for r in test_rows()])
+    return "a.csv", 1, None, "not comma-separated"
+
+
+def case_trailing_comma_in_header(d):
+    write(d / "a.csv", [HEADER + ","] + [r + "," for r in test_rows()])
+    return "a.csv", 1, None, "header field 6 is empty"
+
+
+def case_infinite(d):
+    write(d / "a.csv", replace_cell(two_tests(), 30, "displacement_mm", "inf"))
+    return "a.csv", 30, "displacement_mm", "is not finite"
+
+
+def case_single_sample_test(d):
+    write(d / "a.csv", two_tests() + test_rows(repeat=3, n=1))
+    return "a.csv", 34, "time_s", "has 1 sample; expected at least 2"
+
+
+CASES = [case_infinite, case_single_sample_test, case_trailing_comma_in_header, case_typo, case_missing_column, case_extra_column,
+         case_duplicated_column,
+         case_non_numeric, case_empty_cell, case_nan, case_blank_line_inside,
+         case_wrong_field_count, case_time_not_increasing, case_time_not_starting_at_zero,
+         case_load_not_constant, case_load_not_positive, case_repeat_not_whole,
+         case_specimen_with_slash, case_duplicate_in_same_file, case_duplicate_in_other_file,
+         case_zero_bytes, case_header_only, case_semicolons]
+
+
+@pytest.mark.parametrize("make_case", CASES, ids=[c.__name__[5:] for c in CASES])
+def test_bad_input_names_file_row_column_and_writes_nothing(tmp_path, make_case):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    name, row, column, text = make_case(raw)
+    out = tmp_path / "out" / "creep.h5"
+    with pytest.raises(DataError) as info:
+        ingest(raw, out)
+    error, message = info.value, str(info.value)
+    assert error.file.name == name and name in message
+    assert error.row == row and f"row {row}" in message
+    assert "header = line 1" in message
+    assert error.column == column
+    if column is not None:
+        assert f"column '{column}'" in message
+    assert text in message
+    assert not out.exists()
+    assert not out.parent.exists() or not any(out.parent.iterdir())  # no temporary file either
+
+
+def test_folder_without_csv_files(tmp_path):
+    (tmp_path / "notes.txt").write_text("creep tests to come\n")
+    with pytest.raises(DataError, match=r"no \*\.csv files") as info:
+        ingest(tmp_path, tmp_path / "creep.h5")
+    assert info.value.file == tmp_path
+    assert not (tmp_path / "creep.h5").exists()
+
+
+def test_missing_folder(tmp_path):
+    with pytest.raises(DataError, match="no such folder"):
+        ingest(tmp_path / "nowhere", tmp_path / "creep.h5")
+
+
+@pytest.mark.parametrize("scale, looks_like", [(1e-3, "metres"), (1e3, "micrometres")])
+def test_displacement_in_wrong_unit_is_a_warning_with_evidence(tmp_path, scale, looks_like):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    write(raw / "good.csv", [HEADER] + test_rows(specimen="S1"))
+    write(raw / "odd.csv", [HEADER] + test_rows(specimen="S2", scale=scale))  # peak ~ scale * 0.86
+    with pytest.warns(DisplacementUnitWarning) as record:
+        ingest(raw, tmp_path / "creep.h5")
+    messages = [str(w.message) for w in record if w.category is DisplacementUnitWarning]
+    assert len(messages) == 1  # only the odd file
+    assert f"looks like {looks_like}" in messages[0] and "odd.csv" in messages[0]
+    assert f"max |displacement| {scale * (1 - np.exp(-15 / 150 / 0.05)):.3g}" in messages[0]
+    assert "expected mm" in messages[0]
+    assert len(read_store(tmp_path / "creep.h5")) == 2  # a warning, not an error
+
+
+def test_plausible_millimetres_give_no_warning(tmp_path):
+    write(tmp_path / "a.csv", two_tests())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DisplacementUnitWarning)
+        ingest(tmp_path, tmp_path / "creep.h5")
+
+
+def test_tolerances_accept_what_they_state(tmp_path):
+    """Start 1.5 sample intervals after 0, load wandering 0.5 %, spaces, column order, blank
+    lines at the end and a byte-order mark: all accepted."""
+    rows = test_rows(repeat=1, t0=1.5 / 150.0) + test_rows(repeat=2)
+    rows = replace_cell([HEADER] + rows, 5, "load_N", "2.01")[1:]
+    reordered = ["\ufeffspecimen, repeat, time_s, load_N, displacement_mm"] + [
+        ", ".join([c[3], c[4], c[0], c[2], c[1]]) for c in (r.split(",") for r in rows)]
+    write(tmp_path / "a.csv", reordered + ["", ""])
+    summary = ingest(tmp_path, tmp_path / "creep.h5")
+    assert (summary.n_files, summary.n_tests, summary.n_samples) == (1, 2, 2 * N_ROWS)
+    tests = read_store(tmp_path / "creep.h5")
+    assert [t.load_N for t in tests] == [2.0, 2.0]  # the median load of each test
+    assert tests[0].time_s[0] == pytest.approx(0.01, abs=1e-9)
+
+
+def test_round_trip_generated_frame_to_store(tmp_path):
+    chains = {load: table1()[load] for load in (0.5, 3.0)}
+    frame = generate_creep_frame(chains, seed=5, n_specimens=2, n_repeats=3, duration_s=1.0)
+    raw = tmp_path / "raw"
+    write_raw_folder(frame, raw)
+    summary = ingest(raw, tmp_path / "creep.h5")
+    assert (summary.n_files, summary.n_tests, summary.n_samples) == (4, 12, len(frame))
+    assert summary.tests_per_load == {0.5: 6, 3.0: 6}
+    tests = read_store(tmp_path / "creep.h5")
+    assert len(tests) == 12
+    for test in tests:
+        part = frame[(frame["load_N"] == test.load_N) & (frame["specimen"] == test.specimen)
+                     & (frame["repeat"] == test.repeat)]
+        # CSV holds 6 decimals: time within 5e-7 s, displacement within 5e-7 mm = 5e-10 m.
+        np.testing.assert_allclose(test.time_s, part["time_s"], rtol=0, atol=5e-7)
+        np.testing.assert_allclose(test.displacement_m, part["displacement_mm"] * 1e-3,
+                                   rtol=0, atol=5e-10)
+        load_name = f"{test.load_N:g}".replace(".", "p")
+        assert test.source_file == f"{test.specimen}_load_{load_name}N.csv"
+        # 151 samples per test, repeats in order: repeat r starts on line 2 + (r - 1) * 151.
+        assert test.source_first_row == 2 + (test.repeat - 1) * 151
+
+
+def test_stage_prints_summary(tmp_path, capsys):
+    write(tmp_path / "a.csv", two_tests())
+    write(tmp_path / "b.csv", [HEADER] + test_rows(specimen="S2", load=0.5))
+    out = tmp_path / "creep.h5"
+    assert ingest_stage.run(argparse.Namespace(raw=tmp_path, out=out)) == 0
+    printed = capsys.readouterr().out
+    assert "2 files, 3 tests, 48 samples" in printed
+    assert "0.5 N x 1, 2 N x 2" in printed
+    assert out.exists()
+
+
+def test_cli_typo_in_column_name_is_one_line_error(tmp_path, capsys):
+    from lapcam.pipeline.cli import main
+
+    write(tmp_path / "mine.csv", [HEADER.replace("displacement_mm", "displacment_mm")]
+          + test_rows())
+    out = tmp_path / "creep.h5"
+    assert main(["ingest", "--raw", str(tmp_path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err
+    assert err.startswith("lapcam ingest: error: ")
+    assert "mine.csv, row 1, column 'displacment_mm'" in err
+    assert "rename it to 'displacement_mm'" in err
+    assert not out.exists()
+
+
+def test_cli_logs_unit_warning_even_when_a_later_file_is_bad(tmp_path, caplog):
+    from lapcam.pipeline.cli import main
+
+    write(tmp_path / "a_metres.csv", [HEADER] + test_rows(scale=1e-3))
+    write(tmp_path / "b_bad.csv", replace_cell(two_tests(), 3, "time_s", "x"))
+    with caplog.at_level("WARNING", logger="lapcam.pipeline.creep.ingest"):
+        assert main(["ingest", "--raw", str(tmp_path), "--out", str(tmp_path / "c.h5")]) == 2
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and "a_metres.csv: looks like metres" in warned[0]
+    assert not (tmp_path / "c.h5").exists()

@@ -1,0 +1,226 @@
+"""Tuning report: one self-contained page, rendered by headless Chromium, every image decoded.
+
+The inputs are small, fake but well-formed stage outputs written into tmp_path (the layouts
+of `lapcam design`, `closed-loop`, `fit` and `interaction`), so the test needs no stage run.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import struct
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from lapcam.models.errors import DataError
+from lapcam.pipeline.cli import main
+from lapcam.pipeline.cosim import CosimResult
+from lapcam.pipeline.stages.report import ReportInputs, build_html
+
+CHROMIUM = Path("/usr/bin/chromium")
+SCENARIOS = ("thickness_step", "traverse_50mm_s")
+
+
+def _png(path: Path, width_px: int, height_px: int) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = plt.figure(figsize=(width_px / 50, height_px / 50), dpi=50)
+    fig.gca().plot([0, 1], [0, 1])
+    fig.savefig(path, format="png")
+    plt.close(fig)
+
+
+def _op(name, load, wall, D, F, met, infeasible=False):
+    row = {"operating_point": name, "phase_margin_deg": 60.0, "gain_margin_db": 12.0,
+           "crossover_hz": 1.5, "settling_s": 0.2, "overshoot_N": 0.01, "margins_met": True,
+           "settling_met": met, "overshoot_met": True, "all_met": met,
+           "op": {"name": name, "load_row_N": load, "wall_m": wall, "D_m": D, "target_F_c_N": 2.0,
+                  "F_c_N": F, "h_m": 0.051, "delta_m": 0.001, "reachable": met},
+           "reduced_order": 6, "dc_gain_N_per_m": -200.0}
+    if infeasible:
+        row.update(physically_infeasible=True, note="2 N needs D = -10 mm; 0.69 N at D = 0")
+    return row
+
+
+@pytest.fixture()
+def stage_outputs(tmp_path):
+    ctl, cl, fit, inter = (tmp_path / n for n in ("controller", "closed_loop", "fit", "interaction"))
+    for d in (ctl, cl, fit, inter):
+        d.mkdir()
+    ops = [_op("row_2N", 2.0, 0.026, 0.010, 2.0, True),
+           _op("wall_46mm_thickest", 2.0, 0.046, 0.0, 0.69, False, infeasible=True)]
+    doc = {"controller": {"type": "PI", "kp_m_per_N": 0.0024, "ki_m_per_Ns": 0.045,
+                          "kd_m_s_per_N": 0.0, "sample_time_s": 0.01},
+           "set_point_N": 2.0,
+           "limits": {"F_min_N": 0.5, "F_max_N": 5.0, "D_min_m": 0.0, "D_max_m": 0.06,
+                      "arm_rate_limit_m_per_s": 0.03},
+           "specs": {"phase_margin_deg_min": 45.0, "gain_margin_db_min": 6.0,
+                     "settling_time_s_max": 1.0, "settling_tolerance_N": 0.1,
+                     "peak_force_after_step_N_max": 5.0},
+           "achieved": {"met_at": ["row_2N"], "not_met_at": ["wall_46mm_thickest"],
+                        "operating_points": ops}}
+    (ctl / "controller.json").write_text(json.dumps(doc))
+    pd.DataFrame([{k: o[k] for k in ("operating_point", "phase_margin_deg", "gain_margin_db",
+                                     "crossover_hz", "settling_s", "overshoot_N")} for o in ops]
+                 ).to_csv(ctl / "margins.csv", index=False)
+    _png(ctl / "bode.png", 300, 200)
+    _png(ctl / "step_response.png", 250, 150)
+    rows = []
+    t = np.linspace(0.0, 2.0, 201)
+    for s in SCENARIOS:
+        for mode, F in (("closed", 2.0 + 0.3 * np.sin(t)), ("open", 2.0 + 2.0 * t)):
+            CosimResult(t, {"plant.F_c": F}, {"plant.F_c": "N"}).to_hdf5(cl / f"{s}_{mode}.h5")
+            rows.append({"scenario": s, "mode": mode, "duration_s": 2.0, "min_Fc_N": F.min(),
+                         "max_Fc_N": F.max(), "time_outside_band_s": 0.0 if mode == "closed"
+                         else 0.5, "fall": "false", "overload": str(mode == "open").lower(),
+                         "decoupled": "false", "settling_s": 0.5, "rms_error_N": 0.1})
+    pd.DataFrame(rows).to_csv(cl / "summary.csv", index=False)
+    (fit / "metrics.json").write_text(json.dumps({
+        "fit_time_s": 3.2, "n_elements_reported": 2,
+        "loads": {"2": {"load_N": 2.0, "n_tests": 25, "max_deviation_pct_of_final": 1.1}}}))
+    pd.DataFrame([{"load_N": 2.0, "n_elements": 2, "E1_N_per_m": 1e4, "E2_N_per_m": 2e4,
+                   "tau1_s": 0.05, "tau2_s": 10.0, "rms_mm": 0.01}]).to_csv(
+        fit / "parameters.csv", index=False)
+    _png(fit / "creep_fit.png", 200, 120)
+    pd.DataFrame([{"experiment": "creep", "normal_force_N": 2.0, "depth_mm": 1.04}]).to_csv(
+        inter / "summary.csv", index=False)
+    pd.DataFrame([{"experiment": "creep", "run": "F2N", "quantity": "depth_m",
+                   "simulated": 1.04e-3, "reference": 1.035e-3,
+                   "relative_deviation": 0.0048}]).to_csv(inter / "steady_check.csv", index=False)
+    _png(inter / "creep.png", 180, 100)
+    return ReportInputs(ctl, cl, fit, inter)
+
+
+def _png_widths(page: str) -> list[int]:
+    """Widths from the IHDR chunk of every embedded PNG (bytes 16-20, big-endian)."""
+    out = []
+    for b64 in re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page):
+        data = base64.b64decode(b64)
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+        out.append(struct.unpack(">I", data[16:20])[0])
+    return out
+
+
+def test_page_is_self_contained(stage_outputs):
+    page = build_html(stage_outputs)
+    # nothing is loaded from elsewhere: every src is a data URI, no link/script/url()
+    srcs = re.findall(r'src="([^"]*)"', page)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert "<link" not in page and "<script" not in page and "url(" not in page
+    assert "http://" not in page and "https://" not in page
+    # 2 controller figures + one per scenario + fit + interaction figure
+    widths = _png_widths(page)
+    assert len(widths) == 2 + len(SCENARIOS) + 1 + 1
+    assert {300, 250, 200, 180} <= set(widths)        # the input figures, embedded unchanged
+
+
+def test_missing_required_input_names_the_file_and_the_stage(stage_outputs):
+    (stage_outputs.fit / "metrics.json").unlink()
+    with pytest.raises(DataError, match=r"fit/metrics\.json.*lapcam fit"):
+        build_html(stage_outputs)
+
+
+def test_malformed_summary_names_the_column(stage_outputs):
+    path = stage_outputs.closed_loop / "summary.csv"
+    pd.read_csv(path).drop(columns="rms_error_N").to_csv(path, index=False)
+    with pytest.raises(DataError, match=r"summary\.csv.*rms_error_N"):
+        build_html(stage_outputs)
+
+
+def test_optional_sections_appear_only_when_present(stage_outputs, tmp_path):
+    est = tmp_path / "estimation"
+    est.mkdir()
+    pd.DataFrame([{"patient": "p1", "indentation_error_pct": 3.2}]).to_csv(
+        est / "summary.csv", index=False)
+    from dataclasses import replace
+    with_est = build_html(replace(stage_outputs, estimation=est, sweep=tmp_path / "absent"))
+    # the estimation stage's own section (estimation.report_section) states the worst error
+    assert 'id="estimation"' in with_est and "worst |error| 3.20 %" in with_est
+    assert 'id="sweep"' not in with_est
+    assert 'id="estimation"' not in build_html(stage_outputs)
+
+
+def test_a_later_stage_fills_its_section_through_its_hook(stage_outputs, tmp_path, monkeypatch):
+    """The sweep stage's ``sweep_report_section(dir) -> html`` is used when it exists."""
+    import sys
+    import types
+    from dataclasses import replace
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    fake = types.ModuleType("lapcam.pipeline.sweep")
+    fake.sweep_report_section = lambda d: f"<h2>Cohort sweep</h2><p id='hooked'>{Path(d).name}</p>"
+    monkeypatch.setitem(sys.modules, "lapcam.pipeline.sweep", fake)
+    page = build_html(replace(stage_outputs, sweep=sweep))
+    assert '<div id="sweep"><h2>Cohort sweep</h2><p id=\'hooked\'>sweep</p></div>' in page
+
+
+def test_cli_writes_the_page_atomically(stage_outputs, tmp_path):
+    out = tmp_path / "reports"
+    s = stage_outputs
+    code = main(["report", "--out", str(out), "--controller", str(s.controller),
+                 "--closed-loop", str(s.closed_loop), "--fit", str(s.fit),
+                 "--interaction", str(s.interaction)])
+    assert code == 0
+    assert [p.name for p in out.iterdir()] == ["index.html"]       # no temporary file left
+    (s.controller / "margins.csv").unlink()
+    assert main(["report", "--out", str(out), "--controller", str(s.controller),
+                 "--closed-loop", str(s.closed_loop), "--fit", str(s.fit),
+                 "--interaction", str(s.interaction)]) == 2     # clear error, exit status 2
+    assert [p.name for p in out.iterdir()] == ["index.html"]
+
+
+# at the load event (which waits for every image) each image's state and decoded size,
+# written into the DOM for --dump-dom; synchronous, so a loaded machine cannot race it
+CHECK_SCRIPT = """<script>
+window.addEventListener('load', function () {
+  var r = [].map.call(document.images, function (i) {
+    return [i.complete, i.naturalWidth, i.naturalHeight]; });
+  var p = document.createElement('pre'); p.id = 'image-check';
+  p.textContent = JSON.stringify(r); document.body.appendChild(p);
+});
+</script>"""
+
+
+def _png_shapes_decoded(page: str) -> list[tuple[int, int]]:
+    """(height, width) of every embedded PNG decoded in full by matplotlib's reader (Pillow:
+    zlib stream and CRCs checked; a truncated image raises, where a browser would show the
+    decoded part)."""
+    import io
+
+    import matplotlib.image as mpimg
+    return [mpimg.imread(io.BytesIO(base64.b64decode(b64)), format="png").shape[:2]
+            for b64 in re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)]
+
+
+def test_page_renders_in_headless_chromium(stage_outputs, tmp_path):
+    if not CHROMIUM.exists() and shutil.which("chromium") is None:
+        pytest.skip("headless Chromium (/usr/bin/chromium, Debian package chromium) not installed")
+    page = build_html(stage_outputs)
+    widths = _png_widths(page)
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.replace("</body>", CHECK_SCRIPT + "</body>"), encoding="utf-8")
+    exe = str(CHROMIUM) if CHROMIUM.exists() else shutil.which("chromium")
+    proc = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu",
+                           "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    dom = proc.stdout
+    m = re.search(r'<pre id="image-check">(.*?)</pre>', dom)
+    assert m, f"the check script did not run; chromium stderr: {proc.stderr[-2000:]}"
+    images = json.loads(m.group(1))
+    # every embedded image decoded, at the pixel width its PNG header states
+    assert len(images) == len(widths)
+    assert all(decoded and w > 0 and h > 0 for decoded, w, h in images)
+    assert [w for _, w, _ in images] == widths
+    assert [(h, w) for _, w, h in images] == _png_shapes_decoded(page)
+    # the sections and tables survived the browser's parser
+    for anchor in ("verdict", "plant", "margins", "closed-loop", "fit", "interaction"):
+        assert f'id="{anchor}"' in dom
+    assert dom.count("<table") >= 7
+    for s in SCENARIOS:
+        assert f'id="scenario-{s}"' in dom
