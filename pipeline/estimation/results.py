@@ -30,7 +30,8 @@ SUMMARY_COLUMNS = [
     "retuned_set_point_N", "set_point_feasible", "default_phase_margin_deg",
     "default_gain_margin_db", "default_settling_s", "default_reachable", "retuned_phase_margin_deg",
     "retuned_gain_margin_db", "retuned_settling_s", "retuned_reachable", "default_meets_specs",
-    "retuned_meets_specs", "default_fails_because", "retune_note", "error"]
+    "retuned_meets_specs", "default_fails_because", "retuned_fails_because", "retune_note",
+    "error"]
 
 
 BOOL_COLUMNS = ["set_point_feasible", "default_reachable", "retuned_reachable",
@@ -42,6 +43,8 @@ def _why(r: dict) -> str:
            if not r[k]]
     if not r["reachable"]:
         why.append("unreachable")
+    elif r.get("physically_infeasible") and not r.get("step_feasible", True):
+        why.append("step_infeasible")     # no controller can: the arm's range ends first
     return "+".join(dict.fromkeys(why))
 
 
@@ -82,6 +85,7 @@ def summary_row(patient: Patient, result: EstimationResult, checks: dict, verdic
                 "retuned_reachable": t["reachable"], "default_meets_specs": d["all_met"],
                 "retuned_meets_specs": t["all_met"],
                 "default_fails_because": "" if d["all_met"] else _why(d),
+                "retuned_fails_because": "" if t["all_met"] else _why(t),
                 "retune_note": result.retune_note})
     return row
 
@@ -208,7 +212,7 @@ def report_section(folder: str | Path) -> str:
     if len(failing):
         cols = [c for c in ("patient", "true_wall_thickness_mm", "true_stiffness_scale",
                             "true_time_scale", "default_fails_because", "retuned_meets_specs",
-                            "retune_note") if c in failing]
+                            "retuned_fails_because", "retune_note") if c in failing]
         rows = "".join("<tr>" + "".join(f"<td>{e(str(r[c]))}</td>" for c in cols) + "</tr>"
                        for _, r in failing.iterrows())
         parts.append("<h3>Patients on which the default controller fails</h3><table><tr>"

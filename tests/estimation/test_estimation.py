@@ -156,7 +156,9 @@ def test_hall_calibration_is_what_makes_a_thick_wall_work():
 
 def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
     """A 46 mm wall: the default set point needs D < 0 (unreachable); the retune lowers the set
-    point to one the arm can hold and meets the specs on the true plant."""
+    point to one the arm can hold, with the margins met on the true plant. The design's judge
+    still fails it on settling: after the +10 mm wall step even the lowered set point needs
+    D < 0 (the step response with the arm's range cannot settle), and says why."""
     controller = tmp_path / "controller.json"
     controller.write_text(json.dumps(DEFAULT_CONTROLLER))
     patient = tmp_path / "thick.yaml"
@@ -176,8 +178,10 @@ def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
                 "est_stiffness_scale", "true_wall_thickness_mm", "est_wall_thickness_mm"):
         assert col in frame.columns
     assert ",false," in text and ",true," in text and "True" not in text
-    assert not row["default_meets_specs"] and row["retuned_meets_specs"]
+    assert not row["default_meets_specs"] and not row["retuned_meets_specs"]
     assert "unreachable" in row["default_fails_because"]
+    assert row["retuned_reachable"] and row["retuned_phase_margin_deg"] >= 45.0
+    assert row["retuned_fails_because"] == "settling+step_infeasible"
     assert 0.5 < row["retuned_set_point_N"] < 2.0
     assert abs(row["indentation_error_pct"]) < 10 and abs(row["drag_error_pct"]) < 15
     doc = json.loads((out / "controllers" / "thick.json").read_text())

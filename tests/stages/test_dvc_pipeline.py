@@ -5,7 +5,8 @@ import analysis of ``lapcam.pipeline.stage_deps``), its params.yaml section and 
 order. The slow test copies the repository into a temporary git repository, shrinks the
 stages' sizes through params.yaml (fewer runs, not other physics) and runs DVC for real:
 
-1. a full ``dvc repro``; a second one is a no-op and says so;
+1. a full ``dvc repro``; a second one is a no-op and says so; an edit of a model's source
+   (models/tissue.py) puts the FMU export out of date;
 2. a changed controller parameter: ``dvc status`` names design and not fit; the rerun runs
    design and the stages downstream of it, nothing upstream;
 3. a new raw data file: ``dvc status`` names ingest only (not the bundled-data stage); the rerun
@@ -204,6 +205,16 @@ def test_pipeline_reruns_only_what_changed(repo):
     assert _ran(full.stdout) == everything, full.stdout[-3000:]
     again = _run([DVC, "repro"], repo)
     assert _ran(again.stdout) == set() and "up to date" in again.stdout, again.stdout
+
+    # A model's source: the FMUs are built from it, so the fmus stage is out of date (the
+    # export imports every model builder statically; a missed dep would keep old FMUs).
+    tissue = repo / "models" / "tissue.py"
+    original = tissue.read_text()
+    tissue.write_text(original + "\n# an edit of the tissue model\n")
+    status = _run([DVC, "status"], repo).stdout
+    assert {"fmus", "interaction"} <= _changed(status), status
+    tissue.write_text(original)
+    assert _changed(_run([DVC, "status"], repo).stdout) == set()
 
     # A controller parameter: design and what follows, not the fit.
     params = yaml.safe_load((repo / "params.yaml").read_text())
