@@ -28,7 +28,7 @@ STAGES = [
      "the paper's rig experiments (Fig. 4): linear motion, normal force, pan, creep"),
     ("design", "lapcam.pipeline.controller_design",
      "design the contact-force controller (PI, margins, settling) on linearised plants"),
-    ("cosim", "lapcam.pipeline.cosim_cli",
+    ("cosim", "lapcam.pipeline.stages.cosim",
      "co-simulate a system of FMUs and discrete blocks (experiments/systems/*.yaml)"),
     ("closed-loop", "lapcam.pipeline.closed_loop",
      "run every closed-loop scenario with the controller and with D held (open loop)"),

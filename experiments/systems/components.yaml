@@ -1,6 +1,6 @@
 # Capsule, tissue (on the Plant's mesh) and magnet FMUs connected as inside Plant.fmu
 # (lapcam.models.plant): the same system as plant.yaml, wired by the master.
-# The stator geometry h = H + D + e_s + e_r - delta (DESIGN.md 2.4; e_s = 10 mm, e_r = 6 mm)
+# The stator geometry h = H + D + e_s + e_r - delta (docs/models.md 2.4; e_s = 10 mm, e_r = 6 mm)
 # is a linear combination in the connection list.
 description: Capsule + PlantTissue + Magnet, the same controller as plant.yaml
 fmus:
@@ -26,7 +26,7 @@ connections:
   - [tissue.F_x, capsule.F_x]
   - [tissue.T, capsule.T_t]
 blocks:
-  - class: lapcam.pipeline.cosim_blocks:ProportionalForceController
+  - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
     name: controller
     sample_time_s: 0.01
     force_input: tissue.F_n

@@ -1,10 +1,10 @@
 # components.yaml with a robot arm between the controller and D: the 100 Hz command drives a
-# 2nd-order arm (lapcam.pipeline.controller.Arm: 4 Hz, damping 0.8, 30 mm/s, 0-60 mm)
+# 2nd-order arm (lapcam.pipeline.control.arm.Arm: 4 Hz, damping 0.8, 30 mm/s, 0-60 mm)
 # whose position reaches the magnet gap as a continuous trajectory, as a real arm's
 # does, instead of a jump of D at every sample. benchmarks/bench_cosim.py --arm.
 # Capsule, tissue (on the Plant's mesh) and magnet FMUs connected as inside Plant.fmu
 # (lapcam.models.plant): the same system as plant.yaml, wired by the master.
-# The stator geometry h = H + D + e_s + e_r - delta (DESIGN.md 2.4; e_s = 10 mm, e_r = 6 mm)
+# The stator geometry h = H + D + e_s + e_r - delta (docs/models.md 2.4; e_s = 10 mm, e_r = 6 mm)
 # is a linear combination in the connection list.
 description: Capsule + PlantTissue + Magnet, the proportional controller driving a robot arm on D
 fmus:
@@ -30,7 +30,7 @@ connections:
   - [tissue.F_x, capsule.F_x]
   - [tissue.T, capsule.T_t]
 blocks:
-  - class: lapcam.pipeline.cosim_blocks:ProportionalForceController
+  - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
     arm: {}
     name: controller
     sample_time_s: 0.01

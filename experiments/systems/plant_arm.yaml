@@ -1,5 +1,5 @@
 # plant.yaml with a robot arm between the controller and D: the 100 Hz command drives a
-# 2nd-order arm (lapcam.pipeline.controller.Arm: 4 Hz, damping 0.8, 30 mm/s, 0-60 mm)
+# 2nd-order arm (lapcam.pipeline.control.arm.Arm: 4 Hz, damping 0.8, 30 mm/s, 0-60 mm)
 # whose position reaches the magnet gap as a continuous trajectory, as a real arm's
 # does, instead of a jump of D at every sample. benchmarks/bench_cosim.py --arm.
 # The composed Plant FMU alone, the stator gap D driven by a 100 Hz proportional force
@@ -13,7 +13,7 @@ inputs:
 connections:
   - [controller.D, plant.D]
 blocks:
-  - class: lapcam.pipeline.cosim_blocks:ProportionalForceController
+  - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
     arm: {}
     name: controller
     sample_time_s: 0.01

@@ -117,7 +117,7 @@ int lc_rhs(const Fmus *F, const Ops *O, double t, const double *x, double *sig, 
     return dx ? lc_get_dx(F, dx) : 0;
 }
 
-/* ---- bordered-banded LU of sigma I - J (see cosim_linalg) ------------------------------
+/* ---- bordered-banded LU of sigma I - J (see cosim/linalg.py) ------------------------
    The band LU with partial pivoting is LAPACK's dgbtf2/dgbtrs written out: with kl = ku = 3
    the BLAS level-2 calls LAPACK makes per column cost more than the arithmetic. Band storage
    as LAPACK's: A(i, j) at ab[kl + ku + i - j + ld j], ld = 2 kl + ku + 1. */
@@ -274,7 +274,7 @@ int lc_factor_complex_parts(const Band *b, Fac *f, double re, double im) {
     return lc_factor_cplx(b, f, re + im * I);
 }
 
-/* ---- simplified Newton on the Radau IIA collocation system (cosim_solver._collocation) --
+/* ---- simplified Newton on the Radau IIA collocation system (radau.Radau5._collocation) --
    coef: C[3], T[9], TI[9] (row-major), MU_REAL, Re MU_COMPLEX, Im MU_COMPLEX.
    work: 14 n doubles. out: n_iter, rate (NaN before one is known), faccon, evaluations.
    Returns 0 converged, 1 rate too slow, 2 dW not finite, 3 F not finite, 4 an FMI call
@@ -345,7 +345,7 @@ done:
     return status;
 }
 
-/* ---- one step attempt of cosim_solver.Radau5.step: the predictor, the Newton iteration
+/* ---- one step attempt of radau.Radau5.step: the predictor, the Newton iteration
    (lc_newton), the embedded error estimate and, when it passes, the derivative at the
    step's end, in one call.
    dense: NULL (Newton starts from Z0 = 0) or [t_old, h_old, y_old (n), Q (n x 3, row-major)],
@@ -583,7 +583,7 @@ class NativeFmus:
 
 
 class NativeBand:
-    """C factorization for a :class:`lapcam.pipeline.cosim_linalg.BorderedBanded` structure."""
+    """C factorization for a :class:`lapcam.pipeline.cosim.linalg.BorderedBanded` structure."""
 
     def __init__(self, lib, s):
         self.lib, self.s = lib, s

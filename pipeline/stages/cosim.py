@@ -1,7 +1,7 @@
 """The ``lapcam cosim SYSTEM_OR_EXPERIMENT_FILE --out DIR`` stage.
 
-Runs a system file (:mod:`lapcam.pipeline.cosim_yaml`) through the co-simulation master with a
-progress bar, writes every recorded signal to ``DIR/cosim.h5`` (``time_s`` first, units as
+Runs a system file (:mod:`lapcam.pipeline.cosim.system_file`) through the co-simulation
+master with a progress bar, writes every recorded signal to ``DIR/cosim.h5`` (``time_s`` first, units as
 attributes) and the figure ``DIR/signals.png``.
 """
 

@@ -1,11 +1,12 @@
-"""Small discrete blocks for the co-simulation master (see ``cosim.DiscreteBlock``).
+"""Small discrete blocks for the co-simulation master (see
+:class:`lapcam.pipeline.cosim.system.DiscreteBlock`).
 
 * :class:`SampleHold`: samples signals every ``sample_time_s`` and holds them (an ideal
   sensor: output ``<name>.<signal>`` for each input signal, zero-order hold).
 * :class:`ProportionalForceController`: ``D_k = clip(D_0 + K_p (F_k - F_set), D_min, D_max)``
   [m] from the sampled contact force F_k [N] (a force above the set point pulls the stator
-  away: D grows). The benchmark's closed-loop-sized block; the real controller is issue 5's.
-  With ``arm`` the command drives a robot arm (:class:`lapcam.pipeline.controller.Arm`) and
+  away: D grows). The benchmark's closed-loop-sized block, not the designed controller.
+  With ``arm`` the command drives a robot arm (:class:`lapcam.pipeline.control.arm.Arm`) and
   the output is the arm's position, handed to the master as its continuous trajectory.
 """
 
@@ -40,7 +41,7 @@ class ProportionalForceController:
     """``D = clip(D_0 + gain_m_per_N (F - F_set), D_min, D_max)``, output ``<name>.D`` [m].
 
     ``arm``: None (D jumps to the command at every sample), or the keyword arguments of an
-    :class:`~lapcam.pipeline.controller.Arm` (``{}``: 4 Hz, damping 0.8, 30 mm/s) that the
+    :class:`~lapcam.pipeline.control.arm.Arm` (``{}``: 4 Hz, damping 0.8, 30 mm/s) that the
     command drives; ``<name>.D`` is then the arm's position as a trajectory between samples,
     and ``<name>.D_cmd`` [m] and ``<name>.D_rate`` [m/s] are outputs too."""
 

@@ -1,4 +1,5 @@
-"""System and experiment files (YAML) for the co-simulation master.
+"""System and experiment files (YAML) for the co-simulation master, and the functions of
+time they give external inputs.
 
 Format (every key but ``fmus`` optional; paths relative to the file)::
 
@@ -17,7 +18,7 @@ Format (every key but ``fmus`` optional; paths relative to the file)::
       - [controller.D, plant.D]
       - [stator.H + stator.D + 0.016 - capsule.delta, magnet.h]
     blocks:                    # discrete blocks: "module:Class" plus keyword parameters
-      - class: lapcam.pipeline.cosim_blocks:ProportionalForceController
+      - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
         name: controller
         sample_time_s: 0.01
         force_input: plant.F_c
@@ -39,7 +40,6 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from lapcam.pipeline.cosim import System
 from lapcam.models.errors import DataError
 
 KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
@@ -160,7 +160,9 @@ def state_starts(fmu_path: str | Path) -> dict[str, float]:
             for d in md.derivatives}
 
 
-def load_system(path: str | Path) -> System:
+def system_arguments(path: str | Path) -> dict:
+    """The keyword arguments of :class:`lapcam.pipeline.cosim.System` that a system or
+    experiment file describes (``System.from_yaml`` builds the system from them)."""
     path = Path(path)
     data, _ = _merged(path.resolve())
     file = str(path)
@@ -191,5 +193,5 @@ def load_system(path: str | Path) -> System:
     if unknown:
         raise DataError(f"run: unknown keys {sorted(unknown)}; expected {sorted(RUN_KEYS)}",
                         file=file)
-    return System(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
-                  inputs=inputs, run_settings=dict(run), source=file)
+    return dict(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
+                inputs=inputs, run_settings=dict(run), source=file)

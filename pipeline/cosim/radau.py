@@ -29,7 +29,7 @@ three changes for the master:
 
 The linear algebra is supplied by the caller: ``linear(J)`` returns an object whose
 ``factor_shifted(sigma)`` factorizes ``sigma I - J`` (sigma real or complex) and returns an object
-with ``solve(b)`` (:class:`lapcam.pipeline.cosim_linalg.BorderedBanded`).
+with ``solve(b)`` (:class:`lapcam.pipeline.cosim.linalg.BorderedBanded`).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-from lapcam.pipeline.cosim import CosimError
+from lapcam.pipeline.cosim.errors import CosimError
 
 # ---- Radau IIA coefficients (as in scipy.integrate._ivp.radau, Hairer & Wanner IV.8) ----------
 S6 = 6 ** 0.5
@@ -114,7 +114,8 @@ class Radau5:
     after a restart continues the last polynomial plus the derivative's jump) or "zero";
     ``lu_cache``: LU pairs kept per J (steps of equal length reuse them); ``h_grid`` and
     ``lu_reuse``: step quantisation and approximate LU reuse (0 = off; the master reuses
-    within 5 %: ``cosim_engine.LU_REUSE``); the guards ``h_min_rel``/``max_tiny_steps``,
+    within 5 %: :data:`lapcam.pipeline.cosim.integration.LU_REUSE`); the guards
+    ``h_min_rel``/``max_tiny_steps``,
     ``max_rejections``, ``max_steps_per_advance`` (module docstring); ``attempt``: an
     optional compiled replacement of a whole step attempt (predictor, Newton, error
     estimate, the derivative at the step's end; :meth:`_attempt`), or None.

@@ -22,6 +22,8 @@ from scipy.linalg.lapack import dgbtrf, dgbtrs, zgbtrf, zgbtrs
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.sparse.linalg import splu
 
+from lapcam.pipeline.cosim.native import NativeBand, library
+
 
 class _SuperLU:
     def __init__(self, A):
@@ -187,12 +189,11 @@ class BorderedBanded:
 
     def factor_shifted(self, sigma):
         """Factorize ``sigma I - J`` (sigma real or complex) for J given at construction:
-        in C (:mod:`lapcam.pipeline.cosim_native`, the same LAPACK routines) when the shim
+        in C (:mod:`lapcam.pipeline.cosim.native`, the same LAPACK routines) when the shim
         is available, else with SciPy's LAPACK wrappers (:class:`_Factor`)."""
         if not self.ok:
             return _SuperLU(sigma * sp.eye(self.n, format="csc") - sp.csc_matrix(self.J))
         if self.native is False:
-            from lapcam.pipeline.cosim_native import NativeBand, library
             lib = library()
             self.native = NativeBand(lib, self) if lib is not None and len(self.B) <= 64 \
                 else None
