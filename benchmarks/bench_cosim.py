@@ -13,7 +13,7 @@ deviation of F_c at the 10 ms instants over the run.
 
 ``--arm``: the same systems with the robot arm between the controller and D
 (experiments/systems/components_arm.yaml, plant_arm.yaml: the 100 Hz command drives the
-2nd-order arm of DESIGN.md 2.5, whose position reaches the plant as a continuous trajectory,
+2nd-order arm of docs/models.md 2.5, whose position reaches the plant as a continuous trajectory,
 as a real arm's does, instead of a jump of D at every sample). Its native reference integrates
 the plant with the arm's two states appended (D'' = w^2 (D_cmd - D) - 2 zeta w D', the command
 held over each interval) and the stator ramp x_s(t) exact inside each interval, so it is the
@@ -31,8 +31,7 @@ import casadi as ca
 import numpy as np
 
 from lapcam.models.plant import build_plant
-from lapcam.pipeline.cosim import System
-from lapcam.pipeline.cosim_blocks import ProportionalForceController
+from lapcam.pipeline.cosim import Master, ProportionalForceController, System
 
 
 def _x_s(t):
@@ -98,7 +97,6 @@ def native(stop, rtol, linear_solver=None, arm=False):
 
 def run_master(path, stop, rtol, method):
     """``cosim.run`` with the master's solver chosen (radau or bdf)."""
-    from lapcam.pipeline.cosim_engine import Master
     master = Master(System.from_yaml(path), rtol=rtol, method=method)
     try:
         return master.simulate(stop, 0.01, None, False)

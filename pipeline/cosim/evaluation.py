@@ -17,8 +17,8 @@ from ctypes import byref, c_bool
 import numpy as np
 
 from lapcam.pipeline.cosim.errors import CosimError
-from lapcam.pipeline.cosim.graph import SignalGraph
 from lapcam.pipeline.cosim.fmu import ptr
+from lapcam.pipeline.cosim.graph import SignalGraph
 from lapcam.pipeline.cosim.native import NativeFmus, library
 from lapcam.pipeline.cosim.plan import Plan
 
