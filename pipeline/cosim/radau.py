@@ -329,6 +329,45 @@ class Radau5:
             return 0.5 * rest
         return h
 
+    def _newton(self, t, y, h_try, t_new, predict, first):
+        """The collocation system of a step from (t, y) to t_new solved by simplified Newton,
+        compiled (``attempt``) or in Python, with J refreshed when it is the stale one ->
+        (converged, n_iter, Z, rate, cause, the compiled attempt's estimate or None, the real
+        LU factors)."""
+        Z0 = scale = None   # the Python path's predictor and scale, made when needed
+        while True:
+            try:
+                LU_real, LU_complex = self._lu(h_try)
+                done = self._attempt(t, y, h_try, t_new, predict, first, LU_real,
+                                     LU_complex)
+                if done is not None:
+                    converged, n_iter, Z, rate, why, estimate = done
+                else:
+                    if Z0 is None:
+                        if predict:
+                            Z0 = self.dense.at(t + h_try * C) - y
+                            if first:
+                                Z0 += np.outer(h_try * C, self.jump)
+                        else:
+                            Z0 = np.zeros((3, y.shape[0]))
+                        scale = self.atol + np.abs(y) * self.rtol
+                    converged, n_iter, Z, rate, why = self._collocation(
+                        t, y, h_try, Z0, scale, LU_real, LU_complex)
+                    estimate = None
+            except np.linalg.LinAlgError as exc:
+                self.lus.pop(h_try, None)
+                converged, why = False, f"the Newton matrix could not be factorized ({exc})"
+            if converged:
+                self.h_conv = max(self.h_conv, h_try)
+                return True, n_iter, Z, rate, why, estimate, LU_real
+            # A fresh J helps only if the old one is the problem: Newton failed at a step
+            # no longer than one that converged with it. A longer step fails because of
+            # the nonlinearity (contact edges moving): halving is far cheaper than J.
+            if (self.J_current and not self.J_partial) or h_try > self.h_conv * (1 + 1e-9):
+                return False, None, None, None, why, None, None
+            # stale J: try again with a fresh one (partial first, then full)
+            self._new_jacobian("Newton failure", partial=not self.J_current)
+
     def step(self, t_end: float) -> None:
         t, y, f = self.t, self.y, self.f
         first = self.first
@@ -353,39 +392,8 @@ class Radau5:
             h_try = t_new - t
             predict = self.dense is not None and (not first or (self.predictor == "jump"
                                                                 and self.jump is not None))
-            Z0 = scale = None   # the Python path's predictor and scale, made when needed
-            while True:
-                try:
-                    LU_real, LU_complex = self._lu(h_try)
-                    done = self._attempt(t, y, h_try, t_new, predict, first, LU_real,
-                                         LU_complex)
-                    if done is not None:
-                        converged, n_iter, Z, rate, why, estimate = done
-                    else:
-                        if Z0 is None:
-                            if predict:
-                                Z0 = self.dense.at(t + h_try * C) - y
-                                if first:
-                                    Z0 += np.outer(h_try * C, self.jump)
-                            else:
-                                Z0 = np.zeros((3, y.shape[0]))
-                            scale = self.atol + np.abs(y) * self.rtol
-                        converged, n_iter, Z, rate, why = self._collocation(
-                            t, y, h_try, Z0, scale, LU_real, LU_complex)
-                        estimate = None
-                except np.linalg.LinAlgError as exc:
-                    self.lus.pop(h_try, None)
-                    converged, why = False, f"the Newton matrix could not be factorized ({exc})"
-                if converged:
-                    self.h_conv = max(self.h_conv, h_try)
-                    break
-                # A fresh J helps only if the old one is the problem: Newton failed at a step
-                # no longer than one that converged with it. A longer step fails because of
-                # the nonlinearity (contact edges moving): halving is far cheaper than J.
-                if (self.J_current and not self.J_partial) or h_try > self.h_conv * (1 + 1e-9):
-                    break
-                # stale J: try again with a fresh one (partial first, then full)
-                self._new_jacobian("Newton failure", partial=not self.J_current)
+            converged, n_iter, Z, rate, why, estimate, LU_real = self._newton(
+                t, y, h_try, t_new, predict, first)
             if not converged:
                 self.n_newton_failures += 1
                 rejections += 1
