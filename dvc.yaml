@@ -132,12 +132,28 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
-      - pipeline/cosim.py
-      - pipeline/cosim_engine.py
-      - pipeline/cosim_linalg.py
-      - pipeline/cosim_native.py
-      - pipeline/cosim_solver.py
-      - pipeline/cosim_yaml.py
+      - pipeline/control/__init__.py
+      - pipeline/control/arguments.py
+      - pipeline/control/arm.py
+      - pipeline/cosim/__init__.py
+      - pipeline/cosim/blocks.py
+      - pipeline/cosim/compiled_step.py
+      - pipeline/cosim/errors.py
+      - pipeline/cosim/evaluation.py
+      - pipeline/cosim/events.py
+      - pipeline/cosim/fmu.py
+      - pipeline/cosim/graph.py
+      - pipeline/cosim/integration.py
+      - pipeline/cosim/jacobian.py
+      - pipeline/cosim/linalg.py
+      - pipeline/cosim/master.py
+      - pipeline/cosim/names.py
+      - pipeline/cosim/native.py
+      - pipeline/cosim/plan.py
+      - pipeline/cosim/radau.py
+      - pipeline/cosim/recording.py
+      - pipeline/cosim/system.py
+      - pipeline/cosim/system_file.py
       - pipeline/files.py
       - pipeline/parallel.py
       - pipeline/scenarios/__init__.py
@@ -215,12 +231,25 @@ stages:
       - pipeline/control/law.py
       - pipeline/control/safety.py
       - pipeline/control/sensors.py
-      - pipeline/cosim.py
-      - pipeline/cosim_engine.py
-      - pipeline/cosim_linalg.py
-      - pipeline/cosim_native.py
-      - pipeline/cosim_solver.py
-      - pipeline/cosim_yaml.py
+      - pipeline/cosim/__init__.py
+      - pipeline/cosim/blocks.py
+      - pipeline/cosim/compiled_step.py
+      - pipeline/cosim/errors.py
+      - pipeline/cosim/evaluation.py
+      - pipeline/cosim/events.py
+      - pipeline/cosim/fmu.py
+      - pipeline/cosim/graph.py
+      - pipeline/cosim/integration.py
+      - pipeline/cosim/jacobian.py
+      - pipeline/cosim/linalg.py
+      - pipeline/cosim/master.py
+      - pipeline/cosim/names.py
+      - pipeline/cosim/native.py
+      - pipeline/cosim/plan.py
+      - pipeline/cosim/radau.py
+      - pipeline/cosim/recording.py
+      - pipeline/cosim/system.py
+      - pipeline/cosim/system_file.py
       - pipeline/files.py
       - pipeline/parallel.py
       - pipeline/scenarios/__init__.py
@@ -308,6 +337,7 @@ stages:
       - pipeline/config.py
       - pipeline/control/__init__.py
       - pipeline/control/arguments.py
+      - pipeline/control/arm.py
       - pipeline/control/controller_file.py
       - pipeline/control/design.py
       - pipeline/control/design_config.py
@@ -316,12 +346,25 @@ stages:
       - pipeline/control/loop.py
       - pipeline/control/operating_points.py
       - pipeline/control/sensors.py
-      - pipeline/cosim.py
-      - pipeline/cosim_engine.py
-      - pipeline/cosim_linalg.py
-      - pipeline/cosim_native.py
-      - pipeline/cosim_solver.py
-      - pipeline/cosim_yaml.py
+      - pipeline/cosim/__init__.py
+      - pipeline/cosim/blocks.py
+      - pipeline/cosim/compiled_step.py
+      - pipeline/cosim/errors.py
+      - pipeline/cosim/evaluation.py
+      - pipeline/cosim/events.py
+      - pipeline/cosim/fmu.py
+      - pipeline/cosim/graph.py
+      - pipeline/cosim/integration.py
+      - pipeline/cosim/jacobian.py
+      - pipeline/cosim/linalg.py
+      - pipeline/cosim/master.py
+      - pipeline/cosim/names.py
+      - pipeline/cosim/native.py
+      - pipeline/cosim/plan.py
+      - pipeline/cosim/radau.py
+      - pipeline/cosim/recording.py
+      - pipeline/cosim/system.py
+      - pipeline/cosim/system_file.py
       - pipeline/estimation/__init__.py
       - pipeline/estimation/config.py
       - pipeline/estimation/estimator.py

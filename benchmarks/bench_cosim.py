@@ -52,7 +52,7 @@ def native(stop, rtol, linear_solver=None, arm=False):
         # the arm's states appended, in mm and mm/s (nominal 1 like the plant's); inside an
         # interval the input slot plant.D carries the held command and the x_s slot the
         # ramp's slope, x_s = x_s(t_k) + slope * tau with tau the time since t_k
-        from lapcam.pipeline.controller import Arm
+        from lapcam.pipeline.control.arm import Arm
         a = Arm()
         D_mm, v_mm, tau = ca.SX.sym("arm_D_mm"), ca.SX.sym("arm_v_mm"), ca.SX.sym("tau")
         x_s0 = ca.SX.sym("x_s0")

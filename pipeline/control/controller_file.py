@@ -3,20 +3,27 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
+from lapcam.models.errors import DataError
 from lapcam.pipeline.control.design_config import DesignConfig
 
 
-def read_controller_file(path) -> dict:
-    import json
-    from pathlib import Path
-    p = Path(path)
+def read_controller_file(design) -> dict:
+    """A controller document: ``design`` is the path of a controller.json, or the document
+    itself (a mapping, as a sweep hands a retuned controller to its runs)."""
+    if isinstance(design, dict):
+        return design
+    p = Path(design)
     if not p.is_file():
-        from lapcam.models.errors import DataError
         raise DataError("controller design not found; run `lapcam design` first", file=str(p))
-    return json.loads(p.read_text())
+    try:
+        return json.loads(p.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"not a controller file (JSON): {exc}", file=str(p)) from None
 
 
 

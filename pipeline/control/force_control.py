@@ -67,7 +67,7 @@ class ForceController:
 
     FLAGS = ("fallback", "fall_limited", "damage_limited", "backoff", "decoupled")
 
-    def __init__(self, name: str = "controller", design: str | None = None,
+    def __init__(self, name: str = "controller", design: str | dict | None = None,
                  sample_time_s: float | None = None, set_point_N: float | None = None,
                  kp_m_per_N: float | None = None, ki_m_per_Ns: float | None = None,
                  kd_m_s_per_N: float = 0.0, derivative_filter_s: float = 0.02,

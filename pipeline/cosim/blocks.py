@@ -64,7 +64,7 @@ class ProportionalForceController:
         self.D0, self.D_min, self.D_max = float(D0_m), float(D_min_m), float(D_max_m)
         self.arm = None
         if arm is not None:
-            from lapcam.pipeline.controller import Arm
+            from lapcam.pipeline.control.arm import Arm
             if not isinstance(arm, dict):
                 raise ParameterError(f"ProportionalForceController.arm must be a mapping of "
                                      f"Arm parameters, got {arm!r}")

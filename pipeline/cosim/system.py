@@ -11,9 +11,8 @@ from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
-
 from lapcam.pipeline.cosim.names import unknown_name
-from lapcam.pipeline.cosim.system_file import system_arguments
+from lapcam.pipeline.cosim.system_file import document_arguments, system_arguments
 from lapcam.pipeline.files import atomic_write
 
 
@@ -66,6 +65,13 @@ class System:
     def from_yaml(cls, path: str | Path) -> "System":
         """Read a system (or experiment) file; see :mod:`lapcam.pipeline.cosim.system_file`."""
         return cls(**system_arguments(path))
+
+    @classmethod
+    def from_document(cls, document: dict, source: str) -> "System":
+        """A system from a merged system document held in memory (the mapping a system file
+        reads as, :func:`~lapcam.pipeline.cosim.system_file.merged_document`); ``source``
+        names it in errors."""
+        return cls(**document_arguments(document, source))
 
 
 @dataclass

@@ -33,14 +33,14 @@ overrides any of the keys above (mappings merged, lists appended).
 
 from __future__ import annotations
 
+import copy
 import importlib
 import math
 from pathlib import Path
 
 import numpy as np
-import yaml
-
 from lapcam.models.errors import DataError
+from lapcam.pipeline.files import read_yaml
 
 KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
         "system", "description"}
@@ -48,12 +48,7 @@ RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
 
 
 def _read(path: Path) -> dict:
-    if not path.is_file():
-        raise DataError(f"system file not found: {path}", file=str(path))
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise DataError(f"not valid YAML: {exc}", file=str(path)) from exc
+    data = read_yaml(path, "system file")
     if not isinstance(data, dict):
         raise DataError("a system file must be a mapping with at least 'fmus'", file=str(path))
     unknown = set(data) - KEYS
@@ -61,6 +56,26 @@ def _read(path: Path) -> dict:
         raise DataError(f"unknown keys {sorted(unknown)}; expected some of {sorted(KEYS)}",
                         file=str(path))
     return data
+
+
+def merge_documents(base: dict, over: dict) -> dict:
+    """``over`` laid on ``base`` (neither changed): mappings merged key by key, lists appended,
+    anything else replaced. How a file's ``system:`` base and a cohort's overrides combine."""
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = {**out[key], **copy.deepcopy(value)}
+        elif isinstance(value, list) and isinstance(out.get(key), list):
+            out[key] = out[key] + copy.deepcopy(value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def merged_document(path: str | Path) -> dict:
+    """A system or experiment file with its ``system:`` chain merged in (:func:`merge_documents`)
+    and its FMU paths made absolute."""
+    return _merged(Path(path).resolve())[0]
 
 
 def _merged(path: Path, seen=()) -> tuple[dict, Path]:
@@ -76,14 +91,7 @@ def _merged(path: Path, seen=()) -> tuple[dict, Path]:
     if base_path in seen:
         raise DataError(f"system files include each other: {base_path}", file=str(path))
     base, _ = _merged(base_path, seen + (base_path,))
-    for key, value in data.items():
-        if isinstance(value, dict) and isinstance(base.get(key), dict):
-            base[key] = {**base[key], **value}
-        elif isinstance(value, list) and isinstance(base.get(key), list):
-            base[key] = base[key] + value
-        else:
-            base[key] = value
-    return base, path
+    return merge_documents(base, data), path
 
 
 class TimeFunction:
@@ -163,9 +171,12 @@ def state_starts(fmu_path: str | Path) -> dict[str, float]:
 def system_arguments(path: str | Path) -> dict:
     """The keyword arguments of :class:`lapcam.pipeline.cosim.System` that a system or
     experiment file describes (``System.from_yaml`` builds the system from them)."""
-    path = Path(path)
-    data, _ = _merged(path.resolve())
-    file = str(path)
+    return document_arguments(merged_document(path), str(path))
+
+
+def document_arguments(data: dict, file: str) -> dict:
+    """The keyword arguments of :class:`lapcam.pipeline.cosim.System` of a merged system
+    document (:func:`merged_document`, or one built in memory); ``file`` names it in errors."""
     fmus = data.get("fmus")
     if not isinstance(fmus, dict) or not fmus:
         raise DataError("'fmus' must map instance names to .fmu files", file=file)

@@ -176,20 +176,24 @@ _REST_CACHE: dict = {}
 _FMU_STARTS: dict = {}
 
 
-def run_scenario(path: Path, mode: str, config: ClosedLoopConfig, progress: bool = False):
-    """One run of a scenario file in ``mode`` "closed" or "open"; returns (CosimResult, row)."""
+def run_scenario(scenario, mode: str, config: ClosedLoopConfig, progress: bool = False):
+    """One run of a scenario in ``mode`` "closed" or "open"; returns (CosimResult, row).
+    ``scenario``: a scenario file, or a System built from one (named by its source)."""
     from lapcam.pipeline.cosim import System, run
-    system = System.from_yaml(path)
+    if isinstance(scenario, System):
+        system, name = scenario, scenario.source
+    else:
+        system, name = System.from_yaml(scenario), Path(scenario).stem
     loop = next((b for b in system.blocks if b.name == config.loop_block), None)
     if loop is None:
-        raise DataError(f"no block named {config.loop_block!r}", file=str(path))
+        raise DataError(f"no block named {config.loop_block!r}", file=str(system.source))
     loop.hold_gap = mode == "open"
     system.start_values.update(_initial_rest_states(system, config.loop_block))
     settings = system.run_settings
     stop = float(settings.get("stop_time_s", 2.0))
     result = run(system, stop, output_interval_s=float(settings.get("output_interval_s", 0.01)),
                  rtol=float(settings.get("rtol", 1e-6)), progress=progress)
-    return result, summarise(path.stem, mode, result, config)
+    return result, summarise(name, mode, result, config)
 
 
 def summarise(scenario: str, mode: str, result, config: ClosedLoopConfig) -> dict:

@@ -7,13 +7,12 @@ import copy
 import dataclasses
 import json
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from lapcam.models.errors import DataError, LapcamError
+from lapcam.pipeline.cosim.system_file import merge_documents, merged_document
 from lapcam.pipeline.files import read_yaml
 from lapcam.pipeline.sweep.config import (
     COHORT_KEYS,
@@ -74,33 +73,9 @@ def _read_yaml(path: Path, what: str) -> dict:
     return data
 
 
-def _merge(base: dict, over: dict) -> dict:
-    """Experiment-file semantics (lapcam.pipeline.cosim_yaml): mappings merged, lists appended."""
-    out = copy.deepcopy(base)
-    for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = {**out[key], **copy.deepcopy(value)}
-        elif isinstance(value, list) and isinstance(out.get(key), list):
-            out[key] = out[key] + copy.deepcopy(value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
-
-
-def flatten_scenario(path: Path, seen: tuple = ()) -> dict:
+def flatten_scenario(path: Path) -> dict:
     """A scenario file with its ``system:`` chain merged in and FMU paths made absolute."""
-    path = Path(path).resolve()
-    data = _read_yaml(path, "scenario file")
-    if isinstance(data.get("fmus"), dict):
-        data["fmus"] = {k: str((path.parent / v).resolve()) for k, v in data["fmus"].items()}
-    if data.get("initial_states_from"):
-        data["initial_states_from"] = str((path.parent / data["initial_states_from"]).resolve())
-    if "system" not in data:
-        return data
-    base_path = (path.parent / str(data.pop("system"))).resolve()
-    if base_path in seen:
-        raise DataError(f"system files include each other: {base_path}", file=str(path))
-    return _merge(flatten_scenario(base_path, seen + (base_path,)), data)
+    return merged_document(path)
 
 
 def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
@@ -135,21 +110,18 @@ def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
     if not isinstance(overrides, dict):
         raise DataError(f"{where}: overrides must be a mapping (keys of a system file)",
                         file=str(cohort_file))
-    system = _merge(system, overrides)
+    system = merge_documents(system, overrides)
     # validate it as the master will read it (fmus, blocks, inputs), on the client, now; a
     # design path in the scenario is relative to the working directory: the run replaces it
-    from lapcam.pipeline.cosim_yaml import load_system
+    from lapcam.pipeline.cosim import System
     probe_system = copy.deepcopy(system)
     for block in probe_system.get("blocks") or []:
         if isinstance(block, dict) and isinstance(block.get("controller"), dict):
             block["controller"]["design"] = design_path
-    with tempfile.TemporaryDirectory() as tmp:
-        probe = Path(tmp) / f"{name}.yaml"
-        probe.write_text(yaml.safe_dump(probe_system, sort_keys=False))
-        try:
-            load_system(probe)
-        except LapcamError as exc:
-            raise DataError(f"{where} ({path}): {exc}", file=str(cohort_file)) from None
+    try:
+        System.from_document(probe_system, name)
+    except LapcamError as exc:
+        raise DataError(f"{where} ({path}): {exc}", file=str(cohort_file)) from None
     shipped = dict(system)
     shipped["fmus"] = {}
     for inst, fmu in system["fmus"].items():

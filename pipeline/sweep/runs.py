@@ -8,12 +8,10 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from lapcam.models.errors import DataError, LapcamError
 from lapcam.models.geometry import stator_gap_m
 from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
@@ -29,7 +27,7 @@ from lapcam.pipeline.sweep.fmu_cache import _worker_fmu_path
 
 def _shifted_wall(spec, wall_m: float, where: str):
     """The ``plant.H`` input spec moved so that H(0) = wall_m (module docstring)."""
-    from lapcam.pipeline.cosim_yaml import time_function
+    from lapcam.pipeline.cosim import time_function
     if spec is None:
         return float(wall_m)
     d = float(wall_m) - float(time_function(spec, where)(0.0))
@@ -74,7 +72,7 @@ def _set_start_gap(system: dict, loop_block: str, D0_m: float) -> None:
                 block["arm"] = {**block["arm"], "D0_m": float(D0_m)}
 
 
-def patient_system(system: dict, patient, controller_file: str, loop_block: str,
+def patient_system(system: dict, patient, design: str | dict, loop_block: str,
                    D0_m: float | None = None, wall: str = "shift") -> dict:
     """The flattened scenario with the patient's tissue, wall (``wall``: "shift" the profile
     to start at the patient's wall, or keep the "scenario"'s), sensors and the controller;
@@ -108,7 +106,7 @@ def patient_system(system: dict, patient, controller_file: str, loop_block: str,
             block["hall"] = hall
             ctl = {k: v for k, v in (block.get("controller") or {}).items()
                    if k not in DESIGN_KEYS}
-            ctl["design"] = controller_file
+            ctl["design"] = design
             block["controller"] = ctl
     if not found:
         raise DataError(f"scenario has no block named {loop_block!r} (closed_loop.loop_block)")
@@ -139,7 +137,7 @@ def run_one(patient, scenario: ScenarioSpec, variant: str, controller: dict | No
     """
     import time
 
-    from lapcam.pipeline.cosim_yaml import time_function
+    from lapcam.pipeline.cosim import System, time_function
     from lapcam.pipeline.scenarios.closed_loop import run_scenario
     row = {"error": ""}
     t0, c0 = time.perf_counter(), time.process_time()
@@ -159,28 +157,23 @@ def run_one(patient, scenario: ScenarioSpec, variant: str, controller: dict | No
     if system.get("initial_states_from"):
         system["initial_states_from"] = str(_worker_fmu_path(system["initial_states_from"],
                                                              cache_dir))
-    with tempfile.TemporaryDirectory(prefix="lapcam-run-") as tmp:
-        design = Path(tmp) / "controller.json"
-        design.write_text(json.dumps(controller))
-        psys = patient_system(system, patient, str(design), closed_loop.loop_block,
-                              wall=scenario.wall)
-        if scenario.start == "set_point":
-            H0 = float(time_function(psys["inputs"]["plant.H"], "plant.H")(0.0))
-            lim = controller.get("limits", {})
-            D0 = set_point_gap_m(patient, H0, closed_loop.set_point_N,
-                                 (float(lim.get("D_min_m", 0.0)),
-                                  float(lim.get("D_max_m", 0.06))))
-            _set_start_gap(psys, closed_loop.loop_block, D0)
-        loop = next(b for b in psys["blocks"] if b.get("name") == closed_loop.loop_block)
-        row["D0_m"] = float(loop["controller"].get("D0_m", 0.010))   # ForceControlLoop's default
-        path = Path(tmp) / f"{scenario.name}.yaml"
-        path.write_text(yaml.safe_dump(psys, sort_keys=False))
-        try:
-            _, metrics = run_scenario(path, "open" if variant == "open" else "closed",
-                                      closed_loop)
-            row.update({k: metrics[k] for k in METRIC_COLUMNS})
-        except LapcamError as exc:       # e.g. no rest state: the capsule cannot anchor
-            row["error"] = str(exc).replace(str(path), scenario.name)
+    psys = patient_system(system, patient, controller, closed_loop.loop_block,
+                          wall=scenario.wall)
+    if scenario.start == "set_point":
+        H0 = float(time_function(psys["inputs"]["plant.H"], "plant.H")(0.0))
+        lim = controller.get("limits", {})
+        D0 = set_point_gap_m(patient, H0, closed_loop.set_point_N,
+                             (float(lim.get("D_min_m", 0.0)),
+                              float(lim.get("D_max_m", 0.06))))
+        _set_start_gap(psys, closed_loop.loop_block, D0)
+    loop = next(b for b in psys["blocks"] if b.get("name") == closed_loop.loop_block)
+    row["D0_m"] = float(loop["controller"].get("D0_m", 0.010))   # ForceControlLoop's default
+    try:
+        _, metrics = run_scenario(System.from_document(psys, scenario.name),
+                                  "open" if variant == "open" else "closed", closed_loop)
+        row.update({k: metrics[k] for k in METRIC_COLUMNS})
+    except LapcamError as exc:       # e.g. no rest state: the capsule cannot anchor
+        row["error"] = str(exc)
     return {"row": row, "wall_time_s": time.perf_counter() - t0,
             "cpu_time_s": time.process_time() - c0, "pid": os.getpid()}
 

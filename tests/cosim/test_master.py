@@ -46,7 +46,7 @@ class ArmStep:
     its trajectory until the next sample (a block output that is a function of time)."""
 
     def __init__(self, sc):
-        from lapcam.pipeline.controller import Arm
+        from lapcam.pipeline.control.arm import Arm
         self.name, self.sample_time_s, self.inputs, self.outputs = "cmd", 0.01, (), ("cmd.D",)
         self.d_of_t = sc.d_of_t
         self.arm = Arm(name="cmd_arm", command_input="cmd.D_cmd", D0_m=sc.D0_M)

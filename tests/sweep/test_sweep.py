@@ -408,7 +408,7 @@ def test_cli_reports_a_bad_cohort_file_in_one_line(tmp_path, capsys):
 # ---- putting a patient into a scenario -------------------------------------------------------
 
 def test_wall_profile_is_shifted_to_the_patient_wall():
-    from lapcam.pipeline.cosim_yaml import time_function
+    from lapcam.pipeline.cosim import time_function
     step = {"step": {"time_s": 0.5, "before": 0.026, "after": 0.036}}
     table = {"table": {"time_s": [0.0, 0.5, 2.5], "value": [0.020, 0.020, 0.040]}}
     ramp = {"ramp": {"start_s": 0.2, "slope_per_s": 0.01, "initial": 0.02}}
