@@ -32,7 +32,10 @@ from lapcam.pipeline.creep.fit import (
     starting_points,
 )
 from lapcam.pipeline.creep.store import CreepTest, read_store
-from lapcam.pipeline.creep.synthetic import CreepDataConfig, generate_creep_frame
+from lapcam.pipeline.creep.synthetic import (
+    CreepDataConfig,
+    bundled_creep_frame,
+)
 from scipy import optimize
 
 T_CHECK = np.linspace(0.0, 20.0, 4001)
@@ -40,11 +43,7 @@ T_CHECK = np.linspace(0.0, 20.0, 4001)
 
 def bundled_tests(params: Path) -> list[CreepTest]:
     c = load_section(params, "make_creep_data", CreepDataConfig)
-    frame = generate_creep_frame(
-        table1(), seed=c.seed, n_specimens=c.n_specimens, n_repeats=c.n_repeats,
-        duration_s=c.duration_s, frame_rate_Hz=c.frame_rate_Hz, resolution_mm=c.resolution_mm,
-        reading_noise_mm=c.reading_noise_mm, specimen_compliance_cv=c.specimen_compliance_cv,
-        specimen_tau_cv=c.specimen_tau_cv, repeat_amplitude_cv=c.repeat_amplitude_cv)
+    frame = bundled_creep_frame(c)
     return [CreepTest(float(load), str(s), int(r), g["time_s"].to_numpy(),
                       g["displacement_mm"].to_numpy() * 1e-3)
             for (load, s, r), g in frame.groupby(["load_N", "specimen", "repeat"], sort=True)]

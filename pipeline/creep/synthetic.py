@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from lapcam.models.errors import ParameterError
-from lapcam.models.parameters import VoigtChain
+from lapcam.models.parameters import VoigtChain, table1
 from lapcam.pipeline.creep.raw_format import RAW_COLUMNS
 from lapcam.pipeline.files import atomic_write
 
@@ -225,3 +225,14 @@ def write_raw_folder(frame: pd.DataFrame, out_dir: str | Path) -> list[tuple[Pat
         written.append((path, int(part["repeat"].nunique()), len(part)))
     return written
 
+
+def bundled_creep_frame(config: CreepDataConfig, chains=None) -> pd.DataFrame:
+    """The bundled data set of ``config`` (the ``make_creep_data`` section), from ``chains``
+    ({load [N]: VoigtChain}; default Table I): what `lapcam make-creep-data` writes."""
+    return generate_creep_frame(
+        table1() if chains is None else chains, seed=config.seed,
+        n_specimens=config.n_specimens, n_repeats=config.n_repeats,
+        duration_s=config.duration_s, frame_rate_Hz=config.frame_rate_Hz,
+        resolution_mm=config.resolution_mm, reading_noise_mm=config.reading_noise_mm,
+        specimen_compliance_cv=config.specimen_compliance_cv,
+        specimen_tau_cv=config.specimen_tau_cv, repeat_amplitude_cv=config.repeat_amplitude_cv)

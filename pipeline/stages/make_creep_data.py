@@ -6,11 +6,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lapcam.models.parameters import table1
 from lapcam.pipeline.config import add_params_argument, load_section
 from lapcam.pipeline.creep.synthetic import (
     CreepDataConfig,
-    generate_creep_frame,
+    bundled_creep_frame,
     write_raw_folder,
 )
 
@@ -23,12 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "make_creep_data", CreepDataConfig)
-    frame = generate_creep_frame(
-        table1(), seed=config.seed, n_specimens=config.n_specimens, n_repeats=config.n_repeats,
-        duration_s=config.duration_s, frame_rate_Hz=config.frame_rate_Hz,
-        resolution_mm=config.resolution_mm, reading_noise_mm=config.reading_noise_mm,
-        specimen_compliance_cv=config.specimen_compliance_cv,
-        specimen_tau_cv=config.specimen_tau_cv, repeat_amplitude_cv=config.repeat_amplitude_cv)
+    frame = bundled_creep_frame(config)
     written = write_raw_folder(frame, args.out)
     for path, n_tests, n_rows in written:
         print(f"wrote {path} ({n_tests} tests, {n_rows} rows)")

@@ -27,7 +27,11 @@ from lapcam.pipeline.creep.fit import (
     pool_tests,
 )
 from lapcam.pipeline.creep.store import CreepTest, write_store
-from lapcam.pipeline.creep.synthetic import CreepDataConfig, generate_creep_frame
+from lapcam.pipeline.creep.synthetic import (
+    CreepDataConfig,
+    bundled_creep_frame,
+    generate_creep_frame,
+)
 from lapcam.pipeline.stages.fit import write_outputs
 from scipy import optimize
 
@@ -54,11 +58,7 @@ def deviation_from(chain: VoigtChain, fitted: VoigtChain, load_N: float) -> floa
 def bundled_tests():
     """The bundled data set exactly as `lapcam make-creep-data` makes it from params.yaml."""
     c = load_section(PARAMS, "make_creep_data", CreepDataConfig)
-    frame = generate_creep_frame(
-        table1(), seed=c.seed, n_specimens=c.n_specimens, n_repeats=c.n_repeats,
-        duration_s=c.duration_s, frame_rate_Hz=c.frame_rate_Hz, resolution_mm=c.resolution_mm,
-        reading_noise_mm=c.reading_noise_mm, specimen_compliance_cv=c.specimen_compliance_cv,
-        specimen_tau_cv=c.specimen_tau_cv, repeat_amplitude_cv=c.repeat_amplitude_cv)
+    frame = bundled_creep_frame(c)
     return frame_to_tests(frame)
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import pytest
 import yaml
 from lapcam.pipeline.cli import STAGES
-from lapcam.pipeline.stage_deps import module_file, stage_code_deps
+from lapcam.pipeline.stage_deps import stage_code_deps
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
