@@ -19,6 +19,7 @@ stages' sizes through params.yaml (fewer runs, not other physics) and runs DVC f
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import os
 import re
@@ -30,7 +31,7 @@ from pathlib import Path
 import pytest
 import yaml
 from lapcam.pipeline.cli import STAGES
-from lapcam.pipeline.stage_deps import stage_code_deps
+from lapcam.pipeline.stage_deps import module_file, stage_code_deps
 
 ROOT = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
@@ -121,18 +122,37 @@ def test_every_params_section_belongs_to_a_stage():
     assert tracked <= set(params), "dvc.yaml tracks sections params.yaml does not have"
 
 
+_LOAD_SECTION = re.compile(r'load_section\([^,]+,\s*"(\w+)"')
+
+
+def _sections_read(stage_module: str) -> set[str]:
+    """The params.yaml sections a stage reads: its module's ``load_section(..., "name")`` calls
+    and those of the ``Config.from_params`` constructors it calls (a config that combines
+    sections, as the closed loop's band comes from the design's)."""
+    text = module_file(stage_module).read_text()
+    sections = set(_LOAD_SECTION.findall(text))
+    for cls in set(re.findall(r"(\w+)\.from_params\(", text)):
+        for path in stage_code_deps(stage_module):
+            tree = ast.parse((ROOT / path).read_text()) if path.endswith(".py") else None
+            for node in ast.walk(tree) if tree else ():
+                if isinstance(node, ast.ClassDef) and node.name == cls:
+                    for fn in node.body:
+                        if isinstance(fn, ast.FunctionDef) and fn.name == "from_params":
+                            sections |= set(_LOAD_SECTION.findall(ast.unparse(fn).replace("'", '"')))
+    return sections
+
+
 def test_stage_modules_read_their_own_section():
-    """A stage whose code reads a params.yaml section must track it (a tunable change must
-    rerun it): every ``load_section(..., "name")`` in every module the stage runs."""
+    """A stage that reads a params.yaml section must track it (a tunable change must rerun it)."""
     for name, stage in _stage_items():
-        sections = set()
-        for path in stage_code_deps(MODULES[_subcommand(stage["cmd"])]):
-            if path.endswith(".py"):
-                sections |= set(re.findall(r'load_section\([^,]+,\s*"(\w+)"',
-                                           (ROOT / path).read_text()))
+        sections = _sections_read(MODULES[_subcommand(stage["cmd"])])
         tracked = {p.split(".")[0] for p in stage.get("params", [])}
         assert sections <= tracked, \
             f"stage {name!r} reads params sections {sorted(sections)} but tracks {stage.get('params')}"
+
+
+def test_the_section_finder_follows_from_params():
+    assert _sections_read("lapcam.pipeline.stages.closed_loop") == {"closed_loop", "design"}
 
 
 def test_downstream_analysis_on_known_edges():

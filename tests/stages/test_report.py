@@ -147,15 +147,14 @@ def test_optional_sections_appear_only_when_present(stage_outputs, tmp_path):
 
 
 def test_a_later_stage_fills_its_section_through_its_hook(stage_outputs, tmp_path, monkeypatch):
-    """The sweep stage's ``sweep_report_section(dir) -> html`` is used when it exists."""
-    import sys
-    import types
+    """The sweep's section is the sweep library's own rendering of its folder, placed as is."""
     from dataclasses import replace
+
+    from lapcam.pipeline.stages import report
     sweep = tmp_path / "sweep"
     sweep.mkdir()
-    fake = types.ModuleType("lapcam.pipeline.sweep")
-    fake.sweep_report_section = lambda d: f"<h2>Cohort sweep</h2><p id='hooked'>{Path(d).name}</p>"
-    monkeypatch.setitem(sys.modules, "lapcam.pipeline.sweep", fake)
+    monkeypatch.setattr(report, "sweep_report_section",
+                        lambda d: f"<h2>Cohort sweep</h2><p id='hooked'>{Path(d).name}</p>")
     page = build_html(replace(stage_outputs, sweep=sweep))
     assert '<div id="sweep"><h2>Cohort sweep</h2><p id=\'hooked\'>sweep</p></div>' in page
 
