@@ -113,3 +113,33 @@ interaction:                # lapcam interaction: the paper's rig experiments (F
   workers: 2                # processes running the runs in parallel (1 = in the stage's process)
   rtol: 1.0e-6              # master's relative tolerance (absolute: rtol x each state's nominal)
   native_rtol: 1.0e-8       # CVODES rtol = atol of --backend native (min with rtol)
+
+fe:                         # lapcam fe: the open finite-element study (DESIGN.md 2.7, docs/fe_study.md)
+  specimen_height_m: 0.030  # h0 of the creep specimens (assumption: the paper's FE thickness)
+  nu: 0.45                  # Poisson's ratio of every chain element (assumption; 0.49 sensitivity)
+  thickness_m: 0.030        # the paper's FE layer, fixed on its far side
+  thickness_study_m: [0.018, 0.030, 0.046]  # wall thickness runs (Rivas et al.: 18-46 mm)
+  radius_m: 0.0125          # capsule (DESIGN.md 2.3)
+  length_m: 0.080
+  mu_static: 0.1            # the paper's FE friction
+  mu_dynamic: 0.075
+  indentation_s: 1.0        # the paper's first step
+  travel_m: 0.040           # motion: the same travel at every speed (settle check in runs.csv)
+  h_surface_m: 0.00025      # element size along the surface strip (9-node quads: nodes every h/2)
+  h_max_m: 0.004            # largest element of the graded mesh
+  mesh_ratio: 1.2           # growth of the graded elements
+  end_distance_m: 0.060     # strip to domain end (domain_length check doubles it)
+  travel_step_m: 0.000025   # capsule travel per motion step (backward Euler is first order)
+  dt_first_s: 0.0005        # indentation: first step, growth, largest step
+  dt_growth: 1.15
+  dt_max_s: 0.02
+  creep_duration_s: 40.0    # specimen creep test
+  settle_tolerance: 0.01    # settled: F_x (1 mm running mean) within 1 % of its final value
+  refinement_factor: 2.0    # mesh and time-step refinement: three levels, this ratio apart
+  hertz_h_surface_m: 0.0001 # Hertz check mesh at the contact (half-width 2 mm)
+  fig4a_force_N: 5.0        # Fig. 4(a): normal force and speeds
+  fig4a_speeds_m_per_s: [0.010, 0.020, 0.050, 0.100]
+  fig4b_speed_m_per_s: 0.050  # Fig. 4(b): speed and normal forces
+  fig4b_forces_N: [1.0, 2.0, 3.0, 4.0, 5.0]
+  thickness_force_N: 2.0    # wall thickness runs
+  thickness_speed_m_per_s: 0.050

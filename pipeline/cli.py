@@ -26,6 +26,8 @@ STAGES = [
      "export the component models and the composed plant as FMI 3.0 FMUs"),
     ("interaction", "lapcam.pipeline.interaction",
      "the paper's rig experiments (Fig. 4): linear motion, normal force, pan, creep"),
+    ("fe", "lapcam.pipeline.stages.fe",
+     "finite-element study (Section IV): continuum reference against the bed and Eqs. 2-4"),
     ("design", "lapcam.pipeline.controller_design",
      "design the contact-force controller (PI, margins, settling) on linearised plants"),
     ("cosim", "lapcam.pipeline.cosim_cli",

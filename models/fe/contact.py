@@ -101,31 +101,35 @@ def solve_step(*, x_ref: np.ndarray, nodes: np.ndarray, base: np.ndarray, G: np.
         L = [j for j in A if j not in stick]
         nA, nS = len(A), len(S)
         # force map: f (2n) = M z, z = [lambda_A, q_S, delta]
-        M = np.zeros((2 * n, nA + nS + 1))
-        for k, j in enumerate(A):
-            direction = nd[j] if j in stick else nd[j] - mu_d * sign.get(j, -1.0) * td[j]
-            M[2 * j:2 * j + 2, k] = direction
-        for k, j in enumerate(S):
-            M[2 * j:2 * j + 2, nA + k] = td[j]
-        GM = G @ M
-        rows, rhs = [], []
-        refbase = (ref + base).ravel()
-        for j in A:          # n_j . (p_j - c) = r, delta enters c
-            row = nd[j] @ GM[2 * j:2 * j + 2]
-            row = row.copy()
-            row[-1] += nd[j, 1]
-            rows.append(row)
-            rhs.append(r + nd[j, 0] * X + nd[j, 1] * r - nd[j] @ refbase[2 * j:2 * j + 2])
-        for j in S:          # t_j . (p_j - p_prev_j - (c - c_prev)) = 0
-            row = (td[j] @ GM[2 * j:2 * j + 2]).copy()
-            row[-1] += td[j, 1]
-            rows.append(row)
-            rhs.append(td[j] @ prev_positions[j] + td[j, 0] * dX + td[j, 1] * delta_prev
-                       - td[j] @ refbase[2 * j:2 * j + 2])
-        row = M[1::2].sum(axis=0)            # sum of vertical forces on the tissue = -P
-        rows.append(row)
-        rhs.append(-P)
-        z = np.linalg.solve(np.array(rows), np.array(rhs))
+        A_ = np.array(A, int)
+        S_ = np.array(S, int)
+        M = np.zeros((n, 2, nA + nS + 1))
+        dirs = nd[A_].copy()
+        slipping = np.array([j not in stick for j in A], bool)
+        if slipping.any():
+            sg = np.array([sign.get(j, -1.0) for j in A_[slipping]])
+            dirs[slipping] -= mu_d * sg[:, None] * td[A_[slipping]]
+        M[A_, :, np.arange(nA)] = dirs
+        if nS:
+            M[S_, :, nA + np.arange(nS)] = td[S_]
+        M = M.reshape(2 * n, nA + nS + 1)
+        GM = (G @ M).reshape(n, 2, -1)
+        refbase = ref + base
+        # gap rows (A): n_j . (p_j - c) = r, delta enters c
+        rows_A = np.einsum("jk,jkm->jm", nd[A_], GM[A_])
+        rows_A[:, -1] += nd[A_, 1]
+        rhs_A = r + nd[A_, 0] * X + nd[A_, 1] * r - np.einsum("jk,jk->j", nd[A_], refbase[A_])
+        # stick rows (S): t_j . (p_j - p_prev_j - (c - c_prev)) = 0
+        rows_S = np.einsum("jk,jkm->jm", td[S_], GM[S_]) if nS else np.zeros((0, nA + 1))
+        if nS:
+            rows_S[:, -1] += td[S_, 1]
+        rhs_S = (np.einsum("jk,jk->j", td[S_], prev_positions[S_]) + td[S_, 0] * dX
+                 + td[S_, 1] * delta_prev - np.einsum("jk,jk->j", td[S_], refbase[S_])) \
+            if nS else np.zeros(0)
+        row_P = M[1::2].sum(axis=0)          # sum of vertical forces on the tissue = -P
+        rows = np.vstack([rows_A, rows_S, row_P[None, :]])
+        rhs = np.concatenate([rhs_A, rhs_S, [-P]])
+        z = np.linalg.solve(rows, rhs)
         lam[:] = 0.0
         q[:] = 0.0
         lam[A] = z[:nA]
