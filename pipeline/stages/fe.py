@@ -61,7 +61,8 @@ COMPARISON_COLUMNS = ("experiment", "eta_reading", "normal_force_N", "speed_m_pe
                       "bed_over_fe_depth", "fe_pressure_drag_N", "bed_pressure_drag_N",
                       "cf_pressure_drag_N", "cf_normal_force_at_fe_geometry_N",
                       "cf_normal_force_at_bed_geometry_N", "cf_horizontal_at_bed_geometry_N",
-                      "fe_theta_F_deg", "fe_theta_B_deg", "bed_theta_F_deg", "bed_theta_B_deg")
+                      "fe_theta_F_deg", "fe_theta_B_deg", "bed_theta_F_deg", "bed_theta_B_deg",
+                      "bed_rig_horizontal_force_N", "bed_rig_depth_mm")
 SPEEDS = (0.010, 0.020, 0.050, 0.100)
 FORCES = (1.0, 2.0, 3.0, 4.0, 5.0)
 EXPERIMENT_GROUP = {"linear_speed": "linear_speed", "linear_speed_tau_s": "linear_speed",
@@ -350,10 +351,11 @@ def verification_group(config: FEConfig, chains, kernels):
     log.info("hertz: a %+.2f %%, p0 %+.2f %%", 100 * checks[0]["relative_error"],
              100 * checks[1]["relative_error"])
     k = config.refinement_factor
-    scales = (k * k, k, 1.0)
-    # 5 N: the Fig. 4 runs' largest contact; 1 N under tau_s: the smallest (0.02 mm deep)
-    for reading, F, v in (("kNs_per_m", 5.0, 0.050), ("tau_s", 5.0, 0.050),
-                          ("tau_s", 1.0, 0.050)):
+    # 5 N: the Fig. 4 runs' largest contact; 1 N under tau_s: the smallest (0.02 mm deep, a
+    # line contact at the front one or two nodes wide at any mesh), refined one level beyond
+    # the shipped mesh
+    for reading, F, v, finest in (("kNs_per_m", 5.0, 0.050, 1.0), ("tau_s", 5.0, 0.050, 1.0),
+                                  ("tau_s", 1.0, 0.050, 1.0 / k)):
         run_ = CapsuleRun("verification", F, v, chain_for_load(F, chains[reading]), reading,
                           thickness_m=config.thickness_m, indentation_s=config.indentation_s,
                           travel_m=config.travel_m, radius_m=config.radius_m,
@@ -361,6 +363,8 @@ def verification_group(config: FEConfig, chains, kernels):
                           mu_dynamic=config.mu_dynamic)
         for check, label, kw in (("mesh_refinement", "h_surface_mm", "mesh_scale"),
                                  ("time_step_refinement", "travel_step_mm", "step_scale")):
+            top = finest if kw == "mesh_scale" else 1.0
+            scales = (k * k * top, k * top, top)
             values = []
             for sc in scales:
                 disc = config.discretisation(**{kw: sc})
@@ -492,6 +496,36 @@ def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
     return rows, choice_rows, bed_cache
 
 
+class BedCurve:
+    """The bed's steady normal force and pressure drag against depth at one speed (steady
+    solver on a depth grid), so that a stiffness factor s on every k_i and c_i costs nothing:
+    with k and c scaled by s the element deflections are unchanged and the pressure scales by
+    s, so ``F_n(delta; s) = s F_n(delta; 1)`` and ``F_p(delta; s) = s F_p(delta; 1)``."""
+
+    def __init__(self, chain: VoigtChain, v: float, config: FEConfig, n: int = 32):
+        from lapcam.models.tissue import TissueParams, friction_coefficient
+        from lapcam.models.tissue_steady import steady_contact
+        params = TissueParams(chain=chain, radius_m=config.radius_m, length_m=config.length_m,
+                              mu_static=config.mu_static, mu_dynamic=config.mu_dynamic)
+        self.delta = np.geomspace(5e-6, 0.45 * config.radius_m, n)
+        cs = [steady_contact(params, d, v) for d in self.delta]
+        self.F_n = np.array([c.F_n_N for c in cs])
+        self.F_p = np.array([c.F_p_N for c in cs])
+        self.mu = float(friction_coefficient(v, params.mu_static, params.mu_dynamic,
+                                             params.friction_smoothing_speed_m_per_s))
+
+    def at(self, F: float, s: float = 1.0) -> dict:
+        target = math.log(F / s)
+        lf = np.log(self.F_n)
+        if not lf[0] <= target <= lf[-1]:
+            raise ParameterError(f"bed curve: normal force {F} N at stiffness factor {s} is "
+                                 f"outside the depth grid")
+        depth = math.exp(np.interp(target, lf, np.log(self.delta)))
+        F_p = s * math.exp(np.interp(target, lf, np.log(np.maximum(self.F_p, 1e-300))))
+        return {"depth_m": depth, "pressure_drag_N": F_p,
+                "horizontal_force_N": F_p + self.mu * F}
+
+
 def calibration_rows(comparison: list[dict], config: FEConfig, chains) -> list[dict]:
     """A stiffness factor s on the bed's k_i and c_i (an effective area A0 / s) fitted to the
     FE per reading: least squares of log(bed/FE) over the Fig. 4 runs, on the horizontal force
@@ -502,15 +536,16 @@ def calibration_rows(comparison: list[dict], config: FEConfig, chains) -> list[d
         sel = [c for c in comparison if c["eta_reading"] == reading]
         if not sel:
             continue
-        cache = {}
+        curves = {}
+        for c in sel:
+            key = (c["normal_force_N"], c["speed_m_per_s"])
+            if key not in curves:
+                curves[key] = BedCurve(chain_for_load(c["normal_force_N"], chains[reading]),
+                                       c["speed_m_per_s"], config)
 
         def bed_at(log_s, c):
-            key = (round(log_s, 10), c["normal_force_N"], c["speed_m_per_s"])
-            if key not in cache:
-                cache[key] = bed_steady(chain_for_load(c["normal_force_N"], chains[reading]),
-                                        c["normal_force_N"], c["speed_m_per_s"], config,
-                                        stiffness=math.exp(log_s))
-            return cache[key]
+            return curves[(c["normal_force_N"], c["speed_m_per_s"])].at(c["normal_force_N"],
+                                                                        math.exp(log_s))
 
         for target, fe_key, bed_key, scale in (
                 ("horizontal_force", "fe_horizontal_force_N", "horizontal_force_N", 1.0),
@@ -519,29 +554,34 @@ def calibration_rows(comparison: list[dict], config: FEConfig, chains) -> list[d
                 return sum(math.log(scale * bed_at(log_s, c)[bed_key] / c[fe_key]) ** 2
                            for c in sel)
             res = minimize_scalar(cost, bounds=(math.log(0.2), math.log(50.0)),
-                                  method="bounded", options={"xatol": 2e-3})
+                                  method="bounded", options={"xatol": 1e-4})
             s_fit = math.exp(res.x)
-            before_h = [c["bed_horizontal_force_N"] / c["fe_horizontal_force_N"] for c in sel]
-            after_h = [bed_at(res.x, c)["horizontal_force_N"] / c["fe_horizontal_force_N"]
-                       for c in sel]
-            before_d = [c["bed_depth_mm"] / c["fe_depth_mm"] for c in sel]
-            after_d = [1e3 * bed_at(res.x, c)["depth_m"] / c["fe_depth_mm"] for c in sel]
+            one = [bed_at(0.0, c) for c in sel]
+            fit = [bed_at(res.x, c) for c in sel]
+            h_before = [b["horizontal_force_N"] / c["fe_horizontal_force_N"]
+                        for b, c in zip(one, sel)]
+            h_after = [b["horizontal_force_N"] / c["fe_horizontal_force_N"]
+                       for b, c in zip(fit, sel)]
+            d_before = [1e3 * b["depth_m"] / c["fe_depth_mm"] for b, c in zip(one, sel)]
+            d_after = [1e3 * b["depth_m"] / c["fe_depth_mm"] for b, c in zip(fit, sel)]
+            lin = [i for i, c in enumerate(sel) if c["experiment"].startswith("linear")]
             out.append({"eta_reading": reading, "fitted_on": target,
                         "stiffness_factor": s_fit,
                         "effective_area_mm2": 1e6 * 4.0e-4 / s_fit,
-                        "horizontal_ratio_min_before": min(before_h),
-                        "horizontal_ratio_max_before": max(before_h),
-                        "horizontal_ratio_min_after": min(after_h),
-                        "horizontal_ratio_max_after": max(after_h),
-                        "depth_ratio_min_before": min(before_d),
-                        "depth_ratio_max_before": max(before_d),
-                        "depth_ratio_min_after": min(after_d),
-                        "depth_ratio_max_after": max(after_d),
-                        "speed_trend_bed_after": _trend([bed_at(res.x, c)["horizontal_force_N"]
-                                                         for c in sel if
-                                                         c["experiment"].startswith("linear")]),
-                        "speed_trend_fe": _trend([c["fe_horizontal_force_N"] for c in sel
-                                                  if c["experiment"].startswith("linear")])})
+                        "horizontal_ratio_min_before": min(h_before),
+                        "horizontal_ratio_max_before": max(h_before),
+                        "horizontal_ratio_min_after": min(h_after),
+                        "horizontal_ratio_max_after": max(h_after),
+                        "depth_ratio_min_before": min(d_before),
+                        "depth_ratio_max_before": max(d_before),
+                        "depth_ratio_min_after": min(d_after),
+                        "depth_ratio_max_after": max(d_after),
+                        "bed_after_10_to_100_mm_per_s_N": " ".join(
+                            f"{fit[i]['horizontal_force_N']:.4f}" for i in lin),
+                        "speed_trend_bed_after": _trend([fit[i]["horizontal_force_N"]
+                                                         for i in lin]),
+                        "speed_trend_fe": _trend([sel[i]["fe_horizontal_force_N"]
+                                                  for i in lin])})
     return out
 
 
@@ -550,6 +590,18 @@ def _trend(values) -> str:
         return ""
     d = np.diff(values)
     return "rises" if (d > 0).all() else "falls" if (d < 0).all() else "mixed"
+
+
+def _describe(values, xs, unit) -> str:
+    """'rises', 'falls' or 'rises to its peak at X then falls' (for the report)."""
+    t = _trend(values)
+    if t != "mixed":
+        return t
+    k = int(np.argmax(values))
+    if 0 < k < len(values) - 1 and (np.diff(values[:k + 1]) > 0).all() \
+            and (np.diff(values[k:]) < 0).all():
+        return f"rises to a peak at {xs[k]:g} {unit}, then falls"
+    return "is not monotonic"
 
 
 # ---- files ----------------------------------------------------------------------------------
@@ -643,8 +695,18 @@ def plot_fig4(path: Path, h5path: Path, experiments, comparison, title, label_of
                                                     h5[exp][k].attrs["thickness_m"]))
             for label in labels:
                 g = h5[exp][label]
-                line, = ax.plot(g["time_s"][()], g["F_x_N"][()], lw=1.1,
-                                label=label_of(g.attrs))
+                t, fx = g["time_s"][()], g["F_x_N"][()]
+                # the nodal contact edges jump from node to node (about 1 % of F_x): the
+                # running mean over 1 mm of travel, as the settle criterion uses, is drawn
+                moving = t > g.attrs["indentation_s"]
+                steps = max(1, int(round(0.001 / (g.attrs["travel_m"] / max(moving.sum(), 1)))))
+                smooth = fx.copy()
+                if moving.sum() > steps:
+                    kernel = np.ones(steps) / steps
+                    m = np.convolve(fx[moving], kernel, mode="valid")
+                    smooth = np.concatenate([fx[~moving], m])
+                    t = np.concatenate([t[~moving], t[moving][steps - 1:]])
+                line, = ax.plot(t, smooth, lw=1.1, label=label_of(g.attrs))
                 bed = [c for c in comparison if c["experiment"] == exp
                        and abs(float(c["normal_force_N"]) - g.attrs["normal_force_N"]) < 1e-9
                        and abs(float(c["speed_m_per_s"]) - g.attrs["speed_m_per_s"]) < 1e-12]
@@ -656,8 +718,8 @@ def plot_fig4(path: Path, h5path: Path, experiments, comparison, title, label_of
                     if math.isfinite(rig_fx):
                         ax.plot([t[-1]], [rig_fx], "o", mfc="none", color=line.get_color(),
                                 ms=5)
-            ax.set_title(f"{exp}: FE (solid), bed steady state (dashed), bed rig run's end "
-                         f"(circle)", fontsize=8)
+            ax.set_title(f"{exp}: FE (solid; 1 mm running mean), bed steady state "
+                         f"(dashed), bed rig run's end (circle)", fontsize=8)
             ax.set_xlabel("time [s]")
             ax.set_ylabel("horizontal force [N]")
             ax.grid(alpha=0.3)
@@ -819,16 +881,23 @@ def report_section(folder) -> str:
         if lin:
             fe = [float(r["fe_horizontal_force_N"]) for r in lin]
             bed = [float(r["bed_horizontal_force_N"]) for r in lin]
+            v = [1e3 * float(r["speed_m_per_s"]) for r in lin]
             answers.append(
-                f"<li>eta read as <b>{html.escape(reading)}</b>: from 10 to 100 mm/s at 5 N the "
-                f"FE horizontal force {_trend(fe)} ({fe[0]:.3f} &rarr; {fe[-1]:.3f} N; bed "
-                f"{bed[0]:.3f} &rarr; {bed[-1]:.3f} N, {_trend(bed)}); the paper says it "
-                f"falls: {'reproduced' if _trend(fe) == 'falls' else 'not reproduced'}.")
+                f"<li>eta read as <b>{html.escape(reading)}</b>: from {v[0]:g} to {v[-1]:g} mm/s "
+                f"the FE horizontal force {_describe(fe, v, 'mm/s')} ("
+                + ", ".join(f"{x:.3f}" for x in fe) + " N; the bed "
+                + _describe(bed, v, "mm/s") + ": " + ", ".join(f"{x:.3f}" for x in bed)
+                + " N). The paper says it falls: "
+                + ("reproduced." if _trend(fe) == "falls" else "not reproduced"
+                   + (" over the whole range." if _trend(fe) != "mixed" else
+                      "; it falls only above the peak.")))
         if nf:
             fe = [float(r["fe_horizontal_force_N"]) for r in nf]
             answers.append(
-                f" From 1 to 5 N at 50 mm/s it {_trend(fe)} ({fe[0]:.3f} &rarr; {fe[-1]:.3f} N; "
-                f"the paper: rises).</li>")
+                f" With the normal force it {_describe(fe, [], 'N')} ("
+                + ", ".join(f"{x:.3f}" for x in fe) + " N from "
+                + f"{float(nf[0]['normal_force_N']):g} to {float(nf[-1]['normal_force_N']):g} N; "
+                  "the paper: rises).</li>")
     parts.append("<p>Does the FE reproduce the paper's statements?</p><ul>" + "".join(answers)
                  + "</ul>")
     if comp:
