@@ -91,3 +91,15 @@ def test_merge_keeps_the_other_groups_rows():
 
 def test_errors_are_lapcam_errors():
     assert issubclass(DataError, LapcamError) and issubclass(ParameterError, LapcamError)
+
+
+def test_report_section_states_the_answer_from_the_comparison(tmp_path):
+    assert "No results" in stage.report_section(tmp_path)
+    rows = [{"experiment": "linear_speed", "eta_reading": "kNs_per_m", "normal_force_N": 5.0,
+             "speed_m_per_s": v, "fe_horizontal_force_N": f, "bed_horizontal_force_N": b,
+             "bed_over_fe_horizontal": b / f, "bed_over_fe_depth": 2.0}
+            for v, f, b in ((0.01, 0.9, 0.7), (0.05, 0.8, 1.2), (0.1, 0.7, 1.5))]
+    stage.write_rows(tmp_path / "comparison.csv", rows, tuple(rows[0]))
+    html = stage.report_section(tmp_path)
+    assert "falls (0.900, 0.800, 0.700 N" in html and "reproduced." in html
+    assert "the bed rises" in html

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from lapcam.models.fe.contact import ContactState, solve_step
-from lapcam.models.fe.layer import SurfaceKernel
 from lapcam.models.fe.material import ContinuumChain
 from lapcam.models.fe.study import (CapsuleRun, Discretisation, KernelCache, hertz_check,
                                     simulate_capsule, specimen_creep, steady_values)
