@@ -718,8 +718,8 @@ def plot_fig4(path: Path, h5path: Path, experiments, comparison, title, label_of
                     if math.isfinite(rig_fx):
                         ax.plot([t[-1]], [rig_fx], "o", mfc="none", color=line.get_color(),
                                 ms=5)
-            ax.set_title(f"{exp}: FE (solid; 1 mm running mean), bed steady state "
-                         f"(dashed), bed rig run's end (circle)", fontsize=8)
+            ax.set_title(f"{exp}: FE (solid, 1 mm running mean), bed steady (dashed),\n"
+                         f"bed rig run's end (circle)", fontsize=8)
             ax.set_xlabel("time [s]")
             ax.set_ylabel("horizontal force [N]")
             ax.grid(alpha=0.3)
