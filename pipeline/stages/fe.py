@@ -718,8 +718,10 @@ def plot_fig4(path: Path, h5path: Path, experiments, comparison, title, label_of
                     if math.isfinite(rig_fx):
                         ax.plot([t[-1]], [rig_fx], "o", mfc="none", color=line.get_color(),
                                 ms=5)
-            ax.set_title(f"{exp}: FE (solid, 1 mm running mean), bed steady (dashed),\n"
-                         f"bed rig run's end (circle)", fontsize=8)
+            has_bed = any(c["experiment"] == exp for c in comparison)
+            ax.set_title(f"{exp}: FE (solid, 1 mm running mean)"
+                         + (", bed steady (dashed),\nbed rig run's end (circle)" if has_bed
+                            else "\n(the bed has no wall thickness)"), fontsize=8)
             ax.set_xlabel("time [s]")
             ax.set_ylabel("horizontal force [N]")
             ax.grid(alpha=0.3)
