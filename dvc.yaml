@@ -164,6 +164,39 @@ stages:
       - interaction
     outs:
       - results/interaction
+  fe:
+    desc: "open finite-element study (Section IV): continuum reference against the bed and Eqs. 2-4"
+    cmd: lapcam fe --out results/fe --parameters results/fit/parameters.csv --interaction results/interaction/summary.csv
+    deps:
+      - results/fit
+      - results/interaction
+      - models/__init__.py
+      - models/base.py
+      - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/comparison.py
+      - models/fe/config.py
+      - models/fe/contact.py
+      - models/fe/experiments.py
+      - models/fe/layer.py
+      - models/fe/material.py
+      - models/fe/mesh.py
+      - models/fe/study.py
+      - models/paper_contact.py
+      - models/parameters.py
+      - models/table1_creep_parameters.csv
+      - models/tissue.py
+      - models/tissue_steady.py
+      - pipeline/__init__.py
+      - pipeline/cli.py
+      - pipeline/config.py
+      - pipeline/files.py
+      - pipeline/stages/__init__.py
+      - pipeline/stages/fe.py
+    params:
+      - fe
+    outs:
+      - results/fe
   design:
     desc: "force controller (python-control)"
     cmd: lapcam design --out results/controller --parameters results/fit/parameters.csv
@@ -312,10 +345,11 @@ stages:
       - results/estimation
   report:
     desc: "the tuning report (reports/index.html)"
-    cmd: lapcam report --out reports --fit results/fit --interaction results/interaction --controller results/controller --closed-loop results/closed_loop --estimation results/estimation
+    cmd: lapcam report --out reports --fit results/fit --interaction results/interaction --fe results/fe --controller results/controller --closed-loop results/closed_loop --estimation results/estimation
     deps:
       - results/fit
       - results/interaction
+      - results/fe
       - results/controller
       - results/closed_loop
       - results/estimation
@@ -323,9 +357,19 @@ stages:
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/comparison.py
+      - models/fe/config.py
+      - models/fe/contact.py
+      - models/fe/experiments.py
+      - models/fe/layer.py
+      - models/fe/material.py
+      - models/fe/mesh.py
+      - models/fe/study.py
       - models/geometry.py
       - models/magnet.py
       - models/magnet_statics.py
+      - models/paper_contact.py
       - models/parameters.py
       - models/plant.py
       - models/plant_statics.py
@@ -393,6 +437,8 @@ metrics:
   - results/closed_loop/summary.json
   - results/estimation/metrics.json
 plots:
+  - results/fe/fig4a.png
+  - results/fe/fig4b.png
   - results/fit/creep_fit.png
   - results/interaction/linear_speed.png
   - results/interaction/normal_force.png

@@ -111,12 +111,12 @@ interaction:                # lapcam interaction: the paper's rig experiments (F
   rtol: 1.0e-6              # master's relative tolerance (absolute: rtol x each state's nominal)
   native_rtol: 1.0e-8       # CVODES rtol = atol of --backend native (min with rtol)
 
-fe:                         # lapcam fe: the open finite-element study (DESIGN.md 2.7, docs/fe_study.md)
+fe:                         # lapcam fe: the open finite-element study (docs/models.md 2.7, docs/fe_study.md)
   specimen_height_m: 0.030  # h0 of the creep specimens (assumption: the paper's FE thickness)
   nu: 0.45                  # Poisson's ratio of every chain element (assumption; 0.49 sensitivity)
   thickness_m: 0.030        # the paper's FE layer, fixed on its far side
   thickness_study_m: [0.018, 0.030, 0.046]  # wall thickness runs (Rivas et al.: 18-46 mm)
-  radius_m: 0.0125          # capsule (DESIGN.md 2.3)
+  radius_m: 0.0125          # capsule (docs/models.md 2.3)
   length_m: 0.080
   mu_static: 0.1            # the paper's FE friction
   mu_dynamic: 0.075

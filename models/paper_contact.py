@@ -1,6 +1,6 @@
-"""The paper's closed-form contact model (Section III, Eqs. 2-4 as printed; DESIGN.md 2.8).
+"""The paper's closed-form contact model (Section III, Eqs. 2-4 as printed; docs/models.md 2.8).
 
-Geometry as in DESIGN.md 2.2: x across the capsule from its axis, positive in the direction of
+Geometry as in docs/models.md 2.2: x across the capsule from its axis, positive in the direction of
 motion; the undeformed wall is y = 0; the capsule of radius r is pushed into it by the
 indentation delta, so its surface at angle theta from the lowest point lies at the depth
 ``w_c(theta) = delta - r (1 - cos theta)`` below the wall, at ``x = r sin theta``. theta_F is the
@@ -33,7 +33,7 @@ changes the forces:
 ``strain`` (eps read as a displacement or as a strain):
     "displacement": sigma = eps / (A0 J(t)), J of Eq. (1) [m/N] over the specimen area A0
     (the per-area chain of the bed, so sigma is a pressure); "strain": sigma = (eps / H) / D(t),
-    D = (A0 / h0) J the uniaxial creep compliance of DESIGN.md 2.7 and H the wall thickness
+    D = (A0 / h0) J the uniaxial creep compliance of docs/models.md 2.7 and H the wall thickness
     (identical to "displacement" when H = h0, different for the thickness runs).
 ``time`` (which t enters J during sliding):
     "since_load": t since the normal force was applied (the clock of Eq. 1, as printed);

@@ -1,4 +1,4 @@
-"""The open finite-element study of the capsule on the abdominal wall (DESIGN.md 2.7).
+"""The open finite-element study of the capsule on the abdominal wall (docs/models.md 2.7).
 
 - :mod:`.mesh`: structured scikit-fem meshes of the layer (graded towards the surface) and of
   the creep specimen;

@@ -30,10 +30,9 @@ import logging
 
 import numpy as np
 import skfem as fem
+from lapcam.models.fe.mesh import LayerGeometry
 from scipy.sparse.linalg import splu
 from skfem.models.elasticity import lame_parameters, linear_elasticity
-
-from lapcam.models.fe.mesh import LayerGeometry
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The Table I chain as a continuum: creep compliance and backward-Euler internal variables.
 
-Mapping (DESIGN.md 2.7). A Table I row is the force/displacement chain of a 20 mm x 20 mm
+Mapping (docs/models.md 2.7). A Table I row is the force/displacement chain of a 20 mm x 20 mm
 specimen of height h0 compressed between frictionless platens (uniaxial stress), so its uniaxial
 creep compliance is ``D(t) = (A0 / h0) * sum_i (1/E_i) (1 - exp(-t / tau_i))`` [1/Pa]: element i
 of the continuum is a Kelvin-Voigt solid with Young's modulus ``M_i = E_i h0 / A0`` and
@@ -26,7 +26,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import skfem as fem
-
 from lapcam.models.errors import ParameterError
 
 

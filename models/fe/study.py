@@ -1,6 +1,6 @@
 """The runs of the finite-element study: the specimen creep test, Hertz, and the capsule runs.
 
-Units SI inside. A capsule run (DESIGN.md 2.7): plane strain across the capsule axis; the
+Units SI inside. A capsule run (docs/models.md 2.7): plane strain across the capsule axis; the
 rigid cylinder is pressed into the layer by the normal force per unit length ``P = F_n / L``
 for ``indentation_s`` (load control, the force applied as a step at t = 0), then moved at
 constant speed v in +x while the force is held; Coulomb friction (mu_s, mu_d); forces per unit
@@ -20,7 +20,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 from lapcam.models.fe.contact import ContactState, solve_step
 from lapcam.models.fe.layer import SurfaceKernel
@@ -130,9 +129,13 @@ def specimen_creep(chain: VoigtChain, load_N: float, height_m: float, nu: float,
     carried at the quadrature points and advanced by backward Euler. Returns time_s and the
     compression d [m] (mean top-face displacement)."""
     import skfem as fem
-    from skfem.helpers import ddot, sym_grad
-    from skfem.models.elasticity import lame_parameters, linear_elasticity, linear_stress
     from lapcam.models.fe.mesh import specimen_mesh
+    from skfem.helpers import ddot, sym_grad
+    from skfem.models.elasticity import (
+        lame_parameters,
+        linear_elasticity,
+        linear_stress,
+    )
 
     side = math.sqrt(SPECIMEN_AREA_M2)
     mat = ContinuumChain.from_specimen(chain, height_m, nu)

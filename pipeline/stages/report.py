@@ -45,6 +45,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError
+from lapcam.models.fe.comparison import COMPARISON_COLUMNS, describe_trend, trend
+from lapcam.models.fe.experiments import VERIFICATION_COLUMNS
 from lapcam.pipeline.estimation.results import (
     report_section as estimation_report_section,
 )
@@ -76,6 +78,7 @@ class ReportInputs:
     interaction: Path
     estimation: Path | None = None
     sweep: Path | None = None
+    fe: Path | None = None
 
     def check(self) -> None:
         """Every required file exists, or a DataError naming it and the stage that makes it."""
@@ -470,6 +473,65 @@ def section_sweep(inputs: ReportInputs) -> str:
     return _optional_section(inputs.sweep, "sweep", sweep_report_section)
 
 
+def _fe_answers(comp: pd.DataFrame) -> str:
+    """Does the FE reproduce the paper (force falls with speed, rises with normal force)?"""
+    items = []
+    for reading, by_speed, by_force in (("kN.s/m", "linear_speed", "normal_force"),
+                                         ("tau [s]", "linear_speed_tau_s", "normal_force_tau_s")):
+        lin = comp[comp["experiment"] == by_speed].sort_values("speed_m_per_s")
+        nf = comp[comp["experiment"] == by_force].sort_values("normal_force_N")
+        text = f"eta read as <b>{esc(reading)}</b>: "
+        if len(lin):
+            v = (1e3 * lin["speed_m_per_s"]).tolist()
+            fe, bed = lin["fe_horizontal_force_N"].tolist(), lin["bed_horizontal_force_N"].tolist()
+            verdict = ("reproduced" if trend(fe) == "falls" else
+                       "not reproduced" if trend(fe) != "mixed" else
+                       "not reproduced over the whole range: it falls only above the peak")
+            text += (f"from {v[0]:g} to {v[-1]:g} mm/s the FE horizontal force "
+                     f"{describe_trend(fe, v, 'mm/s')} ({', '.join(f'{x:.3f}' for x in fe)} N; "
+                     f"the bed {describe_trend(bed, v, 'mm/s')}: "
+                     f"{', '.join(f'{x:.3f}' for x in bed)} N). The paper says it falls: "
+                     f"{verdict}. ")
+        if len(nf):
+            fe = nf["fe_horizontal_force_N"].tolist()
+            text += (f"With the normal force ({nf['normal_force_N'].iloc[0]:g} to "
+                     f"{nf['normal_force_N'].iloc[-1]:g} N) it {describe_trend(fe, [], 'N')} "
+                     f"({', '.join(f'{x:.3f}' for x in fe)} N; the paper: rises).")
+        items.append(f"<li>{text}</li>")
+    return "<p>Does the FE reproduce the paper's statements?</p><ul>" + "".join(items) + "</ul>"
+
+
+def section_fe(inputs: ReportInputs) -> str:
+    """The open finite-element study (``results/fe``): the answer, the bed against the FE, the
+    calibrated bed, the verification and the Fig. 4 figures."""
+    folder = Path(inputs.fe)
+    comp = read_csv(folder / "comparison.csv", COMPARISON_COLUMNS, "`lapcam fe`")
+    checks = read_csv(folder / "verification.csv", VERIFICATION_COLUMNS, "`lapcam fe`")
+    parts = ['<h2 id="fe">Finite-element study (continuum reference, Section IV)</h2>',
+             _fe_answers(comp),
+             f"<p>Over the Fig. 4 runs the bed's horizontal force is "
+             f"{comp['bed_over_fe_horizontal'].min():.2f}-{comp['bed_over_fe_horizontal'].max():.2f}"
+             f" times the FE's and its depth {comp['bed_over_fe_depth'].min():.2f}-"
+             f"{comp['bed_over_fe_depth'].max():.2f} times; the paper's closed form (Eqs. 2-4 as "
+             f"printed) gives {comp['cf_over_fe_horizontal'].min():.3f}-"
+             f"{comp['cf_over_fe_horizontal'].max():.3f} of the FE's horizontal force at the "
+             f"FE's geometry.</p>",
+             table(comp[["experiment", "normal_force_N", "speed_m_per_s", "fe_depth_mm",
+                         "bed_depth_mm", "fe_horizontal_force_N", "bed_horizontal_force_N",
+                         "cf_horizontal_force_N", "bed_over_fe_horizontal",
+                         "cf_over_fe_horizontal"]])]
+    calibration = folder / "calibration.csv"
+    if calibration.is_file():
+        parts.append("<h3>A bed calibrated to the FE (computed, not used by the pipeline)</h3>"
+                     + table(read_csv(calibration, (), "`lapcam fe`")))
+    parts.append("<h3>Verification</h3>" + table(checks))
+    figures = [png_file(folder / name, name) for name in
+               ("fig4a.png", "fig4b.png", "thickness.png", "creep.png")
+               if (folder / name).is_file()]
+    parts.append('<div class="grid2">' + "".join(figures) + "</div>")
+    return "".join(parts)
+
+
 # (title in the contents, function, input that must be given and exist; None: always)
 SECTIONS = [
     ("Verdict", section_verdict, None),
@@ -478,6 +540,7 @@ SECTIONS = [
     ("Closed-loop scenarios", section_closed_loop, None),
     ("Tissue fit", section_fit, None),
     ("Interaction experiments", section_interaction, None),
+    ("Finite-element study", section_fe, "fe"),
     ("Online estimation", section_estimation, "estimation"),
     ("Cohort sweep", section_sweep, "sweep"),
 ]
@@ -508,7 +571,8 @@ def build_html(inputs: ReportInputs) -> str:
         toc.append(title)
     contents = "".join(f"<li>{esc(t)}</li>" for t in toc)
     srcs = ", ".join(f"{k}: {esc(getattr(inputs, k))}" for k in
-                     ("controller", "closed_loop", "fit", "interaction", "estimation", "sweep")
+                     ("controller", "closed_loop", "fit", "interaction", "fe", "estimation",
+                      "sweep")
                      if getattr(inputs, k) is not None)
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<title>lapcam: force-controller tuning report</title>"
@@ -544,6 +608,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--estimation", type=Path, default=None,
                         help="optional: online-estimation output (e.g. results/estimation); "
                              "its section appears only when the folder exists")
+    parser.add_argument("--fe", type=Path, default=None,
+                        help="optional: finite-element study output (e.g. results/fe); its "
+                             "section appears only when the folder exists")
     parser.add_argument("--sweep", type=Path, default=None,
                         help="optional: cohort-sweep output (e.g. results/sweep); its section "
                              "appears only when the folder exists")
@@ -551,7 +618,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     inputs = ReportInputs(args.controller, args.closed_loop, args.fit, args.interaction,
-                          args.estimation, args.sweep)
+                          args.estimation, args.sweep, args.fe)
     page = build_html(inputs)
     out = Path(args.out) / "index.html"
     atomic_write(out, lambda tmp: Path(tmp).write_text(page, encoding="utf-8"))

@@ -5,9 +5,11 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import pandas as pd
 import pytest
-
 from lapcam.models.errors import DataError, LapcamError, ParameterError
+from lapcam.models.fe.config import EXPERIMENT_GROUP, FEConfig
+from lapcam.models.fe.experiments import load_chains
 from lapcam.pipeline.cli import main
 from lapcam.pipeline.stages import fe as stage
 
@@ -41,7 +43,7 @@ def test_parameters_file_without_the_needed_load_rows(tmp_path, capsys):
     assert str(bad) in err and "1.0" in err and "expected" in err
     assert not out.exists()
     with pytest.raises(DataError):
-        stage.load_chains(bad, stage.FEConfig())
+        load_chains(bad, FEConfig())
 
 
 def test_missing_parameters_file(tmp_path, capsys):
@@ -84,7 +86,7 @@ def test_merge_keeps_the_other_groups_rows():
            {"experiment": "thickness", "x": 3}]
     new = [{"experiment": "linear_speed", "x": 4}, {"experiment": "linear_speed_tau_s",
                                                      "x": 5}]
-    group = lambda r: stage.EXPERIMENT_GROUP[r["experiment"]]       # noqa: E731
+    group = lambda r: EXPERIMENT_GROUP[r["experiment"]]       # noqa: E731
     merged = stage.merge(old, new, group, ("linear_speed",))
     assert [r["x"] for r in merged] == [1, 4, 5, 3]
 
@@ -93,13 +95,12 @@ def test_errors_are_lapcam_errors():
     assert issubclass(DataError, LapcamError) and issubclass(ParameterError, LapcamError)
 
 
-def test_report_section_states_the_answer_from_the_comparison(tmp_path):
-    assert "No results" in stage.report_section(tmp_path)
+def test_report_states_the_answer_from_the_comparison():
+    from lapcam.pipeline.stages.report import _fe_answers
     rows = [{"experiment": "linear_speed", "eta_reading": "kNs_per_m", "normal_force_N": 5.0,
              "speed_m_per_s": v, "fe_horizontal_force_N": f, "bed_horizontal_force_N": b,
              "bed_over_fe_horizontal": b / f, "bed_over_fe_depth": 2.0}
             for v, f, b in ((0.01, 0.9, 0.7), (0.05, 0.8, 1.2), (0.1, 0.7, 1.5))]
-    stage.write_rows(tmp_path / "comparison.csv", rows, tuple(rows[0]))
-    html = stage.report_section(tmp_path)
+    html = _fe_answers(pd.DataFrame(rows))
     assert "falls (0.900, 0.800, 0.700 N" in html and "reproduced." in html
     assert "the bed rises" in html

@@ -10,11 +10,17 @@ import math
 
 import numpy as np
 import pytest
-
 from lapcam.models.fe.contact import ContactState, solve_step
 from lapcam.models.fe.material import ContinuumChain
-from lapcam.models.fe.study import (CapsuleRun, Discretisation, KernelCache, hertz_check,
-                                    simulate_capsule, specimen_creep, steady_values)
+from lapcam.models.fe.study import (
+    CapsuleRun,
+    Discretisation,
+    KernelCache,
+    hertz_check,
+    simulate_capsule,
+    specimen_creep,
+    steady_values,
+)
 from lapcam.models.parameters import VoigtChain, chain_for_load, table1
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from lapcam.models import paper_contact as pc
 from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import VoigtChain

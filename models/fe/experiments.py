@@ -1,0 +1,244 @@
+"""The FE study's runs: the specimen creep test, the capsule runs of Fig. 4 and the wall thickness, and the verification checks, as rows of the study's tables.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from lapcam.models.errors import DataError, LapcamError
+from lapcam.models.fe.config import FEConfig
+from lapcam.models.parameters import (
+    VoigtChain,
+    chain_for_load,
+    read_fitted_parameters,
+    table1,
+)
+
+log = logging.getLogger(__name__)
+
+SUMMARY_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "omega_rad_per_s",
+                   "depth_mm", "pressure_drag_N", "friction_N", "viscous_N",
+                   "horizontal_force_N", "torque_Nm", "theta_F_deg", "theta_B_deg",
+                   "wall_thickness_mm")
+
+
+RUN_COLUMNS = ("experiment", "run", "eta_reading", "settle_time_s", "settled",
+               "drift_horizontal_force", "max_penetration_over_depth", "steps", "wall_s")
+
+
+VERIFICATION_COLUMNS = ("check", "quantity", "fe", "reference", "relative_error")
+
+
+def load_chains(parameters: Path | None, config: FEConfig) -> dict[str, dict[float, VoigtChain]]:
+    """{reading: {load: chain}}; the fitted file replaces Table I for the project's reading."""
+    chains = {"kNs_per_m": table1("kNs_per_m"), "tau_s": table1("tau_s")}
+    if parameters is not None:
+        path = Path(parameters)
+        fitted = read_fitted_parameters(path)
+        needed = sorted(set(config.fig4b_forces_N) | {config.fig4a_force_N,
+                                                        config.thickness_force_N})
+        loads = sorted(fitted)
+        missing = [F for F in needed if not loads or not loads[0] <= F <= loads[-1]]
+        if missing:
+            raise DataError(f"no 4-element rows covering the normal force(s) {missing} N: the "
+                            f"file has loads {loads}; expected rows spanning "
+                            f"{needed[0]}-{needed[-1]} N", file=path)
+        chains["kNs_per_m"] = fitted
+    return chains
+
+
+def capsule_runs(config: FEConfig, chains, groups) -> list:
+    """The capsule runs of the selected groups, in output order."""
+    from lapcam.models.fe.study import CapsuleRun
+    common = dict(indentation_s=config.indentation_s, travel_m=config.travel_m,
+                  radius_m=config.radius_m, length_m=config.length_m,
+                  mu_static=config.mu_static, mu_dynamic=config.mu_dynamic)
+    runs = []
+    for reading, suffix in (("kNs_per_m", ""), ("tau_s", "_tau_s")):
+        if "linear_speed" in groups:
+            F = config.fig4a_force_N
+            runs += [CapsuleRun("linear_speed" + suffix, F, v,
+                                chain_for_load(F, chains[reading]), reading,
+                                thickness_m=config.thickness_m, **common)
+                     for v in config.fig4a_speeds_m_per_s]
+        if "normal_force" in groups:
+            runs += [CapsuleRun("normal_force" + suffix, F, config.fig4b_speed_m_per_s,
+                                chain_for_load(F, chains[reading]), reading,
+                                thickness_m=config.thickness_m, **common)
+                     for F in config.fig4b_forces_N]
+    if "thickness" in groups:
+        F = config.thickness_force_N
+        runs += [CapsuleRun("thickness", F, config.thickness_speed_m_per_s,
+                            chain_for_load(F, chains["kNs_per_m"]), "kNs_per_m", thickness_m=H,
+                            **common)
+                 for H in config.thickness_study_m]
+    return runs
+
+
+def run_capsules(runs, config: FEConfig, kernels, disc=None, progress=True):
+    from lapcam.models.fe.material import ContinuumChain
+    from lapcam.models.fe.study import simulate_capsule, steady_values
+    disc = disc or config.discretisation()
+    results = []
+    for run_ in runs:
+        material = ContinuumChain.from_specimen(run_.chain, config.specimen_height_m, config.nu)
+        t0 = time.perf_counter()
+        try:
+            series = simulate_capsule(run_, material, disc, kernels)
+        except LapcamError:
+            raise
+        except Exception as exc:  # name the run
+            raise LapcamError(f"fe {run_.experiment}/{run_.label}: {exc}") from exc
+        wall = time.perf_counter() - t0
+        steady = steady_values(run_, series, config.settle_tolerance)
+        if progress:
+            log.info("%s/%s: F_x %.4f N, depth %.4f mm, settled at %.3f s; %.1f s wall",
+                     run_.experiment, run_.label, steady["F_x_N"], 1e3 * steady["delta_m"],
+                     steady["settle_time_s"], wall)
+        results.append((run_, series, steady, wall))
+    return results
+
+
+def summary_row(run_, steady) -> dict:
+    return {"experiment": run_.experiment, "normal_force_N": run_.normal_force_N,
+            "speed_m_per_s": run_.speed_m_per_s, "omega_rad_per_s": 0.0,
+            "depth_mm": 1e3 * steady["delta_m"], "pressure_drag_N": steady["pressure_drag_N"],
+            "friction_N": steady["friction_N"], "viscous_N": 0.0,
+            "horizontal_force_N": steady["F_x_N"], "torque_Nm": 0.0,
+            "theta_F_deg": math.degrees(steady["theta_F_rad"]),
+            "theta_B_deg": math.degrees(steady["theta_B_rad"]),
+            "wall_thickness_mm": 1e3 * run_.thickness_m}
+
+
+def run_row(run_, series, steady, wall) -> dict:
+    return {"experiment": run_.experiment, "run": run_.label, "eta_reading": run_.eta_reading,
+            "settle_time_s": steady["settle_time_s"], "settled": steady["settled"],
+            "drift_horizontal_force": steady["drift_F_x"],
+            "max_penetration_over_depth": steady["max_penetration_ratio"],
+            "steps": len(series["time_s"]) - 1, "wall_s": wall}
+
+
+def creep_group(config: FEConfig, chains):
+    """The specimen creep test at every load row, both readings: (summary rows, checks,
+    series)."""
+    from lapcam.models.fe.study import specimen_creep
+    summary, checks, series = [], [], []
+    for reading in ("kNs_per_m", "tau_s"):
+        for load, chain in sorted(chains[reading].items()):
+            t0 = time.perf_counter()
+            res = specimen_creep(chain, load, config.specimen_height_m, config.nu,
+                                 config.creep_duration_s, dt_growth=1.05)
+            t, d = res["time_s"], res["displacement_m"]
+            ref = chain.creep_m(load, t)
+            rel = d[1:] / ref[1:] - 1
+            worst = int(np.argmax(np.abs(rel))) + 1
+            name = f"creep_{load:g}N"
+            checks += [
+                {"check": name, "quantity": f"displacement_end_mm_{reading}", "fe": 1e3 * d[-1],
+                 "reference": 1e3 * ref[-1], "relative_error": d[-1] / ref[-1] - 1},
+                {"check": name, "quantity": f"displacement_worst_mm_{reading}",
+                 "fe": 1e3 * d[worst], "reference": 1e3 * ref[worst],
+                 "relative_error": rel[worst - 1]}]
+            if reading == "kNs_per_m":
+                summary.append({"experiment": "creep", "normal_force_N": load,
+                                "speed_m_per_s": 0.0, "omega_rad_per_s": 0.0,
+                                "depth_mm": 1e3 * d[-1], "pressure_drag_N": 0.0,
+                                "friction_N": 0.0, "viscous_N": 0.0,
+                                "horizontal_force_N": 0.0, "torque_Nm": 0.0,
+                                "theta_F_deg": 0.0, "theta_B_deg": 0.0,
+                                "wall_thickness_mm": 1e3 * config.specimen_height_m})
+            series.append((("creep" if reading == "kNs_per_m" else "creep_tau_s"),
+                           f"F{load:g}N".replace(".", "p"),
+                           {"time_s": t, "displacement_m": d, "eq1_displacement_m": ref},
+                           {"normal_force_N": load, "eta_reading": reading,
+                            "wall_s": time.perf_counter() - t0}))
+    return summary, checks, series
+
+
+def run_order(values, factor):
+    """Observed order from three levels refined by ``factor`` (coarse, medium, fine)."""
+    a, b, c = values
+    if abs(b - c) < 1e-9 * max(abs(c), 1e-30) or (a - b) * (b - c) <= 0:
+        return float("nan")
+    return math.log(abs(a - b) / abs(b - c)) / math.log(factor)
+
+
+def verification_group(config: FEConfig, chains, kernels):
+    from lapcam.models.fe.study import CapsuleRun, hertz_check
+    checks, runs_out = [], []
+    h = hertz_check(radius_m=config.radius_m, nu=config.nu,
+                    h_surface_m=config.hertz_h_surface_m)
+    checks += [{"check": "hertz", "quantity": "half_width_mm", "fe": 1e3 * h["a_fe_m"],
+                "reference": 1e3 * h["a_hertz_m"],
+                "relative_error": h["a_fe_m"] / h["a_hertz_m"] - 1},
+               {"check": "hertz", "quantity": "peak_pressure_Pa", "fe": h["p0_fe_Pa"],
+                "reference": h["p0_hertz_Pa"],
+                "relative_error": h["p0_fe_Pa"] / h["p0_hertz_Pa"] - 1}]
+    log.info("hertz: a %+.2f %%, p0 %+.2f %%", 100 * checks[0]["relative_error"],
+             100 * checks[1]["relative_error"])
+    k = config.refinement_factor
+    # 5 N: the Fig. 4 runs' largest contact; 1 N under tau_s: the smallest (0.02 mm deep, a
+    # line contact at the front one or two nodes wide at any mesh), refined one level beyond
+    # the shipped mesh
+    for reading, F, v, finest in (("kNs_per_m", 5.0, 0.050, 1.0), ("tau_s", 5.0, 0.050, 1.0),
+                                  ("tau_s", 1.0, 0.050, 1.0 / k)):
+        run_ = CapsuleRun("verification", F, v, chain_for_load(F, chains[reading]), reading,
+                          thickness_m=config.thickness_m, indentation_s=config.indentation_s,
+                          travel_m=config.travel_m, radius_m=config.radius_m,
+                          length_m=config.length_m, mu_static=config.mu_static,
+                          mu_dynamic=config.mu_dynamic)
+        for check, label, kw in (("mesh_refinement", "h_surface_mm", "mesh_scale"),
+                                 ("time_step_refinement", "travel_step_mm", "step_scale")):
+            top = finest if kw == "mesh_scale" else 1.0
+            scales = (k * k * top, k * top, top)
+            values = []
+            for sc in scales:
+                disc = config.discretisation(**{kw: sc})
+                (_, series, steady, wall), = run_capsules([run_], config, kernels, disc,
+                                                          progress=False)
+                size = disc.h_surface_m if kw == "mesh_scale" else disc.travel_step_m
+                values.append((size, steady))
+                runs_out.append({"experiment": check, "run": f"{run_.label}_{reading}_"
+                                 f"{label}{1e3 * size:g}", "eta_reading": reading,
+                                 "settle_time_s": steady["settle_time_s"],
+                                 "settled": steady["settled"],
+                                 "drift_horizontal_force": steady["drift_F_x"],
+                                 "max_penetration_over_depth": steady["max_penetration_ratio"],
+                                 "steps": len(series["time_s"]) - 1, "wall_s": wall})
+            for q, key, scale in (("depth_mm", "delta_m", 1e3),
+                                  ("horizontal_force_N", "F_x_N", 1.0)):
+                vals = [scale * s[key] for _, s in values]
+                finest = vals[-1]
+                for (size, _), val in zip(values, vals):
+                    checks.append({"check": check,
+                                   "quantity": f"{q}_{reading}_{F:g}N_{label}{1e3 * size:g}",
+                                   "fe": val, "reference": finest,
+                                   "relative_error": val / finest - 1})
+                checks.append({"check": check,
+                               "quantity": f"{q}_{reading}_{F:g}N_observed_order",
+                               "fe": run_order(vals, k), "reference": float("nan"),
+                               "relative_error": float("nan")})
+            log.info("%s (%s, %g N): depth %s mm, F_x %s N", check, reading, F,
+                     [round(1e3 * s["delta_m"], 5) for _, s in values],
+                     [round(s["F_x_N"], 5) for _, s in values])
+        if F != 5.0:
+            continue
+        # domain length: the ends twice as far
+        vals = []
+        for end_scale in (1.0, 2.0):
+            disc = config.discretisation(end_scale=end_scale)
+            (_, series, steady, wall), = run_capsules([run_], config, kernels, disc,
+                                                      progress=False)
+            vals.append(steady)
+        for q, key, scale in (("depth_mm", "delta_m", 1e3), ("horizontal_force_N", "F_x_N", 1)):
+            checks.append({"check": "domain_length",
+                           "quantity": f"{q}_{reading}_{F:g}N_end_distance"
+                                       f"{1e3 * config.end_distance_m:g}mm_vs_double",
+                           "fe": scale * vals[0][key], "reference": scale * vals[1][key],
+                           "relative_error": vals[0][key] / vals[1][key] - 1})
+    return checks, runs_out
+
