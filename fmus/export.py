@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import inspect
 import logging
 import os
@@ -127,13 +128,44 @@ def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
         optimised_bytes = sum(s.stat().st_size for s in sources)
     optimisation = "-O1" if optimised_bytes < _OPTIMISE_BELOW_BYTES else "-O0"
     command = [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
-               *[str(s) for s in sources], "-o", str(library), "-lm"]
+               *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd), "-lm"]
     result = subprocess.run(command, cwd=cwd, capture_output=True, text=True)
     if result.returncode != 0:
         raise FmuExportError(f"compiling {library.name} failed ({' '.join(command)}):\n"
                              f"{result.stderr[-4000:]}")
     if result.stderr.strip():
         log.debug("compiler messages for %s:\n%s", library.name, result.stderr)
+
+
+def archive_date() -> tuple[int, int, int, int, int, int]:
+    """The date of every FMU archive entry: SOURCE_DATE_EPOCH (UTC) when set, else 1980-01-01
+    (the earliest a zip entry can carry), so that an archive is a function of its content."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if epoch:
+        try:
+            stamp = datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc)
+        except (ValueError, OverflowError, OSError) as err:
+            raise FmuExportError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970, "
+                                 f"got {epoch!r}") from err
+        if stamp.year >= 1980:
+            return (stamp.year, stamp.month, stamp.day, stamp.hour, stamp.minute,
+                    stamp.second - stamp.second % 2)
+    return (1980, 1, 1, 0, 0, 0)
+
+
+def write_archive(path: Path, entries: dict[str, Path]) -> None:
+    """A zip of ``entries`` (name in the archive -> file): sorted by name, each with the
+    :func:`archive_date`, mode 0644 (0755 under binaries/) and deflated, so that equal files
+    give equal bytes."""
+    date = archive_date()
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name in sorted(entries):
+            info = zipfile.ZipInfo(name, date_time=date)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            mode = 0o100755 if name.startswith("binaries/") else 0o100644
+            info.external_attr = mode << 16
+            info.create_system = 3
+            archive.writestr(info, Path(entries[name]).read_bytes())
 
 
 def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False) -> Path:
@@ -167,16 +199,18 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
             raise FmuExportError(f"{name}: CasADi generated {sorted(files)}, expected "
                                  f"{sorted(expected)}")
         root = md.repair((build / "modelDescription.xml").read_text(), model)
+        root.find("ModelExchange").set("providesAdjointDerivatives",
+                                       "true" if adjoint_derivatives else "false")
+        # a token derived from the content (CasADi's is random), no generation date
+        md.set_content_token(root)
         wrap, model_c = build / f"{name}_wrap.c", build / f"{name}.c"
         wrapper_text = patch_wrapper(wrap.read_text(), name, md.variable_table(root),
                                      root.get("instantiationToken"))
         model_text, unoptimised = model_c.read_text(), 0
         if adjoint_derivatives:
             model_text, unoptimised = adjoint_unoptimised(model_text, name)
-            root.find("ModelExchange").set("providesAdjointDerivatives", "true")
         else:
             model_text, wrapper_text = strip_adjoint(model_text, wrapper_text, name)
-            root.find("ModelExchange").set("providesAdjointDerivatives", "false")
         model_c.write_text(model_text)
         wrap.write_text(wrapper_text)
         # the code compiled with optimisation: all but the unoptimised adjoint section
@@ -186,11 +220,11 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build, optimised)
 
         staged = Path(tmp) / f"{name}.fmu"
-        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as archive:
-            archive.write(build / "modelDescription.xml", "modelDescription.xml")
-            for local in (f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml"):
-                archive.write(build / local, f"sources/{local}")
-            archive.write(library, f"binaries/{platform_tuple}/{name}{suffix}")
+        entries = {"modelDescription.xml": build / "modelDescription.xml",
+                   f"binaries/{platform_tuple}/{name}{suffix}": library}
+        for local in (f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml"):
+            entries[f"sources/{local}"] = build / local
+        write_archive(staged, entries)
         _validate(staged)
         fd, partial = tempfile.mkstemp(prefix=f".{name}.", suffix=".fmu.part", dir=out_dir)
         os.close(fd)

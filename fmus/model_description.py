@@ -19,6 +19,7 @@ e) the state nominals (written here as ``nominal`` attributes) are returned by t
 
 from __future__ import annotations
 
+import hashlib
 import math
 import xml.etree.ElementTree as ET
 
@@ -215,6 +216,20 @@ def repair(xml_text: str, model: ComponentModel) -> ET.Element:
     add_log_categories(root)
     add_default_experiment(root, model)
     return root
+
+
+def set_content_token(root: ET.Element) -> str:
+    """Replace CasADi's random instantiationToken by one derived from the content: the SHA-256
+    of the description without token and without generationDateAndTime (optional in FMI 3.0,
+    dropped: a date would make equal models give different files), written as a braced UUID.
+    Call it after the last change to ``root``; returns the token."""
+    root.attrib.pop("generationDateAndTime", None)
+    root.set("instantiationToken", "")
+    digest = hashlib.sha256(to_text(root).encode("utf-8")).hexdigest()
+    token = "{%s-%s-%s-%s-%s}" % (digest[:8], digest[8:12], digest[12:16], digest[16:20],
+                                  digest[20:32])
+    root.set("instantiationToken", token)
+    return token
 
 
 def to_text(root: ET.Element) -> str:

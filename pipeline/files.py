@@ -59,6 +59,41 @@ def write_metrics_json(path: str | Path, rows: list[dict], keys: list[str],
     atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2) + "\n"))
 
 
+#: PNG metadata for every figure: no "Software" (matplotlib's version) entry, so that a
+#: figure's bytes depend on what it shows only.
+PNG_METADATA = {"Software": None}
+
+
+def save_png(fig, path, **kwargs) -> None:
+    """``fig.savefig(path)`` as PNG without version metadata (:data:`PNG_METADATA`)."""
+    fig.savefig(path, format="png", metadata=PNG_METADATA, **kwargs)
+
+
+def timings_path(out_dir: str | Path, stage: str) -> Path:
+    """Where a stage's wall and CPU times go: ``timings/<stage>.json`` beside its results
+    folder (``results/timings/fit.json`` for ``results/fit``). No dvc.yaml stage declares that
+    folder, so timings never change an output's hash."""
+    return Path(out_dir).parent / "timings" / f"{stage}.json"
+
+
+def write_timings(out_dir: str | Path, stage: str, doc: dict) -> Path:
+    """Write ``doc`` (seconds) to :func:`timings_path` atomically; returns the path."""
+    import json
+    path = timings_path(out_dir, stage)
+    atomic_write(path, lambda tmp: Path(tmp).write_text(
+        json.dumps(doc, indent=2, sort_keys=True, default=float) + "\n"))
+    return path
+
+
+def read_timings(out_dir: str | Path, stage: str) -> dict | None:
+    """The stage's timing file (:func:`write_timings`), or None when it is absent or unreadable."""
+    import json
+    try:
+        return json.loads(timings_path(out_dir, stage).read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def read_yaml(path: str | Path, what: str):
     """The YAML document of ``path`` (a ``what``: "cohort file", "patient file", ...).
 

@@ -13,7 +13,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 from lapcam.pipeline.cosim.names import unknown_name
 from lapcam.pipeline.cosim.system_file import document_arguments, system_arguments
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, save_png
 
 
 @runtime_checkable
@@ -74,6 +74,11 @@ class System:
         return cls(**document_arguments(document, source))
 
 
+#: Solver statistics that are wall times: not written by :meth:`CosimResult.to_hdf5` (they
+#: differ from run to run; the stages print them or write them to their timing file).
+TIMING_STATS = ("wall_time_s", "jacobian_time_s")
+
+
 @dataclass
 class CosimResult:
     """Recorded signals on the output grid: ``time_s`` first, then ``signals[name]``."""
@@ -100,20 +105,22 @@ class CosimResult:
 
     def to_hdf5(self, path: str | Path) -> Path:
         """Write ``time_s`` then every signal as 1-D datasets with a ``unit`` attribute
-        (creation order tracked, so time comes first); atomic (temporary file, then rename)."""
+        (creation order tracked, so time comes first) and the solver statistics but the wall
+        times (:data:`TIMING_STATS`) as file attributes; no object timestamps, so equal
+        results give equal bytes; atomic (temporary file, then rename)."""
         import h5py
         path = Path(path)
 
         def write(tmp):
             with h5py.File(tmp, "w", track_order=True) as f:
-                d = f.create_dataset("time_s", data=self.time_s)
+                d = f.create_dataset("time_s", data=self.time_s, track_times=False)
                 d.attrs["unit"] = "s"
                 d.attrs["description"] = "simulation time"
                 for name, values in self.signals.items():
-                    d = f.create_dataset(name, data=values)
+                    d = f.create_dataset(name, data=values, track_times=False)
                     d.attrs["unit"] = self.units.get(name, "")
-                for key, value in self.stats.items():
-                    if isinstance(value, (int, float, str)):
+                for key, value in self.stats.items():   # counts, not times (TIMING_STATS)
+                    if isinstance(value, (int, float, str)) and key not in TIMING_STATS:
                         f.attrs[key] = value
 
         atomic_write(path, write)
@@ -144,7 +151,7 @@ class CosimResult:
         fig.tight_layout()
         path = Path(path)
         try:
-            atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+            atomic_write(path, lambda tmp: save_png(fig, tmp, dpi=110))
         finally:
             plt.close(fig)
         return path

@@ -689,8 +689,9 @@ def _lag1(x: np.ndarray) -> float:
 
 
 def metrics_dict(result: FitResult, n_elements: int) -> dict:
-    """Per-load fit quality of the n_elements chain, AIC/BIC choice and the fit time."""
-    out = {"fit_time_s": result.fit_time_s, "n_elements_reported": n_elements,
+    """Per-load fit quality of the n_elements chain and the AIC/BIC choice (the fit time is not
+    here: it differs from run to run; the stage writes it to its timing file)."""
+    out = {"n_elements_reported": n_elements,
            "confidence_intervals": (
                "Wald intervals from s^2 (J^T J)^-1 of the pooled fit, in log parameters. They "
                "take every reading as independent, but the residual of a test is mostly its "

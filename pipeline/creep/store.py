@@ -47,18 +47,18 @@ class CreepTest:
 def write_store(path: str | Path, tests: list[CreepTest]) -> None:
     """Write ``tests`` to an HDF5 store at ``path`` atomically (see module docstring)."""
     def write(tmp):
-        with h5py.File(tmp, "w") as h5:
+        with h5py.File(tmp, "w", track_order=True) as h5:
             h5.attrs["format"] = FORMAT
             h5.attrs["n_tests"] = len(tests)
-            group = h5.create_group("tests")
+            group = h5.create_group("tests", track_order=True)
             for test in tests:
-                g = group.create_group(test.test_id)
+                g = group.create_group(test.test_id, track_order=True)
                 g.attrs.update(load_N=float(test.load_N), specimen=str(test.specimen),
                                repeat=int(test.repeat), source_file=str(test.source_file),
                                source_first_row=int(test.source_first_row))
-                g.create_dataset("time_s", data=np.asarray(test.time_s, float)).attrs["unit"] = "s"
+                g.create_dataset("time_s", data=np.asarray(test.time_s, float), track_times=False).attrs["unit"] = "s"
                 g.create_dataset("displacement_m",
-                                 data=np.asarray(test.displacement_m, float)).attrs["unit"] = "m"
+                                 data=np.asarray(test.displacement_m, float), track_times=False).attrs["unit"] = "m"
             summary = np.array(
                 [(t.test_id, t.load_N, str(t.specimen), t.repeat, len(t.time_s),
                   float(t.time_s[-1] - t.time_s[0]), float(t.displacement_m[-1]), str(t.source_file))
@@ -67,7 +67,7 @@ def write_store(path: str | Path, tests: list[CreepTest]) -> None:
                        ("specimen", h5py.string_dtype()), ("repeat", "i8"), ("n_samples", "i8"),
                        ("duration_s", "f8"), ("final_displacement_m", "f8"),
                        ("source_file", h5py.string_dtype())])
-            ds = h5.create_dataset("summary", data=summary)
+            ds = h5.create_dataset("summary", data=summary, track_times=False)
             ds.attrs["units"] = "load_N: N, duration_s: s, final_displacement_m: m"
 
     atomic_write(path, write)

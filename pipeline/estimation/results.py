@@ -14,7 +14,7 @@ from lapcam.models.plant import default_plant_tissue
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.insertion import indentation_from_arc_m
 from lapcam.pipeline.estimation.patients import Patient
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, read_timings, save_png
 
 SUMMARY_COLUMNS = [
     "patient", "true_stiffness_scale", "true_time_scale", "true_wall_thickness_mm",
@@ -26,13 +26,19 @@ SUMMARY_COLUMNS = [
     "est_tau2_s", "est_tau3_s", "est_tau4_s", "true_static_compliance_m_per_N",
     "est_static_compliance_m_per_N", "force_offset_N", "indentation_true_mm",
     "indentation_est_mm", "indentation_error_pct", "drag_true_N", "drag_est_N",
-    "drag_error_pct", "window_s", "compute_s", "retune_s", "hold_gap_mm", "default_set_point_N",
+    "drag_error_pct", "window_s", "hold_gap_mm", "default_set_point_N",
     "retuned_set_point_N", "set_point_feasible", "default_phase_margin_deg",
     "default_gain_margin_db", "default_settling_s", "default_reachable", "retuned_phase_margin_deg",
     "retuned_gain_margin_db", "retuned_settling_s", "retuned_reachable", "default_meets_specs",
     "retuned_meets_specs", "default_fails_because", "retuned_fails_because", "retune_note",
     "error"]
 
+
+#: Per-patient wall times: in the rows and the returned frame, not in summary.csv (they differ
+#: from run to run); the stage writes them to its timing file (:func:`timings_doc`).
+TIMING_COLUMNS = ["compute_s", "retune_s"]
+#: The issue's limit on the estimation's compute time [s].
+COMPUTE_LIMIT_S = 0.5
 
 BOOL_COLUMNS = ["set_point_feasible", "default_reachable", "retuned_reachable",
                 "default_meets_specs", "retuned_meets_specs"]
@@ -91,9 +97,10 @@ def summary_row(patient: Patient, result: EstimationResult, checks: dict, verdic
 
 
 def write_summary(rows: list[dict], path) -> pd.DataFrame:
-    """summary.csv (atomic), booleans written as true/false (the issue's format)."""
-    frame = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
-    out = frame.copy()
+    """summary.csv (atomic), booleans written as true/false (the issue's format); returns the
+    table with the :data:`TIMING_COLUMNS` too (they are not written)."""
+    frame = pd.DataFrame(rows, columns=SUMMARY_COLUMNS + TIMING_COLUMNS)
+    out = frame[SUMMARY_COLUMNS].copy()
     for col in BOOL_COLUMNS:
         out[col] = out[col].map(lambda v: "" if not isinstance(v, (bool, np.bool_))
                                 else "true" if v else "false")
@@ -145,8 +152,25 @@ def plot_results(frame: pd.DataFrame, example: EstimationResult, path) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    save_png(fig, path)
     plt.close(fig)
+
+
+def timings_doc(frame: pd.DataFrame, total_s: float) -> dict:
+    """The estimation's timing file: per patient the estimation's compute time and the
+    retune's, the worst of each, the limit and whether it is met, the stage's total."""
+    def worst(column):
+        values = pd.to_numeric(frame.get(column), errors="coerce")
+        return float(values.max()) if values.notna().any() else None
+
+    per_patient = {str(r["patient"]): {c: (None if pd.isna(r.get(c)) else float(r.get(c)))
+                                       for c in TIMING_COLUMNS}
+                   for _, r in frame.iterrows()}
+    compute = worst("compute_s")
+    return {"patients": per_patient, "compute_s_max": compute, "retune_s_max": worst("retune_s"),
+            "compute_s_limit": COMPUTE_LIMIT_S,
+            "compute_within_limit": None if compute is None else compute <= COMPUTE_LIMIT_S,
+            "total_s": total_s}
 
 
 def write_cohort_metrics(frame: pd.DataFrame, path: Path) -> None:
@@ -161,7 +185,7 @@ def write_cohort_metrics(frame: pd.DataFrame, path: Path) -> None:
     doc = {"n_patients": int(len(frame)),
            "indentation_error_pct_max_abs": worst("indentation_error_pct"),
            "drag_error_pct_max_abs": worst("drag_error_pct"),
-           "compute_s_max": worst("compute_s"), "window_s": worst("window_s"),
+           "window_s": worst("window_s"),
            "default_meets_specs": count("default_meets_specs"),
            "retuned_meets_specs": count("retuned_meets_specs")}
     atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2) + "\n"))
@@ -199,13 +223,18 @@ def report_section(folder: str | Path) -> str:
         return pd.to_numeric(frame[name], errors="coerce")
 
     ind, drag = column("indentation_error_pct").abs(), column("drag_error_pct").abs()
-    comp, win = column("compute_s"), column("window_s")
+    win = column("window_s")
+    # compute times are not in the summary (they differ from run to run): the timing file
+    timings = read_timings(folder, "estimation") or {}
+    worst_compute = timings.get("compute_s_max")
+    compute = ("not measured (no timing file beside the results)" if worst_compute is None
+               else f"{worst_compute:.3f} s")
     n = len(frame)
     parts = ["<h2>Online tissue estimation and retuning (Section VI.A)</h2>",
              f"<p>{n} virtual patients. Static indentation at 2 N: worst |error| "
              f"{ind.max():.2f} % (limit 10 %); steady drag at 20 mm/s: worst {drag.max():.2f} % "
              f"(limit 15 %); window {win.max():g} s (limit 3 s); estimation compute worst "
-             f"{comp.max():.3f} s (limit 0.5 s).</p>",
+             f"{compute} (limit {COMPUTE_LIMIT_S:g} s).</p>",
              f"<p><b>Default controller meets the specs on {int(default_ok.sum())} of {n} "
              f"patients; the retuned one on {int(retuned_ok.sum())} of {n}.</b></p>"]
     failing = frame[~default_ok]

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument
-from lapcam.pipeline.files import atomic_write, write_metrics_json
+from lapcam.pipeline.files import atomic_write, save_png, write_metrics_json, write_timings
 from lapcam.pipeline.scenarios.closed_loop import (
     SUMMARY_COLUMNS,
     ClosedLoopConfig,
@@ -53,7 +53,7 @@ def plot_run(runs: dict, scenario: str, config: ClosedLoopConfig, path: Path) ->
         ax.grid(alpha=0.3)
     fig.tight_layout()
     try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+        atomic_write(path, lambda tmp: save_png(fig, tmp))
     finally:
         plt.close(fig)
 
@@ -98,10 +98,13 @@ def _ordered(rows: list[dict]) -> list[dict]:
 
 
 def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
-            workers: int, report=print) -> tuple[list[dict], list[str]]:
+            workers: int, report=print, timings: dict | None = None
+            ) -> tuple[list[dict], list[str]]:
     """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each); the
     summary is rewritten after every finished run, so an interrupted stage keeps what ran.
-    Returns (rows in scenario/mode order, failures as text)."""
+    Returns (rows in scenario/mode order, failures as text); ``timings`` (a dict, if given)
+    receives the wall times, ``{"runs": {"<scenario> <mode>": {...}}, "total_wall_s": ...}``
+    (they go to the stage's timing file, not to its outputs)."""
     import time
     from concurrent.futures import as_completed
 
@@ -114,6 +117,9 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
     def done(path, mode, out):
         rows.append(out["row"])
         r = out["row"]
+        if timings is not None:
+            timings.setdefault("runs", {})[f"{r['scenario']} {mode}"] = {
+                "wall_s": out["wall_s"], "master_wall_s": out["master_wall_s"]}
         report(f"{r['scenario']:<18} {mode:<6} {out['wall_s']:6.1f} s wall (master "
                f"{out['master_wall_s']:.1f} s): F_c {r['min_Fc_N']:.3f}..{r['max_Fc_N']:.3f} N, "
                f"outside band {r['time_outside_band_s']:.2f} s, fall {r['fall']}, overload "
@@ -138,8 +144,10 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
                 except LapcamError as exc:
                     failures.append(f"{path.stem} {mode}: {exc}")
                     report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
-    report(f"closed-loop: {len(rows)} runs on {workers} worker(s) in "
-           f"{time.perf_counter() - start:.1f} s wall")
+    total = time.perf_counter() - start
+    if timings is not None:
+        timings.update(total_wall_s=total, workers=workers)
+    report(f"closed-loop: {len(rows)} runs on {workers} worker(s) in {total:.1f} s wall")
     return _ordered(rows), failures
 
 
@@ -154,7 +162,9 @@ def run_stage(args: argparse.Namespace) -> int:
         unknown = sorted(set(args.only) - {p.stem for p in files})
         if unknown:
             raise DataError(f"no scenario file(s) named {unknown}", file=str(args.scenarios))
-    rows, failures = run_all(files, args.modes, config, args.out, workers)
+    timings: dict = {}
+    rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings)
+    write_timings(args.out, "closed_loop", timings)
     for path in files:
         runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes
                 if (args.out / f"{path.stem}_{m}.h5").is_file()}

@@ -28,7 +28,7 @@ from lapcam.pipeline.control.loop import (
     simulate_rate_limited,
 )
 from lapcam.pipeline.control.operating_points import dc_gain_check, step_check
-from lapcam.pipeline.files import atomic_write, write_metrics_json
+from lapcam.pipeline.files import atomic_write, save_png, write_metrics_json
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ def plot_bode_nyquist(result: dict, config: DesignConfig, bode_path, nyquist_pat
     am.set_title("Loop transfer L = -s C(z) z^-n G(z) at every operating point "
                  "(red: spec limits)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(bode_path, format="png")
+    save_png(fig, bode_path)
     th = np.linspace(0, 2 * math.pi, 200)
     ax.plot(np.cos(th), np.sin(th), color="grey", lw=0.5)
     pm = math.radians(config.phase_margin_spec_deg)
@@ -79,7 +79,7 @@ def plot_bode_nyquist(result: dict, config: DesignConfig, bode_path, nyquist_pat
     ax.set_ylabel("Im L")
     ax.set_title("Nyquist (zoom on -1; red: PM and GM spec limits)", fontsize=9)
     fig2.tight_layout()
-    fig2.savefig(nyquist_path, format="png")
+    save_png(fig2, nyquist_path)
     plt.close(fig)
     plt.close(fig2)
 
@@ -109,7 +109,7 @@ def plot_steps(result: dict, config: DesignConfig, path):
     for a in (af, ad):
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    save_png(fig, path)
     plt.close(fig)
 
 
@@ -127,7 +127,7 @@ def plot_linearisation(check: dict, path):
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    save_png(fig, path)
     plt.close(fig)
 
 

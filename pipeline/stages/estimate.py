@@ -24,6 +24,7 @@ from lapcam.pipeline.estimation.results import (
     _json,
     plot_results,
     summary_row,
+    timings_doc,
     write_cohort_metrics,
     write_summary,
 )
@@ -33,7 +34,7 @@ from lapcam.pipeline.estimation.retune import (
     judge_on_truth,
     truth_checks,
 )
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, write_timings
 
 log = logging.getLogger(__name__)
 
@@ -153,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
             save_patient(p, out / "patients" / f"{p.name}.yaml")
     frame = write_summary(rows, out / "summary.csv")
     write_cohort_metrics(frame, out / "metrics.json")
+    timing_file = write_timings(out, "estimation", timings_doc(frame, time.perf_counter() - started))
     if not results:
         raise FitError(f"every patient failed ({', '.join(failed)}); see summary.csv")
     for r in results:
@@ -163,9 +165,9 @@ def run(args: argparse.Namespace) -> int:
         if len(results) > 1 else results[0]
     atomic_write(out / "estimation.png", lambda tmp: plot_results(frame, example, tmp))
     log.info("%d patients in %.1f s; |indentation error| max %.1f %%, |drag error| max %.1f %%, "
-             "compute max %.3f s; default meets the specs on %d, retuned on %d",
+             "compute max %.3f s (limit 0.5 s; %s); default meets the specs on %d, retuned on %d",
              len(rows), time.perf_counter() - started, frame["indentation_error_pct"].abs().max(),
-             frame["drag_error_pct"].abs().max(), frame["compute_s"].max(),
+             frame["drag_error_pct"].abs().max(), frame["compute_s"].max(), timing_file,
              int(frame["default_meets_specs"].sum()), int(frame["retuned_meets_specs"].sum()))
     if failed:
         log.error("%d patient(s) failed: %s", len(failed), ", ".join(failed))

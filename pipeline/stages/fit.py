@@ -17,7 +17,7 @@ from lapcam.pipeline.creep.fit import (
     metrics_dict,
     parameters_frame,
 )
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, save_png, write_timings
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ def plot_creep_fit(result: FitResult, n_elements: int, path):
     fig.suptitle(f"Creep tests (line: mean, band: range over tests) and fitted {n_elements}-element "
                  "Voigt chains, Eq. (1)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    save_png(fig, path)
     plt.close(fig)
 
 
@@ -84,7 +84,7 @@ def plot_residuals(result: FitResult, n_elements: int, path):
     axes[0, 0].set_title(f"Residuals of the {n_elements}-element fits: mean of the tests minus "
                          "fitted Eq. (1) (red: running mean)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    save_png(fig, path)
     plt.close(fig)
 
 
@@ -122,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
         fit = lf.fits[n]
         for note in fit.notes:
             log.info("load %g N, %d elements: %s", load, n, note)
-    log.info("fitted %d loads in %.2f s; wrote %s", len(result.loads), result.fit_time_s, args.out)
+    timings = write_timings(args.out, "fit", {"fit_time_s": result.fit_time_s})
+    log.info("fitted %d loads in %.2f s (%s); wrote %s", len(result.loads), result.fit_time_s,
+             timings, args.out)
     return 0
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import csv
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from lapcam.models.errors import DataError, ParameterError
 from lapcam.models.rig import build_rig, quasi_static_creep, static_depth_m
 from lapcam.models.tissue import TissueParams
 from lapcam.pipeline.config import add_params_argument
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, save_png
 from lapcam.pipeline.scenarios.interaction import (
     RECORDED,
     SUMMARY_COLUMNS,
@@ -57,9 +58,9 @@ def write_timeseries(path: Path, results: list[tuple[Run, dict]], backend: str) 
                                eta_reading=run.eta_reading,
                                E_N_per_m=np.array(run.chain.stiffness_N_per_m),
                                eta_Ns_per_m=np.array(run.chain.viscosity_Ns_per_m))
-                g.create_dataset("time_s", data=series["time_s"]).attrs["unit"] = "s"
+                g.create_dataset("time_s", data=series["time_s"], track_times=False).attrs["unit"] = "s"
                 for name, unit in RECORDED.items():
-                    g.create_dataset(name, data=series[name]).attrs["unit"] = unit
+                    g.create_dataset(name, data=series[name], track_times=False).attrs["unit"] = unit
     atomic_write(path, write)
     return path
 
@@ -100,7 +101,7 @@ def plot_experiment(path: Path, runs_results: list[tuple[Run, dict]]) -> Path:
     ax.legend(fontsize=7)
     fig.tight_layout()
     try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+        atomic_write(path, lambda tmp: save_png(fig, tmp, dpi=110))
     finally:
         plt.close(fig)
     return path
@@ -121,7 +122,7 @@ def ensure_rig_fmu(fmus_dir: Path, out_dir: Path) -> Path:
                         file=tissue)
     link = local / "Tissue.fmu"
     link.unlink(missing_ok=True)
-    link.symlink_to(tissue.resolve())
+    link.symlink_to(os.path.relpath(tissue.resolve(), local.resolve()))  # relative: no host path
     return local
 
 

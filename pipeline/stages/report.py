@@ -130,7 +130,7 @@ def png_file(path: Path, caption: str, width: str = "100%") -> str:
 
 def figure_png(fig) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")
+    fig.savefig(buf, format="png", metadata={"Software": None})   # no version metadata
     return buf.getvalue()
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 from lapcam.models.errors import DataError
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, save_png
 from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
 from lapcam.pipeline.sweep.cohort import Cohort
 from lapcam.pipeline.sweep.config import FIGURE, RUNS_TABLE, SweepConfig
@@ -89,7 +89,7 @@ def plot_outcomes(rows: list[dict], closed_loop: ClosedLoopConfig, path: Path) -
                  f"overload", fontsize=9)
     fig.tight_layout()
     try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+        atomic_write(path, lambda tmp: save_png(fig, tmp))
     finally:
         plt.close(fig)
 

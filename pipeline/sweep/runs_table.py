@@ -70,12 +70,12 @@ def write_runs_table(path: str | Path, rows: list[dict], *, n_planned: int,
         return "text"
 
     def write(tmp):
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", track_order=True) as f:
             f.attrs["n_rows"], f.attrs["n_planned"] = len(frame), int(n_planned)
             f.attrs["complete"] = bool(complete)
             f.attrs["description"] = ("lapcam sweep: one row per finished run (runs.csv in "
                                       "HDF5); SI units, see each column's 'unit'")
-            g = f.create_group("runs")
+            g = f.create_group("runs", track_order=True)
             g.attrs["columns"] = [str(c) for c in frame.columns]   # HDF5 lists names sorted
             for c in frame.columns:
                 values = list(frame[c])
@@ -83,13 +83,13 @@ def write_runs_table(path: str | Path, rows: list[dict], *, n_planned: int,
                 if kind == "text":
                     data = np.array(["" if v is None or (isinstance(v, float) and math.isnan(v))
                                      else str(v) for v in values], dtype=object)
-                    ds = g.create_dataset(c, data=data, dtype=h5py.string_dtype())
+                    ds = g.create_dataset(c, data=data, dtype=h5py.string_dtype(), track_times=False)
                 elif kind == "int":
-                    ds = g.create_dataset(c, data=np.array(values, dtype=np.int64))
+                    ds = g.create_dataset(c, data=np.array(values, dtype=np.int64), track_times=False)
                 else:
                     data = np.array([math.nan if v is None else float(v) for v in values],
                                     dtype=np.float64)
-                    ds = g.create_dataset(c, data=data)
+                    ds = g.create_dataset(c, data=data, track_times=False)
                 ds.attrs["unit"], ds.attrs["kind"] = _column_unit(c), kind
     atomic_write(Path(path), write)
 

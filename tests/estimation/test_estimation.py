@@ -173,7 +173,11 @@ def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
     text = (out / "summary.csv").read_text()
     frame = pd.read_csv(out / "summary.csv")
     row = frame.iloc[0]
-    for col in ("indentation_error_pct", "drag_error_pct", "window_s", "compute_s",
+    assert "compute_s" not in frame.columns and "retune_s" not in frame.columns
+    timings = json.loads((tmp_path / "timings" / "estimation.json").read_text())
+    assert timings["patients"]["thick"]["compute_s"] == timings["compute_s_max"] > 0
+    assert timings["compute_s_limit"] == 0.5
+    for col in ("indentation_error_pct", "drag_error_pct", "window_s",
                 "default_meets_specs", "retuned_meets_specs", "true_stiffness_scale",
                 "est_stiffness_scale", "true_wall_thickness_mm", "est_wall_thickness_mm"):
         assert col in frame.columns
@@ -206,13 +210,19 @@ def test_configuration_errors(tmp_path):
 def test_report_section_names_the_patients_the_default_fails_on(tmp_path):
     """The tuning report must show on which patients the default controller fails."""
     from lapcam.pipeline.estimation.results import report_section
-    (tmp_path / "summary.csv").write_text(
+    folder = tmp_path / "estimation"
+    folder.mkdir()
+    (folder / "summary.csv").write_text(
         "patient,true_wall_thickness_mm,indentation_error_pct,drag_error_pct,window_s,compute_s,"
         "default_meets_specs,retuned_meets_specs,default_fails_because,retune_note\n"
         "p_thin,20.0,1.0,-2.0,3.0,0.02,true,true,,\n"
         "p_thick,44.0,-3.5,8.0,3.0,0.03,false,true,unreachable,set point lowered to 0.6 N\n")
-    page = report_section(tmp_path)
+    page = report_section(folder)
     assert "on 1 of 2" in page and "the retuned one on 2 of 2" in page
     failing = page[page.index("default controller fails"):]
     assert "p_thick" in failing and "unreachable" in failing and "p_thin" not in failing
     assert "worst |error| 3.50 %" in page and "worst 8.00 %" in page
+    assert "compute worst not measured" in page      # no timing file beside the folder
+    (tmp_path / "timings").mkdir()
+    (tmp_path / "timings" / "estimation.json").write_text('{"compute_s_max": 0.031}')
+    assert "compute worst 0.031 s (limit 0.5 s)" in report_section(folder)

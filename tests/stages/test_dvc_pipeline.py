@@ -12,7 +12,9 @@ stages' sizes through params.yaml (fewer runs, not other physics) and runs DVC f
 3. a new raw data file: ``dvc status`` names ingest only (not the bundled-data stage); the rerun
    runs ingest and every stage downstream of it;
 4. a malformed raw file: ``dvc repro`` stops at ingest with ingest's error and every output
-   stays byte-identical.
+   stays byte-identical;
+5. a second full run from nothing in another folder gives the same bytes in every output and
+   the same output hashes in dvc.lock (the first run is that of 1.).
 
 "Downstream" is computed here from dvc.yaml's deps and outs, independently of DVC.
 """
@@ -174,13 +176,15 @@ def _digest(repo: Path) -> dict[str, str]:
     return files
 
 
-@pytest.fixture(scope="module")
-def repo(tmp_path_factory):
-    if not DVC.exists():
-        pytest.skip(f"dvc not installed in {BIN} (make venv installs it)")
-    if shutil.which("git") is None:
-        pytest.skip("git is not installed")
-    dest = tmp_path_factory.mktemp("pipeline") / "lapcam"
+def _lock_outs(repo: Path) -> dict[str, str]:
+    """dvc.lock's hash of every stage output: ``{"stage: path": md5}``."""
+    lock = yaml.safe_load((repo / "dvc.lock").read_text())
+    return {f"{name}: {out['path']}": out.get("md5") or out.get("hash")
+            for name, stage in lock["stages"].items() for out in stage.get("outs", [])}
+
+
+def _copy_repo(dest: Path) -> Path:
+    """A git repository at ``dest`` with this worktree's files (no dvc.lock), sizes shrunk."""
     files = _run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], ROOT).stdout
     for rel in files.split():
         src = ROOT / rel
@@ -198,10 +202,27 @@ def repo(tmp_path_factory):
     return dest
 
 
-@pytest.mark.slow
-def test_pipeline_reruns_only_what_changed(repo):
-    everything = set(PIPELINE["stages"])
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory):
+    if not DVC.exists():
+        pytest.skip(f"dvc not installed in {BIN} (make venv installs it)")
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    return _copy_repo(tmp_path_factory.mktemp("pipeline") / "lapcam")
+
+
+@pytest.fixture(scope="module")
+def first_run(repo):
+    """The full ``dvc repro`` of ``repo`` from nothing: (its output, the SHA-256 of every file
+    under every stage output, dvc.lock's output hashes), taken before any test edits ``repo``."""
     full = _run([DVC, "repro"], repo)
+    return full, _digest(repo), _lock_outs(repo)
+
+
+@pytest.mark.slow
+def test_pipeline_reruns_only_what_changed(repo, first_run):
+    everything = set(PIPELINE["stages"])
+    full = first_run[0]
     assert _ran(full.stdout) == everything, full.stdout[-3000:]
     again = _run([DVC, "repro"], repo)
     assert _ran(again.stdout) == set() and "up to date" in again.stdout, again.stdout
@@ -251,6 +272,23 @@ def test_pipeline_reruns_only_what_changed(repo):
     assert "lapcam ingest: error: data/raw/creep/bad.csv, row 1, column 'displacment_mm'" in text, text
     assert _ran(failed.stdout) == {"ingest"}
     assert _digest(repo) == before
+
+
+@pytest.mark.slow
+def test_pipeline_outputs_are_reproducible(first_run, tmp_path_factory):
+    """Two runs from nothing in two folders give the same bytes: every file under every
+    stage output and every output hash in dvc.lock (no times, dates, host paths or random
+    tokens in a tracked output; timings go to results/timings/, which no stage declares)."""
+    _, digest_one, lock_one = first_run
+    second = _copy_repo(tmp_path_factory.mktemp("pipeline_again") / "lapcam")
+    _run([DVC, "repro"], second)
+    digest_two, lock_two = _digest(second), _lock_outs(second)
+    differ = sorted(f for f in set(digest_one) | set(digest_two)
+                    if digest_one.get(f) != digest_two.get(f))
+    assert not differ, "outputs that differ between two runs from nothing: " + ", ".join(differ)
+    differ = sorted(k for k in set(lock_one) | set(lock_two) if lock_one.get(k) != lock_two.get(k))
+    assert not differ, "dvc.lock output hashes that differ: " + ", ".join(differ)
+    assert (second / "results" / "timings" / "fit.json").is_file()
 
 
 def test_metrics_json_is_what_dvc_reads(tmp_path):
