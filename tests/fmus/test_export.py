@@ -411,6 +411,33 @@ def test_archive_layout(exported):
             f"binaries/{platform_tuple}/CreepSpecimen{suffix}"} <= names
 
 
+def test_archive_is_a_function_of_its_content(tmp_path, monkeypatch):
+    """Two exports of one model give the same bytes: entries sorted, dated 1980-01-01 (or
+    SOURCE_DATE_EPOCH), no generationDateAndTime, an instantiationToken that is the hash of
+    the description without it (and the one the wrapper checks)."""
+    import hashlib
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    model = build_creep_specimen(TABLE1[NOMINAL_LOAD_N])
+    one = ex.export_fmu(model, tmp_path / "one").read_bytes()
+    two = ex.export_fmu(model, tmp_path / "two").read_bytes()
+    assert hashlib.sha256(one).hexdigest() == hashlib.sha256(two).hexdigest()
+    with zipfile.ZipFile(tmp_path / "one" / f"{model.name}.fmu") as archive:
+        infos = archive.infolist()
+        text = archive.read("modelDescription.xml").decode()
+        wrapper = archive.read(f"sources/{model.name}_wrap.c").decode()
+    assert [i.filename for i in infos] == sorted(i.filename for i in infos)
+    assert {i.date_time for i in infos} == {(1980, 1, 1, 0, 0, 0)}
+    root = ET.fromstring(text)
+    assert "generationDateAndTime" not in root.attrib
+    token = root.get("instantiationToken")
+    assert f'"{token}"' in wrapper
+    root.set("instantiationToken", "")
+    digest = hashlib.sha256(md.to_text(root).encode()).hexdigest()
+    assert token.strip("{}").replace("-", "") == digest[:32]
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")       # 2023-11-14 22:13:20 UTC
+    assert ex.archive_date() == (2023, 11, 14, 22, 13, 20)
+
+
 def test_stage_uses_fitted_parameters(tmp_path, monkeypatch, capsys):
     """`lapcam export-fmus --parameters parameters.csv`: the chain at nominal_load_N of the file."""
     rows = []
