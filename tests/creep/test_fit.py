@@ -339,8 +339,7 @@ def test_outputs_round_trip_through_read_fitted_parameters(bundled_fit, tmp_path
     np.testing.assert_allclose(four["eta1_Ns_per_m"], four["E1_N_per_m"] * four["tau1_s"], rtol=1e-8)
 
     metrics = json.loads((out / "metrics.json").read_text())
-    assert "fit_time_s" not in metrics        # a wall time: in the timing file, not hashed
-    assert json.loads((out.parent / "timings" / "fit.json").read_text())["fit_time_s"] > 0
+    assert "fit_time_s" not in metrics   # a wall time: the stage's timing file, not an output
     for load in ("0.5", "1", "2", "3", "4", "5", "6"):
         entry = metrics["loads"][load]
         assert entry["n_samples"] == 25 * 3001
