@@ -1,7 +1,7 @@
 """Benchmark of the `fe` stage (a script, not a test).
 
 Runs ``lapcam fe`` into a temporary folder (all run groups unless --only says otherwise) and
-prints the wall time of every run (runs.csv), the slowest Fig. 4 run against the 60 s budget
+prints the wall time of every run (its timing file, results/timings/fe.json in the pipeline), the slowest Fig. 4 run against the 60 s budget
 and the stage's total against the 8 min budget.
 
 Usage: .venv/bin/python benchmarks/bench_fe.py [--only GROUP ...] [--parameters FILE]
@@ -17,13 +17,15 @@ import time
 from pathlib import Path
 
 from lapcam.pipeline.cli import main
+from lapcam.pipeline.files import read_timings
 
 FIG4 = ("linear_speed", "linear_speed_tau_s", "normal_force", "normal_force_tau_s")
 
 
 def bench(only=None, parameters=None, params=Path("params.yaml")) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_fe_") as tmp:
-        argv = ["fe", "--out", tmp, "--params", str(params)]
+        out = Path(tmp) / "fe"           # its timing file lands in tmp/timings/fe.json
+        argv = ["fe", "--out", str(out), "--params", str(params)]
         if only:
             argv += ["--only", *only]
         if parameters:
@@ -33,13 +35,14 @@ def bench(only=None, parameters=None, params=Path("params.yaml")) -> int:
         total = time.perf_counter() - t0
         if status:
             return status
-        with open(Path(tmp) / "runs.csv", newline="") as fh:
+        with open(out / "runs.csv", newline="") as fh:
             rows = list(csv.DictReader(fh))
+        walls = read_timings(out, "fe")["runs_s"]
     print(f"{'experiment':24s} {'run':44s} {'steps':>6s} {'wall [s]':>9s}")
     for r in rows:
         print(f"{r['experiment']:24s} {r['run']:44s} {r['steps']:>6s} "
-              f"{float(r['wall_s']):9.2f}")
-    fig4 = [float(r["wall_s"]) for r in rows if r["experiment"] in FIG4]
+              f"{walls[r['experiment'] + '/' + r['run']]:9.2f}")
+    fig4 = [walls[r["experiment"] + "/" + r["run"]] for r in rows if r["experiment"] in FIG4]
     if fig4:
         print(f"slowest Fig. 4 run: {max(fig4):.1f} s (budget 60 s); {len(fig4)} runs, "
               f"{sum(fig4):.1f} s together")

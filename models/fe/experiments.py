@@ -27,7 +27,7 @@ SUMMARY_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "omega_rad_p
 
 
 RUN_COLUMNS = ("experiment", "run", "eta_reading", "settle_time_s", "settled",
-               "drift_horizontal_force", "max_penetration_over_depth", "steps", "wall_s")
+               "drift_horizontal_force", "max_penetration_over_depth", "steps")
 
 
 VERIFICATION_COLUMNS = ("check", "quantity", "fe", "reference", "relative_error")

@@ -53,7 +53,7 @@ from lapcam.models.fe.experiments import (
     summary_row,
     verification_group,
 )
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, read_timings, save_png, write_timings
 
 log = logging.getLogger(__name__)
 
@@ -151,8 +151,7 @@ def _unit(name: str) -> str:
 def _savefig(fig, path: Path) -> None:
     import matplotlib.pyplot as plt
     try:
-        atomic_write(path, lambda tmp: fig.savefig(
-            tmp, dpi=110, format="png", metadata={"Software": None}))
+        atomic_write(path, lambda tmp: save_png(fig, tmp, dpi=110))
     finally:
         plt.close(fig)
 
@@ -255,7 +254,8 @@ def run(args: argparse.Namespace) -> int:
         s, c, series = creep_group(config, chains)
         summary_new += s
         checks_new += c
-        h5_items += [(e, lab, ser, attrs) for e, lab, ser, attrs in series]
+        h5_items += [(e, lab, ser, {k: v for k, v in attrs.items() if k != "wall_s"})
+                     for e, lab, ser, attrs in series]           # times: the timing file
         runs_new += [{"experiment": e, "run": lab, "eta_reading": attrs["eta_reading"],
                       "steps": len(ser["time_s"]) - 1, "wall_s": attrs["wall_s"]}
                      for e, lab, ser, attrs in series]
@@ -290,6 +290,12 @@ def run(args: argparse.Namespace) -> int:
                     args.interaction)
     comparison, choice_rows, _ = comparison_rows(summary, config, chains, rig)
     calibration = calibration_rows(comparison, config, chains) if comparison else []
+    # wall times go to the timing file (results/timings/fe.json), not into a tracked output
+    walls = (read_timings(out, "fe") or {}).get("runs_s", {})
+    for r in runs_new:
+        walls[f"{r['experiment']}/{r['run']}"] = float(r.pop("wall_s"))
+    for r in runs_rows:
+        r.pop("wall_s", None)
     write_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
     write_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
     write_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
@@ -312,6 +318,8 @@ def run(args: argparse.Namespace) -> int:
     plot_fig4(out / "thickness.png", h5, ("thickness",), [],
               "Wall thickness: 2 N at 50 mm/s", lambda a: f"H = {1e3 * a['thickness_m']:g} mm")
     plot_creep(out / "creep.png", h5)
+    write_timings(out, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
+                              "stage_s": time.perf_counter() - started})
     print(f"lapcam fe: groups {', '.join(groups)}: {len(runs)} capsule runs; kernels "
           f"{kernels.build_s:.1f} s; wrote {out / 'summary.csv'}, verification.csv, "
           f"comparison.csv, timeseries.h5 and figures in {time.perf_counter() - started:.1f} s")

@@ -433,8 +433,8 @@ def section_fit(inputs: ReportInputs) -> str:
     if (folder / "residuals.png").is_file():
         figs.append(png_file(folder / "residuals.png", "Residuals of the fits"))
     return ("<h2 id=\"fit\">Tissue fit (creep tests, Eq. 1)</h2>"
-            f"<p>Fit time {fmt(metrics.get('fit_time_s'), 3)} s; the table shows the "
-            f"{n_rep}-element fits. {esc(metrics.get('confidence_intervals', ''))}</p>"
+            f"<p>The table shows the {n_rep}-element fits (the fit's time is in "
+            f"results/timings/fit.json, outside the tracked outputs). {esc(metrics.get('confidence_intervals', ''))}</p>"
             + table(pd.DataFrame(m_rows)) + f"<h3>Parameters ({n_rep} elements, SI)</h3>"
             + table(sel[[c for c in cols if c in sel.columns]])
             + '<div class="grid2">' + "".join(figs) + "</div>")
