@@ -29,7 +29,6 @@ import time
 
 import casadi as ca
 import numpy as np
-
 from lapcam.models.plant import build_plant
 from lapcam.pipeline.cosim import Master, ProportionalForceController, System
 

@@ -52,7 +52,6 @@ import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain
 

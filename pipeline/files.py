@@ -7,6 +7,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import yaml
 from lapcam.models.errors import DataError
 
@@ -106,3 +107,27 @@ def read_yaml(path: str | Path, what: str):
         return yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise DataError(f"not valid YAML: {exc}".replace("\n", " "), file=str(path)) from None
+
+
+def _csv_cell(value):
+    """A CSV cell with a fixed format: floats with 9 significant digits, booleans as True/False."""
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (float, np.floating)):
+        return f"{float(value):.9g}"
+    return value
+
+
+def write_csv_rows(path: str | Path, rows: list[dict], columns) -> Path:
+    """``rows`` (mappings) as a CSV file with the header ``columns`` (a missing key: an empty
+    cell), through :func:`atomic_write`; returns the path."""
+    import csv
+
+    def write(tmp):
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(columns))
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: _csv_cell(row.get(k, "")) for k in columns})
+    atomic_write(path, write)
+    return Path(path)

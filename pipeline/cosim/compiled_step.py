@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from lapcam.pipeline.cosim import radau as cs
 from lapcam.pipeline.cosim.errors import CosimError
 from lapcam.pipeline.cosim.evaluation import Evaluator

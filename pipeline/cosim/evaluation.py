@@ -15,7 +15,6 @@ from __future__ import annotations
 from ctypes import byref, c_bool
 
 import numpy as np
-
 from lapcam.pipeline.cosim.errors import CosimError
 from lapcam.pipeline.cosim.fmu import ptr
 from lapcam.pipeline.cosim.graph import SignalGraph

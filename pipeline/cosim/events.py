@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from lapcam.pipeline.cosim.errors import CosimError
 from lapcam.pipeline.cosim.evaluation import Evaluator
 from lapcam.pipeline.cosim.graph import SignalGraph

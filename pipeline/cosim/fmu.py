@@ -13,7 +13,6 @@ from ctypes import POINTER, c_double, c_uint32
 from pathlib import Path
 
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 from lapcam.pipeline.cosim.errors import CosimError
 

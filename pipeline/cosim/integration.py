@@ -9,8 +9,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.integrate import BDF
-
 from lapcam.pipeline.cosim.compiled_step import CompiledStep
 from lapcam.pipeline.cosim.errors import CosimError
 from lapcam.pipeline.cosim.evaluation import Evaluator
@@ -18,6 +16,7 @@ from lapcam.pipeline.cosim.jacobian import JacobianAssembler
 from lapcam.pipeline.cosim.linalg import BorderedBanded
 from lapcam.pipeline.cosim.radau import Radau5
 from lapcam.pipeline.cosim.recording import Recorder
+from scipy.integrate import BDF
 
 #: The Radau solver's tolerances are this factor times the run's rtol and atol (see
 #: RadauIntegration).

@@ -16,7 +16,6 @@ from ctypes import c_double, c_uint32
 
 import numpy as np
 import scipy.sparse as sp
-
 from lapcam.models.errors import ParameterError
 from lapcam.pipeline.cosim.evaluation import Evaluator
 from lapcam.pipeline.cosim.fmu import DBL, FmuInstance, ptr, vr_array

@@ -17,12 +17,11 @@ import math
 
 import numpy as np
 import scipy.sparse as sp
+from lapcam.pipeline.cosim.native import NativeBand, library
 from scipy.linalg import lu_factor, lu_solve
 from scipy.linalg.lapack import dgbtrf, dgbtrs, zgbtrf, zgbtrs
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.sparse.linalg import splu
-
-from lapcam.pipeline.cosim.native import NativeBand, library
 
 
 class _SuperLU:

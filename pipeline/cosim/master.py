@@ -14,7 +14,6 @@ import time as _time
 from pathlib import Path
 
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 from lapcam.pipeline.cosim.evaluation import Evaluator
 from lapcam.pipeline.cosim.events import BlockSchedule

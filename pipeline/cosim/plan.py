@@ -10,7 +10,6 @@ extra read operations (:meth:`Plan.require`), made at events and output points o
 from __future__ import annotations
 
 import numpy as np
-
 from lapcam.models.errors import ParameterError
 from lapcam.pipeline.cosim.fmu import ptr, vr_array
 from lapcam.pipeline.cosim.graph import SignalGraph

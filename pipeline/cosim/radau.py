@@ -38,7 +38,6 @@ import math
 from typing import Callable
 
 import numpy as np
-
 from lapcam.pipeline.cosim.errors import CosimError
 
 # ---- Radau IIA coefficients (as in scipy.integrate._ivp.radau, Hairer & Wanner IV.8) ----------

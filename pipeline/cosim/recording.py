@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from lapcam.pipeline.cosim.evaluation import Evaluator
 
 

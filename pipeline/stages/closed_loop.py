@@ -11,7 +11,12 @@ import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument
-from lapcam.pipeline.files import atomic_write, save_png, write_metrics_json, write_timings
+from lapcam.pipeline.files import (
+    atomic_write,
+    save_png,
+    write_metrics_json,
+    write_timings,
+)
 from lapcam.pipeline.scenarios.closed_loop import (
     SUMMARY_COLUMNS,
     ClosedLoopConfig,

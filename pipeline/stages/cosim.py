@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lapcam.pipeline.cosim import System, run as run_system
+from lapcam.pipeline.cosim import System
+from lapcam.pipeline.cosim import run as run_system
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -53,7 +53,13 @@ from lapcam.models.fe.experiments import (
     summary_row,
     verification_group,
 )
-from lapcam.pipeline.files import atomic_write, read_timings, save_png, write_timings
+from lapcam.pipeline.files import (
+    atomic_write,
+    read_timings,
+    save_png,
+    write_csv_rows,
+    write_timings,
+)
 
 log = logging.getLogger(__name__)
 
@@ -86,29 +92,11 @@ def parse_groups(only) -> tuple[str, ...]:
     return tuple(g for g in GROUPS if g in only)
 
 
-def _fmt(v):
-    if isinstance(v, (bool, np.bool_)):
-        return str(bool(v))
-    if isinstance(v, (float, np.floating)):
-        return f"{float(v):.9g}"
-    return v
-
-
 def read_rows(path: Path) -> list[dict]:
     if not path.exists():
         return []
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
-
-
-def write_rows(path: Path, rows: list[dict], columns) -> None:
-    def write(tmp):
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(columns))
-            w.writeheader()
-            for row in rows:
-                w.writerow({k: _fmt(row.get(k, "")) for k in columns})
-    atomic_write(path, write)
 
 
 def merge(old: list[dict], new: list[dict], group_of, groups) -> list[dict]:
@@ -296,14 +284,14 @@ def run(args: argparse.Namespace) -> int:
         walls[f"{r['experiment']}/{r['run']}"] = float(r.pop("wall_s"))
     for r in runs_rows:
         r.pop("wall_s", None)
-    write_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
-    write_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
-    write_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
-    write_rows(out / "comparison.csv", comparison, COMPARISON_COLUMNS)
+    write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
+    write_csv_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
+    write_csv_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
+    write_csv_rows(out / "comparison.csv", comparison, COMPARISON_COLUMNS)
     if calibration:
-        write_rows(out / "calibration.csv", calibration, tuple(calibration[0]))
+        write_csv_rows(out / "calibration.csv", calibration, tuple(calibration[0]))
     if choice_rows:
-        write_rows(out / "closed_form_choices.csv", choice_rows, tuple(choice_rows[0]))
+        write_csv_rows(out / "closed_form_choices.csv", choice_rows, tuple(choice_rows[0]))
     replaced = {e for e, group in EXPERIMENT_GROUP.items() if group in groups}
     if "creep" in groups:
         replaced.add("creep_tau_s")

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import logging
 import os
 import time
@@ -15,7 +14,7 @@ from lapcam.models.errors import DataError, ParameterError
 from lapcam.models.rig import build_rig, quasi_static_creep, static_depth_m
 from lapcam.models.tissue import TissueParams
 from lapcam.pipeline.config import add_params_argument
-from lapcam.pipeline.files import atomic_write, save_png
+from lapcam.pipeline.files import atomic_write, save_png, write_csv_rows
 from lapcam.pipeline.scenarios.interaction import (
     RECORDED,
     SUMMARY_COLUMNS,
@@ -29,18 +28,6 @@ from lapcam.pipeline.scenarios.interaction import (
 )
 
 log = logging.getLogger(__name__)
-
-
-def write_csv(path: Path, rows: list[dict], columns) -> Path:
-    def write(tmp):
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(columns))
-            writer.writeheader()
-            for row in rows:
-                writer.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v)
-                                 for k, v in row.items()})
-    atomic_write(path, write)
-    return path
 
 
 def write_timeseries(path: Path, results: list[tuple[Run, dict]], backend: str) -> Path:
@@ -167,8 +154,8 @@ def run(args: argparse.Namespace) -> int:
         results.append((run_, series))
         summary.append(row)
         checks += check_rows(run_, row, series)
-    write_csv(out / "summary.csv", summary, SUMMARY_COLUMNS)
-    write_csv(out / "steady_check.csv", checks,
+    write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
+    write_csv_rows(out / "steady_check.csv", checks,
               ("experiment", "run", "quantity", "simulated", "reference", "relative_deviation",
                "relative_drift_last_10pct"))
     write_timeseries(out / "timeseries.h5", results, args.backend)
