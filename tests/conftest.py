@@ -33,6 +33,33 @@ def tissue_fmu() -> Path:
 
 
 @pytest.fixture(scope="session")
+def pipeline_chain():
+    """The tissue chain the pipeline's FMUs were exported with: the fit's parameters.csv at
+    ``export_fmus.nominal_load_N`` of params.yaml (as the stage export-fmus builds it)."""
+    from lapcam.fmus.export import ExportFmusConfig, tissue_chain
+    from lapcam.pipeline.config import load_section
+    parameters = _built(ROOT / "results" / "fit" / "parameters.csv")
+    config = load_section(ROOT / "params.yaml", "export_fmus", ExportFmusConfig)
+    return tissue_chain(parameters, config.nominal_load_N)
+
+
+@pytest.fixture(scope="session")
+def pipeline_models(pipeline_chain):
+    """{FMU name: native CasADi model} of every pipeline FMU, built as the stage builds them
+    (fmus/export.py build_components: the chain put in, PARAMETER_OVERRIDES applied)."""
+    from lapcam.fmus.export import build_components
+    return build_components(pipeline_chain)
+
+
+@pytest.fixture(scope="session")
+def pipeline_fmus():
+    """{FMU name: path} of the pipeline's FMUs (``fmus/<name>.fmu``; the ones in
+    fmus/export.py ADJOINT_FMUS with adjoint derivatives)."""
+    from lapcam.fmus.export import COMPONENTS
+    return {name: _built(ROOT / "fmus" / f"{name}.fmu") for name, _builder in COMPONENTS}
+
+
+@pytest.fixture(scope="session")
 def wall_step_scenario():
     """Writes a closed-loop scenario file: Plant.fmu with the FlexiForce block and the force
     control loop, the wall thickening by 10 mm at ``step_time_s``; ``controller`` is the YAML

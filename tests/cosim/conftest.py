@@ -1,10 +1,16 @@
-"""Shared FMUs and scenarios of the co-simulation tests: every FMU is exported once per pytest
-run (fixtures of the widest scope) into a temporary folder."""
+"""Shared FMUs and scenarios of the co-simulation tests: the pipeline's Plant, PlantTissue,
+Capsule and Magnet FMUs (tests/conftest.py ``pipeline_fmus``, built by `make test-inputs`)
+with the native models of the same chain (``pipeline_models``); only the tiny test models are
+exported here, once per pytest run."""
 
+import zipfile
+from pathlib import Path
 from types import SimpleNamespace
 
+import fmpy
 import pytest
 
+from lapcam.fmus.export import ADJOINT_FMUS
 from lapcam.models.magnet import MagnetParams
 from lapcam.pipeline.cosim import System, state_starts
 
@@ -45,45 +51,55 @@ def scenario():
 
 
 @pytest.fixture(scope="session")
-def plant_model():
-    from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
-    return build_plant(PlantParams(tissue=default_plant_tissue()))
+def plant_model(pipeline_models):
+    """The composed Plant model the pipeline's Plant.fmu was exported from (fitted chain)."""
+    return pipeline_models["Plant"]
 
 
 @pytest.fixture(scope="session")
-def component_fmus(tmp_path_factory):
-    """Capsule and Magnet FMUs (forward directional derivatives only)."""
-    from lapcam.fmus.export import export_fmu
-    from lapcam.models.capsule import build_capsule
-    from lapcam.models.magnet import build_magnet
-    out = tmp_path_factory.mktemp("fmus_components")
-    return {"Capsule": export_fmu(build_capsule(), out), "Magnet": export_fmu(build_magnet(), out)}
+def component_fmus(pipeline_fmus):
+    """The pipeline's Capsule and Magnet FMUs (forward directional derivatives only)."""
+    return {name: pipeline_fmus[name] for name in ("Capsule", "Magnet")}
 
 
 @pytest.fixture(scope="session")
-def fmus(tmp_path_factory, component_fmus, plant_model):
-    """(paths, plant model): Plant and PlantTissue with adjoint derivatives, as the pipeline
-    exports them (fmus/export.py ADJOINT_FMUS), plus Capsule and Magnet."""
-    from lapcam.fmus.export import export_fmu, tissue_chain
-    from lapcam.models.plant_tissue import build_plant_tissue
-    out = tmp_path_factory.mktemp("fmus_adjoint")
-    paths = {"Plant": export_fmu(plant_model, out, adjoint_derivatives=True),
-             "PlantTissue": export_fmu(build_plant_tissue(tissue_chain(None, 2.0)), out,
-                                       adjoint_derivatives=True),
+def fmus(pipeline_fmus, component_fmus, plant_model):
+    """(paths, plant model): the pipeline's Plant and PlantTissue, with adjoint derivatives
+    (fmus/export.py ADJOINT_FMUS), plus Capsule and Magnet; all from the same fitted chain."""
+    assert {"Plant", "PlantTissue"} <= ADJOINT_FMUS
+    paths = {"Plant": pipeline_fmus["Plant"], "PlantTissue": pipeline_fmus["PlantTissue"],
              **component_fmus}
     return paths, plant_model
 
 
+def without_adjoints(fmu: Path, out: Path) -> Path:
+    """A copy of ``fmu`` whose modelDescription.xml says providesAdjointDerivatives="false":
+    an importer (the master, lapcam.pipeline.cosim.fmu) then never calls
+    fmi3GetAdjointDerivative and takes its forward-only paths, as on an FMU exported without
+    adjoints; the binary and every other attribute are the same."""
+    copy = out / fmu.name
+    with zipfile.ZipFile(fmu) as source, zipfile.ZipFile(copy, "w", zipfile.ZIP_DEFLATED) as dest:
+        for item in source.infolist():
+            data = source.read(item)
+            if item.filename == "modelDescription.xml":
+                assert data.count(b'providesAdjointDerivatives="true"') == 1, fmu
+                data = data.replace(b'providesAdjointDerivatives="true"',
+                                    b'providesAdjointDerivatives="false"')
+            dest.writestr(item, data)
+    return copy
+
+
 @pytest.fixture(scope="session")
-def fmus_without_adjoints(tmp_path_factory, component_fmus, plant_model):
+def fmus_without_adjoints(tmp_path_factory, pipeline_fmus, component_fmus):
     """Plant, PlantTissue, Capsule and Magnet FMUs without adjoint derivatives (the master's
-    per-state output rows and partial Jacobians)."""
-    from lapcam.fmus.export import export_fmu, tissue_chain
-    from lapcam.models.plant_tissue import build_plant_tissue
+    per-state output rows and partial Jacobians): the pipeline's FMUs, the adjoint ones with
+    the capability switched off in their model description (``without_adjoints``)."""
     out = tmp_path_factory.mktemp("fmus_forward")
-    return {"Plant": export_fmu(plant_model, out),
-            "PlantTissue": export_fmu(build_plant_tissue(tissue_chain(None, 2.0)), out),
-            **component_fmus}
+    paths = {name: without_adjoints(pipeline_fmus[name], out) for name in ("Plant", "PlantTissue")}
+    for path in paths.values():
+        assert not fmpy.read_model_description(str(path)).modelExchange \
+            .providesAdjointDerivatives
+    return {**paths, **component_fmus}
 
 
 def _tiny_models():

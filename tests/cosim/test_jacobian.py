@@ -4,8 +4,6 @@ symbolic Jacobian of the composed model."""
 import numpy as np
 import pytest
 
-from lapcam.fmus.export import tissue_chain, with_chain
-from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
 from lapcam.pipeline.cosim import Master, System
 
 
@@ -37,12 +35,8 @@ def test_master_jacobian_equals_casadi_jacobian_of_the_composed_plant(fmus, syst
         names = [v.name for f, _, _ in master.evaluator.layout for v in f.states]
     finally:
         master.close()
-    if system == "components":
-        # the composed model of the same pieces: PlantTissue's chain from tissue_chain, whose
-        # elements 2 and 3 come in the other order than in default_plant_tissue (the same
-        # chain in series, so the trajectories agree, but the u2/u3 states swap)
-        plant = build_plant(with_chain(PlantParams(tissue=default_plant_tissue()),
-                                       tissue_chain(None, 2.0)))
+    # both systems are the pipeline's FMUs of one chain: Plant.fmu's model is also the composed
+    # model of the three components (the same tissue chain, element for element)
     order = [names.index(v.name) for v in plant.states]   # master state index per plant state
     J_ref = np.array(ca.Function("J", [plant.x, plant.u, plant.p],
                                  [ca.jacobian(plant.ode, plant.x)])(

@@ -2,7 +2,7 @@
 CasADi-native integration of the composed model; block outputs held and as trajectories;
 algebraic loops and bad names; refused trial states and stuck solves.
 
-The FMUs are exported once per test run (fixtures in conftest.py).
+The FMUs are the pipeline's, the tiny ones exported once per test run (fixtures in conftest.py).
 """
 
 import re

@@ -1,7 +1,11 @@
 """FMU export: validation, Eq. (1) through `fmpy simulate`, FMU == native CasADi,
 each repair of CasADi 3.8.2's exporter on its own, and error handling in the importer.
 
-Every FMU is exported once per session into a temporary folder (fixture ``exported``).
+The component FMUs are the pipeline's (fixture ``pipeline_fmus``: fmus/*.fmu, built by
+`make test-inputs` from the fitted chain), compared with the native models built the same way
+(``pipeline_models``, ``pipeline_chain``). Only the tests of the export itself export here:
+CasADi's raw output and the repairs on the CreepSpecimen, the adjoint option on the Capsule,
+the stage and its errors, and small hand-made models.
 """
 
 import contextlib
@@ -47,17 +51,6 @@ EXCITATION = {
 
 
 @pytest.fixture(scope="session")
-def models():
-    return ex.build_components(ex.tissue_chain(None, NOMINAL_LOAD_N))
-
-
-@pytest.fixture(scope="session")
-def exported(models, tmp_path_factory):
-    out = tmp_path_factory.mktemp("fmus")
-    return {name: ex.export_fmu(model, out) for name, model in models.items()}
-
-
-@pytest.fixture(scope="session")
 def raw_specimen(tmp_path_factory):
     """CasADi's export of the CreepSpecimen as generated, before any repair."""
     model = build_creep_specimen(TABLE1[NOMINAL_LOAD_N])
@@ -67,10 +60,10 @@ def raw_specimen(tmp_path_factory):
     return model, build
 
 
-def fmu_for(exported, name):
-    if name not in exported:
+def fmu_for(pipeline_fmus, name):
+    if name not in pipeline_fmus:
         pytest.skip(f"{name}: builder not available")
-    return exported[name]
+    return pipeline_fmus[name]
 
 
 def step_input(names_values: dict, stop_s: float) -> np.ndarray:
@@ -81,8 +74,8 @@ def step_input(names_values: dict, stop_s: float) -> np.ndarray:
 # ---- validation and fmpy info ----------------------------------------------------------------
 
 @pytest.mark.parametrize("name", FMU_NAMES)
-def test_fmpy_validate_finds_no_problem(exported, name):
-    fmu = fmu_for(exported, name)
+def test_fmpy_validate_finds_no_problem(pipeline_fmus, name):
+    fmu = fmu_for(pipeline_fmus, name)
     assert validate_fmu(str(fmu)) == []
     cli = subprocess.run([sys.executable, "-m", "fmpy", "validate", str(fmu)],
                          capture_output=True, text=True, check=True)
@@ -90,12 +83,12 @@ def test_fmpy_validate_finds_no_problem(exported, name):
 
 
 @pytest.mark.parametrize("name", FMU_NAMES)
-def test_fmpy_info_shows_names_units_descriptions(exported, models, name):
-    fmu = fmu_for(exported, name)
+def test_fmpy_info_shows_names_units_descriptions(pipeline_fmus, pipeline_models, name):
+    fmu = fmu_for(pipeline_fmus, name)
     info = subprocess.run([sys.executable, "-m", "fmpy", "info", str(fmu)],
                           capture_output=True, text=True, check=True).stdout
     assert "FMI Version        3.0" in info and "Model Exchange" in info
-    model = models[name]
+    model = pipeline_models[name]
     for var in model.inputs + model.outputs:  # `fmpy info` lists inputs and outputs
         # fmpy info prints names in 18 columns: a longer one as "..." + its last 15 characters
         shown = var.name if len(var.name) <= 18 else "..." + var.name[-15:]
@@ -106,15 +99,16 @@ def test_fmpy_info_shows_names_units_descriptions(exported, models, name):
 
 
 @pytest.mark.parametrize("name", FMU_NAMES)
-def test_every_variable_has_unit_description_and_full_precision(exported, models, name):
-    fmu = fmu_for(exported, name)
+def test_every_variable_has_unit_description_and_full_precision(pipeline_fmus, pipeline_models,
+                                                                 name):
+    fmu = fmu_for(pipeline_fmus, name)
     description = fmpy.read_model_description(str(fmu))
     by_name = {v.name: v for v in description.modelVariables}
     units = {u.name for u in description.unitDefinitions}
     for var in by_name.values():
         assert var.unit in units, var.name
         assert var.description, var.name
-    model = models[name]
+    model = pipeline_models[name]
     for var in model.variables:
         fmi = by_name[var.name]
         for attribute in ("min", "max"):
@@ -128,9 +122,9 @@ def test_every_variable_has_unit_description_and_full_precision(exported, models
 # ---- Eq. (1) through `fmpy simulate` with default settings --------------------------------
 
 @pytest.mark.parametrize("load_N", sorted(TABLE1))
-def test_fmpy_simulate_defaults_reproduce_eq1(exported, tmp_path, load_N):
+def test_fmpy_simulate_defaults_reproduce_eq1(pipeline_fmus, tmp_path, load_N):
     """`fmpy simulate CreepSpecimen.fmu --input-file step.csv --start-values ...`, no other option."""
-    fmu = fmu_for(exported, "CreepSpecimen")
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     chain = TABLE1[load_N]
     inputs = tmp_path / "step.csv"
     pd.DataFrame({"time": [0.0, 20.0], "specimen.F": [load_N, load_N]}).to_csv(inputs, index=False)
@@ -151,9 +145,9 @@ def test_fmpy_simulate_defaults_reproduce_eq1(exported, tmp_path, load_N):
 # ---- every FMU == the native CasADi integration of the same builder ----------------------
 
 @pytest.mark.parametrize("name", FMU_NAMES)
-def test_fmu_matches_native_integration(exported, models, name):
-    fmu = fmu_for(exported, name)
-    model = models[name]
+def test_fmu_matches_native_integration(pipeline_fmus, pipeline_models, name):
+    fmu = fmu_for(pipeline_fmus, name)
+    model = pipeline_models[name]
     values, stop, n_points = EXCITATION[name]
     u = np.array([values.get(v.name, md.input_start(v)) for v in model.inputs])
     output_interval = stop / (n_points - 1)
@@ -180,14 +174,14 @@ def test_fmu_matches_native_integration(exported, models, name):
 
 # ---- defect (a): helper variables with non-structured names ------------------------------
 
-def test_a_helper_variables_removed(raw_specimen, exported):
+def test_a_helper_variables_removed(raw_specimen, pipeline_fmus):
     model, build = raw_specimen
     raw = ET.parse(build / "modelDescription.xml").getroot()
     assert any(v.get("name").startswith("__assign__") for v in raw.find("ModelVariables"))
     removed = md.remove_helper_variables(raw)
     assert removed and all(n.startswith("__") for n in removed)
     assert not any(v.get("name").startswith("__") for v in raw.find("ModelVariables"))
-    fixed = fmpy.read_model_description(str(fu := fmu_for(exported, "CreepSpecimen")))
+    fixed = fmpy.read_model_description(str(fu := fmu_for(pipeline_fmus, "CreepSpecimen")))
     assert fixed.variableNamingConvention == "structured"
     assert not [v.name for v in fixed.modelVariables if v.name.startswith("__")]
     assert validate_fmu(str(fu)) == []
@@ -195,7 +189,7 @@ def test_a_helper_variables_removed(raw_specimen, exported):
 
 # ---- defect (b): states initial="calculated" without start -------------------------------
 
-def test_b_states_exact_with_start_and_initial_unknowns(raw_specimen, exported):
+def test_b_states_exact_with_start_and_initial_unknowns(raw_specimen, pipeline_fmus):
     model, build = raw_specimen
     raw = ET.parse(build / "modelDescription.xml").getroot()
     state = next(v for v in raw.find("ModelVariables") if v.get("name") == "specimen.u1")
@@ -213,7 +207,7 @@ def test_b_states_exact_with_start_and_initial_unknowns(raw_specimen, exported):
         {by_name[f"der({v.name})"].get("valueReference") for v in model.states}
     assert initial_unknowns == expected
     # and the importer can set a state's start: begin the creep from a preloaded element
-    fmu = fmu_for(exported, "CreepSpecimen")
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     result = fmpy.simulate_fmu(str(fmu), start_values={"specimen.u1": 0.1}, stop_time=1.0)
     assert result["specimen.d"][0] == pytest.approx(1e-4, rel=1e-12)  # 0.1 mm
 
@@ -249,17 +243,17 @@ def test_c_unknown_unit_is_an_export_error():
         parse_unit("furlong/s")
 
 
-def test_c_unit_definitions_written(raw_specimen, exported):
+def test_c_unit_definitions_written(raw_specimen, pipeline_fmus):
     _model, build = raw_specimen
     raw = ET.parse(build / "modelDescription.xml").getroot()
     assert raw.find("UnitDefinitions") is None
     used = md.add_unit_definitions(raw)
     assert set(used) >= {"N", "m", "mm", "N/m", "N.s/m"}
-    description = fmpy.read_model_description(str(fmu_for(exported, "CreepSpecimen")))
+    description = fmpy.read_model_description(str(fmu_for(pipeline_fmus, "CreepSpecimen")))
     units = {u.name: u.baseUnit for u in description.unitDefinitions}
     assert units["N.s/m"].kg == 1 and units["N.s/m"].s == -1 and units["N.s/m"].m == 0
     assert units["mm"].m == 1 and float(units["mm"].factor) == 1e-3
-    fmpy.simulate_fmu(str(fmu_for(exported, "CreepSpecimen")), stop_time=0.1)  # no unit error
+    fmpy.simulate_fmu(str(fmu_for(pipeline_fmus, "CreepSpecimen")), stop_time=0.1)  # no unit error
 
 
 # ---- defect (d): start values rounded to 6 significant digits ---------------------------
@@ -329,16 +323,17 @@ def test_e_nominals_returned_and_default_tolerance_accurate(tmp_path):
 
 # ---- defect (f): Euler with no event indicators -----------------------------------------
 
-def test_f_euler_runs_without_event_indicators(exported):
-    fmu = fmu_for(exported, "CreepSpecimen")
+def test_f_euler_runs_without_event_indicators(pipeline_fmus, pipeline_chain):
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     assert fmpy.read_model_description(str(fmu)).numberOfEventIndicators == 0
-    chain = TABLE1[NOMINAL_LOAD_N]
+    chain = pipeline_chain  # the FMU's start values
     h = 1e-3  # fmpy's Euler takes one step per output interval
     result = fmpy.simulate_fmu(str(fmu), solver="Euler", step_size=h, output_interval=h,
                                input=step_input({"specimen.F": NOMINAL_LOAD_N}, 20.0))
     error = np.max(np.abs(result["specimen.d"] - chain.creep_m(NOMINAL_LOAD_N, result["time"])))
-    # explicit Euler's global error is about h / (2 tau) of an element's deflection: 2 % of the
-    # fastest element (tau 0.027 s), which carries under a quarter of d: 1 % bounds it
+    # explicit Euler's global error is about h / (2 tau) of an element's deflection: about 2 %
+    # of the fastest element (tau 0.023 s fitted at 2 N, 0.027 s in Table I), which carries
+    # under a quarter of d: 1 % bounds it
     assert error / chain.creep_m(NOMINAL_LOAD_N, 20.0) < 1e-2
 
 
@@ -374,9 +369,9 @@ _ERROR_SCRIPT = textwrap.dedent("""
 @pytest.mark.parametrize("case, variable", [("negative_stiffness", "specimen.E2"),
                                             ("force_out_of_range", "specimen.F"),
                                             ("nan_parameter", "specimen.eta1")])
-def test_bad_values_give_error_status_and_log_message(exported, case, variable):
+def test_bad_values_give_error_status_and_log_message(pipeline_fmus, case, variable):
     import json
-    fmu = fmu_for(exported, "CreepSpecimen")
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     run = subprocess.run([sys.executable, "-c", _ERROR_SCRIPT, str(fmu), case],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr  # the importing process survived
@@ -387,8 +382,8 @@ def test_bad_values_give_error_status_and_log_message(exported, case, variable):
                for status, category, message in outcome["messages"]), outcome["messages"]
 
 
-def test_bad_value_in_process_raises_and_logs(exported):
-    fmu = fmu_for(exported, "CreepSpecimen")
+def test_bad_value_in_process_raises_and_logs(pipeline_fmus):
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     messages = []
     with pytest.raises(FMICallException) as info:
         fmpy.simulate_fmu(str(fmu), start_values={"specimen.E1": -1.0}, stop_time=1.0,
@@ -401,8 +396,8 @@ def test_bad_value_in_process_raises_and_logs(exported):
 
 # ---- the archive and the stage ---------------------------------------------------------------
 
-def test_archive_layout(exported):
-    fmu = fmu_for(exported, "CreepSpecimen")
+def test_archive_layout(pipeline_fmus):
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     platform_tuple, suffix = ex.fmi_platform()
     with zipfile.ZipFile(fmu) as archive:
         names = set(archive.namelist())
@@ -468,12 +463,12 @@ README_RUNS = {
 
 
 @pytest.mark.parametrize("name", FMU_NAMES)
-def test_readme_command_lines_run(exported, models, tmp_path, name):
-    fmu = fmu_for(exported, name)
+def test_readme_command_lines_run(pipeline_fmus, pipeline_models, tmp_path, name):
+    fmu = fmu_for(pipeline_fmus, name)
     input_file, stop = README_RUNS[name]
     frame = pd.read_csv(INPUT_DIR / input_file)
-    assert list(frame.columns) == ["time"] + [v.name for v in models[name].inputs]
-    for v in models[name].inputs:  # every input inside its declared range
+    assert list(frame.columns) == ["time"] + [v.name for v in pipeline_models[name].inputs]
+    for v in pipeline_models[name].inputs:  # every input inside its declared range
         assert frame[v.name].between(v.min, v.max).all(), v.name
     out = tmp_path / "out.csv"
     command = [sys.executable, "-m", "fmpy", "simulate", str(fmu), "--input-file",
@@ -482,13 +477,14 @@ def test_readme_command_lines_run(exported, models, tmp_path, name):
         command += ["--stop-time", str(stop)]
     subprocess.run(command, capture_output=True, text=True, check=True)
     result = pd.read_csv(out)
-    assert list(result.columns) == ["time"] + [v.name for v in models[name].outputs]
+    assert list(result.columns) == ["time"] + [v.name for v in pipeline_models[name].outputs]
     assert np.isfinite(result.to_numpy()).all()
 
 
-def test_directional_derivatives_kept_adjoint_refused_with_message(exported, tmp_path):
+def test_directional_derivatives_kept_adjoint_refused_with_message(pipeline_fmus, pipeline_chain,
+                                                                   tmp_path):
     """Forward directional derivatives survive the patches; the stripped adjoint is an error."""
-    fmu = fmu_for(exported, "CreepSpecimen")
+    fmu = fmu_for(pipeline_fmus, "CreepSpecimen")
     with zipfile.ZipFile(fmu) as archive:
         me = ET.fromstring(archive.read("modelDescription.xml")).find("ModelExchange")
     assert me.get("providesDirectionalDerivatives") == "true"
@@ -505,7 +501,7 @@ def test_directional_derivatives_kept_adjoint_refused_with_message(exported, tmp
         instance.exitInitializationMode()
         instance.setFloat64([vr["specimen.F"]], [2.0])
         instance.setFloat64([vr["specimen.u1"]], [0.05])  # mm
-        eta1, E1 = TABLE1[NOMINAL_LOAD_N].viscosity_Ns_per_m[0], TABLE1[NOMINAL_LOAD_N].stiffness_N_per_m[0]
+        eta1, E1 = pipeline_chain.viscosity_Ns_per_m[0], pipeline_chain.stiffness_N_per_m[0]
         # du1/dt = (1000 F - E1 u1) / eta1 [mm/s]: d/dF = 1000 / eta1, d/du1 = -E1 / eta1
         d_dF, = instance.getDirectionalDerivative([vr["der(specimen.u1)"]], [vr["specimen.F"]], [1.0])
         d_du, = instance.getDirectionalDerivative([vr["der(specimen.u1)"]], [vr["specimen.u1"]], [1.0])
@@ -518,7 +514,7 @@ def test_directional_derivatives_kept_adjoint_refused_with_message(exported, tmp
         instance.freeInstance()
 
 
-def test_adjoint_rows_equal_casadi_jacobian_also_between_forward_calls(models, tmp_path):
+def test_adjoint_rows_equal_casadi_jacobian_also_between_forward_calls(pipeline_models, tmp_path):
     """An FMU exported with adjoint derivatives (the Plant and PlantTissue FMUs are, for the
     master's dense Jacobian rows): every row from fmi3GetAdjointDerivative and every column
     from fmi3GetDirectionalDerivative equals CasADi's symbolic Jacobian of (ode, y) by (x, u),
@@ -526,7 +522,7 @@ def test_adjoint_rows_equal_casadi_jacobian_also_between_forward_calls(models, t
     the generated code left the other sensitivities in its seed buffer, and the next call of
     the other kind read them as seeds). Tolerance 1e-12 relative: both are exact
     derivatives, evaluated by different code (generated C vs CasADi's virtual machine)."""
-    model = models["Capsule"]   # 6 states, 6 inputs, 6 outputs: small, with feedthrough
+    model = pipeline_models["Capsule"]   # 6 states, 6 inputs, 6 outputs: small, with feedthrough
     fmu = ex.export_fmu(model, tmp_path / "adj", adjoint_derivatives=True)
     with zipfile.ZipFile(fmu) as archive:
         me = ET.fromstring(archive.read("modelDescription.xml")).find("ModelExchange")

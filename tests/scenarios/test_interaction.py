@@ -105,11 +105,10 @@ def test_pan_torque_within_5_percent_of_the_steady_slices():
 
 
 @pytest.fixture(scope="module")
-def fmu_dir(tmp_path_factory):
-    """Rig.fmu exported here; Tissue.fmu from the repository's fmus/ (`make fmus`)."""
-    tissue = ROOT / "fmus" / "Tissue.fmu"
-    if not tissue.exists():
-        pytest.skip("fmus/Tissue.fmu missing: run `make fmus` (make test does)")
+def fmu_dir(tmp_path_factory, tissue_fmu):
+    """Rig.fmu exported here (no pipeline stage keeps one: the interaction stage exports it
+    itself, 2 states); Tissue.fmu the pipeline's (tests/conftest.py ``tissue_fmu``)."""
+    tissue = tissue_fmu
     out = tmp_path_factory.mktemp("rig_fmus")
     export_fmu(build_rig(), out)
     (out / "Tissue.fmu").symlink_to(tissue)
