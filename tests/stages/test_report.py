@@ -146,6 +146,38 @@ def test_optional_sections_appear_only_when_present(stage_outputs, tmp_path):
     assert 'id="estimation"' not in build_html(stage_outputs)
 
 
+def test_fe_section_answers_from_the_comparison_and_lists_the_checks(stage_outputs, tmp_path):
+    """results/fe: the answer to "does speed lower the horizontal force" is read from the FE
+    column of comparison.csv (here falling, so "reproduced"), with the bed's ratio range and
+    the verification table; a missing comparison column is an error naming the file."""
+    from dataclasses import replace
+
+    from lapcam.models.fe.comparison import COMPARISON_COLUMNS
+    from lapcam.models.fe.experiments import VERIFICATION_COLUMNS
+    fe = tmp_path / "fe"
+    fe.mkdir()
+    rows = []
+    for v, f_fe, f_bed in ((0.01, 0.9, 0.7), (0.05, 0.8, 1.2), (0.1, 0.7, 1.5)):
+        row = dict.fromkeys(COMPARISON_COLUMNS, 1.0)
+        row.update(experiment="linear_speed", speed_m_per_s=v, normal_force_N=5.0,
+                   fe_horizontal_force_N=f_fe, bed_horizontal_force_N=f_bed,
+                   bed_over_fe_horizontal=f_bed / f_fe)
+        rows.append(row)
+    pd.DataFrame(rows).to_csv(fe / "comparison.csv", index=False)
+    pd.DataFrame([dict(zip(VERIFICATION_COLUMNS, ("hertz", "half_width_m", 1.98e-3, 2e-3,
+                                                 -0.0082)))]).to_csv(fe / "verification.csv",
+                                                                    index=False)
+    page = build_html(replace(stage_outputs, fe=fe))
+    assert 'id="fe"' in page and "falls (0.900, 0.800, 0.700 N" in page
+    assert "The paper says it falls: reproduced" in page and "0.78-2.14 times" in page
+    assert "half_width_m" in page
+    assert 'id="fe"' not in build_html(stage_outputs)
+    pd.DataFrame(rows).drop(columns="bed_over_fe_depth").to_csv(fe / "comparison.csv",
+                                                                 index=False)
+    with pytest.raises(DataError, match="comparison.csv.*bed_over_fe_depth"):
+        build_html(replace(stage_outputs, fe=fe))
+
+
 def test_a_later_stage_fills_its_section_through_its_hook(stage_outputs, tmp_path, monkeypatch):
     """The sweep's section is the sweep library's own rendering of its folder, placed as is."""
     from dataclasses import replace
