@@ -14,7 +14,7 @@ from lapcam.models.plant import default_plant_tissue
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.insertion import indentation_from_arc_m
 from lapcam.pipeline.estimation.patients import Patient
-from lapcam.pipeline.files import atomic_write, read_timings, save_png
+from lapcam.pipeline.files import atomic_write, save_png
 
 SUMMARY_COLUMNS = [
     "patient", "true_stiffness_scale", "true_time_scale", "true_wall_thickness_mm",
@@ -224,17 +224,15 @@ def report_section(folder: str | Path) -> str:
 
     ind, drag = column("indentation_error_pct").abs(), column("drag_error_pct").abs()
     win = column("window_s")
-    # compute times are not in the summary (they differ from run to run): the timing file
-    timings = read_timings(folder, "estimation") or {}
-    worst_compute = timings.get("compute_s_max")
-    compute = ("not measured (no timing file beside the results)" if worst_compute is None
-               else f"{worst_compute:.3f} s")
+    # compute times differ from run to run: they stay in the stage's timing file, out of the
+    # report (a tracked output), which names the file
     n = len(frame)
     parts = ["<h2>Online tissue estimation and retuning (Section VI.A)</h2>",
              f"<p>{n} virtual patients. Static indentation at 2 N: worst |error| "
              f"{ind.max():.2f} % (limit 10 %); steady drag at 20 mm/s: worst {drag.max():.2f} % "
-             f"(limit 15 %); window {win.max():g} s (limit 3 s); estimation compute worst "
-             f"{compute} (limit {COMPUTE_LIMIT_S:g} s).</p>",
+             f"(limit 15 %); window {win.max():g} s (limit 3 s); estimation compute time: "
+             f"checked by the stage against its {COMPUTE_LIMIT_S:g} s limit, in "
+             f"results/timings/estimation.json.</p>",
              f"<p><b>Default controller meets the specs on {int(default_ok.sum())} of {n} "
              f"patients; the retuned one on {int(retuned_ok.sum())} of {n}.</b></p>"]
     failing = frame[~default_ok]

@@ -222,7 +222,8 @@ def test_report_section_names_the_patients_the_default_fails_on(tmp_path):
     failing = page[page.index("default controller fails"):]
     assert "p_thick" in failing and "unreachable" in failing and "p_thin" not in failing
     assert "worst |error| 3.50 %" in page and "worst 8.00 %" in page
-    assert "compute worst not measured" in page      # no timing file beside the folder
+    assert "results/timings/estimation.json" in page
+    # the section is a function of the results only: a timing file beside them changes nothing
     (tmp_path / "timings").mkdir()
     (tmp_path / "timings" / "estimation.json").write_text('{"compute_s_max": 0.031}')
-    assert "compute worst 0.031 s (limit 0.5 s)" in report_section(folder)
+    assert report_section(folder) == page
