@@ -270,15 +270,20 @@ def test_pipeline_reruns_only_what_changed(repo, first_run):
     assert "design" in ran and ran <= downstream_of("design"), rerun.stdout[-3000:]
     assert not ran & {"bundled_data", "ingest", "fit", "fmus"}
 
-    # New raw data (the user's own set: the bundled tests minus one specimen's at one load):
-    # ingest and everything downstream, nothing upstream.
+    # New raw data (the user's own set: the bundled tests minus one specimen's at the first
+    # load, 0.5 N): ingest and what follows, nothing upstream. The outputs are functions of
+    # their inputs, so a stage whose inputs come out byte-identical does not rerun: the fit's
+    # 2 N row (the FMUs' tissue) is unchanged, the rebuilt FMUs are identical, and the
+    # interaction stage (Tissue.fmu and its experiments only) is skipped.
     bundled = sorted((repo / "data/bundled/creep").glob("*.csv"))
     for path in bundled[1:]:
         shutil.copy2(path, repo / "data/raw/creep" / path.name)
     status = _run([DVC, "status"], repo).stdout
     assert _changed(status) == {"ingest"}, status
     rerun = _run([DVC, "repro"], repo)
-    assert _ran(rerun.stdout) == downstream_of("ingest"), rerun.stdout[-3000:]
+    ran = _ran(rerun.stdout)
+    assert {"ingest", "fit", "fmus", "design", "fe", "report"} <= ran, rerun.stdout[-3000:]
+    assert ran <= downstream_of("ingest") and "interaction" not in ran, rerun.stdout[-3000:]
     assert _run([DVC, "repro"], repo).stdout.count("Running stage") == 0
 
     # Malformed data: stops at ingest with its error; every output is left as it was.
