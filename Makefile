@@ -40,8 +40,12 @@ browser:
 	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }; } || \
 	  echo "make: chromium is not installed; the report rendering test will be skipped"
 
+# Two pytest-xdist workers (this project's machines have two cores), a test file per work unit
+# (module fixtures are built once) in collection order: tests/conftest.py puts the slow
+# temporary-repository pipeline tests first, so one worker runs them while the other runs the rest.
+TEST_WORKERS ?= 2
 test: test-inputs browser
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_fit.py

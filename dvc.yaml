@@ -74,6 +74,7 @@ stages:
     deps:
       - results/fit
       - fmus/__init__.py
+      - fmus/build_cache.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py
@@ -111,6 +112,7 @@ stages:
       - fmus/Tissue.fmu
       - experiments/interaction
       - fmus/__init__.py
+      - fmus/build_cache.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py

@@ -11,7 +11,11 @@
 3. the known defects of that output are repaired: the model description by
    :mod:`lapcam.fmus.model_description`, the C wrapper by :mod:`lapcam.fmus.wrapper`;
 4. gcc compiles ``binaries/<arch>-linux/<name>.so``; the C sources stay in ``sources/``;
-5. the archive is zipped, checked with FMPy's validation, and moved into place atomically.
+5. FMPy's validation checks the model description (beside the compiler), and the archive is
+   zipped and moved into place atomically.
+
+With ``LAPCAM_BUILD_CACHE`` set, steps 4-5's compile and validation are skipped for a build whose
+inputs were compiled and validated before (:mod:`lapcam.fmus.build_cache`).
 
 The stage ``lapcam export-fmus --out DIR [--parameters parameters.csv] [--params params.yaml]``
 exports CreepSpecimen, Tissue, Capsule, Magnet and Plant (the builders that exist) with tissue
@@ -33,11 +37,13 @@ import sys
 import tempfile
 import typing
 import zipfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import casadi as ca
+from lapcam.fmus import build_cache
 from lapcam.fmus import model_description as md
 from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoint
 from lapcam.models.base import ComponentModel
@@ -114,8 +120,8 @@ def build_dae(model: ComponentModel) -> ca.DaeBuilder:
 _OPTIMISE_BELOW_BYTES = 2_000_000
 
 
-def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
-             optimised_bytes: int | None = None) -> None:
+def _compile_command(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
+                     optimised_bytes: int | None = None) -> list[str]:
     """``optimised_bytes``: the size of the code that is compiled with optimisation (default:
     all of ``sources``; less when a section is marked unoptimised, the adjoint)."""
     compiler = os.environ.get("CC", "gcc")
@@ -127,8 +133,11 @@ def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
     if optimised_bytes is None:
         optimised_bytes = sum(s.stat().st_size for s in sources)
     optimisation = "-O1" if optimised_bytes < _OPTIMISE_BELOW_BYTES else "-O0"
-    command = [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
-               *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd), "-lm"]
+    return [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
+            *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd), "-lm"]
+
+
+def _compile(command: list[str], library: Path, cwd: Path) -> None:
     result = subprocess.run(command, cwd=cwd, capture_output=True, text=True)
     if result.returncode != 0:
         raise FmuExportError(f"compiling {library.name} failed ({' '.join(command)}):\n"
@@ -217,7 +226,11 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         optimised = len(model_text.encode()) + len(wrapper_text.encode()) - unoptimised
         (build / "modelDescription.xml").write_text(md.to_text(root))
         library = build / f"{name}{suffix}"
-        _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build, optimised)
+        command = _compile_command([model_c, wrap], fmi_headers_dir(), library, build, optimised)
+        key = build_cache.build_key(command, [build / "modelDescription.xml", model_c, wrap])
+        if not build_cache.fetch(key, library):
+            _compile_and_validate(command, library, build)
+            build_cache.store(key, library)
 
         staged = Path(tmp) / f"{name}.fmu"
         entries = {"modelDescription.xml": build / "modelDescription.xml",
@@ -225,7 +238,6 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         for local in (f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml"):
             entries[f"sources/{local}"] = build / local
         write_archive(staged, entries)
-        _validate(staged)
         fd, partial = tempfile.mkstemp(prefix=f".{name}.", suffix=".fmu.part", dir=out_dir)
         os.close(fd)
         try:
@@ -237,11 +249,24 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
     return target
 
 
-def _validate(fmu: Path) -> None:
+def _compile_and_validate(command: list[str], library: Path, build: Path) -> None:
+    """Compile ``library`` in ``build`` and check the model description there with FMPy.
+
+    The validation reads only the model description, and on the large models its check of every
+    structured variable name takes as long as gcc: it runs beside the compiler (gcc is a
+    subprocess, so the thread is not held back by the GIL)."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        problems = pool.submit(validation_problems, build)
+        _compile(command, library, build)
+        if problems.result():
+            raise FmuExportError(f"{library.stem}.fmu fails FMPy's validation: "
+                                 + "; ".join(problems.result()))
+
+
+def validation_problems(fmu: str | Path) -> list[str]:
+    """FMPy's validation of an FMU (archive or extracted folder): the problems it reports."""
     from fmpy.validation import validate_fmu
-    problems = validate_fmu(str(fmu))
-    if problems:
-        raise FmuExportError(f"{fmu.name} fails FMPy's validation: " + "; ".join(problems))
+    return validate_fmu(str(fmu))
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow tests (``@pytest.mark.slow``: whole pipeline runs) first, the rest in their
+    order. ``make test`` runs pytest-xdist with a file per work unit in this order, so the slow
+    file starts at once on one worker while the other works through the rest, instead of the
+    slow tests running alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def _built(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"{path.relative_to(ROOT)} not built: run `make test-inputs` (make test does)")

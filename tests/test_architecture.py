@@ -104,7 +104,8 @@ def oversized(path: Path) -> list[str]:
         if limit is not None:
             n = node.end_lineno - node.lineno + 1
             if n > limit:
-                found.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
+                where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+                found.append(f"{where}:{node.lineno} {node.name} ({n} lines)")
     return found
 
 
@@ -149,12 +150,9 @@ def test_lower_layers_do_not_import_upper_ones(layer, forbidden):
 
 
 def test_the_size_check_catches_a_long_function(tmp_path):
-    path = ROOT / "tests" / f"_long_{tmp_path.name}.py"
-    try:
-        path.write_text("def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES)
-        assert len(oversized(path)) == 1
-    finally:
-        path.unlink()
+    path = tmp_path / "long.py"
+    path.write_text("def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES)
+    assert len(oversized(path)) == 1
 
 
 def test_no_class_or_function_is_too_long():

@@ -75,11 +75,12 @@ def step_input(names_values: dict, stop_s: float) -> np.ndarray:
 
 @pytest.mark.parametrize("name", FMU_NAMES)
 def test_fmpy_validate_finds_no_problem(pipeline_fmus, name):
+    """The command a user runs (it calls fmpy.validation.validate_fmu: one run of the check,
+    which takes about a minute on the large models)."""
     fmu = fmu_for(pipeline_fmus, name)
-    assert validate_fmu(str(fmu)) == []
     cli = subprocess.run([sys.executable, "-m", "fmpy", "validate", str(fmu)],
-                         capture_output=True, text=True, check=True)
-    assert "No problems found" in cli.stdout
+                         capture_output=True, text=True)
+    assert cli.returncode == 0 and "No problems found" in cli.stdout, cli.stdout + cli.stderr
 
 
 @pytest.mark.parametrize("name", FMU_NAMES)

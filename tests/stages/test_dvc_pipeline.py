@@ -42,11 +42,14 @@ PIPELINE = yaml.safe_load((ROOT / "dvc.yaml").read_text())
 MODULES = {name: module for name, module, _ in STAGES}
 
 # Smaller runs for the temporary repository: params.yaml overrides per section. Only sizes
-# (how many runs, how long), never the physics.
+# (how many runs, how long, how fine the FE mesh and steps), never the physics.
 SMALL = {
     "make_creep_data": {"n_specimens": 2, "n_repeats": 2, "duration_s": 10.0},
     "design": {"n_grid": 12},
     "estimation": {"cohort_size": 2, "retune_n_grid": 6},
+    "fe": {"fig4a_speeds_m_per_s": [0.010, 0.100], "fig4b_forces_N": [1.0, 5.0],
+           "thickness_study_m": [0.030], "creep_duration_s": 5.0, "h_surface_m": 0.001,
+           "travel_step_m": 0.0001, "hertz_h_surface_m": 0.0004},
 }
 # ... and fewer experiment files: the interaction stage runs the first run of Fig. 4(b), the
 # closed loop the thickness scenario (closed and open).
@@ -223,7 +226,18 @@ def _copy_repo(dest: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def repo(tmp_path_factory):
+def build_cache(tmp_path_factory):
+    """One FMU build cache (fmus/build_cache.py) for every DVC run of this module: the reruns
+    and the second run from nothing export FMUs whose code was compiled and validated before
+    (what the runs compare is everything lapcam writes; gcc's own determinism for the same
+    source and flags is not this test's subject)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("LAPCAM_BUILD_CACHE", str(tmp_path_factory.mktemp("build_cache")))
+        yield
+
+
+@pytest.fixture(scope="module")
+def repo(tmp_path_factory, build_cache):
     if not DVC.exists():
         pytest.skip(f"dvc not installed in {BIN} (make venv installs it)")
     if shutil.which("git") is None:
