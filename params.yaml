@@ -22,6 +22,11 @@ fit:
   max_iterations: 200       # Levenberg-Marquardt iterations per start and step
   confidence_level: 0.95    # of the Wald intervals in parameters.csv
   min_tests_per_load: 2     # a load with fewer tests (repeats) is a data error
+  # Quality gate: a load that fails it stops `lapcam fit` (exit 2) unless --allow-poor-fit.
+  # Bundled data: at most 1.3 % (0.5 N; 0.3 % from 1 N up); the pipeline test's 4 tests of
+  # 10 s per load: at most 5.1 %.
+  max_deviation_running_mean_pct_of_final: 10.0  # |running mean of (data - fit)| [% of final]
+  min_duration_s: 5.0       # shortest record [s] (Table I's slowest retardation time is ~10 s)
 
 export_fmus:
   nominal_load_N: 2.0       # tissue parameters are taken at this normal force (docs/models.md 1)

@@ -77,6 +77,10 @@ class FitConfig:
     max_iterations: Levenberg-Marquardt iterations per start.
     confidence_level: of the Wald intervals (0.95 gives 95 % intervals).
     min_tests_per_load: a load needs at least this many tests (repeats) to be fitted.
+    max_deviation_running_mean_pct_of_final: quality gate (:func:`quality_problems`): the
+        largest |running mean of (mean curve - fitted curve)| of the max_elements chain, in %
+        of the fitted final displacement, that a load may have (:func:`deviation_pct`).
+    min_duration_s: quality gate: the shortest record [s] a load may have.
     """
 
     max_elements: int = 4
@@ -87,6 +91,8 @@ class FitConfig:
     max_iterations: int = 200
     confidence_level: float = 0.95
     min_tests_per_load: int = 2
+    max_deviation_running_mean_pct_of_final: float = 10.0
+    min_duration_s: float = 5.0
 
     def __post_init__(self):
         if not (isinstance(self.max_elements, int) and 1 <= self.max_elements <= MAX_ELEMENTS):
@@ -104,6 +110,11 @@ class FitConfig:
                 raise ParameterError(f"fit.{name} must be an integer >= 1, got {value!r}")
         if not (0 < self.confidence_level < 1):
             raise ParameterError(f"fit.confidence_level must be in (0, 1), got {self.confidence_level}")
+        for name in ("max_deviation_running_mean_pct_of_final", "min_duration_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not (math.isfinite(value) and value > 0):
+                raise ParameterError(f"fit.{name} must be a positive number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -688,6 +699,82 @@ def _lag1(x: np.ndarray) -> float:
     return float(np.corrcoef(x[:-1], x[1:])[0, 1])
 
 
+def _residual(lf: LoadFit, n_elements: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """(time_s, mean curve of the tests minus the n_elements fit [m], fitted final displacement
+    [m]) of one load."""
+    fit = lf.fits[n_elements]
+    t, mean, _, _ = lf.data.mean_curve()
+    return t, mean - fit.predict_m(t), float(fit.predict_m(lf.data.duration_s))
+
+
+def deviation_pct(lf: LoadFit, n_elements: int) -> tuple[float, float, float]:
+    """(max |mean curve - fit|, max |running mean of it|, time [s] of the latter's maximum),
+    the deviations in % of the fitted final displacement.
+
+    The running mean spans 1 % of the samples: it keeps a systematic misfit and averages the
+    reading noise, which dominates the plain maximum at small loads (at 0.5 N the bundled
+    data's plain maximum is about 10 %, its running mean about 1 %)."""
+    t, resid, final = _residual(lf, n_elements)
+    window = max(1, len(resid) // 100)
+    smooth = np.convolve(resid, np.ones(window) / window, mode="valid")
+    worst = int(np.argmax(np.abs(smooth)))
+    return (100.0 * float(np.max(np.abs(resid))) / final,
+            100.0 * abs(float(smooth[worst])) / final, float(t[worst + window // 2]))
+
+
+#: A load shows creep when its mean displacement grows from the first sample to the end of
+#: the record (the mean of its last 2 %) by more than this many standard deviations of the
+#: mean curve's reading noise: below that, the "creep" a fit explains is noise.
+MIN_CREEP_TO_NOISE = 3.0
+
+
+def creep_rise(data: PooledData) -> tuple[float, float]:
+    """(rise [m] of the mean displacement from the first sample to the end of the record, noise
+    [m]: standard deviation of the mean curve's reading noise).
+
+    The noise comes from successive differences (robust: median absolute deviation), which a
+    smooth creep curve hardly changes: for white noise of sd s, a difference has sd s sqrt(2).
+    """
+    y = data.mean_m
+    end = float(np.mean(y[-max(1, len(y) // 50):]))
+    steps = np.diff(y)
+    mad = float(np.median(np.abs(steps - np.median(steps)))) if steps.size else 0.0
+    return end - float(y[0]), 1.4826 * mad / math.sqrt(2.0)
+
+
+def quality_problems(result: FitResult, config: FitConfig) -> list[str]:
+    """Why the fit of a load cannot be trusted (one sentence per problem, naming the load and
+    the figure; empty when every load passes).
+
+    A load fails when its record is shorter than ``config.min_duration_s``, when its data show
+    no creep (:data:`MIN_CREEP_TO_NOISE`), or when the largest |mean curve - fitted curve| of
+    its largest chain (running mean, :func:`deviation_pct`) exceeds
+    ``config.max_deviation_running_mean_pct_of_final`` % of the fitted final displacement.
+    """
+    problems = []
+    for load, lf in result.loads.items():
+        n = max(lf.fits)
+        data = lf.data
+        if data.duration_s < config.min_duration_s:
+            problems.append(f"load {load:g} N: the record is {data.duration_s:.3g} s long; "
+                            f"expected at least fit.min_duration_s = {config.min_duration_s:g} s")
+        rise, noise = creep_rise(data)
+        if not rise > MIN_CREEP_TO_NOISE * noise:
+            problems.append(f"load {load:g} N: no creep: the mean displacement changes by "
+                            f"{rise * 1e3:.3g} mm from t = {data.time_s[0]:.3g} s to the end "
+                            f"against a reading noise of {noise * 1e3:.3g} mm; expected it to "
+                            f"grow by more than {MIN_CREEP_TO_NOISE:g} x the noise")
+            continue
+        _, deviation, at = deviation_pct(lf, n)
+        limit = config.max_deviation_running_mean_pct_of_final
+        if not deviation <= limit:
+            problems.append(f"load {load:g} N: the {n}-element fit deviates from the running "
+                            f"mean of the tests by {deviation:.3g} % of its final displacement "
+                            f"(at t = {at:.3g} s); expected at most "
+                            f"fit.max_deviation_running_mean_pct_of_final = {limit:g} %")
+    return problems
+
+
 def metrics_dict(result: FitResult, n_elements: int) -> dict:
     """Per-load fit quality of the n_elements chain and the AIC/BIC choice (the fit time is not
     here: it differs from run to run; the stage writes it to its timing file)."""
@@ -704,23 +791,19 @@ def metrics_dict(result: FitResult, n_elements: int) -> dict:
            "loads": {}}
     for load, lf in result.loads.items():
         fit = lf.fits[n_elements]
-        t, mean, _, _ = lf.data.mean_curve()
-        resid = mean - fit.predict_m(t)
-        final = float(fit.predict_m(lf.data.duration_s))
+        _, resid, final = _residual(lf, n_elements)
         lag1 = _lag1(resid)
         test_lag1 = float(np.mean([_lag1(t.displacement_m - fit.predict_m(t.time_s))
                                    for t in lf.data.tests]))
         aic = {n: f.aic for n, f in lf.fits.items()}
         bic = {n: f.bic for n, f in lf.fits.items()}
-        window = max(1, len(resid) // 100)
-        smooth = np.convolve(resid, np.ones(window) / window, mode="valid")
+        deviation, deviation_running, _ = deviation_pct(lf, n_elements)
         out["loads"][f"{load:g}"] = {
             "load_N": load,
             "n_tests": lf.data.n_tests,
             "n_samples": fit.n_samples,
-            "max_deviation_pct_of_final": 100.0 * float(np.max(np.abs(resid))) / final,
-            "max_deviation_running_mean_pct_of_final":
-                100.0 * float(np.max(np.abs(smooth))) / final,
+            "max_deviation_pct_of_final": deviation,
+            "max_deviation_running_mean_pct_of_final": deviation_running,
             "rms_mm": fit.rms_m * 1e3,
             "rms_pooled_mm": fit.rms_pooled_m * 1e3,
             "final_displacement_mm": final * 1e3,

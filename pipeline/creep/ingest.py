@@ -34,7 +34,9 @@ from __future__ import annotations
 
 import csv
 import difflib
+import io
 import logging
+import os
 import re
 import warnings
 from dataclasses import dataclass
@@ -58,6 +60,10 @@ TIME_START_TOLERANCE_INTERVALS = 2.0
 
 #: The load within a test must stay within this fraction of the test's first load value.
 LOAD_TOLERANCE_REL = 0.01
+
+
+#: Largest repeat number (a whole number stored as a 64-bit integer; far above any real count).
+MAX_REPEAT = 10**9
 
 
 #: Unit plausibility (Section II: 0.5-6 N on 20 mm specimens gives about 0.05-10 mm of creep).
@@ -96,9 +102,54 @@ def _line(index: int) -> int:
     return int(index) + 2
 
 
-def _check_header(path: Path) -> list[str]:
-    with path.open(newline="", encoding="utf-8-sig") as fh:
-        header = next(csv.reader(fh), None)
+def _read_text(path: Path) -> str:
+    """The text of a raw CSV file (UTF-8, an optional byte-order mark), or a DataError naming it."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DataError(f"cannot be read ({exc.strerror or exc}); expected a readable CSV file",
+                        file=path) from None
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff") or (b"\x00" in data[:200]):
+        raise DataError("UTF-16 (or binary) content; expected a CSV text file in UTF-8: save it "
+                        f"as 'CSV UTF-8' {_ROW_NOTE}", file=path, row=1)
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise DataError(f"byte 0x{data[exc.start]:02x} is not UTF-8 text (Latin-1 or Windows "
+                        f"encoding?); expected a CSV file in UTF-8: save it as 'CSV UTF-8' "
+                        f"{_ROW_NOTE}", file=path, row=line) from None
+    if "\x00" in text:
+        line = text[:text.index("\x00")].count("\n") + 1
+        raise DataError(f"a NUL character (binary content); expected CSV text {_ROW_NOTE}",
+                        file=path, row=line)
+    return text
+
+
+#: Units of the raw columns as their names write them (``time_s``: name time, unit s).
+_COLUMN_UNITS = {"time": "s", "displacement": "mm", "load": "N"}
+
+
+_UNIT_SUFFIX = re.compile(r"^\s*([A-Za-z]+)\s*(?:_|\[|\(|/|\s)\s*([A-Za-z\u00b5]+)\s*[\])]?\s*$")
+
+
+def _unit_mismatch(name: str) -> str | None:
+    """A message when ``name`` is a raw column written with another unit or spelling
+    (``time_ms``, ``displacement [um]``, ``Load (N)``), else None."""
+    match = _UNIT_SUFFIX.match(name)
+    if not match or match.group(1).lower() not in _COLUMN_UNITS:
+        return None
+    quantity, unit = match.group(1).lower(), match.group(2)
+    expected = f"{quantity}_{_COLUMN_UNITS[quantity]}"
+    if unit.lower() == _COLUMN_UNITS[quantity].lower():
+        return f"column '{name}': rename it to '{expected}' (expected columns: {_EXPECTED})"
+    return (f"column '{name}' is {quantity} in '{unit}'; expected {quantity} in "
+            f"{_COLUMN_UNITS[quantity]} in a column '{expected}': convert the values to "
+            f"{_COLUMN_UNITS[quantity]} and rename the column")
+
+
+def _check_header(path: Path, text: str) -> list[str]:
+    header = next(csv.reader(io.StringIO(text)), None)
     names = [name.strip() for name in header] if header else []
     if not any(names):
         raise DataError(f"line 1 is empty; expected the header '{','.join(RAW_COLUMNS)}' "
@@ -118,6 +169,9 @@ def _check_header(path: Path) -> list[str]:
     missing = [c for c in RAW_COLUMNS if c not in seen]
     extra = [c for c in names if c not in RAW_COLUMNS]
     for name in extra:
+        unit = _unit_mismatch(name)
+        if unit:
+            raise DataError(f"{unit} {_ROW_NOTE}", file=path, row=1, column=name)
         close = difflib.get_close_matches(name, missing, n=1, cutoff=0.6) \
             or difflib.get_close_matches(name, RAW_COLUMNS, n=1, cutoff=0.6)
         if close:
@@ -135,8 +189,9 @@ def _check_header(path: Path) -> list[str]:
 
 def _numeric(frame: pd.DataFrame, column: str, path: Path) -> np.ndarray:
     values = frame[column]
-    if not pd.api.types.is_numeric_dtype(values):
-        converted = pd.to_numeric(values.str.strip(), errors="coerce")
+    if not pd.api.types.is_numeric_dtype(values) or pd.api.types.is_bool_dtype(values):
+        # (pandas reads a column of only True/False as booleans: not numbers here)
+        converted = pd.to_numeric(values.astype(str).str.strip(), errors="coerce")
         bad = np.flatnonzero(converted.isna().to_numpy())
         if bad.size:
             raw = str(values.iloc[bad[0]]).strip()
@@ -154,17 +209,38 @@ def _numeric(frame: pd.DataFrame, column: str, path: Path) -> np.ndarray:
     return array
 
 
-def _read_frame(path: Path) -> pd.DataFrame:
+_NUMBER_PART = re.compile(r"^\s*[-+]?\d+\s*$")
+
+
+def _check_field_counts(path: Path, text: str, n_columns: int) -> None:
+    """Every non-blank data row has as many fields as the header (blank lines are left to the
+    empty-cell check). More fields where two neighbours look like the two halves of a number
+    is a decimal comma; one field holding ';' or a tab is another separator."""
+    reader = csv.reader(io.StringIO(text))
+    next(reader, None)
+    for row in reader:
+        if not row or len(row) == n_columns:
+            continue
+        line = reader.line_num
+        if len(row) > n_columns and any(_NUMBER_PART.match(a) and re.match(r"^\d+", b)
+                                        for a, b in zip(row, row[1:])):
+            hint = "a decimal comma? write decimals with '.', separate fields with ','"
+        elif any(sep in cell for cell in row for sep in ";\t"):
+            hint = "fields separated by ';' or a tab? separate them with ','"
+        else:
+            hint = "a missing or extra field, a decimal comma or another separator?"
+        raise DataError(f"{len(row)} fields, expected {n_columns} ({_EXPECTED}; {hint}) "
+                        f"{_ROW_NOTE}", file=path, row=line)
+
+
+def _read_frame(path: Path, text: str) -> pd.DataFrame:
     try:
-        frame = pd.read_csv(path, encoding="utf-8-sig", skipinitialspace=True,
+        # index_col=False: a row with one field too many is an error, never a silent index.
+        frame = pd.read_csv(io.StringIO(text), skipinitialspace=True, index_col=False,
                             skip_blank_lines=False, na_filter=False, dtype={"specimen": str})
-    except pd.errors.ParserError as exc:
-        match = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
-        if match:
-            raise DataError(f"{match.group(3)} fields, expected {match.group(1)} ({_EXPECTED}; "
-                            f"a decimal comma? write decimals with '.') {_ROW_NOTE}",
-                            file=path, row=int(match.group(2))) from None
-        raise DataError(f"not a readable CSV file: {exc}", file=path) from None
+    except (pd.errors.ParserError, ValueError) as exc:
+        raise DataError(f"not a readable CSV file: {str(exc).strip()}".replace("\n", " "),
+                        file=path) from None
     frame.columns = [str(c).strip() for c in frame.columns]
     # Editors often leave blank lines at the end of a file: drop those (and only those).
     n_keep = len(frame)
@@ -176,11 +252,13 @@ def _read_frame(path: Path) -> pd.DataFrame:
 def read_raw_file(path: str | Path) -> list[CreepTest]:
     """Validate one raw CSV file and return its tests (displacement in m); see module docstring."""
     path = Path(path)
-    if path.stat().st_size == 0:
+    text = _read_text(path)
+    if not text:
         raise DataError(f"empty file (0 bytes); expected a header line '{','.join(RAW_COLUMNS)}' "
                         f"and data rows {_ROW_NOTE}", file=path, row=1)
-    _check_header(path)
-    frame = _read_frame(path)
+    names = _check_header(path, text)
+    _check_field_counts(path, text, len(names))
+    frame = _read_frame(path, text)
     if len(frame) == 0:
         raise DataError(f"the file has a header but no data rows; expected rows of "
                         f"{_EXPECTED} from line 2 {_ROW_NOTE}", file=path, row=2)
@@ -192,9 +270,10 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
                         f"'/' (e.g. S1) {_ROW_NOTE}", file=path, row=_line(index),
                         column="specimen")
     repeat = cols["repeat"]
-    bad = np.flatnonzero((repeat != np.round(repeat)) | (repeat < 0))
+    bad = np.flatnonzero((repeat != np.round(repeat)) | (repeat < 0) | (repeat > MAX_REPEAT))
     if bad.size:
-        raise DataError(f"repeat {repeat[bad[0]]:g}: expected a whole number >= 0 {_ROW_NOTE}",
+        raise DataError(f"repeat {repeat[bad[0]]:g}: expected a whole number from 0 to "
+                        f"{MAX_REPEAT} {_ROW_NOTE}",
                         file=path, row=_line(bad[0]), column="repeat")
     repeat = repeat.astype(np.int64)
     time, disp_mm, load = cols["time_s"], cols["displacement_mm"], cols["load_N"]
@@ -261,12 +340,34 @@ def _check_units(path: Path, disp_mm: np.ndarray) -> None:
     warnings.warn(message, DisplacementUnitWarning, stacklevel=3)
 
 
+def _csv_entries(raw_dir: Path) -> list[Path]:
+    """The entries of ``raw_dir`` named ``*.csv`` (any case of the extension), sorted; an
+    entry that is not a readable regular file is an error naming it (never skipped)."""
+    try:
+        entries = sorted(p for p in raw_dir.iterdir() if p.suffix.lower() == ".csv")
+    except OSError as exc:
+        raise DataError(f"cannot list this folder ({exc.strerror or exc}); expected a readable "
+                        "folder of raw creep CSV files", file=raw_dir) from None
+    for path in entries:
+        if path.is_symlink() and not path.exists():
+            raise DataError(f"broken symbolic link (to {os.readlink(path)}, which does not "
+                            "exist); expected a CSV file: fix or remove the link", file=path)
+        if path.is_dir():
+            raise DataError("a folder named like a CSV file; expected a CSV file: rename or "
+                            "move it", file=path)
+        if not path.is_file():
+            raise DataError("not a regular file (a device, pipe or socket); expected a CSV "
+                            "file", file=path)
+    return entries
+
+
 def read_raw_folder(raw_dir: str | Path) -> tuple[list[CreepTest], int]:
     """Validate every ``*.csv`` in ``raw_dir`` (sorted); returns (tests, number of files)."""
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():
-        raise DataError("no such folder; expected a folder of raw creep CSV files", file=raw_dir)
-    files = sorted(p for p in raw_dir.glob("*.csv") if p.is_file())
+        what = "not a folder" if raw_dir.exists() else "no such folder"
+        raise DataError(f"{what}; expected a folder of raw creep CSV files", file=raw_dir)
+    files = _csv_entries(raw_dir)
     if not files:
         others = sorted(p.name for p in raw_dir.iterdir())[:5]
         raise DataError(f"no *.csv files in this folder (it holds {others or 'nothing'}); "
@@ -302,9 +403,15 @@ def ingest(raw_dir: str | Path, out: str | Path) -> IngestSummary:
 
 
 def choose_raw_folder(raw: Path, bundled: Path | None) -> Path:
-    """The user's folder if it holds any CSV file, else the bundled data set (DVC pipeline)."""
-    if bundled is None or (raw.is_dir() and any(p.is_file() for p in raw.glob("*.csv"))):
+    """The folder to ingest: ``raw``, or ``bundled`` when ``raw`` is a folder without any
+    ``*.csv`` entry (the documented fallback of the DVC pipeline: the user has no data of
+    their own yet), said at WARNING level. A missing ``raw`` is not a fallback: it is an
+    error (by :func:`read_raw_folder`), as is any unreadable ``*.csv`` entry in it."""
+    if bundled is None or not raw.is_dir() or _csv_entries(raw):
         return raw
-    log.info("no CSV files in %s: using the bundled data set in %s", raw, bundled)
+    others = sorted(p.name for p in raw.iterdir())
+    log.warning("no *.csv file in %s (it holds %s): using the bundled data set %s instead; "
+                "put your creep CSV files in %s to fit your own data", raw,
+                ", ".join(others[:5]) + (" ..." if len(others) > 5 else "") or "nothing",
+                bundled, raw)
     return bundled
-

@@ -15,6 +15,7 @@ ingest never leaves a half-written store.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,23 +71,56 @@ def write_store(path: str | Path, tests: list[CreepTest]) -> None:
             ds = h5.create_dataset("summary", data=summary, track_times=False)
             ds.attrs["units"] = "load_N: N, duration_s: s, final_displacement_m: m"
 
-    atomic_write(path, write)
+    try:
+        atomic_write(path, write)
+    except OSError as exc:
+        raise DataError(f"cannot write the creep store ({exc.strerror or exc}); expected a "
+                        "writable file path (its previous content, if any, is kept)",
+                        file=path) from None
+
+
+def _check_test(path: Path, test_id: str, test: CreepTest) -> CreepTest:
+    """A stored test as `fit` needs it, or a DataError naming the store and the test."""
+    def bad(what):
+        return DataError(f"test {test_id}: {what}; the store is not as `lapcam ingest` writes "
+                         "it: run `lapcam ingest` again", file=path)
+    t, d = test.time_s, test.displacement_m
+    if t.ndim != 1 or d.shape != t.shape or t.size < 2:
+        raise bad(f"time_s {t.shape} and displacement_m {d.shape}: expected two 1-D arrays "
+                  "of the same length >= 2")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(d))):
+        raise bad("non-finite (NaN or infinite) time or displacement; expected finite numbers")
+    if np.any(np.diff(t) <= 0):
+        raise bad("time not strictly increasing")
+    if not (math.isfinite(test.load_N) and test.load_N > 0):
+        raise bad(f"load_N {test.load_N}: expected a positive force in N")
+    return test
 
 
 def read_store(path: str | Path) -> list[CreepTest]:
-    """Read every test of an HDF5 store written by :func:`write_store`, ordered by load."""
+    """Read every test of an HDF5 store written by :func:`write_store`, ordered by load.
+
+    A missing, unreadable or corrupt store, or one whose content is not what ``write_store``
+    writes (NaN, unsorted time, no load), is a :class:`DataError` naming it."""
     path = Path(path)
     if not path.exists():
         raise DataError("no such creep store; run `lapcam ingest` first", file=path)
-    with h5py.File(path, "r") as h5:
-        if h5.attrs.get("format") != FORMAT:
-            raise DataError(f"not a lapcam creep store (format attribute "
-                            f"{h5.attrs.get('format')!r}, expected {FORMAT!r})", file=path)
-        tests = []
-        for test_id, g in h5["tests"].items():
-            tests.append(CreepTest(load_N=float(g.attrs["load_N"]), specimen=str(g.attrs["specimen"]),
-                                   repeat=int(g.attrs["repeat"]), time_s=g["time_s"][()],
-                                   displacement_m=g["displacement_m"][()],
-                                   source_file=str(g.attrs["source_file"]),
-                                   source_first_row=int(g.attrs["source_first_row"])))
+    try:
+        with h5py.File(path, "r") as h5:
+            if h5.attrs.get("format") != FORMAT:
+                raise DataError(f"not a lapcam creep store (format attribute "
+                                f"{h5.attrs.get('format')!r}, expected {FORMAT!r})", file=path)
+            tests = []
+            for test_id, g in h5["tests"].items():
+                test = CreepTest(load_N=float(g.attrs["load_N"]),
+                                 specimen=str(g.attrs["specimen"]), repeat=int(g.attrs["repeat"]),
+                                 time_s=np.asarray(g["time_s"][()], float),
+                                 displacement_m=np.asarray(g["displacement_m"][()], float),
+                                 source_file=str(g.attrs["source_file"]),
+                                 source_first_row=int(g.attrs["source_first_row"]))
+                tests.append(_check_test(path, test_id, test))
+    except (OSError, KeyError, ValueError, TypeError, AttributeError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise DataError(f"not a readable creep store ({reason}); expected the HDF5 file "
+                        "`lapcam ingest` writes: run it again", file=path) from None
     return sorted(tests, key=lambda t: (t.load_N, t.specimen, t.repeat))

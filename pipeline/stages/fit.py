@@ -9,6 +9,7 @@ import logging
 from pathlib import Path
 
 import numpy as np
+from lapcam.models.errors import FitError
 from lapcam.pipeline.config import add_params_argument, load_section
 from lapcam.pipeline.creep.fit import (
     FitConfig,
@@ -16,6 +17,7 @@ from lapcam.pipeline.creep.fit import (
     fit_store,
     metrics_dict,
     parameters_frame,
+    quality_problems,
 )
 from lapcam.pipeline.files import atomic_write, save_png, write_timings
 
@@ -88,13 +90,19 @@ def plot_residuals(result: FitResult, n_elements: int, path):
     plt.close(fig)
 
 
-def write_outputs(result: FitResult, out_dir: str | Path) -> None:
-    """parameters.csv, metrics.json, creep_fit.png, residuals.png in out_dir (each atomic)."""
+def write_outputs(result: FitResult, out_dir: str | Path, poor_fit_kept: list[str] = ()) -> None:
+    """parameters.csv, metrics.json, creep_fit.png, residuals.png in out_dir (each atomic).
+
+    ``poor_fit_kept``: the quality-gate problems the user chose to keep (``--allow-poor-fit``);
+    metrics.json lists them, so that a kept poor fit is never presented as a good one.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     n_plot = max(next(iter(result.loads.values())).fits)
     frame = parameters_frame(result)
     metrics = metrics_dict(result, n_plot)
+    if poor_fit_kept:
+        metrics["poor_fit_kept"] = list(poor_fit_kept)
     atomic_write(out_dir / "parameters.csv",
                  lambda tmp: frame.to_csv(tmp, index=False, float_format="%.10g"))
     atomic_write(out_dir / "metrics.json",
@@ -109,6 +117,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder (created): parameters.csv, metrics.json, "
                              "creep_fit.png, residuals.png")
+    parser.add_argument("--allow-poor-fit", action="store_true",
+                        help="keep a fit that fails the quality gate (deviation from the data "
+                             "above fit.max_deviation_pct_of_final, a record shorter than "
+                             "fit.min_duration_s, no creep above the noise) with a warning "
+                             "instead of stopping")
     add_params_argument(parser, "fit")
 
 
@@ -116,7 +129,13 @@ def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "fit", FitConfig)
     log.info("fitting 1..%d-element Voigt chains (Eq. 1) to %s", config.max_elements, args.data)
     result = fit_store(args.data, config)
-    write_outputs(result, args.out)
+    problems = quality_problems(result, config)
+    if problems and not getattr(args, "allow_poor_fit", False):
+        raise FitError(f"{args.data}: the fit does not explain the data: {'; '.join(problems)} "
+                       "(--allow-poor-fit keeps it)")
+    for problem in problems:
+        log.warning("%s: poor fit kept (--allow-poor-fit): %s", args.data, problem)
+    write_outputs(result, args.out, problems)
     n = config.max_elements
     for load, lf in result.loads.items():
         fit = lf.fits[n]
