@@ -86,21 +86,32 @@ def _normalised_lognormal(rng: np.random.Generator, cv: float, shape) -> np.ndar
     return factors / factors.mean(axis=0, keepdims=True)
 
 
+def _is_number(value) -> bool:
+    """A real number (not a bool, not a string such as "20 s")."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
 def _check_options(n_specimens, n_repeats, duration_s, frame_rate_Hz, resolution_mm,
                    reading_noise_mm, specimen_compliance_cv, specimen_tau_cv, repeat_amplitude_cv):
     for name, value in (("n_specimens", n_specimens), ("n_repeats", n_repeats)):
-        if int(value) != value or value < 1:
+        if not (_is_number(value) and math.isfinite(value) and int(value) == value
+                and value >= 1):
             raise ParameterError(f"{name} must be a whole number >= 1, got {value!r}")
     for name, value in (("duration_s", duration_s), ("frame_rate_Hz", frame_rate_Hz)):
-        if not (math.isfinite(value) and value > 0):
+        if not (_is_number(value) and math.isfinite(value) and value > 0):
             raise ParameterError(f"{name} must be finite and > 0, got {value!r}")
     for name, value in (("resolution_mm", resolution_mm), ("reading_noise_mm", reading_noise_mm),
                         ("specimen_compliance_cv", specimen_compliance_cv),
                         ("specimen_tau_cv", specimen_tau_cv),
                         ("repeat_amplitude_cv", repeat_amplitude_cv)):
-        if not (math.isfinite(value) and value >= 0):
+        if not (_is_number(value) and math.isfinite(value) and value >= 0):
             raise ParameterError(f"{name} must be finite and >= 0 (0 switches it off), "
                                  f"got {value!r}")
+
+
+def _check_seed(seed) -> None:
+    if not (_is_number(seed) and math.isfinite(seed) and int(seed) == seed and seed >= 0):
+        raise ParameterError(f"seed must be a whole number >= 0, got {seed!r}")
 
 
 def specimen_chains(chains_by_load: dict[float, VoigtChain], *, seed: int, n_specimens: int = 5,
@@ -169,6 +180,7 @@ def generate_creep_frame(chains_by_load: dict[float, VoigtChain], *, seed: int,
         Columns ``time_s, displacement_mm, load_N, specimen, repeat``, one row per sample, in
         the order load, specimen, repeat, time (each test a contiguous block).
     """
+    _check_seed(seed)
     _check_options(n_specimens, n_repeats, duration_s, frame_rate_Hz, resolution_mm,
                    reading_noise_mm, specimen_compliance_cv, specimen_tau_cv, repeat_amplitude_cv)
     n_specimens, n_repeats = int(n_specimens), int(n_repeats)

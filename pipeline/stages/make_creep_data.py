@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lapcam.models.errors import DataError, ParameterError
 from lapcam.pipeline.config import add_params_argument, load_section
 from lapcam.pipeline.creep.synthetic import (
     CreepDataConfig,
@@ -22,8 +23,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "make_creep_data", CreepDataConfig)
-    frame = bundled_creep_frame(config)
-    written = write_raw_folder(frame, args.out)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise DataError("exists and is not a folder; expected a folder for the raw creep CSV "
+                        "files (or a path that does not exist yet)", file=out)
+    try:
+        frame = bundled_creep_frame(config)
+    except ParameterError as exc:
+        raise ParameterError(f"{args.params}: section 'make_creep_data': {exc}") from None
+    try:
+        written = write_raw_folder(frame, out)
+    except OSError as exc:
+        raise DataError(f"cannot write the raw creep CSV files ({exc.strerror or exc})",
+                        file=exc.filename or out) from None
     for path, n_tests, n_rows in written:
         print(f"wrote {path} ({n_tests} tests, {n_rows} rows)")
     names = {path.name for path, _, _ in written}

@@ -171,7 +171,91 @@ def case_single_sample_test(d):
     return "a.csv", 34, "time_s", "has 1 sample; expected at least 2"
 
 
-CASES = [case_infinite, case_single_sample_test, case_trailing_comma_in_header, case_typo, case_missing_column, case_extra_column,
+def case_decimal_comma_in_every_row(d):
+    # Every row has the same (wrong) number of fields: the header count is what is expected.
+    write(d / "a.csv", [HEADER] + [r.replace(".", ",") for r in test_rows()])
+    return "a.csv", 2, None, "7 fields, expected 5"
+
+
+def case_decimal_comma_one_column_every_row(d):
+    # One field too many in every row: never an index column read silently.
+    rows = [",".join([c[0], c[1].replace(".", ","), *c[2:]]) for c in
+            (r.split(",") for r in test_rows())]
+    write(d / "a.csv", [HEADER] + rows)
+    return "a.csv", 2, None, "a decimal comma? write decimals with '.'"
+
+
+def case_semicolon_rows_under_comma_header(d):
+    write(d / "a.csv", [HEADER] + [r.replace(",", ";") for r in test_rows()])
+    return "a.csv", 2, None, "1 fields, expected 5 (time_s, displacement_mm, load_N, specimen, " \
+        "repeat; fields separated by ';' or a tab?"
+
+
+def case_latin1_bytes(d):
+    lines = two_tests()
+    data = ("\n".join(lines[:6]) + "\n").encode() + lines[6].replace("S1", "S\u00e9").encode(
+        "latin-1") + ("\n" + "\n".join(lines[7:]) + "\n").encode()
+    (d / "a.csv").write_bytes(data)
+    return "a.csv", 7, None, "byte 0xe9 is not UTF-8 text"
+
+
+def case_utf16(d):
+    (d / "a.csv").write_bytes("\n".join(two_tests()).encode("utf-16"))
+    return "a.csv", 1, None, "UTF-16"
+
+
+def case_unit_suffix_ms(d):
+    write(d / "a.csv", [HEADER.replace("time_s", "time_ms")] + test_rows())
+    return "a.csv", 1, "time_ms", "is time in 'ms'; expected time in s in a column 'time_s'"
+
+
+def case_unit_suffix_um(d):
+    write(d / "a.csv", [HEADER.replace("displacement_mm", "displacement_um")] + test_rows())
+    return "a.csv", 1, "displacement_um", "convert the values to mm"
+
+
+def case_unit_in_brackets(d):
+    write(d / "a.csv", [HEADER.replace("load_N", "load [N]")] + test_rows())
+    return "a.csv", 1, "load [N]", "rename it to 'load_N'"
+
+
+def case_repeat_too_large(d):
+    write(d / "a.csv", [HEADER] + test_rows(repeat=1) + test_rows(repeat="1e300"))
+    return "a.csv", 18, "repeat", "expected a whole number from 0 to 1000000000"
+
+
+def case_boolean_column(d):
+    write(d / "a.csv", [HEADER] + [",".join([*r.split(",")[:4], "True"]) for r in test_rows()])
+    return "a.csv", 2, "repeat", "non-numeric value 'True'"
+
+
+def case_duplicated_time(d):
+    lines = two_tests()
+    write(d / "a.csv", lines[:8] + [lines[7]] + lines[8:])  # line 8 twice
+    return "a.csv", 9, "time_s", "is not greater than the previous row's"
+
+
+def case_negative_time(d):
+    write(d / "a.csv", [HEADER] + test_rows(t0=-1.0))
+    return "a.csv", 2, "time_s", "expected the load step at t = 0"
+
+
+def case_zero_load(d):
+    write(d / "a.csv", [HEADER] + test_rows(load=0.0))
+    return "a.csv", 2, "load_N", "expected a positive force"
+
+
+def case_only_blank_lines(d):
+    (d / "a.csv").write_text("\n\n")
+    return "a.csv", 1, None, "line 1 is empty"
+
+
+CASES = [case_decimal_comma_in_every_row, case_decimal_comma_one_column_every_row,
+         case_semicolon_rows_under_comma_header, case_latin1_bytes, case_utf16,
+         case_unit_suffix_ms, case_unit_suffix_um, case_unit_in_brackets, case_repeat_too_large,
+         case_boolean_column, case_duplicated_time, case_negative_time, case_zero_load,
+         case_only_blank_lines,
+         case_infinite, case_single_sample_test, case_trailing_comma_in_header, case_typo, case_missing_column, case_extra_column,
          case_duplicated_column,
          case_non_numeric, case_empty_cell, case_nan, case_blank_line_inside,
          case_wrong_field_count, case_time_not_increasing, case_time_not_starting_at_zero,
@@ -310,3 +394,143 @@ def test_cli_logs_unit_warning_even_when_a_later_file_is_bad(tmp_path, caplog):
     warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert len(warned) == 1 and "a_metres.csv: looks like metres" in warned[0]
     assert not (tmp_path / "c.h5").exists()
+
+
+# ---- folders: unreadable entries, the documented fallback, interrupted writes -------------------
+
+def sha256(path):
+    import hashlib
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def previous_store(path):
+    """A store from an earlier, good ingest (which every failed ingest must leave as it was)."""
+    raw = path.parent / "prev_raw"
+    raw.mkdir(parents=True)
+    write(raw / "p.csv", [HEADER] + test_rows(specimen="P"))
+    ingest(raw, path)
+    return sha256(path)
+
+
+def broken_link(d):
+    (d / "b.csv").symlink_to(d / "gone.csv")
+    return "broken symbolic link"
+
+
+def folder_named_csv(d):
+    (d / "b.csv").mkdir()
+    return "a folder named like a CSV file"
+
+
+def fifo(d):
+    import os
+    os.mkfifo(d / "b.csv")
+    return "not a regular file"
+
+
+def unreadable(d, monkeypatch):
+    write(d / "b.csv", two_tests())
+    original = type(d).read_bytes
+
+    def read_bytes(self):
+        if self.name == "b.csv":
+            raise PermissionError(13, "Permission denied", str(self))
+        return original(self)
+    monkeypatch.setattr(type(d), "read_bytes", read_bytes)
+    return "cannot be read (Permission denied)"
+
+
+@pytest.mark.parametrize("make_entry", [broken_link, folder_named_csv, fifo, unreadable])
+def test_unreadable_entry_beside_good_files_is_an_error_naming_it(tmp_path, capsys, monkeypatch,
+                                                                 make_entry):
+    from lapcam.pipeline.cli import main
+
+    raw, bundled = tmp_path / "raw", tmp_path / "bundled"
+    raw.mkdir()
+    bundled.mkdir()
+    write(raw / "a.csv", two_tests())
+    write(bundled / "x.csv", [HEADER] + test_rows(specimen="B"))
+    expected = make_entry(raw, monkeypatch) if make_entry is unreadable else make_entry(raw)
+    out = tmp_path / "out" / "creep.h5"
+    before = previous_store(out)
+    # Also with a bundled data set: an unreadable entry is not "no data", so never a fallback.
+    assert main(["ingest", "--raw", str(raw), "--bundled", str(bundled), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith(f"lapcam ingest: error: {raw / 'b.csv'}: ")
+    assert expected in err
+    assert sha256(out) == before
+    assert sorted(p.name for p in out.parent.iterdir()) == ["creep.h5", "prev_raw"]
+
+
+def test_fallback_to_bundled_data_only_for_a_folder_without_csv_and_at_warning(tmp_path, caplog):
+    from lapcam.pipeline.cli import main
+
+    raw, bundled = tmp_path / "raw", tmp_path / "bundled"
+    raw.mkdir()
+    bundled.mkdir()
+    (raw / "README.md").write_text("put your files here\n")
+    write(bundled / "x.csv", [HEADER] + test_rows(specimen="B"))
+    out = tmp_path / "creep.h5"
+    with caplog.at_level("INFO"):
+        assert main(["ingest", "--raw", str(raw), "--bundled", str(bundled), "--out",
+                     str(out)]) == 0
+    said = [(r.levelname, r.getMessage()) for r in caplog.records if "bundled" in r.getMessage()]
+    assert len(said) == 1 and said[0][0] == "WARNING"
+    assert str(raw) in said[0][1] and "README.md" in said[0][1] and str(bundled) in said[0][1]
+    assert [t.specimen for t in read_store(out)] == ["B"]
+
+
+def test_missing_raw_folder_is_an_error_even_with_bundled_data(tmp_path, capsys):
+    from lapcam.pipeline.cli import main
+
+    bundled = tmp_path / "bundled"
+    bundled.mkdir()
+    write(bundled / "x.csv", [HEADER] + test_rows(specimen="B"))
+    out = tmp_path / "creep.h5"
+    assert main(["ingest", "--raw", str(tmp_path / "typo"), "--bundled", str(bundled), "--out",
+                 str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{tmp_path / 'typo'}: no such folder" in err
+    assert not out.exists()
+
+
+def test_upper_case_csv_extension_is_read(tmp_path):
+    write(tmp_path / "A.CSV", two_tests())
+    assert ingest(tmp_path, tmp_path / "creep.h5").n_tests == 2
+
+
+@pytest.mark.parametrize("interrupt", [KeyboardInterrupt, RuntimeError])
+def test_interrupted_ingest_leaves_no_temporary_file_and_the_previous_store(tmp_path, monkeypatch,
+                                                                           interrupt):
+    import h5py
+
+    (tmp_path / "raw").mkdir()
+    write(tmp_path / "raw" / "a.csv", two_tests())
+    out = tmp_path / "out" / "creep.h5"
+    before = previous_store(out)
+    calls = []
+    original = h5py.Group.create_dataset
+
+    def create_dataset(self, *args, **kwargs):
+        calls.append(args)
+        if len(calls) == 3:                 # in the middle of the second test
+            raise interrupt("stopped")
+        return original(self, *args, **kwargs)
+    monkeypatch.setattr(h5py.Group, "create_dataset", create_dataset)
+    with pytest.raises(interrupt):
+        ingest(tmp_path / "raw", out)
+    assert len(calls) == 3
+    assert sha256(out) == before
+    assert sorted(p.name for p in out.parent.iterdir()) == ["creep.h5", "prev_raw"]
+
+
+def test_output_that_cannot_be_written_is_one_line(tmp_path, capsys):
+    from lapcam.pipeline.cli import main
+
+    write(tmp_path / "a.csv", two_tests())
+    (tmp_path / "taken").mkdir()                         # --out names an existing folder
+    assert main(["ingest", "--raw", str(tmp_path), "--out", str(tmp_path / "taken")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "cannot write the creep store" in err
+    assert list((tmp_path / "taken").iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.csv", "taken"]

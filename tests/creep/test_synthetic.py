@@ -168,10 +168,13 @@ def test_repeat_scatter_is_smaller_than_specimen_scatter():
 @pytest.mark.parametrize("option, value", [("n_specimens", 0), ("n_repeats", 2.5),
                                            ("duration_s", -1.0), ("frame_rate_Hz", 0.0),
                                            ("reading_noise_mm", -0.01),
-                                           ("specimen_compliance_cv", float("nan"))])
+                                           ("specimen_compliance_cv", float("nan")),
+                                           ("duration_s", "20 s"), ("n_specimens", "five"),
+                                           ("n_repeats", True), ("seed", -1), ("seed", 1.5),
+                                           ("reading_noise_mm", None)])
 def test_bad_options_are_parameter_errors(option, value):
     with pytest.raises(ParameterError, match=option):
-        generate_creep_frame(table1(), seed=1, **{option: value})
+        generate_creep_frame(table1(), **{"seed": 1, option: value})
 
 
 def test_stage_writes_one_csv_per_specimen_and_load(tmp_path, capsys):
@@ -205,3 +208,32 @@ def test_unknown_params_key_is_an_error(tmp_path):
     with pytest.raises(ParameterError, match="noise_mm"):
         creep_data.run(argparse.Namespace(out=tmp_path / "raw", params=params))
     assert not (tmp_path / "raw").exists()
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("make_creep_data:\n  duration_s: 20 s\n", "section 'make_creep_data': duration_s must be"),
+    ("make_creep_data:\n  seed: seven\n", "section 'make_creep_data': seed must be"),
+])
+def test_stage_names_the_params_file_and_section_in_one_line(tmp_path, capsys, text, expected):
+    from lapcam.pipeline.cli import main
+
+    params = tmp_path / "params.yaml"
+    params.write_text(text)
+    out = tmp_path / "raw"
+    assert main(["make-creep-data", "--out", str(out), "--params", str(params)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{params}: {expected}" in err
+    assert not out.exists()
+
+
+def test_stage_output_that_is_a_file_is_one_line(tmp_path, capsys):
+    from lapcam.pipeline.cli import main
+
+    params = tmp_path / "params.yaml"
+    params.write_text("make_creep_data:\n  n_specimens: 1\n  n_repeats: 1\n  duration_s: 0.1\n")
+    out = tmp_path / "raw.csv"
+    out.write_text("mine\n")
+    assert main(["make-creep-data", "--out", str(out), "--params", str(params)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{out}: exists and is not a folder" in err
+    assert out.read_text() == "mine\n"
