@@ -22,9 +22,11 @@ from lapcam.pipeline.creep.fit import (
     FitConfig,
     _intervals,
     creep_model_functions,
+    deviation_pct,
     fit_store,
     fit_tests,
     pool_tests,
+    quality_problems,
 )
 from lapcam.pipeline.creep.store import CreepTest, write_store
 from lapcam.pipeline.creep.synthetic import (
@@ -96,6 +98,17 @@ def test_bundled_four_element_curve_within_5_percent_of_table1(bundled_fit, load
     fitted = bundled_fit.loads[load_N].fits[4].chain
     assert fitted.n_elements == 4
     assert deviation_from(table1()[load_N], fitted, load_N) < PAPER_AGREEMENT
+
+
+def test_bundled_data_passes_the_quality_gate_with_margin(bundled_fit):
+    """The default limits of params.yaml keep the bundled data well inside the gate: every
+    load's running-mean deviation below a quarter of the limit, records 4 x the minimum."""
+    config = load_section(PARAMS, "fit", FitConfig)
+    assert quality_problems(bundled_fit, config) == []
+    for load, lf in bundled_fit.loads.items():
+        _, running, _ = deviation_pct(lf, config.max_elements)
+        assert running < config.max_deviation_running_mean_pct_of_final / 4, load
+        assert lf.data.duration_s >= 4 * config.min_duration_s
 
 
 def test_bundled_fit_orders_elements_and_reports_every_chain(bundled_fit):

@@ -21,6 +21,8 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import math
+import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -84,9 +86,10 @@ RENAMED = ["time_ms", "Time_s", "time (s)", "displacement_m", "displacement [um]
 
 @st.composite
 def table_mutation(draw, n_rows, n_cols):
-    kind = draw(st.sampled_from(["delete_row", "swap_rows", "duplicate_row", "set_cell",
-                                 "delete_column", "swap_columns", "duplicate_column",
-                                 "rename_column"]))
+    # (a changed cell is the most varied mutation: drawn as often as all the others together)
+    kind = draw(st.sampled_from(["delete_row", "swap_rows", "duplicate_row", "delete_column",
+                                 "swap_columns", "duplicate_column", "rename_column"]
+                                + ["set_cell"] * 7))
     row = st.integers(0, max(n_rows - 1, 0))
     col = st.integers(0, max(n_cols - 1, 0))
     if kind in ("delete_row", "duplicate_row"):
@@ -197,9 +200,16 @@ def hand_cleaned_outcome(header, rows, folder: Path):
 
 def check_against_cells(header, rows, tests: list[tuple]) -> None:
     """Independent of ingest: each stored test is the rows of its (specimen, repeat), in file
-    order, with time and displacement (mm -> m) as float() reads the cells."""
+    order, with time and displacement (mm -> m) as float() reads the cells, and meets the
+    documented format (finite numbers, time strictly increasing from about 0, a positive
+    constant load, a whole repeat number)."""
     col = {name.strip(): i for i, name in enumerate(header)}
+    assert sum(len(t[5]) for t in tests) == len(rows)          # every row in exactly one test
     for load, specimen, repeat, _, first_row, time_s, disp_m in tests:
+        assert np.all(np.isfinite(time_s)) and np.all(np.isfinite(disp_m))
+        assert np.all(np.diff(time_s) > 0) and len(time_s) >= 2
+        assert abs(time_s[0]) <= 2 * np.median(np.diff(time_s))
+        assert math.isfinite(load) and load > 0 and isinstance(repeat, int) and repeat >= 0
         block = rows[first_row - 2: first_row - 2 + len(time_s)]
         assert all(r[col["specimen"]].strip() == specimen for r in block)
         assert all(float(r[col["repeat"]]) == repeat for r in block)
@@ -216,11 +226,11 @@ PREVIOUS = [CreepTest(load_N=1.0, specimen="OLD", repeat=7, time_s=np.array([0.0
 
 
 @pytest.fixture(scope="module")
-def previous_store(tmp_path_factory) -> bytes:
-    """The bytes of a store from an earlier ingest, which a failed ingest must leave as it was."""
+def previous_store(tmp_path_factory) -> Path:
+    """A store from an earlier ingest, which a failed ingest must leave as it was."""
     path = tmp_path_factory.mktemp("previous") / "creep.h5"
     write_store(path, PREVIOUS)
-    return path.read_bytes()
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -249,16 +259,19 @@ def test_any_mutation_gives_the_hand_cleaned_store_or_one_line_error(data, rende
         raw, out = folder / "raw", folder / "store" / "creep.h5"
         raw.mkdir()
         out.parent.mkdir()
-        out.write_bytes(previous_store)
+        shutil.copyfile(previous_store, out)
         previous_hash = sha256(out)
         content = render(header, rows, **rendering)
         (raw / "a.csv").write_bytes(content)
         capsys.readouterr()
         status = cli.main(["ingest", "--raw", str(raw), "--out", str(out)])
         err = capsys.readouterr().err.strip().splitlines()
-        expected = hand_cleaned_outcome(header, rows, folder)
         assert sorted(p.name for p in out.parent.iterdir()) == ["creep.h5"]  # no temporary file
-        event(f"exit {status}" + (" (benign writing)" if benign(header, rows, rendering) else ""))
+        is_benign = benign(header, rows, rendering)
+        event(f"exit {status}" + (" (benign writing)" if is_benign else ""))
+        # (an error on a file written in an unaccepted way needs no comparison: saves time)
+        expected = hand_cleaned_outcome(header, rows, folder) if status == 0 or is_benign \
+            else None
         if status == 0:
             assert not isinstance(expected, DataError), (
                 f"accepted a file whose hand-cleaned form is an error: {expected}")
@@ -269,7 +282,7 @@ def test_any_mutation_gives_the_hand_cleaned_store_or_one_line_error(data, rende
             errors = [e for e in err if e.startswith("lapcam ingest: error: ")]
             assert len(errors) == 1 and "a.csv" in errors[0], err
             assert sha256(out) == previous_hash
-        if benign(header, rows, rendering):
+        if is_benign:
             assert (status == 0) == (not isinstance(expected, DataError)), (
                 f"status {status} but the hand-cleaned file gives {expected!r}: {err}")
 
