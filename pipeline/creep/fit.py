@@ -38,6 +38,13 @@ a bound of the search box gets NaN intervals. The readings of one test (and of o
 are correlated, so these intervals treat far more samples as independent than there are and
 are optimistic.
 
+Quality gate (:func:`quality_problems`, applied by the stage before anything is written). A
+load whose record is shorter than ``fit.min_duration_s``, whose data show no creep above the
+reading noise, or whose largest chain leaves a running-mean deviation from the data above
+``fit.max_deviation_running_mean_pct_of_final`` % of the final displacement stops the stage
+with the load and the figure; ``--allow-poor-fit`` keeps the fit with a warning, and
+metrics.json then lists the problems under ``poor_fit_kept``.
+
 Outputs (written atomically into ``--out``): ``parameters.csv``, ``metrics.json``,
 ``creep_fit.png`` (the paper's Fig. 2a) and ``residuals.png``.
 """

@@ -11,15 +11,24 @@ displacement in m.
 Every check below stops with a :class:`DataError` that names the file, the row (the line number
 in the CSV file, header = line 1) and the column, says what was expected, and writes nothing:
 
-- columns: missing, extra (a probable typo is named with the column it should be renamed to),
-  duplicated, empty header fields, not comma-separated; rows with the wrong number of fields;
-- values: non-numeric, empty, NaN or infinite; ``repeat`` not a whole number >= 0; empty
-  ``specimen`` or one containing "/";
+- files: unreadable (permissions, a broken symbolic link, a folder or pipe named ``*.csv``:
+  never skipped), not UTF-8 (the line of the first bad byte), UTF-16, zero bytes, header only;
+  a folder without CSV files; a ``--raw`` folder that does not exist;
+- columns: missing, extra (a probable typo is named with the column it should be renamed to;
+  a unit suffix other than the format's, such as ``time_ms``, is named as a unit to convert),
+  duplicated, empty header fields, not comma-separated; rows with another number of fields
+  than the header (also when every row has it: a decimal comma or another separator is named
+  as such);
+- values: non-numeric (also True/False), empty, NaN or infinite; ``repeat`` not a whole number
+  from 0 to ``MAX_REPEAT``; empty ``specimen`` or one containing "/";
 - each test: at least 2 samples; time strictly increasing; first time within
   ``TIME_START_TOLERANCE_INTERVALS`` median sample intervals of 0; load > 0 and constant
   within ``LOAD_TOLERANCE_REL`` of the test's first load value;
-- tests: the same (specimen, repeat, load) twice, in one file or two (both places are named);
-- files: zero bytes, header only; a folder without CSV files.
+- tests: the same (specimen, repeat, load) twice, in one file or two (both places are named).
+
+Files are ``*.csv`` in any case of the extension. The fallback to the bundled data set
+(:func:`choose_raw_folder`) happens only for an existing folder without any ``*.csv`` entry,
+and is logged at WARNING level.
 
 Blank lines at the end of a file are ignored (a blank line inside is an empty-cell error).
 A test's stored load is the median of its ``load_N`` values; its ``source_file`` is the file
