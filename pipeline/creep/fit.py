@@ -176,12 +176,31 @@ def pool_tests(tests: list[CreepTest], *, source: str | Path = "", min_tests: in
     if not (np.all(np.isfinite(t_all)) and np.all(np.isfinite(y_all))):
         raise DataError(f"load {tests[0].load_N:g} N: non-finite time or displacement values",
                         file=source or None)
+    load, peak = float(tests[0].load_N), float(np.max(np.abs(y_all)))
+    if not PLAUSIBLE_LOAD_N[0] <= load <= PLAUSIBLE_LOAD_N[1]:
+        raise DataError(f"load {load:g} N is outside {PLAUSIBLE_LOAD_N[0]:g}-"
+                        f"{PLAUSIBLE_LOAD_N[1]:g} N, the range a creep test of tissue can "
+                        "have (a unit error?)", file=source or None)
+    if not PLAUSIBLE_DISPLACEMENT_M[0] <= peak <= PLAUSIBLE_DISPLACEMENT_M[1]:
+        raise DataError(f"load {load:g} N: max |displacement| {peak:.3g} m is outside "
+                        f"{PLAUSIBLE_DISPLACEMENT_M[0]:g}-{PLAUSIBLE_DISPLACEMENT_M[1]:g} m, "
+                        "the range a creep test of tissue can have (no creep recorded, or a "
+                        "unit error?)", file=source or None)
     times, inverse, counts = np.unique(t_all, return_inverse=True, return_counts=True)
     means = np.bincount(inverse, weights=y_all) / counts
     within = float(np.sum((y_all - means[inverse]) ** 2))
     return PooledData(load_N=float(tests[0].load_N), time_s=times, mean_m=means,
                       weight=counts.astype(float), within_ss_m2=within, n_tests=len(tests),
                       tests=tuple(tests))
+
+
+#: Loads [N] and displacements [m] a creep test of tissue can have, with orders of magnitude to
+#: spare (the paper: 0.5-6 N, up to a few mm); beyond them the fit's floating-point range, not
+#: the data, would decide the result.
+PLAUSIBLE_LOAD_N = (1e-6, 1e4)
+
+
+PLAUSIBLE_DISPLACEMENT_M = (1e-9, 1.0)     # of the largest |displacement| of a load
 
 
 _MODEL_CACHE: dict[tuple[int, int], tuple[ca.Function, ca.Function]] = {}

@@ -217,3 +217,22 @@ def test_unreadable_store_is_one_line_naming_it(tmp_path, capsys, kind):
     assert "\n" not in err and err.startswith(f"lapcam fit: error: {store}: ")
     assert EXPECTED[kind] in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("scale_m, load_N, expected", [
+    # (creep() peaks at 0.5 + 0.5 (1 - exp(-3)) = 0.975 at the end of the 6 s record)
+    (1e300, 2.0, "max |displacement| 9.75e+299 m is outside 1e-09-1 m"),
+    (1e-300, 2.0, "max |displacement| 9.75e-301 m is outside 1e-09-1 m"),
+    (0.0, 2.0, "max |displacement| 0 m is outside"),
+    (1e-3, 1e300, "load 1e+300 N is outside 1e-06-10000 N"),
+    (1e-3, 1e-300, "load 1e-300 N is outside 1e-06-10000 N")])
+def test_implausible_magnitudes_are_data_errors_before_any_fit(tmp_path, scale_m, load_N,
+                                                               expected):
+    """Beyond these the floating-point range, not the data, would decide the fit (overflow)."""
+    from lapcam.pipeline.creep.fit import pool_tests
+
+    t = np.arange(301) / 50.0
+    tests = [CreepTest(load_N=load_N, specimen="S1", repeat=r, time_s=t,
+                       displacement_m=scale_m * creep(t)) for r in (1, 2)]
+    with pytest.raises(DataError, match=re.escape(expected)):
+        pool_tests(tests, source=tmp_path / "creep.h5")
