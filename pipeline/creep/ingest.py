@@ -128,11 +128,29 @@ def _read_text(path: Path) -> str:
         raise DataError(f"byte 0x{data[exc.start]:02x} is not UTF-8 text (Latin-1 or Windows "
                         f"encoding?); expected a CSV file in UTF-8: save it as 'CSV UTF-8' "
                         f"{_ROW_NOTE}", file=path, row=line) from None
+    # Old Mac (CR) and Windows (CR LF) line ends: one line end for the csv module and pandas.
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
     if "\x00" in text:
         line = text[:text.index("\x00")].count("\n") + 1
         raise DataError(f"a NUL character (binary content); expected CSV text {_ROW_NOTE}",
                         file=path, row=line)
     return text
+
+
+def _csv_rows(path: Path, text: str):
+    """(first line, fields) of every row (a quoted field may span lines); a row the csv module
+    cannot read is a DataError."""
+    reader = csv.reader(io.StringIO(text))
+    while True:
+        start = reader.line_num + 1
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise DataError(f"not readable as CSV ({exc}); expected comma-separated fields "
+                            f"{_ROW_NOTE}", file=path, row=start) from None
+        yield start, row
 
 
 #: Units of the raw columns as their names write them (``time_s``: name time, unit s).
@@ -158,8 +176,12 @@ def _unit_mismatch(name: str) -> str | None:
 
 
 def _check_header(path: Path, text: str) -> list[str]:
-    header = next(csv.reader(io.StringIO(text)), None)
+    header = next((row for _, row in _csv_rows(path, text)), None)
     names = [name.strip() for name in header] if header else []
+    if names and names[0].lower().startswith("sep="):
+        raise DataError(f"line 1 '{','.join(names)}' is a spreadsheet's separator line; "
+                        f"expected the header '{','.join(RAW_COLUMNS)}': remove the line "
+                        f"{_ROW_NOTE}", file=path, row=1)
     if not any(names):
         raise DataError(f"line 1 is empty; expected the header '{','.join(RAW_COLUMNS)}' "
                         f"{_ROW_NOTE}", file=path, row=1)
@@ -225,13 +247,12 @@ def _check_field_counts(path: Path, text: str, n_columns: int) -> None:
     """Every non-blank data row has as many fields as the header (blank lines are left to the
     empty-cell check). More fields where two neighbours look like the two halves of a number
     is a decimal comma; one field holding ';' or a tab is another separator."""
-    reader = csv.reader(io.StringIO(text))
-    next(reader, None)
-    for row in reader:
-        if not row or len(row) == n_columns:
+    for line, row in _csv_rows(path, text):
+        if line == 1 or not row or len(row) == n_columns:
             continue
-        line = reader.line_num
-        if len(row) > n_columns and any(_NUMBER_PART.match(a) and re.match(r"^\d+", b)
+        if any("\n" in cell for cell in row):
+            hint = "a '\"' opened in this row is not closed: its field runs on over lines"
+        elif len(row) > n_columns and any(_NUMBER_PART.match(a) and re.match(r"^\d+", b)
                                         for a, b in zip(row, row[1:])):
             hint = "a decimal comma? write decimals with '.', separate fields with ','"
         elif any(sep in cell for cell in row for sep in ";\t"):
@@ -274,10 +295,12 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
     cols = {c: _numeric(frame, c, path) for c in NUMERIC_COLUMNS}
     codes, names = pd.factorize(frame["specimen"].astype(str))
     specimen = np.array([name.strip() for name in names], dtype=object)[codes]
-    for index in np.flatnonzero((specimen == "") | np.array(["/" in s for s in specimen])):
+    # (a line break or other control character in a name is an unclosed quote, mostly)
+    for index in np.flatnonzero((specimen == "") | np.array(["/" in s or not s.isprintable()
+                                                              for s in specimen])):
         raise DataError(f"specimen name {specimen[index]!r}: expected a non-empty name without "
-                        f"'/' (e.g. S1) {_ROW_NOTE}", file=path, row=_line(index),
-                        column="specimen")
+                        f"'/', line breaks or control characters (an unclosed '\"'?) (e.g. S1) "
+                        f"{_ROW_NOTE}", file=path, row=_line(index), column="specimen")
     repeat = cols["repeat"]
     bad = np.flatnonzero((repeat != np.round(repeat)) | (repeat < 0) | (repeat > MAX_REPEAT))
     if bad.size:

@@ -250,7 +250,25 @@ def case_only_blank_lines(d):
     return "a.csv", 1, None, "line 1 is empty"
 
 
-CASES = [case_decimal_comma_in_every_row, case_decimal_comma_one_column_every_row,
+def case_unclosed_quote(d):
+    lines = two_tests()
+    lines[4] = lines[4].replace(",S1,", ',"S1,')           # the quote runs on to the end
+    write(d / "a.csv", lines)
+    return "a.csv", 5, None, "a '\"' opened in this row is not closed"
+
+
+def case_spreadsheet_separator_line(d):
+    write(d / "a.csv", ["sep=,"] + two_tests())
+    return "a.csv", 1, None, "a spreadsheet's separator line"
+
+
+def case_field_too_large_for_csv(d):
+    write(d / "a.csv", two_tests() + ["1" * 200_000 + ",0.5,2,S1,3"])
+    return "a.csv", 34, None, "not readable as CSV (field larger than field limit"
+
+
+CASES = [case_unclosed_quote, case_spreadsheet_separator_line, case_field_too_large_for_csv,
+         case_decimal_comma_in_every_row, case_decimal_comma_one_column_every_row,
          case_semicolon_rows_under_comma_header, case_latin1_bytes, case_utf16,
          case_unit_suffix_ms, case_unit_suffix_um, case_unit_in_brackets, case_repeat_too_large,
          case_boolean_column, case_duplicated_time, case_negative_time, case_zero_load,
@@ -492,6 +510,14 @@ def test_missing_raw_folder_is_an_error_even_with_bundled_data(tmp_path, capsys)
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and f"{tmp_path / 'typo'}: no such folder" in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("newline", ["\r\n", "\r"])
+def test_windows_and_old_mac_line_ends_are_read(tmp_path, newline):
+    (tmp_path / "a.csv").write_bytes((newline.join(two_tests()) + newline).encode())
+    summary = ingest(tmp_path, tmp_path / "creep.h5")
+    assert (summary.n_tests, summary.n_samples) == (2, 2 * N_ROWS)
+    assert [t.source_first_row for t in read_store(tmp_path / "creep.h5")] == [2, 2 + N_ROWS]
 
 
 def test_upper_case_csv_extension_is_read(tmp_path):
