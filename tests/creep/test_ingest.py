@@ -11,7 +11,7 @@ import pytest
 from lapcam.models.errors import DataError
 from lapcam.models.parameters import table1
 from lapcam.pipeline.creep.ingest import DisplacementUnitWarning, ingest
-from lapcam.pipeline.creep.store import read_store
+from lapcam.pipeline.creep.store import CreepTest, read_store, write_store
 from lapcam.pipeline.creep.synthetic import generate_creep_frame, write_raw_folder
 from lapcam.pipeline.stages import ingest as ingest_stage
 
@@ -288,6 +288,10 @@ def test_bad_input_names_file_row_column_and_writes_nothing(tmp_path, make_case)
     raw.mkdir()
     name, row, column, text = make_case(raw)
     out = tmp_path / "out" / "creep.h5"
+    out.parent.mkdir()
+    write_store(out, [CreepTest(load_N=1.0, specimen="OLD", repeat=1, time_s=np.array([0.0, 1.0]),
+                                displacement_m=np.array([0.0, 1e-3]))])   # an earlier ingest's
+    before = sha256(out)
     with pytest.raises(DataError) as info:
         ingest(raw, out)
     error, message = info.value, str(info.value)
@@ -298,8 +302,9 @@ def test_bad_input_names_file_row_column_and_writes_nothing(tmp_path, make_case)
     if column is not None:
         assert f"column '{column}'" in message
     assert text in message
-    assert not out.exists()
-    assert not out.parent.exists() or not any(out.parent.iterdir())  # no temporary file either
+    assert "\n" not in message
+    assert sha256(out) == before                                       # the earlier store intact
+    assert [p.name for p in out.parent.iterdir()] == ["creep.h5"]      # no temporary file
 
 
 def test_folder_without_csv_files(tmp_path):
