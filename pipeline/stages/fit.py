@@ -4,12 +4,13 @@
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import FitError
+from lapcam.models.errors import DataError, FitError
 from lapcam.pipeline.config import add_params_argument, load_section
 from lapcam.pipeline.creep.fit import (
     FitConfig,
@@ -93,22 +94,33 @@ def plot_residuals(result: FitResult, n_elements: int, path):
 def write_outputs(result: FitResult, out_dir: str | Path, poor_fit_kept: list[str] = ()) -> None:
     """parameters.csv, metrics.json, creep_fit.png, residuals.png in out_dir (each atomic).
 
+    Every output is rendered in memory before the first is written, so that a failure on the
+    way (a figure that cannot be drawn) leaves the previous outputs as they were, never a mix.
     ``poor_fit_kept``: the quality-gate problems the user chose to keep (``--allow-poor-fit``);
     metrics.json lists them, so that a kept poor fit is never presented as a good one.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     n_plot = max(next(iter(result.loads.values())).fits)
-    frame = parameters_frame(result)
     metrics = metrics_dict(result, n_plot)
     if poor_fit_kept:
         metrics["poor_fit_kept"] = list(poor_fit_kept)
-    atomic_write(out_dir / "parameters.csv",
-                 lambda tmp: frame.to_csv(tmp, index=False, float_format="%.10g"))
-    atomic_write(out_dir / "metrics.json",
-                 lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=2) + "\n"))
-    atomic_write(out_dir / "creep_fit.png", lambda tmp: plot_creep_fit(result, n_plot, tmp))
-    atomic_write(out_dir / "residuals.png", lambda tmp: plot_residuals(result, n_plot, tmp))
+    figures = {}
+    for name, plot in (("creep_fit.png", plot_creep_fit), ("residuals.png", plot_residuals)):
+        buffer = io.BytesIO()
+        plot(result, n_plot, buffer)
+        figures[name] = buffer.getvalue()
+    contents = {"parameters.csv": parameters_frame(result).to_csv(index=False,
+                                                                   float_format="%.10g"),
+                "metrics.json": json.dumps(metrics, indent=2) + "\n", **figures}
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name, content in contents.items():
+            atomic_write(out_dir / name, lambda tmp, c=content: (
+                Path(tmp).write_bytes(c) if isinstance(c, bytes) else
+                Path(tmp).write_text(c, newline="")))
+    except OSError as exc:
+        raise DataError(f"cannot write the fit's outputs ({exc.strerror or exc}); expected a "
+                        "writable folder", file=exc.filename or out_dir) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -127,6 +139,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "fit", FitConfig)
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise DataError("exists and is not a folder; expected the fit's output folder (or a "
+                        "path that does not exist yet)", file=args.out)
     log.info("fitting 1..%d-element Voigt chains (Eq. 1) to %s", config.max_elements, args.data)
     result = fit_store(args.data, config)
     problems = quality_problems(result, config)

@@ -236,3 +236,29 @@ def test_implausible_magnitudes_are_data_errors_before_any_fit(tmp_path, scale_m
                        displacement_m=scale_m * creep(t)) for r in (1, 2)]
     with pytest.raises(DataError, match=re.escape(expected)):
         pool_tests(tests, source=tmp_path / "creep.h5")
+
+
+def test_a_failure_while_drawing_leaves_the_previous_outputs_as_they_were(setup, tmp_path,
+                                                                         monkeypatch):
+    from lapcam.pipeline.stages import fit as fit_stage
+
+    params, out = setup
+    store = good_store(tmp_path / "creep.h5")
+    before = digest(out)
+
+    def broken(*args):
+        raise RuntimeError("no figure")
+    monkeypatch.setattr(fit_stage, "plot_residuals", broken)  # the last output to be drawn
+    with pytest.raises(RuntimeError, match="no figure"):
+        cli.main(["fit", "--data", str(store), "--out", str(out), "--params", str(params)])
+    assert digest(out) == before                       # not one new file beside old ones
+
+
+def test_fit_output_that_is_a_file_is_one_line(tmp_path, capsys):
+    store = good_store(tmp_path / "creep.h5")
+    out = tmp_path / "fit"
+    out.write_text("mine\n")
+    assert cli.main(["fit", "--data", str(store), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"{out}: exists and is not a folder" in err
+    assert out.read_text() == "mine\n"
