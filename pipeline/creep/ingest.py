@@ -140,7 +140,8 @@ def _read_text(path: Path) -> str:
 def _csv_rows(path: Path, text: str):
     """(first line, fields) of every row (a quoted field may span lines); a row the csv module
     cannot read is a DataError."""
-    reader = csv.reader(io.StringIO(text))
+    # skipinitialspace as pandas reads the file: a quoted field may follow ", ".
+    reader = csv.reader(io.StringIO(text), skipinitialspace=True)
     while True:
         start = reader.line_num + 1
         try:

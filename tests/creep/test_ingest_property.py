@@ -57,8 +57,15 @@ def render(header, rows, *, sep=",", decimal=".", encoding="utf-8", space="", bl
     def line(cells, delimiter):
         buffer = io.StringIO()
         csv.writer(buffer, delimiter=delimiter, lineterminator="").writerow(cells)
-        return buffer.getvalue().replace(delimiter, delimiter + space) if space else \
-            buffer.getvalue()
+        if not space:
+            return buffer.getvalue()
+        # A space after each separator (not inside a quoted field): rewrite field by field.
+        quoted = []
+        for cell in cells:
+            one = io.StringIO()
+            csv.writer(one, delimiter=delimiter, lineterminator="").writerow([cell])
+            quoted.append(one.getvalue())
+        return (delimiter + space).join(quoted)
 
     def number_cell(cell):
         return cell.replace(".", decimal) if decimal != "." and _is_number(cell) else cell
@@ -79,7 +86,7 @@ def _is_number(cell: str) -> bool:
 
 # ---- mutations of the table (each changes what the file says) --------------------------------
 INJECTED = ["0.5", "2.0", "2", "S2", "3", "nan", "NaN", "inf", "-inf", "1e400", "1e308", "-1e308", "9" * 40, "abc", "", "True",
-            "0.5mm", "1,5", "1;5", "\u00e9", "-1", "0", "1e-300"]
+            "0.5mm", "1,5", "1;5", "\u00e9", "-1", "0", "1e-300", "S 1", "S,2", '"S3"']
 RENAMED = ["time_ms", "Time_s", "time (s)", "displacement_m", "displacement [um]", "displacment_mm",
            "load_mN", "Load_N", "specimen_id", "rep", "repeat "]
 
