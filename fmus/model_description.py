@@ -15,6 +15,11 @@ d) :func:`apply_metadata`: start values are rounded to 6 significant digits; eve
    with the unit and description of every variable, from the :class:`ComponentModel`.
 e) the state nominals (written here as ``nominal`` attributes) are returned by the patched
    ``fmi3GetNominalsOfContinuousStates`` (:mod:`lapcam.fmus.wrapper`).
+
+:func:`number_time_variable`: the independent variable ``time`` is listed with value reference
+4294967295, which no table of the generated C code holds, so an importer that reads it (FMI 3.0
+allows ``fmi3GetFloat64`` on it) got an error; it gets value reference 0, the slot the
+generated code keeps for it, which the patched wrapper serves.
 """
 
 from __future__ import annotations
@@ -32,9 +37,13 @@ _CHILD_ORDER = ("ModelExchange", "CoSimulation", "ScheduledExecution", "UnitDefi
                 "TypeDefinitions", "LogCategories", "DefaultExperiment", "ModelVariables",
                 "ModelStructure", "Annotations")
 LOG_CATEGORIES = {
-    "logStatusError": "errors: a value outside its declared range, a non-finite result",
-    "logStatusWarning": "warnings",
+    "logStatusError": "errors (the call returns fmi3Error): an input or parameter set outside its "
+                      "declared range, a non-finite value or result, an unknown value reference",
+    "logStatusWarning": "warnings (the call returns fmi3Warning): a state or output outside its "
+                        "declared range, once each time it leaves the range",
 }
+#: The value reference of the independent variable (the generated code's slot 0).
+TIME_VALUE_REFERENCE = 0
 
 
 def fmt(value: float) -> str:
@@ -137,6 +146,22 @@ def input_start(var: Variable) -> float:
     return float(min(max(0.0, var.min), var.max))
 
 
+def number_time_variable(root: ET.Element) -> None:
+    """``time`` gets value reference :data:`TIME_VALUE_REFERENCE` (module docstring); an error
+    when another variable has it."""
+    mv = _variables(root)
+    times = [v for v in mv if v.get("causality") == "independent"]
+    if len(times) != 1:
+        raise FmuExportError(f"generated modelDescription.xml has {len(times)} independent "
+                             f"variables, expected one (time)")
+    taken = [v.get("name") for v in mv if v.get("causality") != "independent"
+             and v.get("valueReference") == str(TIME_VALUE_REFERENCE)]
+    if taken:
+        raise FmuExportError(f"value reference {TIME_VALUE_REFERENCE} for time is taken by "
+                             f"{taken[0]}")
+    times[0].set("valueReference", str(TIME_VALUE_REFERENCE))
+
+
 def fix_state_initials(root: ET.Element, model: ComponentModel) -> None:
     """Defect (b): states are ``initial="exact"`` with a start; InitialUnknowns rebuilt.
 
@@ -192,8 +217,8 @@ def add_log_categories(root: ET.Element) -> None:
 
 
 def add_default_experiment(root: ET.Element, model: ComponentModel) -> None:
-    """``<DefaultExperiment>`` from ``model.metadata["default_experiment"]`` (startTime, stopTime,
-    stepSize; tolerance is deliberately left to the importer's default)."""
+    """``<DefaultExperiment>`` from ``model.metadata["default_experiment"]`` (some of startTime,
+    stopTime, tolerance, stepSize), what ``fmpy simulate X.fmu`` runs without options."""
     experiment = model.metadata.get("default_experiment")
     if not experiment:
         return
@@ -207,9 +232,11 @@ def add_default_experiment(root: ET.Element, model: ComponentModel) -> None:
 
 
 def repair(xml_text: str, model: ComponentModel) -> ET.Element:
-    """All repairs (a)-(d) on the text of a generated modelDescription.xml; returns the root."""
+    """All repairs (a)-(d) and the time's value reference on the text of a generated
+    modelDescription.xml; returns the root."""
     root = ET.fromstring(xml_text)
     remove_helper_variables(root)
+    number_time_variable(root)
     apply_metadata(root, model)
     fix_state_initials(root, model)
     add_unit_definitions(root)

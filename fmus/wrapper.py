@@ -11,6 +11,17 @@ What they add to the generated wrapper:
   reference, a non-finite value, or an input or parameter outside its declared [min, max] is
   refused with ``fmi3Error`` and a message, before anything is stored; ``fmi3GetFloat64`` refuses
   unknown value references instead of reading outside its arrays;
+* the independent variable ``time``: CasADi lists it with value reference 4294967295 (outside
+  every table) but keeps slot 0 of its variable table for it, unused; the model description
+  gives it value reference 0 (:func:`model_description.number_time_variable`),
+  ``fmi3GetFloat64`` serves it from the instance's time, ``fmi3SetFloat64`` refuses it (FMI 3.0
+  sets the independent variable with ``fmi3SetTime`` only) and ``fmi3Reset`` sets the time to 0
+  (the generated code leaves it uninitialised until ``fmi3EnterInitializationMode``);
+* a state or output outside its declared [min, max] after a model evaluation is logged with
+  status ``fmi3Warning`` and category ``logStatusWarning`` (each variable once each time it
+  leaves its range, at most :data:`MAX_RANGE_MESSAGES` messages per evaluation), and that
+  ``fmi3GetFloat64`` returns ``fmi3Warning``. A warning, not an error: an importer's solver may
+  evaluate trial states outside the range and reject the step itself;
 * after each model evaluation, a non-finite state derivative or output is ``fmi3Error`` with a
   message naming the variable and the time;
 * defect (e): ``fmi3GetNominalsOfContinuousStates`` returns the states' nominals (the generated
@@ -32,6 +43,11 @@ import math
 import re
 
 from lapcam.models.errors import FmuExportError
+
+
+#: Range messages logged by one model evaluation at most (an unstable explicit step sends every
+#: state of the 1088-state Tissue out of range at once); the rest are counted in one message.
+MAX_RANGE_MESSAGES = 10
 
 
 def _c_double(value: float) -> str:
@@ -95,6 +111,11 @@ static int lapcam_check_set(casadi_fmi_memory* m, const fmi3ValueReference vrs[]
                  (unsigned)vr);
       return 1;
     }
+    if (vr == LAPCAM_VR_TIME) {
+      lapcam_log(m, fmi3Error, "logStatusError", "fmi3SetFloat64: time is the independent "
+                 "variable (value reference %u); set it with fmi3SetTime", (unsigned)vr);
+      return 1;
+    }
     for (j = var_offset[vr]; j < var_offset[vr + 1]; ++j, ++k) {
       if (k >= n_values) {
         lapcam_log(m, fmi3Error, "logStatusError", "fmi3SetFloat64: %u values for %u variables",
@@ -136,6 +157,30 @@ static int lapcam_check_results(casadi_fmi_memory* m, int flag) {
   }
   return 0;
 }
+/* one state or output against its declared range: a message when it leaves the range */
+static void lapcam_check_range(casadi_fmi_memory* m, fmi3ValueReference vr, double value,
+                               int* n_logged) {
+  int outside = value < lapcam_min[vr] || value > lapcam_max[vr];
+  if (outside && !m->out_of_range[vr]) {
+    ++*n_logged;
+    if (*n_logged <= LAPCAM_MAX_RANGE_MESSAGES)
+      lapcam_log(m, fmi3Warning, "logStatusWarning",
+                 "%s = %.17g %s is outside its declared range [%.17g, %.17g] at t = %.17g",
+                 lapcam_name[vr], value, lapcam_unit[vr], lapcam_min[vr], lapcam_max[vr], m->t);
+  }
+  m->out_of_range[vr] = (char)outside;
+}
+static void lapcam_check_ranges(casadi_fmi_memory* m) {
+  size_t i;
+  int n_logged = 0;
+  for (i = 0; i < N_X; ++i) lapcam_check_range(m, x_vr[i], m->x[i], &n_logged);
+  for (i = 0; i < N_Y; ++i) lapcam_check_range(m, y_vr[i], m->y[i], &n_logged);
+  if (n_logged > LAPCAM_MAX_RANGE_MESSAGES)
+    lapcam_log(m, fmi3Warning, "logStatusWarning",
+               "%d more states or outputs left their declared ranges at t = %.17g",
+               n_logged - LAPCAM_MAX_RANGE_MESSAGES, m->t);
+  if (n_logged) m->range_warning = 1;
+}
 /* ------------------------------------------------------------------------------------------ */
 """
 
@@ -146,6 +191,7 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
     unit); ``token`` its instantiationToken."""
     n_var = int(re.search(r"#define N_VAR ([0-9]+)", text).group(1))
     x_vr = _int_array(text, "x_vr")
+    time_vr = _time_reference(text, variables)
 
     # headers
     text = _replace_once(text, "#include <fmi3Functions.h>\n",
@@ -169,7 +215,9 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
         f"static const double lapcam_min[N_VAR] = {{{row('min', '-HUGE_VAL', _c_double)}}};\n"
         f"static const double lapcam_max[N_VAR] = {{{row('max', 'HUGE_VAL', _c_double)}}};\n"
         f"static const double lapcam_x_nominal[N_X + 1] = {{{nominals}{', 1.0' if x_vr else ''}}};\n"
-        f"static const char* lapcam_token = {_c_string(token)};\n")
+        f"static const char* lapcam_token = {_c_string(token)};\n"
+        f"#define LAPCAM_VR_TIME {time_vr}\n"
+        f"#define LAPCAM_MAX_RANGE_MESSAGES {MAX_RANGE_MESSAGES}\n")
     match = re.search(r"fmi3ValueReference zero_vr\[N_ZERO\] = \{[0-9, ]*\};\n", text)
     if match is None:
         raise FmuExportError("patching the generated FMI wrapper: zero_vr not found")
@@ -179,7 +227,8 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
     text = _replace_once(text, "  const char* instance_name;\n",
                          "  const char* instance_name;\n  char instance_name_copy[256];\n"
                          "  fmi3LogMessageCallback log_message;\n"
-                         "  fmi3InstanceEnvironment instance_environment;\n", "memory")
+                         "  fmi3InstanceEnvironment instance_environment;\n"
+                         "  char out_of_range[N_VAR];\n  int range_warning;\n", "memory")
     text = _replace_once(text, "} casadi_fmi_memory;\n", "} casadi_fmi_memory;\n" + _HELPERS,
                          "helpers")
 
@@ -200,6 +249,14 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
         "    m->log_message = logMessage;\n"
         "    m->instance_environment = instanceEnvironment;\n", "instance name")
 
+    # reset: the time (read as the variable time) and the range flags
+    text = _replace_once(
+        text, "  for (i = 0; i < SZ_MEM; ++i) m->v[i] = start[i];\n",
+        "  for (i = 0; i < SZ_MEM; ++i) m->v[i] = start[i];\n"
+        "  // lapcam: the time is readable before fmi3EnterInitializationMode sets it\n"
+        "  m->t = 0;\n  memset(m->out_of_range, 0, sizeof(m->out_of_range));\n"
+        "  m->range_warning = 0;\n", "reset")
+
     # fmi3SetFloat64: check everything before storing anything
     start = _function_start(text, "FMI3_Export fmi3Status fmi3SetFloat64(")
     text = _replace_once(
@@ -217,12 +274,19 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
         "    if (vr >= N_VAR) {\n"
         "      lapcam_log(m, fmi3Error, \"logStatusError\",\n"
         "                 \"fmi3GetFloat64: unknown value reference %u\", (unsigned)vr);\n"
-        "      return fmi3Error;\n    }\n", "fmi3GetFloat64", start)
+        "      return fmi3Error;\n    }\n"
+        "    if (vr == LAPCAM_VR_TIME) m->v[var_offset[vr]] = m->t;\n", "fmi3GetFloat64", start)
+    text = _replace_once(
+        text, "  // Successful return\n  return fmi3OK;\n",
+        "  // lapcam: a warning when the evaluation for this call logged a range message\n"
+        "  if (m->range_warning) {\n    m->range_warning = 0;\n    return fmi3Warning;\n  }\n"
+        "  return fmi3OK;\n", "fmi3GetFloat64 status", start)
 
     # evaluation: log failures and non-finite results
     start = _function_start(text, "int evaluate(casadi_fmi_memory* m) {")
     text = _replace_once(text, f"  {name}_release(mem);\n",
-                         f"  {name}_release(mem);\n  flag = lapcam_check_results(m, flag);\n",
+                         f"  {name}_release(mem);\n  flag = lapcam_check_results(m, flag);\n"
+                         f"  if (!flag) lapcam_check_ranges(m);\n",
                          "evaluate", start)
 
     # defect (e): nominals
@@ -248,6 +312,28 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
                              "requested ones\n  memset(m->d, 0, sizeof(m->d));\n"
                              "  // Clear derivative seeds\n", api, start)
     return text
+
+
+def _time_reference(text: str, variables: dict[int, dict]) -> int:
+    """The value reference of the independent variable in the repaired description, checked
+    against the generated tables: a one-element slot that no state, input, parameter, output
+    or derivative uses."""
+    independent = [vr for vr, v in variables.items() if v["causality"] == "independent"]
+    if len(independent) != 1:
+        raise FmuExportError(f"patching the generated FMI wrapper: expected one independent "
+                             f"variable, found value references {independent}")
+    vr = independent[0]
+    offsets = re.search(r"const size_t var_offset\[N_VAR \+ 1\] = \{([0-9, ]*)\};", text)
+    if offsets is None:
+        raise FmuExportError("patching the generated FMI wrapper: var_offset not found")
+    offset = [int(s) for s in offsets.group(1).replace(" ", "").split(",") if s]
+    used = set()
+    for array in ("x_vr", "u_vr", "p_vr", "y_vr", "xdot_vr"):
+        used.update(_int_array(text, array))
+    if not 0 <= vr < len(offset) - 1 or offset[vr + 1] - offset[vr] != 1 or vr in used:
+        raise FmuExportError(f"patching the generated FMI wrapper: value reference {vr} of "
+                             f"time is not a free one-element slot of the generated table")
+    return vr
 
 
 def _adjoint_section(model_c: str, name: str) -> tuple[int, int]:
