@@ -46,6 +46,16 @@ class Variable:
                                  f"[{self.min}, {self.max}]")
 
 
+def default_experiment(stop_time_s: float, step_size_s: float,
+                       tolerance: float = 1e-6) -> dict:
+    """``metadata["default_experiment"]`` of a model: what its FMU's ``<DefaultExperiment>``
+    declares, so that ``fmpy simulate X.fmu`` without options runs from t = 0 to
+    ``stop_time_s`` [s] at the start values, output every ``step_size_s`` [s], at relative
+    tolerance ``tolerance`` (fmpy's own default, 1e-5, is looser)."""
+    return {"startTime": 0.0, "stopTime": float(stop_time_s), "tolerance": float(tolerance),
+            "stepSize": float(step_size_s)}
+
+
 @dataclass(frozen=True)
 class ComponentModel:
     """``dx/dt = ode(x, u, p)``, ``y = outputs(x, u, p)``; every SX is a dense column."""

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 
 import casadi as ca
-from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 
 
@@ -60,18 +60,21 @@ class CapsuleParams:
 
 
 #: (state name, unit, scale to SI, output name, SI unit, bound in SI, description); the
-#: bounds are declared ranges far beyond any anchored motion (10 m, 100 m/s, 1000 rad(/s)).
+#: bounds are where a capsule inside an insufflated abdomen can physically be: positions within
+#: 0.5 m of the port (the cavity is smaller), speeds up to 10 m/s (a 0.5 m free fall reaches
+#: 3.1 m/s), the yaw within 1000 rad (the stator's yaw input is limited to 100 rad) and its
+#: rate within 100 rad/s (about 1000 rpm).
 _STATES = (
-    ("capsule.x_mm", "mm", 1e-3, "capsule.x", "m", 10.0,
+    ("capsule.x_mm", "mm", 1e-3, "capsule.x", "m", 0.5,
      "lateral position of the capsule centre"),
-    ("capsule.v_x_mm_per_s", "mm/s", 1e-3, "capsule.v_x", "m/s", 100.0, "lateral velocity"),
-    ("capsule.delta_mm", "mm", 1e-3, "capsule.delta", "m", 10.0,
+    ("capsule.v_x_mm_per_s", "mm/s", 1e-3, "capsule.v_x", "m/s", 10.0, "lateral velocity"),
+    ("capsule.delta_mm", "mm", 1e-3, "capsule.delta", "m", 0.5,
      "indentation delta = height y of the capsule top above the undeformed wall surface"),
-    ("capsule.v_y_mm_per_s", "mm/s", 1e-3, "capsule.v_y", "m/s", 100.0,
+    ("capsule.v_y_mm_per_s", "mm/s", 1e-3, "capsule.v_y", "m/s", 10.0,
      "vertical velocity (rate of indentation), positive up into the wall"),
     ("capsule.psi_rad", "rad", 1.0, "capsule.psi", "rad", 1e3,
      "yaw angle about the vertical axis (right-handed about +y, up)"),
-    ("capsule.omega_rad_per_s", "rad/s", 1.0, "capsule.omega", "rad/s", 1e3, "yaw (pan) rate"),
+    ("capsule.omega_rad_per_s", "rad/s", 1.0, "capsule.omega", "rad/s", 100.0, "yaw (pan) rate"),
 )
 #: Declared input ranges: |force| <= 1 kN, |torque| <= 10 N.m.
 F_MAX_N = 1.0e3
@@ -118,8 +121,9 @@ def build_capsule(params: CapsuleParams | None = None) -> ComponentModel:
                  min=-F_MAX_N, max=F_MAX_N, start=0.0, nominal=weight),
         Variable("capsule.T_m", "N.m", "magnetic yaw torque on the capsule, positive along +psi",
                  min=-T_MAX_NM, max=T_MAX_NM, start=0.0, nominal=1e-3),
+        # a contact force pushes, it cannot pull: F_n >= 0 (the tissue's F_n output is >= 0)
         Variable("capsule.F_n", "N", "tissue normal (contact) force on the capsule, pushing down",
-                 min=-F_MAX_N, max=F_MAX_N, start=0.0, nominal=weight),
+                 min=0.0, max=F_MAX_N, start=0.0, nominal=weight),
         Variable("capsule.F_x", "N", "tissue horizontal resisting force, positive against +x",
                  min=-F_MAX_N, max=F_MAX_N, start=0.0, nominal=weight),
         Variable("capsule.T_t", "N.m", "tissue pan torque, positive against +psi",
@@ -141,6 +145,8 @@ def build_capsule(params: CapsuleParams | None = None) -> ComponentModel:
                      "m x'' = F_mx - F_x, m y'' = F_my - m g - F_n, I psi'' = T_m - T_t, "
                      f"I = m (3 r^2 + L^2)/12 with r = {params.radius_m} m, "
                      f"L = {params.length_m} m."),
+        # at the start values (no force) the capsule falls freely: 0.1 s, 49 mm
         metadata={"radius_m": params.radius_m, "length_m": params.length_m,
-                  "inertia_kg_m2": params.inertia_kg_m2},
+                  "inertia_kg_m2": params.inertia_kg_m2,
+                  "default_experiment": default_experiment(0.1, 1e-3)},
     )

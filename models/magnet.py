@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 
 #: Vacuum permeability [T.m/A = N/A^2]; 4 pi 1e-7 (the SI-2019 value differs by 5e-10 relative).
@@ -225,5 +225,7 @@ def build_magnet(params: MagnetParams | None = None) -> ComponentModel:
         states=(), inputs=inputs, parameters=tuple(parameters), outputs=outputs,
         description="Stator-rotor magnetic coupling (static): " + force_note
                     + "; yaw torque T_ref (h_ref/h)^3 sin(dpsi). docs/models.md 2.4.",
-        metadata={"force_model": "table" if params.has_table else "dipole"},
+        # static: the coaxial pull at the start distance, constant over 1 s
+        metadata={"force_model": "table" if params.has_table else "dipole",
+                  "default_experiment": default_experiment(1.0, 0.1)},
     )

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
-from lapcam.models.base import ComponentModel, SymbolicCache, Variable
+from lapcam.models.base import ComponentModel, SymbolicCache, Variable, default_experiment
 from lapcam.models.capsule import CapsuleParams, build_capsule
 from lapcam.models.errors import ParameterError
 from lapcam.models.geometry import centre_distance_m
@@ -200,7 +200,9 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
         states=capsule.states + tissue.states, inputs=inputs, parameters=parameters,
         outputs=outputs,
         description=description or "Capsule, tissue and magnet composed (docs/models.md 2.2-2.4)",
-        metadata={"components": [capsule.name, tissue.name, magnet.name]},
+        # the rest at the inputs' start values, held for 2 s (the README's gap step runs 2 s)
+        metadata={"components": [capsule.name, tissue.name, magnet.name],
+                  "default_experiment": default_experiment(2.0, 0.01)},
     )
     x_rest = rest_state(plant, tissue, magnet)
     if x_rest is None:

@@ -23,7 +23,7 @@ parameters and outputs stay SI.
 from __future__ import annotations
 
 import casadi as ca
-from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import VoigtChain
 
@@ -70,8 +70,10 @@ def build_creep_specimen(chain: VoigtChain, prefix: str = "specimen") -> Compone
         Variable(f"{prefix}.u{i}", "mm",
                  f"deflection of Voigt element {i} (E{i} parallel to eta{i}), in mm so that an "
                  f"importer's default absolute tolerance fits it",
-                 min=-1.0e3, max=1.0e3, start=0.0)
+                 min=0.0, max=1.0e3, start=0.0)
         for i in range(1, n + 1))
+    # Under a compressive force (F >= 0, the input's range) an undeformed element only
+    # compresses: u_i >= 0 and d >= 0; 1 m bounds any deflection of a tissue specimen.
     inputs = (Variable(f"{prefix}.F", "N",
                        "compressive force on the specimen, carried by every element (Eq. 1)",
                        min=FORCE_RANGE_N[0], max=FORCE_RANGE_N[1], start=0.0),)
@@ -86,10 +88,11 @@ def build_creep_specimen(chain: VoigtChain, prefix: str = "specimen") -> Compone
                  start=chain.viscosity_Ns_per_m[i - 1])
         for i in range(1, n + 1))
     outputs = (Variable(f"{prefix}.d", "m", "specimen deflection, the sum of the element "
-                        "deflections (Eq. 1)", min=-1.0, max=1.0),)
+                        "deflections (Eq. 1)", min=0.0, max=1.0),)
     return ComponentModel(
         name="CreepSpecimen", x=x, u=F, p=ca.vertcat(E, eta), ode=ode, y=d,
         states=states, inputs=inputs, parameters=parameters, outputs=outputs,
         description=f"Creep specimen: {n} Kelvin-Voigt elements in series under an input force "
                     f"(Eq. 1 of the seed paper); states in mm, everything else SI",
-        metadata={"default_experiment": {"startTime": 0.0, "stopTime": 20.0}})
+        # 20 s: the creep test's duration (Table I fits 20 s records)
+        metadata={"default_experiment": default_experiment(20.0, 0.01)})

@@ -70,7 +70,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
-from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import SPECIMEN_AREA_M2, VoigtChain, table1
 from scipy.optimize import brentq
@@ -430,7 +430,7 @@ def _tissue_variables(params: TissueParams):
         Variable("tissue.theta_B", "rad", "back contact angle asin(-s_B/r)",
                  min=-math.pi / 2, max=math.pi / 2),
         Variable("tissue.arc", "m", "contact arc length r (theta_F + theta_B), what the ribbon "
-                 "potentiometers measure", min=-math.pi * r, max=math.pi * r),
+                 "potentiometers measure", min=0.0, max=math.pi * r),
     )
     return inputs, pars, outputs
 
@@ -545,7 +545,9 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
         parameters=pars, outputs=outputs,
         description="Viscoelastic Winkler bed of abdominal-wall tissue under a sliding and "
                     "panning capsule (docs/models.md 2.2; Eqs. 2-4 of the seed paper)",
+        # 1 s at the start values (no indentation); the README's slide runs 1 s
         metadata={"params": params, "cell_centres_m": s, "cell_widths_m": dx,
+                  "default_experiment": default_experiment(1.0, 0.01),
                   "slice_positions_m": ls, "state_scale_m": STATE_SCALE_M,
                   "state_layout": "slice-major, then element-major, then cell"},
     )

@@ -23,7 +23,7 @@ from lapcam.pipeline.cosim.integration import BdfIntegration, RadauIntegration
 from lapcam.pipeline.cosim.jacobian import JacobianAssembler
 from lapcam.pipeline.cosim.names import unknown_name
 from lapcam.pipeline.cosim.plan import Plan
-from lapcam.pipeline.cosim.recording import Recorder
+from lapcam.pipeline.cosim.recording import Recorder, checked_record, fmu_output_names
 from lapcam.pipeline.cosim.system import CosimResult, System
 
 
@@ -109,12 +109,20 @@ class Master:
         schedule.reset()
         return x, recorder, schedule
 
-    def simulate(self, stop: float, dt_out: float, record, progress: bool) -> CosimResult:
+    def simulate(self, stop: float, dt_out: float, record, progress: bool,
+                 record_fmu_outputs: bool = False) -> CosimResult:
         """Integrate from t = 0 to ``stop`` [s], recording every ``dt_out`` [s] the signals
-        ``record`` (None: :meth:`SignalGraph.default_record`); see :func:`run`."""
+        ``record`` (None: the system's ``record``, else :meth:`SignalGraph.default_record`
+        and, with ``record_fmu_outputs``, every FMU output); see :func:`run`."""
         started = _time.perf_counter()
+        where = "record"
+        if record is None and self.system.record is not None:
+            record, where = self.system.record, f"{self.system.source or 'system'}: record"
         if record is None:
             record = self.graph.default_record()
+            if record_fmu_outputs:
+                record = record + fmu_output_names(self.graph)
+        record = checked_record(self.graph, record, where)
         x, recorder, schedule = self._prepare(record, stop, dt_out)
         units = {name: self.graph.unit(name) for name in record}
         restarts = self._loop(x, stop, recorder, schedule, progress)
@@ -170,13 +178,14 @@ class Master:
 
 def run(system: System, stop_time_s: float, *, output_interval_s: float = 0.01,
         rtol: float = 1e-6, record: list[str] | None = None,
-        progress: bool = True) -> CosimResult:
+        progress: bool = True, record_fmu_outputs: bool = False) -> CosimResult:
     """Simulate ``system`` from t = 0 to ``stop_time_s`` [s] (:mod:`lapcam.pipeline.cosim`).
 
     ``output_interval_s`` [s] is the recording grid (block sample instants are not added to
     it); ``rtol`` the solver's relative tolerance, the absolute one is ``rtol`` times each
-    state's nominal value; ``record`` the signals to keep (default: every connected signal,
-    every external input and every block output).
+    state's nominal value; ``record`` the signals to keep (default: the system's ``record``
+    list, else every connected signal, every external input and every block output, and with
+    ``record_fmu_outputs`` every FMU output too, as ``lapcam cosim`` records).
     """
     if not (isinstance(stop_time_s, (int, float)) and math.isfinite(stop_time_s)
             and stop_time_s > 0):
@@ -188,6 +197,7 @@ def run(system: System, stop_time_s: float, *, output_interval_s: float = 0.01,
         raise ParameterError(f"rtol must be in (0, 1), got {rtol!r}")
     master = Master(system, rtol=rtol)
     try:
-        return master.simulate(float(stop_time_s), float(output_interval_s), record, progress)
+        return master.simulate(float(stop_time_s), float(output_interval_s), record, progress,
+                               record_fmu_outputs)
     finally:
         master.close()

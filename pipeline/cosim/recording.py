@@ -26,3 +26,36 @@ class Recorder:
         """Output point k at (t, x): every signal evaluated, the recorded ones kept."""
         self.evaluator.signals(t, x, extra=True)
         self.data[k] = self.evaluator.sig[self.slots]
+
+
+def fmu_output_names(graph) -> list[str]:
+    """Every output of every FMU of ``graph`` (a :class:`~.graph.SignalGraph`) as a signal
+    name: the variable's own name (``plant.F_c``), or ``<instance>.<variable>`` when another
+    instance has a variable of that name too."""
+    names = []
+    for instance, fmu in graph.fmus.items():
+        for var in fmu.md.outputs:
+            name = var.variable.name
+            shared = any(name in other.variables for i, other in graph.fmus.items()
+                         if i != instance)
+            names.append(f"{instance}.{name}" if shared else name)
+    return names
+
+
+def checked_record(graph, names, where: str) -> list[str]:
+    """``names`` (a list of signal names) without repeats, each one a signal of ``graph``; an
+    unknown one is a :class:`ParameterError` naming ``where`` and the close matches."""
+    from lapcam.models.errors import ParameterError
+    from lapcam.pipeline.cosim.names import unknown_name
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+        raise ParameterError(f"{where}: the signals to record must be a list of names, "
+                             f"got {names!r}")
+    record = []
+    for name in names:
+        if name not in graph.slot_of and graph.fmu_variable(name) is None:
+            raise ParameterError(f"{where}: {unknown_name('signal', name, graph.known_names())}")
+        if name not in record:
+            record.append(name)
+    if not record:
+        raise ParameterError(f"{where}: no signal to record")
+    return record

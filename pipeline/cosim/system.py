@@ -50,7 +50,8 @@ class System:
     combination of signals; ``blocks``: :class:`DiscreteBlock` objects; ``inputs``: signal ->
     function of time [s] (an FMU input, or a new external signal used as a source).
     ``run_settings``: defaults for :func:`run` read from a file (stop_time_s,
-    output_interval_s, rtol).
+    output_interval_s, rtol); ``record``: the signals :func:`run` records when it is not
+    given a list (None: its default).
     """
 
     fmus: dict[str, str | Path]
@@ -60,6 +61,7 @@ class System:
     inputs: dict[str, Callable[[float], float]] = field(default_factory=dict)
     run_settings: dict = field(default_factory=dict)
     source: str | None = None
+    record: list[str] | None = None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "System":

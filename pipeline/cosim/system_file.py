@@ -26,6 +26,8 @@ Format (every key but ``fmus`` optional; paths relative to the file)::
       stop_time_s: 10.0
       output_interval_s: 0.01
       rtol: 1.0e-6
+    record: [plant.F_c, controller.D]   # the signals to record (default: the connected
+                                        # signals, and with `lapcam cosim` every FMU output)
 
 An *experiment* file names a system file (``system: ../systems/plant.yaml``) and adds or
 overrides any of the keys above (mappings merged, lists appended).
@@ -43,7 +45,7 @@ from lapcam.models.errors import DataError
 from lapcam.pipeline.files import read_yaml
 
 KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
-        "system", "description"}
+        "system", "description", "record"}
 RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
 
 
@@ -205,4 +207,17 @@ def document_arguments(data: dict, file: str) -> dict:
         raise DataError(f"run: unknown keys {sorted(unknown)}; expected {sorted(RUN_KEYS)}",
                         file=file)
     return dict(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
-                inputs=inputs, run_settings=dict(run), source=file)
+                inputs=inputs, run_settings=dict(run), source=file,
+                record=record_list(data, file))
+
+
+def record_list(data: dict, file: str) -> list[str] | None:
+    """The ``record`` key: a non-empty list of signal names, or None when absent (the names
+    are checked against the system's signals when it runs)."""
+    record = data.get("record")
+    if record is None:
+        return None
+    if not (isinstance(record, list) and record and all(isinstance(n, str) and n.strip()
+                                                         for n in record)):
+        raise DataError(f"'record' must be a list of signal names, got {record!r}", file=file)
+    return [n.strip() for n in record]

@@ -2,7 +2,9 @@
 
 Runs a system file (:mod:`lapcam.pipeline.cosim.system_file`) through the co-simulation
 master with a progress bar, writes every recorded signal to ``DIR/cosim.h5`` (``time_s`` first, units as
-attributes) and the figure ``DIR/signals.png``.
+attributes) and the figure ``DIR/signals.png``. Recorded: the names given with ``--record``, else
+the file's ``record:`` list, else every connected signal, external input and block signal and
+every output of every FMU.
 """
 
 from __future__ import annotations
@@ -24,7 +26,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recording interval [s] (default: run.output_interval_s or 0.01)")
     parser.add_argument("--rtol", type=float, default=None,
                         help="relative tolerance (default: run.rtol or 1e-6)")
+    parser.add_argument("--record", type=record_names, default=None, metavar="NAME[,NAME...]",
+                        help="the signals to record (default: the file's record list, else "
+                             "the connected signals and every FMU output)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def record_names(text: str) -> list[str]:
+    """``--record a,b`` -> ["a", "b"]; an empty name is a usage error."""
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected NAME[,NAME...], got {text!r}")
+    return names
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
                         output_interval_s=float(args.output_interval or
                                                 settings.get("output_interval_s", 0.01)),
                         rtol=float(args.rtol or settings.get("rtol", 1e-6)),
+                        record=args.record, record_fmu_outputs=True,
                         progress=not args.no_progress)
     h5 = result.to_hdf5(args.out / "cosim.h5")
     png = result.plot(args.out / "signals.png")
