@@ -185,6 +185,31 @@ static void lapcam_check_ranges(casadi_fmi_memory* m) {
 """
 
 
+def _tables(variables: dict[int, dict], n_var: int, x_vr: list[int], time_vr: int,
+            token: str) -> str:
+    """The C tables the patches read: names, units, declared ranges and which values are
+    checked, by value reference; the states' nominals; the token; the time's reference."""
+    def row(key, default, conv):
+        return ", ".join(conv(variables[vr][key]) if vr in variables else default
+                         for vr in range(n_var))
+    checked = ", ".join("1" if vr in variables and variables[vr]["causality"] in ("input", "parameter")
+                        else "0" for vr in range(n_var))
+    nominals = ", ".join(_c_double(variables[vr]["nominal"]) for vr in x_vr) or "1.0"
+    names = row("name", _c_string("(internal)"), _c_string)
+    units = row("unit", _c_string(""), _c_string)
+    return (
+        "\n/* lapcam: names, units and declared ranges by value reference; state nominals */\n"
+        f"static const char* lapcam_name[N_VAR] = {{{names}}};\n"
+        f"static const char* lapcam_unit[N_VAR] = {{{units}}};\n"
+        f"static const int lapcam_checked[N_VAR] = {{{checked}}};\n"
+        f"static const double lapcam_min[N_VAR] = {{{row('min', '-HUGE_VAL', _c_double)}}};\n"
+        f"static const double lapcam_max[N_VAR] = {{{row('max', 'HUGE_VAL', _c_double)}}};\n"
+        f"static const double lapcam_x_nominal[N_X + 1] = {{{nominals}{', 1.0' if x_vr else ''}}};\n"
+        f"static const char* lapcam_token = {_c_string(token)};\n"
+        f"#define LAPCAM_VR_TIME {time_vr}\n"
+        f"#define LAPCAM_MAX_RANGE_MESSAGES {MAX_RANGE_MESSAGES}\n")
+
+
 def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) -> str:
     """The patched wrapper source. ``variables`` is :func:`model_description.variable_table`
     of the repaired modelDescription.xml (value reference -> name, causality, min, max, nominal,
@@ -199,25 +224,7 @@ def patch_wrapper(text: str, name: str, variables: dict[int, dict], token: str) 
                          "#include <stdlib.h>\n#include <string.h>\n", "headers")
 
     # tables indexed by value reference, after the value-reference arrays
-    def row(key, default, conv):
-        return ", ".join(conv(variables[vr][key]) if vr in variables else default
-                         for vr in range(n_var))
-    checked = ", ".join("1" if vr in variables and variables[vr]["causality"] in ("input", "parameter")
-                        else "0" for vr in range(n_var))
-    nominals = ", ".join(_c_double(variables[vr]["nominal"]) for vr in x_vr) or "1.0"
-    names = row("name", _c_string("(internal)"), _c_string)
-    units = row("unit", _c_string(""), _c_string)
-    tables = (
-        "\n/* lapcam: names, units and declared ranges by value reference; state nominals */\n"
-        f"static const char* lapcam_name[N_VAR] = {{{names}}};\n"
-        f"static const char* lapcam_unit[N_VAR] = {{{units}}};\n"
-        f"static const int lapcam_checked[N_VAR] = {{{checked}}};\n"
-        f"static const double lapcam_min[N_VAR] = {{{row('min', '-HUGE_VAL', _c_double)}}};\n"
-        f"static const double lapcam_max[N_VAR] = {{{row('max', 'HUGE_VAL', _c_double)}}};\n"
-        f"static const double lapcam_x_nominal[N_X + 1] = {{{nominals}{', 1.0' if x_vr else ''}}};\n"
-        f"static const char* lapcam_token = {_c_string(token)};\n"
-        f"#define LAPCAM_VR_TIME {time_vr}\n"
-        f"#define LAPCAM_MAX_RANGE_MESSAGES {MAX_RANGE_MESSAGES}\n")
+    tables = _tables(variables, n_var, x_vr, time_vr, token)
     match = re.search(r"fmi3ValueReference zero_vr\[N_ZERO\] = \{[0-9, ]*\};\n", text)
     if match is None:
         raise FmuExportError("patching the generated FMI wrapper: zero_vr not found")

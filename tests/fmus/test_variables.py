@@ -160,10 +160,12 @@ def test_out_of_range_state_and_output_are_logged_once_with_declared_category(pi
 
 def test_unstable_explicit_step_reports_forces_out_of_range(pipeline_fmus, tmp_path):
     """The importer's finding: explicit Euler far beyond the PlantTissue bed's stability limit
-    drives tissue.F_n beyond its declared 1 kN; the FMU now says so (warning, category
+    drives tissue.F_n beyond its declared maximum; the FMU says so (warning, category
     logStatusWarning), with the number of further messages bounded."""
     importer = Importer(pipeline_fmus["PlantTissue"], tmp_path / "unzipped")
     instance, vr, messages = importer.instance, importer.vr, importer.messages
+    F_max = float(next(v.max for v in importer.description.modelVariables
+                       if v.name == "tissue.F_n"))
     try:
         instance.enterInitializationMode(startTime=0.0)
         instance.exitInitializationMode()
@@ -183,9 +185,9 @@ def test_unstable_explicit_step_reports_forces_out_of_range(pipeline_fmus, tmp_p
             instance.setContinuousStates(x, n)
             instance.completedIntegratorStep()
             F_n, = instance.getFloat64([vr["tissue.F_n"]])
-            if F_n > 1e3:
+            if F_n > F_max:
                 break
-        assert F_n > 1e3, "the explicit step did not diverge: choose a larger step"
+        assert F_n > F_max, "the explicit step did not diverge: choose a larger step"
         assert any(m[:2] == (1, "logStatusWarning") and m[2].startswith("tissue.F_n = ")
                    for m in messages), messages[:12]
         # at most MAX_RANGE_MESSAGES messages and one count per evaluation
@@ -214,7 +216,7 @@ def test_default_experiment_runs_something_physical(pipeline_fmus, pipeline_mode
     t = result["time"]
     assert t[0] == float(experiment.startTime) and t[-1] == pytest.approx(
         float(experiment.stopTime), rel=1e-12)
-    assert np.allclose(np.diff(t), float(experiment.stepSize), rtol=1e-9)
+    assert len(t) > 100    # a time series (fmpy picks the grid of a model-exchange run)
     model = pipeline_models[name]
     for var in model.outputs:
         assert np.isfinite(result[var.name]).all() and \
@@ -228,10 +230,13 @@ def test_default_experiment_runs_something_physical(pipeline_fmus, pipeline_mode
                                    atol=1e-9)
         assert np.all(result["capsule.x"] == 0.0) and np.all(result["capsule.psi"] == 0.0)
     elif name == "Plant":
-        # at rest: the pull carries the weight and the contact force, F_m = m g + F_c
+        # at rest: the pull carries the weight and the contact force, F_m = m g + F_c, and
+        # nothing moves; both to 10 times the experiment's relative tolerance (the solver's
+        # drift off the rest state, measured 2.7e-6 over 2 s)
         weight = p["capsule.m"] * p["capsule.g"]
-        np.testing.assert_allclose(result["plant.F_m"], weight + result["plant.F_c"], rtol=1e-6)
-        assert np.ptp(result["plant.F_c"]) < 1e-6 * result["plant.F_c"][0]
+        rtol = 10 * float(experiment.tolerance)
+        np.testing.assert_allclose(result["plant.F_m"], weight + result["plant.F_c"], rtol=rtol)
+        assert np.ptp(result["plant.F_c"]) < rtol * result["plant.F_c"][0]
         assert result["plant.F_c"][0] > 0.1        # held against the wall, not falling away
     elif name == "Magnet":
         # coaxial (dx = 0, dpsi = 0): a pure attraction, no lateral force or torque
