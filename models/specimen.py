@@ -70,10 +70,11 @@ def build_creep_specimen(chain: VoigtChain, prefix: str = "specimen") -> Compone
         Variable(f"{prefix}.u{i}", "mm",
                  f"deflection of Voigt element {i} (E{i} parallel to eta{i}), in mm so that an "
                  f"importer's default absolute tolerance fits it",
-                 min=0.0, max=1.0e3, start=0.0)
+                 min=-1.0e3, max=1.0e3, start=0.0)
         for i in range(1, n + 1))
-    # Under a compressive force (F >= 0, the input's range) an undeformed element only
-    # compresses: u_i >= 0 and d >= 0; 1 m bounds any deflection of a tissue specimen.
+    # Under a compressive force (F >= 0) an element only compresses, u_i >= 0, but the ranges
+    # stay symmetric: on unloading an importer's solver tries states slightly below 0 (CVode
+    # at fmpy's defaults: down to -1.7e-5 mm), which is no fault worth a warning.
     inputs = (Variable(f"{prefix}.F", "N",
                        "compressive force on the specimen, carried by every element (Eq. 1)",
                        min=FORCE_RANGE_N[0], max=FORCE_RANGE_N[1], start=0.0),)
@@ -88,7 +89,7 @@ def build_creep_specimen(chain: VoigtChain, prefix: str = "specimen") -> Compone
                  start=chain.viscosity_Ns_per_m[i - 1])
         for i in range(1, n + 1))
     outputs = (Variable(f"{prefix}.d", "m", "specimen deflection, the sum of the element "
-                        "deflections (Eq. 1)", min=0.0, max=1.0),)
+                        "deflections (Eq. 1)", min=-1.0, max=1.0),)
     return ComponentModel(
         name="CreepSpecimen", x=x, u=F, p=ca.vertcat(E, eta), ode=ode, y=d,
         states=states, inputs=inputs, parameters=parameters, outputs=outputs,

@@ -56,6 +56,4 @@ def checked_record(graph, names, where: str) -> list[str]:
             raise ParameterError(f"{where}: {unknown_name('signal', name, graph.known_names())}")
         if name not in record:
             record.append(name)
-    if not record:
-        raise ParameterError(f"{where}: no signal to record")
     return record

@@ -144,14 +144,14 @@ def test_out_of_range_state_and_output_are_logged_once_with_declared_category(pi
         assert {m[0] for m in messages} == {1}                   # fmi3Warning
         assert {m[1] for m in messages} == {"logStatusWarning"} and "logStatusWarning" in declared
         assert [m[2].split(" = ")[0] for m in messages] == ["specimen.u1", "specimen.d"]
-        assert "outside its declared range [0, 1000]" in messages[0][2]
+        assert "outside its declared range [-1000, 1000]" in messages[0][2]
         instance.setFloat64([vr["specimen.u2"]], [0.0])          # re-evaluated, still outside
         instance.getFloat64([vr["specimen.d"]])
         assert len(messages) == 2
         instance.setFloat64([vr["specimen.u1"]], [1.0])          # back in range: no message
         instance.getFloat64([vr["specimen.d"]])
         assert len(messages) == 2
-        instance.setFloat64([vr["specimen.u1"]], [-1.0])         # below min 0: logged again
+        instance.setFloat64([vr["specimen.u1"]], [-2000.0])      # below min: logged again
         instance.getFloat64([vr["specimen.d"]])
         assert [m[2].split(" = ")[0] for m in messages[2:]] == ["specimen.u1", "specimen.d"]
     finally:
