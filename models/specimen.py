@@ -23,7 +23,7 @@ parameters and outputs stay SI.
 from __future__ import annotations
 
 import casadi as ca
-from lapcam.models.base import ComponentModel, Variable
+from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 from lapcam.models.parameters import VoigtChain
 
@@ -72,6 +72,9 @@ def build_creep_specimen(chain: VoigtChain, prefix: str = "specimen") -> Compone
                  f"importer's default absolute tolerance fits it",
                  min=-1.0e3, max=1.0e3, start=0.0)
         for i in range(1, n + 1))
+    # Under a compressive force (F >= 0) an element only compresses, u_i >= 0, but the ranges
+    # stay symmetric: on unloading an importer's solver tries states slightly below 0 (CVode
+    # at fmpy's defaults: down to -1.7e-5 mm), which is no fault worth a warning.
     inputs = (Variable(f"{prefix}.F", "N",
                        "compressive force on the specimen, carried by every element (Eq. 1)",
                        min=FORCE_RANGE_N[0], max=FORCE_RANGE_N[1], start=0.0),)
@@ -92,4 +95,5 @@ def build_creep_specimen(chain: VoigtChain, prefix: str = "specimen") -> Compone
         states=states, inputs=inputs, parameters=parameters, outputs=outputs,
         description=f"Creep specimen: {n} Kelvin-Voigt elements in series under an input force "
                     f"(Eq. 1 of the seed paper); states in mm, everything else SI",
-        metadata={"default_experiment": {"startTime": 0.0, "stopTime": 20.0}})
+        # 20 s: the creep test's duration (Table I fits 20 s records)
+        metadata={"default_experiment": default_experiment(20.0, 0.01)})
