@@ -7,8 +7,8 @@ stages' sizes through params.yaml (fewer runs, not other physics) and runs DVC f
 
 1. a full ``dvc repro``; a second one is a no-op and says so; an edit of a model's source
    (models/tissue.py) puts the FMU export out of date;
-2. a changed controller parameter: ``dvc status`` names design and not fit; the rerun runs
-   design and the stages downstream of it, nothing upstream;
+2. a changed controller parameter: ``dvc status`` names design and not fit; a changed scenario
+   parameter: the rerun runs the closed loop and the stages downstream of it, nothing upstream;
 3. a new raw data file: ``dvc status`` names ingest only (not the bundled-data stage); the rerun
    runs ingest and every stage downstream of it;
 4. a malformed raw file: ``dvc repro`` stops at ingest with ingest's error and every output
@@ -271,18 +271,24 @@ def test_pipeline_reruns_only_what_changed(repo, first_run):
     tissue.write_text(original)
     assert _changed(_run([DVC, "status"], repo).stdout) == set()
 
-    # A controller parameter: design and what follows, not the fit.
+    # A controller parameter: dvc status names design (and estimation: it retunes with the
+    # design section), never the fit. The change is taken back before the rerun, which makes a
+    # scenario parameter instead: the closed loop and the report run, nothing upstream (the
+    # design stage itself reruns in the new-data step below).
     params = yaml.safe_load((repo / "params.yaml").read_text())
+    original_params = (repo / "params.yaml").read_text()
     params["design"]["phase_margin_spec_deg"] = params["design"]["phase_margin_spec_deg"] + 1.0
     (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    status = _run([DVC, "status"], repo).stdout
-    # design, and estimation (it retunes with the design section); never the fit
-    changed = _changed(status)
-    assert "design" in changed and changed <= downstream_of("design"), status
+    changed = _changed(_run([DVC, "status"], repo).stdout)
+    assert "design" in changed and changed <= downstream_of("design"), changed
+    assert not changed & {"bundled_data", "ingest", "fit", "fmus"}
+    params = yaml.safe_load(original_params)
+    params["closed_loop"]["settling_tolerance_N"] = 2 * params["closed_loop"]["settling_tolerance_N"]
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    assert _changed(_run([DVC, "status"], repo).stdout) == {"closed_loop"}
     rerun = _run([DVC, "repro"], repo)
     ran = _ran(rerun.stdout)
-    assert "design" in ran and ran <= downstream_of("design"), rerun.stdout[-3000:]
-    assert not ran & {"bundled_data", "ingest", "fit", "fmus"}
+    assert "closed_loop" in ran and ran <= downstream_of("closed_loop"), rerun.stdout[-3000:]
 
     # New raw data (the user's own set: the bundled tests minus one specimen's at the first
     # load, 0.5 N): ingest and what follows, nothing upstream. The outputs are functions of
