@@ -1,7 +1,12 @@
 """The `lapcam` command-line program: one subcommand per pipeline stage.
 
 Each stage module provides ``add_arguments(parser)`` and ``run(args)``; ``run`` returns the exit
-status. Errors derived from :class:`LapcamError` are printed as one line, exit status 2.
+status. Errors derived from :class:`LapcamError`, and operating-system errors on the files
+the user named (a folder where a file is expected and the reverse, no permission), are
+printed as one line with exit status 2. Ctrl-C ends any stage with one line and exit status
+130: files are written atomically (no temporary file is left, a previous output stays
+whole), and what a stage documents as kept on interruption (the closed-loop summary of the
+finished runs, the sweep's result files) stays.
 """
 
 from __future__ import annotations
@@ -42,8 +47,16 @@ STAGES = [
 ]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a bad option as one line (``lapcam STAGE: error: ...``, exit status 2)
+    instead of the usage block; ``lapcam STAGE -h`` shows the usage."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="lapcam",
         description="Tissue, capsule and magnet models of a magnetically anchored laparoscopic "
                     "capsule camera, and the pipeline that tunes its force controller.")
@@ -67,10 +80,28 @@ def main(argv: list[str] | None = None) -> int:
     except LapcamError as exc:
         print(f"lapcam {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"lapcam {args.command}: error: {_os_error(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"lapcam {args.command}: interrupted after {time.perf_counter() - started:.1f} s; "
+              f"no partial output was written as a whole one", file=sys.stderr, flush=True)
+        return 130
     # The stage time, on every run: `make run` (dvc repro) shows one line per stage.
     print(f"lapcam {args.command}: finished in {time.perf_counter() - started:.1f} s "
           f"(exit status {status})", flush=True)
     return status
+
+
+def _os_error(exc: OSError) -> str:
+    """One line for an operating-system error: the path(s) and what the system said, with
+    what would be right for the common cases."""
+    paths = " -> ".join(str(p) for p in (exc.filename, exc.filename2) if p is not None)
+    hint = {IsADirectoryError: "; a file was expected there, not a folder",
+            NotADirectoryError: "; a folder was expected there (a file of that name exists)",
+            FileExistsError: "; a folder was expected there (a file of that name exists)",
+            PermissionError: "; check the permissions"}.get(type(exc), "")
+    return f"{paths + ': ' if paths else ''}{exc.strerror or exc}{hint}"
 
 
 if __name__ == "__main__":

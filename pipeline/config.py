@@ -1,31 +1,102 @@
-"""Reading a stage's section of params.yaml into a frozen dataclass; unknown keys are errors."""
+"""Reading a stage's section of params.yaml into a frozen dataclass; unknown keys are errors.
+
+Where the parameter file is found: ``--params FILE`` (relative to the working folder), by
+default ``params.yaml`` in the working folder. A file that does not exist is an error (never
+the built-in defaults in silence); a section the file does not have gives that section's
+built-in defaults, said at WARNING level; a section name no stage reads is an error with the
+close matches (a misspelt section would otherwise leave its stage on the defaults).
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import logging
+import math
 from pathlib import Path
 
-import yaml
-from lapcam.models.errors import ParameterError
+from lapcam.models.errors import LapcamError, ParameterError
+from lapcam.pipeline.files import read_yaml
+
+log = logging.getLogger(__name__)
+
+#: Every section of params.yaml some stage reads (a stage's ``add_params_argument`` names its
+#: own; tests/test_config.py checks the two agree).
+SECTIONS = ("make_creep_data", "fit", "export_fmus", "design", "closed_loop", "sweep",
+            "estimation", "interaction", "fe")
+
+#: The Python types a field annotated with the key's type name accepts from YAML.
+_YAML_TYPES = {"float": ((int, float), "a number"), "int": ((int,), "a whole number"),
+               "str": ((str,), "a text"), "bool": ((bool,), "true or false"),
+               "tuple": ((list, tuple), "a list"), "list": ((list, tuple), "a list")}
+
+
+def read_params(path: str | Path) -> dict:
+    """The sections of the parameter file ``path`` (module docstring: errors for a missing
+    file, YAML that does not parse, a document that is no mapping, an unknown section)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ParameterError(f"{path}: is a folder; --params names the parameter file "
+                             f"(params.yaml)")
+    if not path.is_file():
+        where = "" if path.is_absolute() else f" (relative to the working folder {Path.cwd()})"
+        raise ParameterError(f"{path}: parameter file not found{where}; run lapcam from the "
+                             f"project folder or give --params FILE")
+    try:
+        data = read_yaml(path, "parameter file")
+    except LapcamError as exc:
+        raise ParameterError(str(exc)) from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ParameterError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
+    for name in data:
+        if name not in SECTIONS:
+            close = difflib.get_close_matches(str(name), SECTIONS, n=3, cutoff=0.5)
+            hint = f"close matches: {', '.join(close)}; " if close else ""
+            raise ParameterError(f"{path}: unknown section {name!r}; {hint}the sections are "
+                                 f"{', '.join(SECTIONS)}")
+    return data
+
+
+def _check_types(path: Path, section: str, config_cls, values: dict) -> None:
+    """Each key's YAML value has its field's type: a quoted number (``'0.5'``) is text, and
+    an error here, not a TypeError deep inside the stage."""
+    for f in dataclasses.fields(config_cls):
+        if f.name not in values:
+            continue
+        type_name = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+        optional = "None" in type_name
+        accepted = _YAML_TYPES.get(type_name.replace("| None", "").strip())
+        value = values[f.name]
+        if accepted is None or (optional and value is None):
+            continue
+        types, what = accepted
+        ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+        if ok and isinstance(value, float) and not math.isfinite(value):
+            ok, what = False, "a finite number"
+        if not ok:
+            got = f"the text {value!r} (remove the quotes)" if isinstance(value, str) \
+                and types != (str,) else f"{value!r}"
+            raise ParameterError(f"{path}: {section}.{f.name}: expected {what}, got {got}")
 
 
 def load_section(path: str | Path, section: str, config_cls, inherited: dict | None = None):
     """Return ``config_cls(**params[section])``; defaults of the dataclass fill missing keys.
 
-    A missing file or section gives the defaults. An unknown key is a :class:`ParameterError`
-    naming the file, section and the keys that would be accepted. ``inherited``: {field:
-    (other section, value)} for fields whose value belongs to another section (one place for
-    each number): the value is passed, and the key in this section is an error.
+    A missing file is an error; a missing section gives the defaults with a WARNING (module
+    docstring). An unknown key is a :class:`ParameterError` naming the file, section and the
+    keys that would be accepted; a value of the wrong type (a quoted number) one naming the
+    key. ``inherited``: {field: (other section, value)} for fields whose value belongs to
+    another section (one place for each number): the value is passed, and the key in this
+    section is an error.
     """
     path = Path(path)
-    values = {}
-    if path.exists():
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ParameterError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
-        values = data.get(section) or {}
-        if not isinstance(values, dict):
-            raise ParameterError(f"{path}: section '{section}' must be a mapping")
+    data = read_params(path)
+    if section not in data:
+        log.warning("%s has no '%s:' section: its built-in defaults are used", path, section)
+    values = data.get(section) or {}
+    if not isinstance(values, dict):
+        raise ParameterError(f"{path}: section '{section}' must be a mapping")
     inherited = inherited or {}
     moved = sorted(set(values) & set(inherited))
     if moved:
@@ -35,14 +106,75 @@ def load_section(path: str | Path, section: str, config_cls, inherited: dict | N
     allowed = {f.name for f in dataclasses.fields(config_cls)} - set(inherited)
     unknown = sorted(set(values) - allowed)
     if unknown:
-        raise ParameterError(f"{path}: section '{section}': unknown key(s) {unknown}; "
+        close = difflib.get_close_matches(str(unknown[0]), sorted(allowed), n=3, cutoff=0.5)
+        hint = f"; close matches for {unknown[0]!r}: {', '.join(close)}" if close else ""
+        raise ParameterError(f"{path}: section '{section}': unknown key(s) {unknown}{hint}; "
                              f"expected some of {sorted(allowed)}")
-    return config_cls(**values, **{k: v for k, (_, v) in inherited.items()})
+    _check_types(path, section, config_cls, values)
+    try:
+        return config_cls(**values, **{k: v for k, (_, v) in inherited.items()})
+    except (TypeError, ValueError) as exc:
+        raise ParameterError(f"{path}: section '{section}': {exc}") from None
 
 
 def add_params_argument(parser, *sections: str) -> None:
     """The ``--params`` option every stage takes: the parameter file and the sections it reads."""
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:   # a programming error: a stage reading a section read_params rejects
+        raise ValueError(f"params.yaml sections {unknown} are not in config.SECTIONS")
     names = ", ".join(f"`{s}:`" for s in sections)
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help=f"parameter file; its {names} section{'s' if len(sections) > 1 else ''}"
-                             f" (default: params.yaml)")
+                             f" (default: params.yaml in the working folder; a file that does "
+                             f"not exist is an error)")
+
+
+# -- numeric command-line options (argparse types): a bad value is an error naming the option,
+# never replaced by a default (a 0 is a value, not "not given")
+
+def _number(text: str, kind):
+    import argparse
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected {'a whole number' if kind is int else 'a number'}, got {text!r}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """An option's value: a finite number > 0 (a time, an interval)."""
+    import argparse
+    value = _number(text, float)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """An option's value: a number in (0, 1) (a relative tolerance)."""
+    import argparse
+    value = _number(text, float)
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1), got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An option's value: a whole number >= 1 (workers, a count)."""
+    import argparse
+    value = _number(text, int)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """An option's value: a whole number >= 0 (a seed)."""
+    import argparse
+    value = _number(text, int)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text}")
+    return value

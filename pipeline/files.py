@@ -4,12 +4,36 @@ and reading the project's YAML input files with one error for every reader."""
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import yaml
-from lapcam.models.errors import DataError
+from lapcam.models.errors import DataError, ParameterError
+
+#: A name that becomes part of a file name (patient, scenario, run): letters, digits, _ . -,
+#: not starting with . or - (no folder separators, no "..", no hidden or option-like files).
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+
+
+def check_name(name, what: str) -> str:
+    """``name`` if it is a :data:`NAME_PATTERN` name, else a :class:`ParameterError` naming
+    ``what`` (\"patient name\"): text from a file never makes a path leave its folder."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise ParameterError(f"{what} {name!r}: it becomes a file name; use letters, digits "
+                             f"and _ . - only, not starting with . or -")
+    return name
+
+
+def child_path(folder: str | Path, name: str, suffix: str, what: str) -> Path:
+    """``folder/<name><suffix>`` for a user-given ``name`` (:func:`check_name`), checked to
+    lie inside ``folder`` also after symbolic links are resolved."""
+    folder = Path(folder)
+    path = folder / f"{check_name(name, what)}{suffix}"
+    if not path.resolve().is_relative_to(folder.resolve()):
+        raise ParameterError(f"{what} {name!r}: {path} resolves outside {folder}")
+    return path
 
 
 def atomic_write(path: str | Path, write) -> None:
@@ -98,15 +122,25 @@ def read_timings(out_dir: str | Path, stage: str) -> dict | None:
 def read_yaml(path: str | Path, what: str):
     """The YAML document of ``path`` (a ``what``: "cohort file", "patient file", ...).
 
-    A missing file and a YAML syntax error are :class:`DataError` naming the file (one line:
-    the parser's message has its newlines folded)."""
+    A missing file, a folder, a file that is not text and a YAML syntax error are
+    :class:`DataError` naming the file (and the line and column of a syntax error)."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"is a folder; expected a {what} (YAML)", file=str(path))
     if not path.is_file():
         raise DataError(f"{what} not found", file=str(path))
     try:
         return yaml.safe_load(path.read_text())
+    except UnicodeDecodeError as exc:
+        raise DataError(f"not a text file ({exc.reason} at byte {exc.start})",
+                        file=str(path)) from None
     except yaml.YAMLError as exc:
-        raise DataError(f"not valid YAML: {exc}".replace("\n", " "), file=str(path)) from None
+        mark = getattr(exc, "problem_mark", None)
+        if mark is None:
+            raise DataError(f"not valid YAML: {exc}".replace("\n", " "), file=str(path)) from None
+        problem = " ".join(filter(None, (getattr(exc, "context", None), exc.problem)))
+        raise DataError(f"line {mark.line + 1}, column {mark.column + 1}: not valid YAML "
+                        f"({problem})", file=str(path)) from None
 
 
 def _csv_cell(value):

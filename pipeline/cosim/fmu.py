@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from lapcam.models.errors import ParameterError
 from lapcam.pipeline.cosim.errors import CosimError
+from lapcam.pipeline.cosim.names import unknown_name
 
 DBL = POINTER(c_double)
 STATUS = ("OK", "Warning", "Discard", "Error", "Fatal")
@@ -113,22 +114,52 @@ class FmuInstance:
             out.append(abs(float(nominal)) if nominal not in (None, 0) else 1.0)
         return np.array(out, dtype=float)
 
+    def _bound(self, name: str, which: str) -> float | None:
+        v = self.variables[name]
+        bound = getattr(v, which, None)
+        if bound is None and v.declaredType is not None:
+            bound = getattr(v.declaredType, which, None)
+        return None if bound in (None, "") else float(bound)
+
+    def check_start_value(self, name: str, value) -> None:
+        """A start value the FMU can take: a known, settable Float64 variable (a parameter,
+        an input, a state or one with initial exact/approx), a finite number inside its
+        declared [min, max]."""
+        if name not in self.variables:
+            raise ParameterError(f"start value of FMU instance {self.name!r}: " + unknown_name(
+                "variable", name, [n for n in self.variables if n != "time"]))
+        v = self.variables[name]
+        if v.type != "Float64":
+            raise ParameterError(f"start value for {self.name}:{name}: only Float64 "
+                                 f"variables are supported, it is {v.type}")
+        if name not in self.state_index and v.causality not in ("parameter", "input") \
+                and v.initial not in ("exact", "approx"):
+            raise ParameterError(f"start value for {name!r}: a {v.causality} variable "
+                                 f"(initial={v.initial}) cannot be set")
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) \
+                or not np.isfinite(value):
+            raise ParameterError(f"start value for {name!r}: expected a finite number, got "
+                                 f"{value!r}")
+        low, high = self._bound(name, "min"), self._bound(name, "max")
+        if (low is not None and value < low) or (high is not None and value > high):
+            unit = f" {self.unit(name)}" if self.unit(name) else ""
+            span = f"[{'-inf' if low is None else f'{low:g}'}, " \
+                   f"{'inf' if high is None else f'{high:g}'}]"
+            raise ParameterError(f"start value {name} = {value:g}{unit} is outside its "
+                                 f"declared range {span}{unit}")
+
     def initialize(self, start_values: dict[str, float], t0: float, tol: float) -> np.ndarray:
         """Instantiate -> initialization mode (start values) -> continuous-time mode; x0."""
         m = self.model
         x_overrides = {}
+        for name, value in start_values.items():
+            self.check_start_value(name, value)
         m.enterInitializationMode(tolerance=tol, startTime=t0)
         for name, value in start_values.items():
             v = self.variables[name]
             if name in self.state_index:
                 x_overrides[self.state_index[name]] = float(value)
                 continue
-            if v.type != "Float64":
-                raise ParameterError(f"start value for {self.name}:{name}: only Float64 "
-                                     f"variables are supported, it is {v.type}")
-            if v.causality not in ("parameter", "input") and v.initial not in ("exact", "approx"):
-                raise ParameterError(f"start value for {name!r}: a {v.causality} variable "
-                                     f"(initial={v.initial}) cannot be set")
             vr = vr_array([v.valueReference])
             value_buf = (c_double * 1)(float(value))
             self.check(self._set(self.c, vr, 1, value_buf, 1), f"setting {name} = {value}")

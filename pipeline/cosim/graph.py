@@ -33,6 +33,8 @@ class SignalGraph:
         self.external: list[tuple[int, Callable]] = []
         targets_seen = self._add_external_inputs()
         self._add_connections(targets_seen)
+        self._check_external_signals_are_read()
+        self._check_start_values()
         # every FMU variable that has a slot and is not a driven input is read from its FMU
         target_slots = {}
         for (inst, var) in self.drive:
@@ -116,6 +118,7 @@ class SignalGraph:
                 raise ParameterError(f"external input {name!r} must be a function of time")
             target = self.fmu_variable(name)
             if target is None:
+                self._check_not_fmu_name(name, "external input")
                 if name in self.slot_of:
                     raise ParameterError(f"external input {name!r} clashes with a block output")
                 self.external.append((self.slot(name, create_external=True), fn))
@@ -155,7 +158,52 @@ class SignalGraph:
                 except ParameterError as exc:
                     raise ParameterError(f"connection {source!r} -> {target_name!r}: "
                                          f"{exc}") from None
+                self._check_units(name, target, source, target_name)
             self.drive[target] = terms
+
+    def _check_not_fmu_name(self, name: str, what: str) -> None:
+        """A new signal may not look like an FMU variable: ``plant.HH`` beside an instance
+        ``plant`` (or variables ``plant.*``) is a misspelt FMU variable, and made a free signal
+        it would leave the real input at its start value."""
+        head = name.partition(".")[0]
+        prefixes = set(self.fmus) | {v.partition(".")[0] for f in self.fmus.values()
+                                     for v in f.variables if "." in v}
+        if "." in name and head in prefixes:
+            inputs = [n for f in self.fmus.values() for n in f.inputs]
+            raise ParameterError(f"{what}: " + unknown_name("FMU input", name, inputs)
+                                 + " (a new signal may not be named like an FMU variable)")
+
+    def _check_external_signals_are_read(self) -> None:
+        """An external signal that is no FMU input must feed a connection or a block: one
+        that nothing reads is a misspelt name (the input it meant keeps its start value)."""
+        read = {n for source, _ in self.system.connections for _, n in parse_linear(source)}
+        read |= {n for b in self.system.blocks for n in b.inputs}
+        inputs = [n for f in self.fmus.values() for n in f.inputs]
+        for name in self.system.inputs:
+            if self.fmu_variable(name) is None and name not in read:
+                raise ParameterError("external input: " + unknown_name(
+                    "FMU input", name, inputs) + "; as a new signal nothing reads it (no "
+                    "connection or block takes it)")
+
+    def _check_start_values(self) -> None:
+        """Every start value names a settable FMU variable and lies in its declared range."""
+        for name, value in self.system.start_values.items():
+            var = self.fmu_variable(name)
+            if var is None:
+                raise ParameterError("start value: " + unknown_name(
+                    "FMU variable", name, [n for f in self.fmus.values() for n in f.variables
+                                           if n != "time"]))
+            self.fmus[var[0]].check_start_value(var[1], value)
+
+    def _check_units(self, name: str, target, source: str, target_name: str) -> None:
+        """The signal ``name`` of a connection source carries the unit of the FMU input it
+        drives (an empty unit is unknown and not compared)."""
+        unit_in = self.fmus[target[0]].unit(target[1])
+        unit_out = self.unit(name)
+        if unit_in and unit_out and unit_in != unit_out:
+            raise ParameterError(f"connection {source!r} -> {target_name!r}: {name!r} is in "
+                                 f"{unit_out}, {target_name!r} in {unit_in}; connect a signal "
+                                 f"in {unit_in}")
 
     def _slot_for_var(self, inst: str, var: str) -> int:
         for name in (var, f"{inst}.{var}"):

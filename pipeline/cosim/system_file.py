@@ -204,5 +204,17 @@ def document_arguments(data: dict, file: str) -> dict:
     if unknown:
         raise DataError(f"run: unknown keys {sorted(unknown)}; expected {sorted(RUN_KEYS)}",
                         file=file)
+    check_run_settings(run, file)
     return dict(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
                 inputs=inputs, run_settings=dict(run), source=file)
+
+
+def check_run_settings(run: dict, file: str) -> None:
+    """The ``run:`` values are numbers (a quoted number is text): times and the recording
+    interval > 0 s, rtol in (0, 1)."""
+    for key, value in run.items():
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
+            and math.isfinite(value) and value > 0 and (key != "rtol" or value < 1)
+        if not ok:
+            want = "a number in (0, 1)" if key == "rtol" else "a number of seconds > 0"
+            raise DataError(f"run.{key}: expected {want}, got {value!r}", file=file)

@@ -38,7 +38,7 @@ import yaml
 from lapcam.models.errors import DataError, ParameterError
 from lapcam.models.parameters import VoigtChain, chain_for_load, table1
 from lapcam.models.tissue import chain_start_values
-from lapcam.pipeline.files import atomic_write, read_yaml
+from lapcam.pipeline.files import atomic_write, check_name, read_yaml
 
 #: FlexiForce A101 pair on the shell (docs/models.md 2.5): full scale of the summed reading [N] and
 #: the datasheet bounds of its errors. The same numbers as ``controller.ForceSensor``'s defaults.
@@ -84,6 +84,7 @@ class Patient:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.strip():
             raise ParameterError(f"Patient.name must be a non-empty string, got {self.name!r}")
+        check_name(self.name, "Patient.name")   # it names the patient's output files
         scales = self.element_stiffness_scales
         if isinstance(scales, (str, bytes)) or not hasattr(scales, "__len__") or len(scales) != 4:
             raise ParameterError(f"Patient.element_stiffness_scales must be 4 numbers (one per "

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError, LapcamError, ParameterError
-from lapcam.pipeline.config import add_params_argument
+from lapcam.pipeline.config import add_params_argument, positive_int
 from lapcam.pipeline.files import (
     atomic_write,
     save_png,
@@ -70,9 +70,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder: summary.csv (every scenario x mode), "
                              "<scenario>_<mode>.h5, <scenario>.png")
     parser.add_argument("--only", nargs="*", default=None, help="scenario names to run")
+    parser.add_argument("--merge", action="store_true",
+                        help="with --only or a subset of --modes into a folder whose summary "
+                             "holds other runs: replace only the chosen rows and keep the "
+                             "others (without it that is an error: the summary would describe "
+                             "the chosen runs only)")
     parser.add_argument("--modes", nargs="+", default=["closed", "open"],
                         choices=["closed", "open"], help="which runs (default: both)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="parallel processes (default: params.yaml closed_loop.workers)")
     add_params_argument(parser, "closed_loop", "design")
 
@@ -102,14 +107,46 @@ def _ordered(rows: list[dict]) -> list[dict]:
     return sorted(rows, key=lambda r: (r["scenario"], order.get(r["mode"], 2)))
 
 
+def previous_rows(path: Path) -> list[dict]:
+    """The rows of an existing summary.csv (none when there is no such file)."""
+    if not path.is_file():
+        return []
+    try:
+        frame = pd.read_csv(path)
+    except (ValueError, OSError) as exc:
+        raise DataError(f"cannot read the previous summary ({exc})", file=str(path)) from None
+    if list(frame.columns) != SUMMARY_COLUMNS:
+        raise DataError(f"not a closed-loop summary (columns {list(frame.columns)})",
+                        file=str(path))
+    return frame.to_dict("records")
+
+
+def kept_rows(previous: list[dict], planned: set, merge: bool, out_dir: Path) -> list[dict]:
+    """The previous summary's rows that stay beside this run's: none for a run of every
+    planned row; with ``merge`` the rows not rerun now. A selection (``--only``, a subset of
+    ``--modes``) into a folder whose summary holds other runs is an error without ``merge``:
+    the summary (and ``dvc metrics``, the report) would describe the chosen runs only."""
+    others = sorted({f"{r['scenario']} {r['mode']}" for r in previous
+                     if (r["scenario"], r["mode"]) not in planned})
+    if not others:
+        return []
+    if not merge:
+        raise ParameterError(
+            f"{out_dir / 'summary.csv'} holds {len(others)} other run(s) ({', '.join(others[:4])}"
+            f"{', ...' if len(others) > 4 else ''}) that this selection would drop from the "
+            f"summary; give --merge to replace only the chosen rows, or another --out")
+    return [r for r in previous if (r["scenario"], r["mode"]) not in planned]
+
+
 def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
-            workers: int, report=print, timings: dict | None = None
-            ) -> tuple[list[dict], list[str]]:
+            workers: int, report=print, timings: dict | None = None,
+            kept: list[dict] = ()) -> tuple[list[dict], list[str]]:
     """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each); the
     summary is rewritten after every finished run, so an interrupted stage keeps what ran.
     Returns (rows in scenario/mode order, failures as text); ``timings`` (a dict, if given)
     receives the wall times, ``{"runs": {"<scenario> <mode>": {...}}, "total_wall_s": ...}``
-    (they go to the stage's timing file, not to its outputs)."""
+    (they go to the stage's timing file, not to its outputs); ``kept``: rows of earlier runs
+    that the summary keeps beside these (:func:`kept_rows`)."""
     import time
     from concurrent.futures import as_completed
 
@@ -129,7 +166,7 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
                f"{out['master_wall_s']:.1f} s): F_c {r['min_Fc_N']:.3f}..{r['max_Fc_N']:.3f} N, "
                f"outside band {r['time_outside_band_s']:.2f} s, fall {r['fall']}, overload "
                f"{r['overload']}, decoupled {r['decoupled']}")
-        write_summary(_ordered(rows), out_dir / "summary.csv")
+        write_summary(_ordered(list(kept) + rows), out_dir / "summary.csv")
 
     if workers <= 1:
         for path, mode in tasks:
@@ -161,14 +198,21 @@ def run_stage(args: argparse.Namespace) -> int:
     workers = config.workers if args.workers is None else int(args.workers)
     if workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {workers}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    files = [p for p in scenario_files(args.scenarios) if not args.only or p.stem in args.only]
+    every = scenario_files(args.scenarios)
+    files = [p for p in every if not args.only or p.stem in args.only]
     if args.only:
         unknown = sorted(set(args.only) - {p.stem for p in files})
         if unknown:
-            raise DataError(f"no scenario file(s) named {unknown}", file=str(args.scenarios))
+            from lapcam.pipeline.cosim.names import unknown_name
+            raise DataError(unknown_name("scenario", unknown[0], [p.stem for p in every])
+                            + " (--only names scenario files by their stem)",
+                            file=str(args.scenarios))
+    planned = {(p.stem, m) for p in files for m in args.modes}
+    kept = kept_rows(previous_rows(args.out / "summary.csv"), planned, args.merge, args.out)
+    args.out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
-    rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings)
+    rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings,
+                             kept=kept)
     write_timings(args.out, "closed_loop", timings)
     for path in files:
         runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes

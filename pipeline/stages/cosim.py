@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lapcam.pipeline.config import fraction, positive_float
 from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim import run as run_system
 
@@ -18,11 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("system", type=Path, metavar="SYSTEM_OR_EXPERIMENT_FILE",
                         help="system or experiment YAML file (experiments/systems/*.yaml)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--stop-time", type=float, default=None,
+    parser.add_argument("--stop-time", type=positive_float, default=None,
                         help="end time [s] (default: the file's run.stop_time_s)")
-    parser.add_argument("--output-interval", type=float, default=None,
+    parser.add_argument("--output-interval", type=positive_float, default=None,
                         help="recording interval [s] (default: run.output_interval_s or 0.01)")
-    parser.add_argument("--rtol", type=float, default=None,
+    parser.add_argument("--rtol", type=fraction, default=None,
                         help="relative tolerance (default: run.rtol or 1e-6)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -34,10 +35,12 @@ def run(args: argparse.Namespace) -> int:
     stop = args.stop_time if args.stop_time is not None else settings.get("stop_time_s")
     if stop is None:
         raise ParameterError(f"{args.system}: no run.stop_time_s in the file; give --stop-time")
-    result = run_system(system, float(stop),
-                        output_interval_s=float(args.output_interval or
-                                                settings.get("output_interval_s", 0.01)),
-                        rtol=float(args.rtol or settings.get("rtol", 1e-6)),
+    # an option given wins over the file, the file over the defaults; a 0 is a value (and
+    # rejected by the option's type), not "not given"
+    interval = args.output_interval if args.output_interval is not None \
+        else settings.get("output_interval_s", 0.01)
+    rtol = args.rtol if args.rtol is not None else settings.get("rtol", 1e-6)
+    result = run_system(system, stop, output_interval_s=interval, rtol=rtol,
                         progress=not args.no_progress)
     h5 = result.to_hdf5(args.out / "cosim.h5")
     png = result.plot(args.out / "signals.png")

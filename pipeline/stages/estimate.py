@@ -10,7 +10,12 @@ import time
 from pathlib import Path
 
 from lapcam.models.errors import DataError, FitError, LapcamError
-from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.config import (
+    add_params_argument,
+    load_section,
+    non_negative_int,
+    positive_int,
+)
 from lapcam.pipeline.estimation.config import EstimationConfig
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.patients import (
@@ -34,7 +39,7 @@ from lapcam.pipeline.estimation.retune import (
     judge_on_truth,
     truth_checks,
 )
-from lapcam.pipeline.files import atomic_write, write_timings
+from lapcam.pipeline.files import atomic_write, child_path, write_timings
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     what = parser.add_mutually_exclusive_group(required=True)
     what.add_argument("--patient", type=Path, help="one patient file (experiments/patients/*.yaml)")
     what.add_argument("--patients", type=Path, help="a folder of patient files")
-    what.add_argument("--cohort", type=int, nargs="?", const=0, metavar="N",
+    what.add_argument("--cohort", type=positive_int, nargs="?", const=0, metavar="N",
                       help="a sampled cohort of N patients (without N: estimation.cohort_size)")
-    parser.add_argument("--seed", type=int, default=None,
+    parser.add_argument("--seed", type=non_negative_int, default=None,
                         help="cohort seed (default: estimation.cohort_seed)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="parallel processes (default: estimation.workers)")
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder: summary.csv, estimation.png, controllers/*.json "
@@ -119,6 +124,11 @@ def run(args: argparse.Namespace) -> int:
         patients = sample_cohort(args.cohort or config.cohort_size,
                                  config.cohort_seed if args.seed is None else args.seed,
                                  config.cohort_config())
+    names = [p.name for p in patients]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:   # each names its output files: one would overwrite another's
+        raise DataError(f"patient names must be unique, repeated: {repeated}",
+                        file=args.patients or args.patient)
     started = time.perf_counter()
     rows, results = [], []
     failed = []
@@ -151,14 +161,14 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.patient is None and args.patients is None:   # the sampled patients, as files
         for p in patients:
-            save_patient(p, out / "patients" / f"{p.name}.yaml")
+            save_patient(p, child_path(out / "patients", p.name, ".yaml", "patient name"))
     frame = write_summary(rows, out / "summary.csv")
     write_cohort_metrics(frame, out / "metrics.json")
     timing_file = write_timings(out, "estimation", timings_doc(frame, time.perf_counter() - started))
     if not results:
         raise FitError(f"every patient failed ({', '.join(failed)}); see summary.csv")
     for r in results:
-        atomic_write(out / "controllers" / f"{r.patient}.json",
+        atomic_write(child_path(out / "controllers", r.patient, ".json", "patient name"),
                      lambda tmp, r=r: Path(tmp).write_text(json.dumps(r.controller, indent=2,
                                                                       default=_json) + "\n"))
     example = max(results, key=lambda r: abs(r.stiffness_scale - 1) + abs(r.time_scale - 1)) \

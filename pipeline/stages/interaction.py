@@ -13,7 +13,7 @@ import numpy as np
 from lapcam.models.errors import DataError, ParameterError
 from lapcam.models.rig import build_rig, quasi_static_creep, static_depth_m
 from lapcam.models.tissue import TissueParams
-from lapcam.pipeline.config import add_params_argument
+from lapcam.pipeline.config import add_params_argument, fraction, positive_int
 from lapcam.pipeline.files import atomic_write, save_png, write_csv_rows
 from lapcam.pipeline.scenarios.interaction import (
     RECORDED,
@@ -124,10 +124,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("master", "native"), default="master",
                         help="co-simulation master on the FMUs (default) or CasADi-native "
                              "integration of the composed model")
-    parser.add_argument("--rtol", type=float, default=None,
+    parser.add_argument("--rtol", type=fraction, default=None,
                         help="master's relative tolerance (default: params.yaml "
                              "interaction.rtol)")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="parallel processes (default: params.yaml interaction.workers)")
     add_params_argument(parser, "interaction")
 

@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from lapcam.models.errors import LapcamError, ParameterError
-from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.config import add_params_argument, load_section, positive_int
 from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
 from lapcam.pipeline.sweep.cohort import load_cohort
 from lapcam.pipeline.sweep.config import FIGURE, SweepConfig
@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None,
                         help="address of a running `dask scheduler` (tcp://host:8786); "
                              "default: a local cluster")
-    parser.add_argument("--workers", type=int, default=None,
+    parser.add_argument("--workers", type=positive_int, default=None,
                         help="local cluster size (default: params.yaml sweep.workers)")
     add_params_argument(parser, "sweep", "closed_loop", "design", "estimation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

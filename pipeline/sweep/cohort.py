@@ -6,14 +6,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import DataError, LapcamError
 from lapcam.pipeline.cosim.system_file import merge_documents, merged_document
-from lapcam.pipeline.files import read_yaml
+from lapcam.pipeline.files import check_name, read_yaml
 from lapcam.pipeline.sweep.config import (
     COHORT_KEYS,
     SCENARIO_KEYS,
@@ -102,9 +101,10 @@ def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
     if wall not in WALLS:
         raise DataError(f"{where}: wall must be one of {list(WALLS)}, got {wall!r}",
                         file=str(cohort_file))
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-        raise DataError(f"{where}: scenario name {name!r}: use letters, digits, _ . - only",
-                        file=str(cohort_file))
+    try:
+        check_name(name, f"{where}: scenario name")
+    except LapcamError as exc:
+        raise DataError(str(exc), file=str(cohort_file)) from None
     system = flatten_scenario(path)
     overrides = entry.get("overrides") or {}
     if not isinstance(overrides, dict):
@@ -119,7 +119,10 @@ def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
         if isinstance(block, dict) and isinstance(block.get("controller"), dict):
             block["controller"]["design"] = design_path
     try:
-        System.from_document(probe_system, name)
+        # the signal graph resolves every name against the FMUs (a misspelt override such
+        # as plant.HH is an error here, not a free signal in every run of the sweep)
+        from lapcam.pipeline.cosim import Master
+        Master(System.from_document(probe_system, name)).close()
     except LapcamError as exc:
         raise DataError(f"{where} ({path}): {exc}", file=str(cohort_file)) from None
     shipped = dict(system)
@@ -188,8 +191,10 @@ def load_cohort(path: str | Path) -> Cohort:
     if dup:
         raise DataError(f"patient names must be unique, repeated: {dup}", file=file)
     for n in names:
-        if not re.fullmatch(r"[A-Za-z0-9_.-]+", n):
-            raise DataError(f"patient name {n!r}: use letters, digits, _ . - only", file=file)
+        try:
+            check_name(n, "patient name")
+        except LapcamError as exc:
+            raise DataError(str(exc), file=file) from None
 
     ctl = data.get("controllers", ["default", "retuned"])
     if not isinstance(ctl, list) or not ctl or any(c not in VARIANTS for c in ctl) \

@@ -1,0 +1,354 @@
+"""Bad input to the CLI, params.yaml, system files and the co-simulation API: one line naming
+what, where and what would be right, exit status 2, nothing written, previous outputs intact
+(checked by hash). Each test is a line of docs/failure_modes.md."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from lapcam.models.errors import DataError, ParameterError
+from lapcam.pipeline.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTROLLER = ROOT / "results" / "controller" / "controller.json"
+
+
+def tree_hashes(folder: Path) -> dict:
+    """{relative path: SHA-256} of every file under ``folder`` (what a failed command must
+    leave exactly as it was)."""
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def one_line_error(capsys, *needles) -> str:
+    """The command's stderr: one line, no traceback, containing every needle."""
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+@pytest.fixture()
+def previous_output(tmp_path):
+    """An output folder holding a previous run's files; returns (folder, their hashes)."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "cosim.h5").write_bytes(b"previous result")
+    (out / "summary.csv").write_text("previous summary\n")
+    return out, tree_hashes(out)
+
+
+def plant_system(tmp_path, plant_fmu, body: str) -> Path:
+    path = tmp_path / "system.yaml"
+    path.write_text(f"fmus: {{plant: {plant_fmu}}}\n{body}")
+    return path
+
+
+# ---- 1. misspelt FMU input names ---------------------------------------------------------------
+
+def test_misspelt_input_in_a_system_file_is_an_error_with_close_matches(
+        tmp_path, plant_fmu, capsys, previous_output):
+    out, before = previous_output
+    system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.HH: 0.030\n"
+                          "run: {stop_time_s: 0.1}\n")
+    assert main(["cosim", str(system), "--out", str(out), "--no-progress"]) == 2
+    one_line_error(capsys, "'plant.HH'", "close matches: plant.H")
+    assert tree_hashes(out) == before
+
+
+def test_an_external_signal_nothing_reads_is_an_error(plant_fmu):
+    from lapcam.pipeline.cosim import Master, System
+    system = System(fmus={"plant": plant_fmu}, inputs={"wall_H": lambda t: 0.03})
+    with pytest.raises(ParameterError, match="'wall_H'.*nothing reads it"):
+        Master(system)
+
+
+def test_misspelt_start_value_is_an_error_with_close_matches(plant_fmu):
+    from lapcam.pipeline.cosim import Master, System
+    with pytest.raises(ParameterError, match="'plant.HH'.*close matches: plant.H"):
+        Master(System(fmus={"plant": plant_fmu}, start_values={"plant.HH": 0.03}))
+
+
+def test_start_value_outside_the_declared_range_is_an_error(plant_fmu):
+    from lapcam.pipeline.cosim import Master, System
+    master = Master(System(fmus={"plant": plant_fmu}))
+    try:
+        fmu = master.fmus["plant"]
+        high = fmu._bound("plant.H", "max")
+    finally:
+        master.close()
+    assert high is not None, "plant.H declares a max in the Plant FMU"
+    with pytest.raises(ParameterError, match=r"plant\.H = .* outside its declared range"):
+        Master(System(fmus={"plant": plant_fmu}, start_values={"plant.H": 2 * high}))
+
+
+# ---- 2. connections between different units ----------------------------------------------------
+
+def test_a_connection_between_different_units_is_an_error(pipeline_fmus):
+    from lapcam.pipeline.cosim import Master, System
+    system = System(fmus={"capsule": pipeline_fmus["Capsule"],
+                          "tissue": pipeline_fmus["PlantTissue"]},
+                    connections=[("capsule.omega", "tissue.v")])
+    with pytest.raises(ParameterError, match=r"'capsule.omega' is in rad/s, 'tissue.v' in m/s"):
+        Master(system)
+
+
+# ---- 3. params.yaml ---------------------------------------------------------------------------
+
+def test_params_file_that_does_not_exist_is_an_error(tmp_path, capsys):
+    assert main(["closed-loop", "--out", str(tmp_path / "o"),
+                 "--params", str(tmp_path / "nothere.yaml")]) == 2
+    one_line_error(capsys, "nothere.yaml", "parameter file not found")
+    assert not (tmp_path / "o").exists()
+
+
+def test_params_looked_up_in_another_working_folder_is_an_error(tmp_path, capsys,
+                                                               monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["closed-loop", "--out", str(tmp_path / "o")]) == 2
+    one_line_error(capsys, "params.yaml: parameter file not found", str(tmp_path),
+                   "--params FILE")
+
+
+@pytest.mark.parametrize("text, needles", [
+    ("closed_lop:\n  workers: 1\n", ["unknown section 'closed_lop'",
+                                      "close matches: closed_loop"]),
+    ("closed_loop:\n  fall_force_N: '0.5'\n", ["closed_loop.fall_force_N",
+                                                "expected a number", "remove the quotes"]),
+    ("closed_loop:\n  workers: 1\n   bad: [\n", ["line 3, column", "not valid YAML"]),
+    ("closed_loop:\n  worker: 1\n", ["unknown key(s) ['worker']",
+                                      "close matches for 'worker': workers"]),
+])
+def test_a_bad_params_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, needles):
+    params = tmp_path / "params.yaml"
+    params.write_text(text)
+    assert main(["closed-loop", "--out", str(tmp_path / "o"), "--params", str(params)]) == 2
+    one_line_error(capsys, str(params), *needles)
+
+
+def test_a_missing_section_gives_its_defaults_at_warning_level(tmp_path, caplog):
+    from lapcam.pipeline.config import load_section
+    from lapcam.pipeline.control.design_config import DesignConfig
+    params = tmp_path / "params.yaml"
+    params.write_text("fit:\n  max_elements: 2\n")
+    with caplog.at_level("WARNING"):
+        config = load_section(params, "design", DesignConfig)
+    assert config == DesignConfig()
+    assert any(r.levelname == "WARNING" and "no 'design:' section" in r.getMessage()
+               for r in caplog.records)
+
+
+def test_every_stage_reads_only_known_sections():
+    """add_params_argument rejects a section read_params would reject, so every stage's
+    parser builds (a stage reading an unlisted section fails here, not on a user)."""
+    from lapcam.pipeline.cli import build_parser
+    build_parser()
+
+
+# ---- 5. numeric options -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, needle", [
+    (["cosim", "s.yaml", "--out", "o", "--rtol", "0"], "argument --rtol: must be in (0, 1)"),
+    (["cosim", "s.yaml", "--out", "o", "--output-interval", "0"],
+     "argument --output-interval: must be > 0"),
+    (["cosim", "s.yaml", "--out", "o", "--stop-time", "-1"], "argument --stop-time: must be > 0"),
+    (["cosim", "s.yaml", "--out", "o", "--stop-time", "nan"], "expected a finite number"),
+    (["closed-loop", "--out", "o", "--workers", "0"], "argument --workers: must be a whole"),
+    (["interaction", "--out", "o", "--rtol", "1"], "argument --rtol: must be in (0, 1)"),
+    (["sweep", "c.yaml", "--out", "o", "--workers", "-2"], "argument --workers"),
+    (["estimate", "--cohort", "0", "--out", "o"], "argument --cohort: must be a whole"),
+    (["estimate", "--cohort", "2", "--seed", "-1", "--out", "o"], "argument --seed"),
+])
+def test_a_non_positive_numeric_option_is_an_error(tmp_path, capsys, monkeypatch, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    one_line_error(capsys, f"lapcam {argv[0]}: error:", needle)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_run_settings_in_a_system_file_are_checked(tmp_path, plant_fmu, capsys):
+    system = plant_system(tmp_path, plant_fmu, "run: {stop_time_s: 0.1, rtol: '1e-6'}\n")
+    assert main(["cosim", str(system), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    one_line_error(capsys, str(system), "run.rtol: expected a number in (0, 1), got '1e-6'")
+    assert not (tmp_path / "o").exists()
+
+
+# ---- 6. names that become paths ---------------------------------------------------------------
+
+@pytest.mark.skipif(not CONTROLLER.exists(), reason="needs results/controller (make test-inputs)")
+def test_a_patient_name_cannot_write_outside_the_output_folder(tmp_path, capsys):
+    patient = tmp_path / "p.yaml"
+    patient.write_text("name: ../../escaped\n")
+    out = tmp_path / "deep" / "out"
+    assert main(["estimate", "--patient", str(patient), "--out", str(out),
+                 "--controller", str(CONTROLLER), "--params", str(ROOT / "params.yaml"),
+                 "--no-progress"]) == 2
+    one_line_error(capsys, str(patient), "'../../escaped'", "letters, digits")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["p.yaml"]
+
+
+def test_a_name_that_resolves_outside_its_folder_is_refused(tmp_path):
+    from lapcam.pipeline.files import child_path
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "a.json").symlink_to(tmp_path / "elsewhere.json")
+    assert child_path(tmp_path / "out", "b", ".json", "run") == tmp_path / "out" / "b.json"
+    with pytest.raises(ParameterError, match="resolves outside"):
+        child_path(tmp_path / "out", "a", ".json", "run")
+    for bad in ("..", "../x", "a/b", ".hidden", "-rf", ""):
+        with pytest.raises(ParameterError, match="becomes a file name"):
+            child_path(tmp_path / "out", bad, ".json", "run")
+
+
+def test_cohort_names_are_checked_before_any_run():
+    from lapcam.pipeline.estimation.patients import CohortConfig, sample_cohort
+    with pytest.raises(ParameterError, match="becomes a file name"):
+        sample_cohort(1, 0, CohortConfig(name_prefix="../x"))
+
+
+# ---- 4. a selection of closed-loop runs -------------------------------------------------------
+
+SUMMARY_HEADER = ("scenario,mode,duration_s,min_Fc_N,max_Fc_N,time_outside_band_s,fall,"
+                  "overload,decoupled,settling_s,rms_error_N\n")
+
+
+def _summary(out: Path, scenarios) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = "".join(f"{s},{m},2.5,1.9,2.1,0,false,false,false,0.5,0.01\n"
+                   for s in scenarios for m in ("closed", "open"))
+    (out / "summary.csv").write_text(SUMMARY_HEADER + rows)
+
+
+def test_closed_loop_only_into_a_full_results_folder_is_refused(tmp_path, capsys):
+    from lapcam.pipeline.scenarios.closed_loop import SUMMARY_COLUMNS
+    assert SUMMARY_HEADER.strip().split(",") == SUMMARY_COLUMNS
+    out = tmp_path / "closed_loop"
+    _summary(out, ["anchoring", "thickness_step"])
+    before = tree_hashes(out)
+    assert main(["closed-loop", "--out", str(out), "--only", "thickness_step",
+                 "--params", str(ROOT / "params.yaml")]) == 2
+    one_line_error(capsys, "2 other run(s) (anchoring closed, anchoring open)", "--merge")
+    assert tree_hashes(out) == before
+    assert main(["closed-loop", "--out", str(out), "--modes", "closed",
+                 "--params", str(ROOT / "params.yaml")]) == 2
+    one_line_error(capsys, "anchoring open, thickness_step open")
+    assert tree_hashes(out) == before
+
+
+def test_closed_loop_only_names_an_unknown_scenario_with_close_matches(tmp_path, capsys):
+    assert main(["closed-loop", "--out", str(tmp_path / "o"), "--only", "thicknes_step",
+                 "--params", str(ROOT / "params.yaml")]) == 2
+    one_line_error(capsys, "'thicknes_step'", "close matches: thickness_step")
+
+
+def test_closed_loop_merge_keeps_the_other_rows(tmp_path):
+    from lapcam.pipeline.stages.closed_loop import kept_rows, previous_rows, write_summary
+    out = tmp_path / "closed_loop"
+    _summary(out, ["anchoring", "thickness_step"])
+    previous = previous_rows(out / "summary.csv")
+    planned = {("thickness_step", "closed")}
+    kept = kept_rows(previous, planned, True, out)
+    assert sorted((r["scenario"], r["mode"]) for r in kept) == [
+        ("anchoring", "closed"), ("anchoring", "open"), ("thickness_step", "open")]
+    new = dict(previous[2], max_Fc_N=3.25, fall=True)
+    assert (new["scenario"], new["mode"]) == ("thickness_step", "closed")
+    write_summary(sorted(kept + [new], key=lambda r: (r["scenario"], r["mode"])),
+                  out / "summary.csv")
+    merged = previous_rows(out / "summary.csv")
+    assert len(merged) == 4
+    assert merged[2]["max_Fc_N"] == 3.25 and merged[2]["fall"] is True
+    assert merged[0] == previous[0] and merged[3] == previous[3]
+    # a full run (every row planned) keeps none of the old rows, with or without --merge
+    everything = {(r["scenario"], r["mode"]) for r in previous}
+    assert kept_rows(previous, everything, False, out) == []
+
+
+# ---- 7. files and folders, interrupts ---------------------------------------------------------
+
+def test_out_that_is_a_file_is_one_line(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.write_text("a file, not a folder")
+    assert main(["closed-loop", "--out", str(out), "--only", "anchoring",
+                 "--params", str(ROOT / "params.yaml")]) == 2
+    one_line_error(capsys, str(out), "a folder was expected there")
+    assert out.read_text() == "a file, not a folder"
+
+
+def test_a_folder_where_a_file_is_expected_is_one_line(tmp_path, capsys):
+    assert main(["cosim", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    one_line_error(capsys, str(tmp_path), "is a folder")
+    assert main(["closed-loop", "--out", str(tmp_path / "o"), "--params", str(tmp_path)]) == 2
+    one_line_error(capsys, str(tmp_path), "is a folder")
+
+
+def test_ctrl_c_is_one_line_exit_130_and_leaves_no_temporary_files(tmp_path, plant_fmu):
+    """SIGINT to a running `lapcam cosim`: exit status 130, one line, no FMU work folder and
+    no temporary file left, the previous output intact."""
+    system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n"
+                          "  plant.D: {ramp: {slope_per_s: 0.0001, initial: 0.010}}\n"
+                          "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "cosim.h5").write_bytes(b"previous result")
+    before = tree_hashes(out)
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    env = dict(os.environ, TMPDIR=str(scratch))
+    proc = subprocess.Popen([sys.executable, "-m", "lapcam.pipeline.cli", "cosim", str(system),
+                             "--out", str(out), "--stop-time", "1000", "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while not any(scratch.glob("lapcam-cosim-*")):   # the master has loaded the FMU
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the run did not start within 120 s"
+            time.sleep(0.1)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "lapcam cosim: interrupted" in lines[0], err
+    assert list(scratch.iterdir()) == []
+    assert tree_hashes(out) == before
+
+
+# ---- 8. the Python API ------------------------------------------------------------------------
+
+def test_run_rejects_non_positive_settings(plant_fmu):
+    from lapcam.pipeline.cosim import System, run
+    system = System(fmus={"plant": plant_fmu})
+    for kwargs, match in (({"output_interval_s": 0.0}, "output_interval_s"),
+                          ({"rtol": 0.0}, "rtol"), ({"rtol": float("nan")}, "rtol")):
+        with pytest.raises(ParameterError, match=match):
+            run(system, 0.1, progress=False, **kwargs)
+    with pytest.raises(ParameterError, match="stop_time_s"):
+        run(system, 0.0, progress=False)
+
+
+def test_a_missing_fmu_is_an_error_naming_it(tmp_path):
+    from lapcam.pipeline.cosim import Master, System
+    with pytest.raises(ParameterError, match="nothere.fmu"):
+        Master(System(fmus={"plant": tmp_path / "nothere.fmu"}))
+
+
+def test_a_yaml_syntax_error_names_file_line_and_column(tmp_path):
+    from lapcam.pipeline.cosim import System
+    path = tmp_path / "s.yaml"
+    path.write_text("fmus:\n  plant: a.fmu\ninputs: [\n")
+    with pytest.raises(DataError, match=rf"{path}: line \d+, column \d+: not valid YAML"):
+        System.from_yaml(path)
