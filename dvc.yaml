@@ -94,6 +94,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/files.py
       - pipeline/stages/__init__.py
       - pipeline/stages/export_fmus.py
     params:

@@ -26,6 +26,15 @@ def check_name(name, what: str) -> str:
     return name
 
 
+def check_output_folder(path: str | Path, option: str = "--out") -> Path:
+    """``path`` if it is a folder or does not exist yet; a file there is a
+    :class:`ParameterError` now, before a long run, not an OSError after it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ParameterError(f"{option} {path}: is a file; expected an output folder")
+    return path
+
+
 def child_path(folder: str | Path, name: str, suffix: str, what: str) -> Path:
     """``folder/<name><suffix>`` for a user-given ``name`` (:func:`check_name`), checked to
     lie inside ``folder`` also after symbolic links are resolved."""

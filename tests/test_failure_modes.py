@@ -281,7 +281,13 @@ def test_out_that_is_a_file_is_one_line(tmp_path, capsys):
     out.write_text("a file, not a folder")
     assert main(["closed-loop", "--out", str(out), "--only", "anchoring",
                  "--params", str(ROOT / "params.yaml")]) == 2
-    one_line_error(capsys, str(out), "a folder was expected there")
+    one_line_error(capsys, str(out), "is a file; expected an output folder")
+    assert out.read_text() == "a file, not a folder"
+    # where no stage checks first (a file in the way of a folder further down), the OS error
+    # is one line too
+    assert main(["closed-loop", "--out", str(out / "sub"), "--only", "anchoring",
+                 "--params", str(ROOT / "params.yaml")]) == 2
+    one_line_error(capsys, str(out / "sub"), "a folder was expected there")
     assert out.read_text() == "a file, not a folder"
 
 

@@ -13,6 +13,7 @@ from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument, positive_int
 from lapcam.pipeline.files import (
     atomic_write,
+    check_output_folder,
     save_png,
     write_metrics_json,
     write_timings,
@@ -194,6 +195,7 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
 
 
 def run_stage(args: argparse.Namespace) -> int:
+    check_output_folder(args.out)
     config = ClosedLoopConfig.from_params(args.params)
     workers = config.workers if args.workers is None else int(args.workers)
     if workers < 1:

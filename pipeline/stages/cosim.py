@@ -13,6 +13,7 @@ from pathlib import Path
 from lapcam.pipeline.config import fraction, positive_float
 from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim import run as run_system
+from lapcam.pipeline.files import check_output_folder
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lapcam.models.errors import ParameterError
+    check_output_folder(args.out)
     system = System.from_yaml(args.system)
     settings = system.run_settings
     stop = args.stop_time if args.stop_time is not None else settings.get("stop_time_s")

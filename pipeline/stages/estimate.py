@@ -39,7 +39,12 @@ from lapcam.pipeline.estimation.retune import (
     judge_on_truth,
     truth_checks,
 )
-from lapcam.pipeline.files import atomic_write, child_path, write_timings
+from lapcam.pipeline.files import (
+    atomic_write,
+    check_output_folder,
+    child_path,
+    write_timings,
+)
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +109,7 @@ def _each_patient(patients, config, design_config, default, workers):
 def run(args: argparse.Namespace) -> int:
     from lapcam.pipeline.control.design_config import DesignConfig
     from tqdm import tqdm
+    check_output_folder(args.out)
     config = load_section(args.params, "estimation", EstimationConfig)
     design_config = load_section(args.params, "design", DesignConfig)
     if not args.controller.is_file():

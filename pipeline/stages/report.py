@@ -89,6 +89,11 @@ class ReportInputs:
                 if not path.is_file():
                     raise DataError(f"the report needs this file; make it with "
                                     f"`{command.format(folder=folder)}`", file=str(path))
+        for key in ("estimation", "fe", "sweep"):   # optional, but a folder named must exist
+            folder = getattr(self, key)
+            if folder is not None and not Path(folder).is_dir():
+                raise DataError(f"--{key} names no folder (leave the option out to omit its "
+                                f"section)", file=str(folder))
 
 
 def esc(value) -> str:
@@ -607,13 +612,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="`lapcam interaction` output (default: results/interaction)")
     parser.add_argument("--estimation", type=Path, default=None,
                         help="optional: online-estimation output (e.g. results/estimation); "
-                             "its section appears only when the folder exists")
+                             "its section appears when given (the folder must exist)")
     parser.add_argument("--fe", type=Path, default=None,
                         help="optional: finite-element study output (e.g. results/fe); its "
-                             "section appears only when the folder exists")
+                             "section appears when given (the folder must exist)")
     parser.add_argument("--sweep", type=Path, default=None,
                         help="optional: cohort-sweep output (e.g. results/sweep); its section "
-                             "appears only when the folder exists")
+                             "appears when given (the folder must exist)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from lapcam.models.errors import LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument, load_section, positive_int
+from lapcam.pipeline.files import check_output_folder
 from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
 from lapcam.pipeline.sweep.cohort import load_cohort
 from lapcam.pipeline.sweep.config import FIGURE, SweepConfig
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_stage(args: argparse.Namespace) -> int:
+    check_output_folder(args.out)
     config = load_section(args.params, "sweep", SweepConfig)
     closed_loop = ClosedLoopConfig.from_params(args.params)
     if args.workers is not None and args.workers < 1:
