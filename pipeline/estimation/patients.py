@@ -205,6 +205,10 @@ def save_patient(patient: Patient, path) -> None:
 def load_patients(folder) -> list[Patient]:
     """Every ``*.yaml`` patient file of a folder, in sorted order."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError("patient folder not found" if not folder.exists() else
+                        "is a file; --patients names a folder (--patient names one file)",
+                        file=folder)
     files = sorted(folder.glob("*.yaml"))
     if not files:
         raise DataError("no patient files (*.yaml) in this folder", file=folder)

@@ -216,6 +216,9 @@ def summarise(scenario: str, mode: str, result, config: ClosedLoopConfig) -> dic
 
 
 def scenario_files(folder: Path) -> list[Path]:
+    if not Path(folder).is_dir():
+        raise DataError("scenario folder not found" if not Path(folder).exists() else
+                        "is a file; expected the folder of scenario files", file=str(folder))
     files = sorted(p for p in Path(folder).glob("*.yaml") if p.name != "system.yaml")
     if not files:
         raise DataError("no scenario files (*.yaml besides system.yaml)", file=str(folder))

@@ -14,7 +14,12 @@ from lapcam.models.errors import DataError, ParameterError
 from lapcam.models.rig import build_rig, quasi_static_creep, static_depth_m
 from lapcam.models.tissue import TissueParams
 from lapcam.pipeline.config import add_params_argument, fraction, positive_int
-from lapcam.pipeline.files import atomic_write, save_png, write_csv_rows
+from lapcam.pipeline.files import (
+    atomic_write,
+    check_output_folder,
+    save_png,
+    write_csv_rows,
+)
 from lapcam.pipeline.scenarios.interaction import (
     RECORDED,
     SUMMARY_COLUMNS,
@@ -94,19 +99,25 @@ def plot_experiment(path: Path, runs_results: list[tuple[Run, dict]]) -> Path:
     return path
 
 
+def tissue_fmu(fmus_dir: Path) -> Path:
+    """``fmus_dir/Tissue.fmu``, or a DataError naming it and the stage that makes it."""
+    tissue = fmus_dir / "Tissue.fmu"
+    if not tissue.exists():
+        raise DataError(f"Tissue.fmu not found; run `lapcam export-fmus --out {fmus_dir}`",
+                        file=tissue)
+    return tissue
+
+
 def ensure_rig_fmu(fmus_dir: Path, out_dir: Path) -> Path:
     """The folder holding Rig.fmu: ``fmus_dir`` if it has one, else it is exported into
     ``out_dir/fmus`` (2 states, a second or two) and Tissue.fmu is linked from ``fmus_dir``."""
     if (fmus_dir / "Rig.fmu").exists():
         return fmus_dir
+    tissue = tissue_fmu(fmus_dir)   # checked before anything is exported or written
     from lapcam.fmus.export import export_fmu
     local = out_dir / "fmus"
     log.info("Rig.fmu not in %s: exporting it into %s", fmus_dir, local)
     export_fmu(build_rig(), local)
-    tissue = fmus_dir / "Tissue.fmu"
-    if not tissue.exists():
-        raise DataError(f"Tissue.fmu not found; run `lapcam export-fmus --out {fmus_dir}`",
-                        file=tissue)
     link = local / "Tissue.fmu"
     link.unlink(missing_ok=True)
     link.symlink_to(os.path.relpath(tissue.resolve(), local.resolve()))  # relative: no host path
@@ -142,7 +153,9 @@ def run(args: argparse.Namespace) -> int:
     if workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {workers}")
     runs = [r for f in experiment_files(args.experiments) for r in load_experiment(f)]
-    out = Path(args.out)
+    out = check_output_folder(Path(args.out))
+    if args.backend == "master":
+        tissue_fmu(Path(args.fmus))
     out.mkdir(parents=True, exist_ok=True)
     fmus_dir = ensure_rig_fmu(Path(args.fmus), out) if args.backend == "master" else None
     results, summary, checks = [], [], []

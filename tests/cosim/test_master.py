@@ -132,9 +132,10 @@ def test_sample_and_hold_changes_only_at_its_instants(fmus, scenario):
 
 def test_algebraic_loop_is_an_error_naming_its_signals(fmus):
     paths, _ = fmus
-    # magnet.F_y depends on magnet.h (direct feedthrough): feeding it back is a loop
-    system = System(fmus={"magnet": paths["Magnet"]}, connections=[("magnet.F_y", "magnet.h")])
-    with pytest.raises(ParameterError, match=r"algebraic loop.*magnet\.(h|F_y).*magnet\.(F_y|h)"):
+    # plant.h (the gap, m) depends on plant.D (m) directly (direct feedthrough): feeding it
+    # back is a loop (a loop through different units is a unit error first)
+    system = System(fmus={"plant": paths["Plant"]}, connections=[("plant.h", "plant.D")])
+    with pytest.raises(ParameterError, match=r"algebraic loop.*plant\.(h|D).*plant\.(D|h)"):
         run(system, 0.1, progress=False)
 
 

@@ -368,6 +368,9 @@ def test_fmu_cache_checks_the_hash_before_use(tmp_path):
     (lambda t: t.replace("default_controller: ", "default_controller: nowhere/"),
      "default_controller .* not found"),
     (lambda t: t.replace("name: step_short", "name: step short"), "scenario name"),
+    (lambda t: t.replace("run: {stop_time_s: 0.3}",
+                         "run: {stop_time_s: 0.3}, inputs: {plant.HH: 0.03}"),
+     r"'plant\.HH'; close matches: plant\.H"),
 ])
 def test_a_bad_cohort_file_gives_a_clear_error(tmp_path, edit, message, tiny_cohort):
     path = tiny_cohort(tmp_path)
