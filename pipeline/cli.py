@@ -84,8 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lapcam {args.command}: error: {_os_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"lapcam {args.command}: interrupted after {time.perf_counter() - started:.1f} s; "
-              f"no partial output was written as a whole one", file=sys.stderr, flush=True)
+        print(f"lapcam {args.command}: interrupted (Ctrl-C) after "
+              f"{time.perf_counter() - started:.1f} s; no file is half-written, previous "
+              f"outputs are whole", file=sys.stderr, flush=True)
         return 130
     # The stage time, on every run: `make run` (dvc repro) shows one line per stage.
     print(f"lapcam {args.command}: finished in {time.perf_counter() - started:.1f} s "

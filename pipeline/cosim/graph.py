@@ -3,7 +3,13 @@ slot (an index into one float array), every driven FMU input its sources (a line
 combination of slots and constants), and every slot the slots that must be computed before
 it within one evaluation (an FMU output after the inputs it depends on by the FMU's
 ``ModelStructure``: direct feedthrough). A cycle in that graph is an algebraic loop; the
-blocks step in the graph's dependency order."""
+blocks step in the graph's dependency order.
+
+Names are resolved strictly: a new (external) signal may not be named like an FMU variable
+(``plant.HH`` beside ``plant.H``) and must be read by a connection or a block; every start
+value names a settable FMU variable inside its declared range; every signal of a connection
+source carries the unit of the FMU input it drives (an empty unit is not compared). Each is
+an error with the close matches, so a misspelling never leaves an input at its default."""
 
 from __future__ import annotations
 

@@ -139,11 +139,14 @@ def test_optional_sections_appear_only_when_present(stage_outputs, tmp_path):
     pd.DataFrame([{"patient": "p1", "indentation_error_pct": 3.2}]).to_csv(
         est / "summary.csv", index=False)
     from dataclasses import replace
-    with_est = build_html(replace(stage_outputs, estimation=est, sweep=tmp_path / "absent"))
+    with_est = build_html(replace(stage_outputs, estimation=est))
     # the estimation stage's own section (estimation.report_section) states the worst error
     assert 'id="estimation"' in with_est and "worst |error| 3.20 %" in with_est
     assert 'id="sweep"' not in with_est
     assert 'id="estimation"' not in build_html(stage_outputs)
+    # an optional folder that is named must exist (leaving the option out omits the section)
+    with pytest.raises(DataError, match=r"absent: --sweep names no folder"):
+        build_html(replace(stage_outputs, estimation=est, sweep=tmp_path / "absent"))
 
 
 def test_fe_section_answers_from_the_comparison_and_lists_the_checks(stage_outputs, tmp_path):
