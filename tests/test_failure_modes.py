@@ -313,7 +313,10 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_no_temporary_files(tmp_path, pla
     env = dict(os.environ, TMPDIR=str(scratch))
     proc = subprocess.Popen([sys.executable, "-m", "lapcam.pipeline.cli", "cosim", str(system),
                              "--out", str(out), "--stop-time", "1000", "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            # a shell's background job ignores SIGINT, and a child would
+                            # inherit that: the command gets the default, as in a terminal
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while not any(scratch.glob("lapcam-cosim-*")):   # the master has loaded the FMU
@@ -357,4 +360,20 @@ def test_a_yaml_syntax_error_names_file_line_and_column(tmp_path):
     path = tmp_path / "s.yaml"
     path.write_text("fmus:\n  plant: a.fmu\ninputs: [\n")
     with pytest.raises(DataError, match=rf"{path}: line \d+, column \d+: not valid YAML"):
+        System.from_yaml(path)
+
+
+def test_a_misspelt_time_function_parameter_is_an_error_with_close_matches():
+    from lapcam.pipeline.cosim import time_function
+    ramp = {"ramp": {"slope_per_s": 0.01, "stop": 1.0}}
+    with pytest.raises(DataError, match=r"unknown ramp parameter 'stop'; close matches: stop_s"):
+        time_function(ramp, "inputs.plant.x_s")
+    ramp["ramp"]["stop_s"] = ramp["ramp"].pop("stop")
+    assert time_function(ramp, "inputs.plant.x_s")(5.0) == pytest.approx(0.01 * 1.0)
+
+
+def test_initial_states_from_an_fmu_that_does_not_exist_is_an_error(tmp_path, plant_fmu):
+    from lapcam.pipeline.cosim import System
+    path = plant_system(tmp_path, plant_fmu, "initial_states_from: nothere.fmu\n")
+    with pytest.raises(DataError, match=r"initial_states_from: FMU .*nothere.fmu not found"):
         System.from_yaml(path)

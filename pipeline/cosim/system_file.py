@@ -118,6 +118,7 @@ def time_function(spec, where: str):
     if isinstance(spec, dict) and len(spec) == 1:
         (kind, p), = spec.items()
         p = p or {}
+        check_time_function_keys(kind, p, where)
         try:
             if kind == "step":
                 t_s, before, after = float(p["time_s"]), float(p["before"]), float(p["after"])
@@ -182,6 +183,9 @@ def document_arguments(data: dict, file: str) -> dict:
         raise DataError("'fmus' must map instance names to .fmu files", file=file)
     start = {}
     if data.get("initial_states_from"):
+        if not Path(data["initial_states_from"]).is_file():
+            raise DataError(f"initial_states_from: FMU {data['initial_states_from']} not found",
+                            file=file)
         start.update(state_starts(data["initial_states_from"]))
     sv = data.get("start_values") or {}
     if not isinstance(sv, dict):
@@ -218,3 +222,24 @@ def check_run_settings(run: dict, file: str) -> None:
         if not ok:
             want = "a number in (0, 1)" if key == "rtol" else "a number of seconds > 0"
             raise DataError(f"run.{key}: expected {want}, got {value!r}", file=file)
+
+
+#: The parameters of each kind of time function (an unknown one is an error, not ignored).
+TIME_FUNCTION_KEYS = {"step": {"time_s", "before", "after"},
+                      "ramp": {"start_s", "slope_per_s", "initial", "stop_s"},
+                      "table": {"time_s", "value"}}
+
+
+def check_time_function_keys(kind, parameters, where: str) -> None:
+    """A misspelt parameter of a step, ramp or table (``aftr:``) is an error with the close
+    matches; an unknown kind is left to :func:`time_function`'s own message."""
+    import difflib
+    allowed = TIME_FUNCTION_KEYS.get(kind)
+    if allowed is None or not isinstance(parameters, dict):
+        return
+    for key in parameters:
+        if key not in allowed:
+            close = difflib.get_close_matches(str(key), sorted(allowed), n=3, cutoff=0.5)
+            hint = f"; close matches: {', '.join(close)}" if close else ""
+            raise DataError(f"{where}: unknown {kind} parameter {key!r}{hint}; expected some "
+                            f"of {sorted(allowed)}")
