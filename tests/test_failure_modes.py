@@ -377,3 +377,20 @@ def test_initial_states_from_an_fmu_that_does_not_exist_is_an_error(tmp_path, pl
     path = plant_system(tmp_path, plant_fmu, "initial_states_from: nothere.fmu\n")
     with pytest.raises(DataError, match=r"initial_states_from: FMU .*nothere.fmu not found"):
         System.from_yaml(path)
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("fmus: {plant: 3}\n", "fmus.plant: expected the path of a .fmu file, got 3"),
+    ("system: 5\n", "system: expected a file name, got 5"),
+    ("system: nothere.yaml\n", "nothere.yaml not found"),
+    ("fmus: {plant: a.fmu}\ninputs: [1]\n", "inputs: expected a mapping, got [1]"),
+    ("fmus: {plant: a.fmu}\ninputs: {plant.H: {ramp: 3}}\n",
+     "inputs.plant.H: ramp takes a mapping of parameters, got 3"),
+])
+def test_a_system_file_of_the_wrong_shape_is_an_error_naming_the_key(tmp_path, text, needle):
+    from lapcam.pipeline.cosim import System
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    with pytest.raises(DataError, match=str(path)) as exc:
+        System.from_yaml(path)
+    assert needle in str(exc.value)

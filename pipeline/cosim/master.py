@@ -53,6 +53,11 @@ class Master:
                     raise ParameterError(f"FMU instance name {name!r} must be an identifier")
                 self.fmus[name] = FmuInstance(name, Path(path), self.workdir)
             self.graph = SignalGraph(system, self.fmus)
+        except ParameterError as exc:
+            self.close()
+            if system.source:   # the file the system came from names where to look
+                raise ParameterError(f"{system.source}: {exc}") from None
+            raise
         except BaseException:
             self.close()
             raise

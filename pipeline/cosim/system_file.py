@@ -80,6 +80,7 @@ def merged_document(path: str | Path) -> dict:
 
 def _merged(path: Path, seen=()) -> tuple[dict, Path]:
     data = _read(path)
+    check_document_shapes(data, str(path))
     for key in ("fmus", "initial_states_from"):  # paths relative to the file that names them
         if key == "fmus" and isinstance(data.get("fmus"), dict):
             data["fmus"] = {k: str((path.parent / v).resolve()) for k, v in data["fmus"].items()}
@@ -90,6 +91,8 @@ def _merged(path: Path, seen=()) -> tuple[dict, Path]:
     base_path = (path.parent / data.pop("system")).resolve()
     if base_path in seen:
         raise DataError(f"system files include each other: {base_path}", file=str(path))
+    if not base_path.is_file():
+        raise DataError(f"system: {base_path} not found", file=str(path))
     base, _ = _merged(base_path, seen + (base_path,))
     return merge_documents(base, data), path
 
@@ -118,6 +121,8 @@ def time_function(spec, where: str):
     if isinstance(spec, dict) and len(spec) == 1:
         (kind, p), = spec.items()
         p = p or {}
+        if not isinstance(p, dict):
+            raise DataError(f"{where}: {kind} takes a mapping of parameters, got {p!r}")
         check_time_function_keys(kind, p, where)
         try:
             if kind == "step":
@@ -243,3 +248,24 @@ def check_time_function_keys(kind, parameters, where: str) -> None:
             hint = f"; close matches: {', '.join(close)}" if close else ""
             raise DataError(f"{where}: unknown {kind} parameter {key!r}{hint}; expected some "
                             f"of {sorted(allowed)}")
+
+
+def check_document_shapes(data: dict, file: str) -> None:
+    """The keys whose values become paths or are iterated have the right shape (a number
+    where a path belongs would otherwise end in a TypeError): ``system`` and
+    ``initial_states_from`` texts, ``fmus`` {name: text}, ``inputs``/``start_values``
+    mappings, ``connections``/``blocks`` lists."""
+    for key in ("system", "initial_states_from"):
+        if key in data and not isinstance(data[key], str):
+            raise DataError(f"{key}: expected a file name, got {data[key]!r}", file=file)
+    fmus = data.get("fmus")
+    if isinstance(fmus, dict):
+        for name, value in fmus.items():
+            if not isinstance(value, str):
+                raise DataError(f"fmus.{name}: expected the path of a .fmu file, got "
+                                f"{value!r}", file=file)
+    for key, kind in (("inputs", dict), ("start_values", dict), ("run", dict),
+                      ("connections", list), ("blocks", list)):
+        if data.get(key) is not None and not isinstance(data[key], kind):
+            raise DataError(f"{key}: expected a {'mapping' if kind is dict else 'list'}, got "
+                            f"{data[key]!r}", file=file)
