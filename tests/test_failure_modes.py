@@ -272,6 +272,9 @@ def test_closed_loop_merge_keeps_the_other_rows(tmp_path):
     # a full run (every row planned) keeps none of the old rows, with or without --merge
     everything = {(r["scenario"], r["mode"]) for r in previous}
     assert kept_rows(previous, everything, False, out) == []
+    # ... nor does one after a scenario file was removed: a full run is the whole summary
+    assert kept_rows(previous, {("anchoring", "closed"), ("anchoring", "open")}, False, out,
+                     selection=False) == []
 
 
 # ---- 7. files and folders, interrupts ---------------------------------------------------------

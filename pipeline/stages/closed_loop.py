@@ -122,14 +122,16 @@ def previous_rows(path: Path) -> list[dict]:
     return frame.to_dict("records")
 
 
-def kept_rows(previous: list[dict], planned: set, merge: bool, out_dir: Path) -> list[dict]:
+def kept_rows(previous: list[dict], planned: set, merge: bool, out_dir: Path,
+              selection: bool = True) -> list[dict]:
     """The previous summary's rows that stay beside this run's: none for a run of every
-    planned row; with ``merge`` the rows not rerun now. A selection (``--only``, a subset of
-    ``--modes``) into a folder whose summary holds other runs is an error without ``merge``:
-    the summary (and ``dvc metrics``, the report) would describe the chosen runs only."""
+    scenario and mode (``selection`` False: it replaces the whole summary); with ``merge``
+    the rows not rerun now. A selection (``--only``, a subset of ``--modes``) into a folder
+    whose summary holds other runs is an error without ``merge``: the summary (and ``dvc
+    metrics``, the report) would describe the chosen runs only."""
     others = sorted({f"{r['scenario']} {r['mode']}" for r in previous
                      if (r["scenario"], r["mode"]) not in planned})
-    if not others:
+    if not others or not selection:
         return []
     if not merge:
         raise ParameterError(
@@ -210,7 +212,9 @@ def run_stage(args: argparse.Namespace) -> int:
                             + " (--only names scenario files by their stem)",
                             file=str(args.scenarios))
     planned = {(p.stem, m) for p in files for m in args.modes}
-    kept = kept_rows(previous_rows(args.out / "summary.csv"), planned, args.merge, args.out)
+    selection = bool(args.only) or set(args.modes) != {"closed", "open"}
+    kept = kept_rows(previous_rows(args.out / "summary.csv"), planned, args.merge, args.out,
+                     selection)
     args.out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
     rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings,
