@@ -120,9 +120,20 @@ def _make_client(scheduler: str | None, workers: int, config: SweepConfig):
     dask.config.set({"distributed.scheduler.allowed-failures": config.allowed_failures})
     if scheduler:
         return Client(scheduler), None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=config.threads_per_worker,
-                           processes=True, dashboard_address=None,
-                           memory_limit=config.worker_memory_limit)
+    import signal
+    import threading
+    # The nannies and workers inherit "ignore SIGINT" (across exec): Ctrl-C, sent to the
+    # whole process group, is the client's to handle (one line, cluster closed), not a
+    # traceback from every worker process.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+    try:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=config.threads_per_worker,
+                               processes=True, dashboard_address=None,
+                               memory_limit=config.worker_memory_limit)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     return Client(cluster), cluster
 
 
