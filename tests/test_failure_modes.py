@@ -253,7 +253,11 @@ def test_closed_loop_only_names_an_unknown_scenario_with_close_matches(tmp_path,
 
 
 def test_closed_loop_merge_keeps_the_other_rows(tmp_path):
-    from lapcam.pipeline.stages.closed_loop import kept_rows, previous_rows, write_summary
+    from lapcam.pipeline.stages.closed_loop import (
+        kept_rows,
+        previous_rows,
+        write_summary,
+    )
     out = tmp_path / "closed_loop"
     _summary(out, ["anchoring", "thickness_step"])
     previous = previous_rows(out / "summary.csv")

@@ -28,7 +28,12 @@ from lapcam.pipeline.control.loop import (
     simulate_rate_limited,
 )
 from lapcam.pipeline.control.operating_points import dc_gain_check, step_check
-from lapcam.pipeline.files import atomic_write, save_png, write_metrics_json
+from lapcam.pipeline.files import (
+    atomic_write,
+    check_output_folder,
+    save_png,
+    write_metrics_json,
+)
 
 log = logging.getLogger(__name__)
 
@@ -181,6 +186,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from lapcam.models.parameters import read_fitted_parameters
     config = load_section(args.params, "design", DesignConfig)
+    check_output_folder(args.out)   # before the gain search, not after it
     chains = None
     if args.parameters:
         chains, notes = within_model_range(read_fitted_parameters(args.parameters))

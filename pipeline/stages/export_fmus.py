@@ -17,6 +17,7 @@ from lapcam.fmus.export import (
 )
 from lapcam.models.errors import FmuExportError, LapcamError
 from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.files import check_output_folder
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "export_fmus", ExportFmusConfig)
+    check_output_folder(args.out)
     chain = tissue_chain(args.parameters, config.nominal_load_N)
     source = args.parameters or "Table I"
     log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,

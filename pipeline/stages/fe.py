@@ -55,6 +55,7 @@ from lapcam.models.fe.experiments import (
 )
 from lapcam.pipeline.files import (
     atomic_write,
+    check_output_folder,
     read_timings,
     save_png,
     write_csv_rows,
@@ -229,6 +230,7 @@ def run(args: argparse.Namespace) -> int:
     from lapcam.models.fe.study import KernelCache
     started = time.perf_counter()
     config = load_section(args.params, "fe", FEConfig)
+    check_output_folder(args.out)
     groups = parse_groups(args.only)
     if args.parameters is not None and not Path(args.parameters).exists():
         raise DataError("parameter file not found; run `lapcam fit` first or leave out "

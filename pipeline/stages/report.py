@@ -50,7 +50,7 @@ from lapcam.models.fe.experiments import VERIFICATION_COLUMNS
 from lapcam.pipeline.estimation.results import (
     report_section as estimation_report_section,
 )
-from lapcam.pipeline.files import atomic_write
+from lapcam.pipeline.files import atomic_write, check_output_folder
 from lapcam.pipeline.sweep.outputs import sweep_report_section
 
 log = logging.getLogger(__name__)
@@ -622,6 +622,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_folder(args.out)
     inputs = ReportInputs(args.controller, args.closed_loop, args.fit, args.interaction,
                           args.estimation, args.sweep, args.fe)
     page = build_html(inputs)
