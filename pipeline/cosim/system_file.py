@@ -82,6 +82,7 @@ def merged_document(path: str | Path) -> dict:
 
 def _merged(path: Path, seen=()) -> tuple[dict, Path]:
     data = _read(path)
+    check_document_shapes(data, str(path))
     for key in ("fmus", "initial_states_from"):  # paths relative to the file that names them
         if key == "fmus" and isinstance(data.get("fmus"), dict):
             data["fmus"] = {k: str((path.parent / v).resolve()) for k, v in data["fmus"].items()}
@@ -92,6 +93,8 @@ def _merged(path: Path, seen=()) -> tuple[dict, Path]:
     base_path = (path.parent / data.pop("system")).resolve()
     if base_path in seen:
         raise DataError(f"system files include each other: {base_path}", file=str(path))
+    if not base_path.is_file():
+        raise DataError(f"system: {base_path} not found", file=str(path))
     base, _ = _merged(base_path, seen + (base_path,))
     return merge_documents(base, data), path
 
@@ -120,6 +123,9 @@ def time_function(spec, where: str):
     if isinstance(spec, dict) and len(spec) == 1:
         (kind, p), = spec.items()
         p = p or {}
+        if not isinstance(p, dict):
+            raise DataError(f"{where}: {kind} takes a mapping of parameters, got {p!r}")
+        check_time_function_keys(kind, p, where)
         try:
             if kind == "step":
                 t_s, before, after = float(p["time_s"]), float(p["before"]), float(p["after"])
@@ -184,6 +190,9 @@ def document_arguments(data: dict, file: str) -> dict:
         raise DataError("'fmus' must map instance names to .fmu files", file=file)
     start = {}
     if data.get("initial_states_from"):
+        if not Path(data["initial_states_from"]).is_file():
+            raise DataError(f"initial_states_from: FMU {data['initial_states_from']} not found",
+                            file=file)
         start.update(state_starts(data["initial_states_from"]))
     sv = data.get("start_values") or {}
     if not isinstance(sv, dict):
@@ -206,6 +215,7 @@ def document_arguments(data: dict, file: str) -> dict:
     if unknown:
         raise DataError(f"run: unknown keys {sorted(unknown)}; expected {sorted(RUN_KEYS)}",
                         file=file)
+    check_run_settings(run, file)
     return dict(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
                 inputs=inputs, run_settings=dict(run), source=file,
                 record=record_list(data, file))
@@ -221,3 +231,56 @@ def record_list(data: dict, file: str) -> list[str] | None:
                                                          for n in record)):
         raise DataError(f"'record' must be a list of signal names, got {record!r}", file=file)
     return [n.strip() for n in record]
+
+
+def check_run_settings(run: dict, file: str) -> None:
+    """The ``run:`` values are numbers (a quoted number is text): times and the recording
+    interval > 0 s, rtol in (0, 1)."""
+    for key, value in run.items():
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
+            and math.isfinite(value) and value > 0 and (key != "rtol" or value < 1)
+        if not ok:
+            want = "a number in (0, 1)" if key == "rtol" else "a number of seconds > 0"
+            raise DataError(f"run.{key}: expected {want}, got {value!r}", file=file)
+
+
+#: The parameters of each kind of time function (an unknown one is an error, not ignored).
+TIME_FUNCTION_KEYS = {"step": {"time_s", "before", "after"},
+                      "ramp": {"start_s", "slope_per_s", "initial", "stop_s"},
+                      "table": {"time_s", "value"}}
+
+
+def check_time_function_keys(kind, parameters, where: str) -> None:
+    """A misspelt parameter of a step, ramp or table (``aftr:``) is an error with the close
+    matches; an unknown kind is left to :func:`time_function`'s own message."""
+    import difflib
+    allowed = TIME_FUNCTION_KEYS.get(kind)
+    if allowed is None or not isinstance(parameters, dict):
+        return
+    for key in parameters:
+        if key not in allowed:
+            close = difflib.get_close_matches(str(key), sorted(allowed), n=3, cutoff=0.5)
+            hint = f"; close matches: {', '.join(close)}" if close else ""
+            raise DataError(f"{where}: unknown {kind} parameter {key!r}{hint}; expected some "
+                            f"of {sorted(allowed)}")
+
+
+def check_document_shapes(data: dict, file: str) -> None:
+    """The keys whose values become paths or are iterated have the right shape (a number
+    where a path belongs would otherwise end in a TypeError): ``system`` and
+    ``initial_states_from`` texts, ``fmus`` {name: text}, ``inputs``/``start_values``
+    mappings, ``connections``/``blocks`` lists."""
+    for key in ("system", "initial_states_from"):
+        if key in data and not isinstance(data[key], str):
+            raise DataError(f"{key}: expected a file name, got {data[key]!r}", file=file)
+    fmus = data.get("fmus")
+    if isinstance(fmus, dict):
+        for name, value in fmus.items():
+            if not isinstance(value, str):
+                raise DataError(f"fmus.{name}: expected the path of a .fmu file, got "
+                                f"{value!r}", file=file)
+    for key, kind in (("inputs", dict), ("start_values", dict), ("run", dict),
+                      ("connections", list), ("blocks", list)):
+        if data.get(key) is not None and not isinstance(data[key], kind):
+            raise DataError(f"{key}: expected a {'mapping' if kind is dict else 'list'}, got "
+                            f"{data[key]!r}", file=file)

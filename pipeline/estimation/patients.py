@@ -38,7 +38,7 @@ import yaml
 from lapcam.models.errors import DataError, ParameterError
 from lapcam.models.parameters import VoigtChain, chain_for_load, table1
 from lapcam.models.tissue import chain_start_values
-from lapcam.pipeline.files import atomic_write, read_yaml
+from lapcam.pipeline.files import atomic_write, check_name, read_yaml
 
 #: FlexiForce A101 pair on the shell (docs/models.md 2.5): full scale of the summed reading [N] and
 #: the datasheet bounds of its errors. The same numbers as ``controller.ForceSensor``'s defaults.
@@ -84,6 +84,7 @@ class Patient:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name.strip():
             raise ParameterError(f"Patient.name must be a non-empty string, got {self.name!r}")
+        check_name(self.name, "Patient.name")   # it names the patient's output files
         scales = self.element_stiffness_scales
         if isinstance(scales, (str, bytes)) or not hasattr(scales, "__len__") or len(scales) != 4:
             raise ParameterError(f"Patient.element_stiffness_scales must be 4 numbers (one per "
@@ -204,6 +205,10 @@ def save_patient(patient: Patient, path) -> None:
 def load_patients(folder) -> list[Patient]:
     """Every ``*.yaml`` patient file of a folder, in sorted order."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError("patient folder not found" if not folder.exists() else
+                        "is a file; --patients names a folder (--patient names one file)",
+                        file=folder)
     files = sorted(folder.glob("*.yaml"))
     if not files:
         raise DataError("no patient files (*.yaml) in this folder", file=folder)
