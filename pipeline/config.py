@@ -75,9 +75,19 @@ def _check_types(path: Path, section: str, config_cls, values: dict) -> None:
         if ok and isinstance(value, float) and not math.isfinite(value):
             ok, what = False, "a finite number"
         if not ok:
-            got = f"the text {value!r} (remove the quotes)" if isinstance(value, str) \
-                and types != (str,) else f"{value!r}"
+            got = f"the text {value!r}" if isinstance(value, str) and types != (str,) \
+                else f"{value!r}"
+            if isinstance(value, str) and types != (str,) and _is_number(value):
+                got += " (remove the quotes)"
             raise ParameterError(f"{path}: {section}.{f.name}: expected {what}, got {got}")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def load_section(path: str | Path, section: str, config_cls, inherited: dict | None = None):

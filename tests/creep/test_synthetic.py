@@ -213,7 +213,8 @@ def test_unknown_params_key_is_an_error(tmp_path):
 @pytest.mark.parametrize("text, expected", [
     ("make_creep_data:\n  duration_s: 20 s\n",
      "make_creep_data.duration_s: expected a number, got the text '20 s'"),
-    ("make_creep_data:\n  seed: seven\n", "make_creep_data.seed: expected a number, got the text"),
+    ("make_creep_data:\n  seed: seven\n",
+     "make_creep_data.seed: expected a whole number, got the text 'seven'"),
 ])
 def test_stage_names_the_params_file_and_section_in_one_line(tmp_path, capsys, text, expected):
     from lapcam.pipeline.cli import main
