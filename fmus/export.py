@@ -38,6 +38,7 @@ from importlib import resources
 from pathlib import Path
 
 import casadi as ca
+from lapcam.fmus import cosimulation as cs
 from lapcam.fmus import model_description as md
 from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoint
 from lapcam.models.base import ComponentModel
@@ -115,9 +116,10 @@ _OPTIMISE_BELOW_BYTES = 2_000_000
 
 
 def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
-             optimised_bytes: int | None = None) -> None:
+             optimised_bytes: int | None = None, link: tuple[str, ...] = ()) -> None:
     """``optimised_bytes``: the size of the code that is compiled with optimisation (default:
-    all of ``sources``; less when a section is marked unoptimised, the adjoint)."""
+    all of ``sources``; less when a section is marked unoptimised, the adjoint); ``link``:
+    linker arguments after the sources (libraries)."""
     compiler = os.environ.get("CC", "gcc")
     if shutil.which(compiler) is None:
         raise FmuExportError(f"C compiler {compiler!r} not found (set CC or install gcc)")
@@ -128,7 +130,8 @@ def _compile(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
         optimised_bytes = sum(s.stat().st_size for s in sources)
     optimisation = "-O1" if optimised_bytes < _OPTIMISE_BELOW_BYTES else "-O0"
     command = [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
-               *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd), "-lm"]
+               *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd),
+               *link, "-lm"]
     result = subprocess.run(command, cwd=cwd, capture_output=True, text=True)
     if result.returncode != 0:
         raise FmuExportError(f"compiling {library.name} failed ({' '.join(command)}):\n"
@@ -170,6 +173,8 @@ def write_archive(path: Path, entries: dict[str, Path]) -> None:
 
 def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False) -> Path:
     """Write ``out_dir/<model.name>.fmu``, an FMI 3.0 model-exchange FMU; returns its path.
+    It is also a co-simulation FMU (:mod:`lapcam.fmus.cosimulation`) unless
+    :func:`~lapcam.fmus.cosimulation.cosimulation_unavailable` says why not (logged).
 
     ``adjoint_derivatives=False`` leaves CasADi's adjoint derivative code out (see
     :func:`lapcam.fmus.wrapper.strip_adjoint`: it dominates the compile time of large models);
@@ -201,6 +206,12 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         root = md.repair((build / "modelDescription.xml").read_text(), model)
         root.find("ModelExchange").set("providesAdjointDerivatives",
                                        "true" if adjoint_derivatives else "false")
+        without_cs = cs.cosimulation_unavailable()
+        if without_cs is None:
+            cs.add_cosimulation_element(root)
+        else:
+            log.warning("%s: model exchange only, no co-simulation interface: %s", name,
+                        without_cs)
         # a token derived from the content (CasADi's is random), no generation date
         md.set_content_token(root)
         wrap, model_c = build / f"{name}_wrap.c", build / f"{name}.c"
@@ -211,13 +222,18 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
             model_text, unoptimised = adjoint_unoptimised(model_text, name)
         else:
             model_text, wrapper_text = strip_adjoint(model_text, wrapper_text, name)
+        if without_cs is None:
+            wrapper_text = cs.add_cosimulation(wrapper_text)
+            build_xml = build / "buildDescription.xml"
+            build_xml.write_text(cs.add_libraries(build_xml.read_text()))
         model_c.write_text(model_text)
         wrap.write_text(wrapper_text)
         # the code compiled with optimisation: all but the unoptimised adjoint section
         optimised = len(model_text.encode()) + len(wrapper_text.encode()) - unoptimised
         (build / "modelDescription.xml").write_text(md.to_text(root))
         library = build / f"{name}{suffix}"
-        _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build, optimised)
+        _compile([build / f"{name}.c", wrap], fmi_headers_dir(), library, build, optimised,
+                 tuple(cs.link_flags()) if without_cs is None else ())
 
         staged = Path(tmp) / f"{name}.fmu"
         entries = {"modelDescription.xml": build / "modelDescription.xml",
