@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed-stamp
 export PATH := $(abspath $(BIN)):$(PATH)
 export DVC_NO_ANALYTICS := 1
 
-.PHONY: run test test-inputs venv fmus browser clean bench
+.PHONY: run test test-inputs venv fmus browser sundials clean bench
 
 venv: $(STAMP)
 
@@ -20,16 +20,16 @@ $(STAMP): pyproject.toml requirements.lock
 
 # The whole pipeline (dvc.yaml): only the stages whose data, code or params changed rerun.
 # Each stage prints its own time ("lapcam STAGE: finished in ..."); a second run does nothing.
-run: $(STAMP)
+run: $(STAMP) sundials
 	@start=$$(date +%s); dvc repro && \
 	  echo "make run: pipeline done in $$(( $$(date +%s) - start )) s; report: reports/index.html"
 
 # The FMUs the tests run: the pipeline up to its fmus stage (data -> fit -> FMUs).
-fmus: $(STAMP)
+fmus: $(STAMP) sundials
 	dvc repro fmus
 
 # What the tests run against: the pipeline's FMUs and its controller (data -> fit -> FMUs, design).
-test-inputs: $(STAMP)
+test-inputs: $(STAMP) sundials
 	dvc repro fmus design
 
 # The report's rendering test needs Debian's chromium: installed here when missing and possible
@@ -39,6 +39,16 @@ browser:
 	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
 	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }; } || \
 	  echo "make: chromium is not installed; the report rendering test will be skipped"
+
+# The FMUs' co-simulation interface links Debian's SUNDIALS (CVODE) statically, and Ecos (the
+# co-simulation engine the tests compare with) needs libtbb12: both installed here when missing
+# and possible (root with apt-get, as on CI); otherwise the FMUs are model exchange only and the
+# tests that need co-simulation are skipped, saying why.
+sundials:
+	@{ [ -f /usr/include/cvode/cvode.h ] && ldconfig -p | grep -q libtbb.so.12; } || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libsundials-dev libtbb12 >/dev/null; }; } || \
+	  echo "make: libsundials-dev is not installed; the FMUs are built for model exchange only"
 
 test: test-inputs browser
 	$(BIN)/python -m pytest

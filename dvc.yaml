@@ -74,6 +74,8 @@ stages:
     deps:
       - results/fit
       - fmus/__init__.py
+      - fmus/cosimulation.c
+      - fmus/cosimulation.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py
@@ -111,6 +113,8 @@ stages:
       - fmus/Tissue.fmu
       - experiments/interaction
       - fmus/__init__.py
+      - fmus/cosimulation.c
+      - fmus/cosimulation.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py
@@ -152,6 +156,7 @@ stages:
       - pipeline/cosim/plan.py
       - pipeline/cosim/radau.py
       - pipeline/cosim/recording.py
+      - pipeline/cosim/ssp.py
       - pipeline/cosim/system.py
       - pipeline/cosim/system_file.py
       - pipeline/files.py
@@ -281,6 +286,7 @@ stages:
       - pipeline/cosim/plan.py
       - pipeline/cosim/radau.py
       - pipeline/cosim/recording.py
+      - pipeline/cosim/ssp.py
       - pipeline/cosim/system.py
       - pipeline/cosim/system_file.py
       - pipeline/files.py
@@ -407,6 +413,7 @@ stages:
       - pipeline/cosim/plan.py
       - pipeline/cosim/radau.py
       - pipeline/cosim/recording.py
+      - pipeline/cosim/ssp.py
       - pipeline/cosim/system.py
       - pipeline/cosim/system_file.py
       - pipeline/estimation/__init__.py

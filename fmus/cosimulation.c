@@ -32,7 +32,6 @@ typedef struct {
   double rtol;
   /* states, inputs and parameters and time after the last step: a change means restart */
   double known[LAPCAM_N_KNOWN + 1];
-  double t_last;
   int started;
 } lapcam_cs_state;
 
@@ -112,6 +111,19 @@ static void lapcam_cs_knowns(const casadi_fmi_memory* m, double* out) {
   out[k] = m->t;
 }
 
+/* Whether the importer changed a state, input or parameter (or the time) since the last step.
+ * Changes at rounding level are not changes: an importer that interpolates a constant input
+ * (FMPy) sets it a few units in the last place apart from step to step, and a restart for
+ * each would cost the integrator its history and step size for nothing. */
+static int lapcam_cs_changed(const double* now, const double* before) {
+  size_t k;
+  for (k = 0; k <= LAPCAM_N_KNOWN; ++k)
+    if (fabs(now[k] - before[k]) > 1e-12 * (fabs(now[k]) + fabs(before[k])) +
+                                   (k == LAPCAM_N_KNOWN ? 1e-12 : 0.0))
+      return 1;
+  return 0;
+}
+
 /* CVODE created on the first step, (re)started when the importer changed anything */
 static int lapcam_cs_start(casadi_fmi_memory* m, lapcam_cs_state* s) {
   double now[LAPCAM_N_KNOWN + 1];
@@ -119,7 +131,7 @@ static int lapcam_cs_start(casadi_fmi_memory* m, lapcam_cs_state* s) {
   size_t i;
   int flag = 0;
   lapcam_cs_knowns(m, now);
-  if (s->started && memcmp(now, s->known, sizeof(now)) == 0) return 0;
+  if (s->started && !lapcam_cs_changed(now, s->known)) return 0;
   y = N_VGetArrayPointer(s->y);
   for (i = 0; i < N_X; ++i) y[i] = m->v[x_vr[i]];
   if (!s->cvode) {

@@ -32,6 +32,8 @@ STAGES = [
      "design the contact-force controller (PI, margins, settling) on linearised plants"),
     ("cosim", "lapcam.pipeline.stages.cosim",
      "co-simulate a system of FMUs and discrete blocks (experiments/systems/*.yaml)"),
+    ("export-ssp", "lapcam.pipeline.stages.export_ssp",
+     "write system files as SSP 1.0 archives (.ssp) with their FMUs"),
     ("closed-loop", "lapcam.pipeline.stages.closed_loop",
      "run every closed-loop scenario with the controller and with D held (open loop)"),
     ("estimate", "lapcam.pipeline.stages.estimate",

@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # Import name -> folder of the repository (pyproject.toml's package-dir).
 PACKAGES = {"lapcam.models": "models", "lapcam.pipeline": "pipeline", "lapcam.fmus": "fmus"}
 # Package data read at run time by a module: module -> files.
-PACKAGE_DATA = {"lapcam.models.parameters": ["models/table1_creep_parameters.csv"]}
+PACKAGE_DATA = {"lapcam.models.parameters": ["models/table1_creep_parameters.csv"],
+                "lapcam.fmus.cosimulation": ["fmus/cosimulation.c"]}
 # Blocks named in experiment files ("lapcam.pipeline.control.force_control:ForceControlLoop").
 _BLOCK_CLASS = re.compile(r"(lapcam\.[A-Za-z_][\w.]*):[A-Za-z_]\w*")
 

@@ -46,11 +46,12 @@ A connection source is a signal name or a linear combination of signals and cons
 name (``plant.F_c``; ``<instance>.<variable>`` when two instances share a name), block outputs
 (``controller.D``) and external signals (keys of ``System.inputs`` that are not FMU inputs).
 
-System files (YAML, under ``experiments/``) are described in :mod:`.system_file`.
+System files (YAML, under ``experiments/``) are described in :mod:`.system_file`; SSP 1.0
+``.ssp``/``.ssd`` files are read and written by :mod:`.ssp`.
 
 The modules, each depending only on those above it: :mod:`.errors`, :mod:`.names` (close
 matches, linear-combination sources), :mod:`.native` (the compiled kernel), :mod:`.linalg`,
-:mod:`.radau`, :mod:`.system_file`, :mod:`.system`, :mod:`.blocks`, :mod:`.fmu`,
+:mod:`.radau`, :mod:`.ssp`, :mod:`.system_file`, :mod:`.system`, :mod:`.blocks`, :mod:`.fmu`,
 :mod:`.graph`, :mod:`.plan`, :mod:`.evaluation`, :mod:`.compiled_step`, :mod:`.jacobian`,
 :mod:`.recording`, :mod:`.events`, :mod:`.integration`, :mod:`.master`.
 """

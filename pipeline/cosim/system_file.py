@@ -28,7 +28,8 @@ Format (every key but ``fmus`` optional; paths relative to the file)::
       rtol: 1.0e-6
 
 An *experiment* file names a system file (``system: ../systems/plant.yaml``) and adds or
-overrides any of the keys above (mappings merged, lists appended).
+overrides any of the keys above (mappings merged, lists appended). A system file may also be
+an SSP 1.0 ``.ssp`` archive or ``.ssd`` file (:mod:`lapcam.pipeline.cosim.ssp`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import DataError
+from lapcam.pipeline.cosim import ssp
 from lapcam.pipeline.files import read_yaml
 
 KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
@@ -48,6 +50,8 @@ RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
 
 
 def _read(path: Path) -> dict:
+    if path.suffix.lower() in ssp.SUFFIXES:
+        return ssp.read_document(path)
     data = read_yaml(path, "system file")
     if not isinstance(data, dict):
         raise DataError("a system file must be a mapping with at least 'fmus'", file=str(path))
