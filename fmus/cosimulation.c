@@ -111,16 +111,24 @@ static void lapcam_cs_knowns(const casadi_fmi_memory* m, double* out) {
   out[k] = m->t;
 }
 
-/* Whether the importer changed a state, input or parameter (or the time) since the last step.
- * Changes at rounding level are not changes: an importer that interpolates a constant input
- * (FMPy) sets it a few units in the last place apart from step to step, and a restart for
- * each would cost the integrator its history and step size for nothing. */
+/* Whether the importer changed a state, input or parameter (or the time) since the last step
+ * enough to restart the integrator. States, parameters and time: any change beyond rounding
+ * (an importer that interpolates a constant input, FMPy, sets it a few units in the last
+ * place apart from step to step). Inputs: a change of more than 1e-3 of the input's nominal
+ * value is a jump (a step of the stator gap); smaller changes - an input coupled to another
+ * FMU's output, which moves a little at every communication point of a fine grid - keep the
+ * BDF history and step size, and CVODE's error test absorbs the small kink of the right-hand
+ * side. A restart at every such point would cost a Jacobian (N_X directional derivatives)
+ * and order-1 steps per communication step. */
 static int lapcam_cs_changed(const double* now, const double* before) {
   size_t k;
-  for (k = 0; k <= LAPCAM_N_KNOWN; ++k)
-    if (fabs(now[k] - before[k]) > 1e-12 * (fabs(now[k]) + fabs(before[k])) +
-                                   (k == LAPCAM_N_KNOWN ? 1e-12 : 0.0))
-      return 1;
+  double tolerance;
+  for (k = 0; k <= LAPCAM_N_KNOWN; ++k) {
+    tolerance = 1e-12 * (fabs(now[k]) + fabs(before[k]));
+    if (k >= N_X && k < N_X + N_U) tolerance = 1e-3 * lapcam_u_nominal[k - N_X];
+    if (k == LAPCAM_N_KNOWN) tolerance += 1e-12;
+    if (fabs(now[k] - before[k]) > tolerance) return 1;
+  }
   return 0;
 }
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -93,9 +94,21 @@ def _replace_once(text: str, old: str, new: str) -> str:
     return text.replace(old, new)
 
 
-def add_cosimulation(wrapper: str) -> str:
+def _input_nominals(wrapper: str, variables: dict[int, dict]) -> str:
+    """``lapcam_u_nominal``: the inputs' nominal values (the scale of an input jump that
+    restarts the integrator, ``cosimulation.c``), in the order of the wrapper's ``u_vr``."""
+    match = re.search(r"fmi3ValueReference u_vr\[N_U\] = \{([0-9, ]*)\};", wrapper)
+    if match is None:
+        raise FmuExportError("adding co-simulation: u_vr not found in the generated wrapper")
+    refs = [int(r) for r in match.group(1).replace(" ", "").split(",") if r]
+    values = [repr(abs(float(variables[vr]["nominal"])) or 1.0) for vr in refs] + ["1.0"]
+    return f"static const double lapcam_u_nominal[N_U + 1] = {{{', '.join(values)}}};\n"
+
+
+def add_cosimulation(wrapper: str, variables: dict[int, dict]) -> str:
     """The (already patched, :func:`lapcam.fmus.wrapper.patch_wrapper`) wrapper source with the
-    co-simulation interface of ``cosimulation.c`` in place of CasADi's stubs."""
+    co-simulation interface of ``cosimulation.c`` in place of CasADi's stubs. ``variables``:
+    :func:`lapcam.fmus.model_description.variable_table` of the FMU."""
     # the instance gets a pointer to its integrator, zeroed for model-exchange instances
     text = _replace_once(wrapper, "} casadi_fmi_memory;\n",
                          "  void* cs;  /* lapcam: co-simulation integrator, or NULL */\n"
@@ -107,7 +120,8 @@ def add_cosimulation(wrapper: str) -> str:
                       "FMI3_Export fmi3Status fmi3DoStep("):
         text = _replace_function(text, signature, "")
     text = _replace_once(text, "FMI3_Export fmi3Status fmi3Reset(",
-                         template() + "FMI3_Export fmi3Status fmi3Reset(")
+                         _input_nominals(wrapper, variables) + template()
+                         + "FMI3_Export fmi3Status fmi3Reset(")
     text = _replace_once(text, "  m->t = startTime;\n",
                          "  m->t = startTime;\n"
                          "  lapcam_cs_tolerance(m, toleranceDefined, tolerance);\n")

@@ -116,6 +116,7 @@ class _SsdReader:
         extra = self.annotation()
         components = self.components()
         variables = {inst: _variables(path) for inst, path in components.items()}
+        self.variables = variables
         doc: dict = {"fmus": {k: str(v) for k, v in components.items()}}
         if self.root.get("name"):
             doc["description"] = self.root.get("name")
@@ -189,9 +190,12 @@ class _SsdReader:
                                             f"{_q(SSD, 'ParameterBinding')}"):
                 prefix = binding.get("prefix", "")
                 for name, value in self.parameter_values(binding, inst):
-                    if prefix and not name.startswith(prefix):
-                        continue
-                    start[self.signal(inst, name[len(prefix):])] = value
+                    # the prefix is prepended (SSP 1.0 5.3.2); "<component>." names the component
+                    full = prefix + name
+                    rest = full[len(inst) + 1:]
+                    var = rest if full.startswith(inst + ".") and rest in self.variables[inst] \
+                        else full
+                    start[self.signal(inst, var)] = value
         return start
 
     def parameter_values(self, binding: ET.Element, inst: str):

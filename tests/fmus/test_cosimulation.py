@@ -1,0 +1,140 @@
+"""The co-simulation interface of the FMUs (lapcam.fmus.cosimulation): CVODE inside the FMU,
+checked against Eq. (1), against the co-simulation master on the model-exchange interface of
+the same FMU, and for its errors."""
+
+from __future__ import annotations
+
+import subprocess
+import xml.etree.ElementTree as ET
+import zipfile
+from pathlib import Path
+
+import fmpy
+import numpy as np
+import pytest
+from fmpy.validation import validate_fmu
+from lapcam.fmus import cosimulation as cs
+from lapcam.fmus import export as ex
+from lapcam.models.parameters import table1
+from lapcam.models.specimen import build_creep_specimen
+from lapcam.pipeline.cosim import System, run
+
+ROOT = Path(__file__).resolve().parents[2]
+INPUTS = ROOT / "experiments" / "fmu_inputs"
+#: the FMUs that must offer co-simulation (the interaction experiments' Tissue may too)
+CS_FMUS = ("CreepSpecimen", "Plant", "Capsule", "PlantTissue", "Magnet")
+
+
+def cs_fmu(pipeline_fmus, name: str) -> Path:
+    """The pipeline's FMU, skipping (with the reason) when it was built without co-simulation."""
+    fmu = pipeline_fmus[name]
+    with zipfile.ZipFile(fmu) as archive:
+        root = ET.fromstring(archive.read("modelDescription.xml"))
+    if root.find("CoSimulation") is None:
+        reason = cs.cosimulation_unavailable() or "the FMU predates the co-simulation interface"
+        pytest.skip(f"{fmu.name} has no co-simulation interface: {reason}")
+    return fmu
+
+
+@pytest.mark.parametrize("name", CS_FMUS)
+def test_both_interfaces_declared_and_valid(pipeline_fmus, name):
+    fmu = cs_fmu(pipeline_fmus, name)
+    assert validate_fmu(str(fmu)) == []
+    description = fmpy.read_model_description(str(fmu))
+    assert description.modelExchange.modelIdentifier == name
+    assert description.coSimulation.modelIdentifier == name
+    assert description.coSimulation.canHandleVariableCommunicationStepSize
+
+
+def test_plant_cs_under_fmpy_matches_the_master_on_model_exchange(pipeline_fmus):
+    """`fmpy simulate` (simulate_fmu, CoSimulation) of Plant.fmu with Plant_gap_step.csv and
+    `lapcam cosim` of the same FMU's model-exchange interface with the same inputs
+    (experiments/cosimulation/plant_gap_step.yaml): the contact force within 1e-4 N."""
+    fmu = cs_fmu(pipeline_fmus, "Plant")
+    result = fmpy.simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=2.0,
+                               output_interval=0.05, relative_tolerance=1e-6,
+                               input=fmpy.read_csv(str(INPUTS / "Plant_gap_step.csv")),
+                               output=["plant.F_c"])
+    system = System.from_yaml(ROOT / "experiments" / "cosimulation" / "plant_gap_step.yaml")
+    system.fmus["plant"] = str(fmu)
+    reference = run(system, 2.0, output_interval_s=0.01, rtol=1e-6, record=["plant.F_c"],
+                    progress=False)
+    force = np.interp(result["time"], reference.time_s, reference["plant.F_c"])
+    assert result["time"][-1] == pytest.approx(2.0)
+    # the gap step moves the force by far more than the tolerance: the comparison can fail
+    assert np.ptp(force) > 0.1
+    assert np.max(np.abs(result["plant.F_c"] - force)) < 1e-4
+
+
+@pytest.mark.parametrize("step_s", [0.5, 0.05])
+def test_creep_specimen_cs_reproduces_eq1(pipeline_fmus, step_s):
+    """Eq. (1) at the communication points, for long and short steps; the force steps from 1 N
+    to 3 N at 4 s (a restart of the integrator inside the FMU)."""
+    fmu = cs_fmu(pipeline_fmus, "CreepSpecimen")
+    chain = table1()[2.0]
+    starts = {}
+    for i, (E, eta) in enumerate(zip(chain.stiffness_N_per_m, chain.viscosity_Ns_per_m), start=1):
+        starts[f"specimen.E{i}"], starts[f"specimen.eta{i}"] = E, eta
+    signal = np.array([(0.0, 1.0), (4.0, 1.0), (4.0, 3.0), (10.0, 3.0)],
+                      dtype=[("time", float), ("specimen.F", float)])
+    result = fmpy.simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=10.0,
+                               output_interval=step_s, relative_tolerance=1e-8,
+                               start_values=starts, input=signal, output=["specimen.d"])
+    t = result["time"]
+    # superposition of two creep responses: 1 N from 0 s, 2 N more from 4 s
+    expected = chain.creep_m(1.0, t) + np.where(t >= 4.0, chain.creep_m(2.0, np.maximum(t - 4.0, 0)),
+                                                0.0)
+    assert np.max(np.abs(result["specimen.d"] - expected)) < 1e-5 * np.max(expected)
+
+
+def test_cs_refuses_a_wrong_token_and_a_step_from_elsewhere(pipeline_fmus, tmp_path):
+    fmu = cs_fmu(pipeline_fmus, "Capsule")
+    description = fmpy.read_model_description(str(fmu))
+    unzipped = fmpy.extract(str(fmu), unzipdir=str(tmp_path / "capsule"))
+    messages = []
+
+    def logger(_env, status, category, message):
+        messages.append(message.decode())
+
+    slave = fmpy.fmi3.FMU3Slave(guid="{not-this-fmu}", unzipDirectory=unzipped,
+                                modelIdentifier="Capsule", instanceName="wrong")
+    with pytest.raises(Exception):
+        slave.instantiate(logMessage=logger)
+    assert any("wrong instantiationToken" in m for m in messages)
+    slave = fmpy.fmi3.FMU3Slave(guid=description.guid, unzipDirectory=unzipped,
+                                modelIdentifier="Capsule", instanceName="capsule")
+    slave.instantiate(logMessage=logger)
+    slave.enterInitializationMode(startTime=0.0)
+    slave.exitInitializationMode()
+    with pytest.raises(Exception):
+        slave.doStep(currentCommunicationPoint=1.0, communicationStepSize=0.1)
+    assert any("communication point 1" in m and "the FMU is at t = 0" in m for m in messages)
+    slave.terminate()
+    slave.freeInstance()
+
+
+def test_sundials_is_inside_the_binary_and_hidden(pipeline_fmus, tmp_path):
+    """Linked statically (nothing to install on the importing machine) and not exported (no
+    clash with another SUNDIALS in the importer's process)."""
+    fmu = cs_fmu(pipeline_fmus, "Capsule")
+    with zipfile.ZipFile(fmu) as archive:
+        names = [n for n in archive.namelist() if n.startswith("binaries/")]
+        library = tmp_path / "Capsule.so"
+        library.write_bytes(archive.read(names[0]))
+    needed = subprocess.run(["ldd", str(library)], capture_output=True, text=True).stdout
+    assert "sundials" not in needed
+    symbols = subprocess.run(["nm", "-D", "--defined-only", str(library)], capture_output=True,
+                             text=True, check=True).stdout.split()
+    assert "fmi3DoStep" in symbols
+    assert not [s for s in symbols if s.startswith(("CVode", "SUN", "N_V"))]
+
+
+def test_without_sundials_the_fmu_is_model_exchange_only(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("LAPCAM_FMU_COSIMULATION", "0")
+    fmu = ex.export_fmu(build_creep_specimen(table1()[2.0]), tmp_path)
+    description = fmpy.read_model_description(str(fmu))
+    assert description.coSimulation is None and description.modelExchange is not None
+    assert "model exchange only" in caplog.text and "LAPCAM_FMU_COSIMULATION=0" in caplog.text
+    with zipfile.ZipFile(fmu) as archive:   # CasADi's stubs, no CVODE code
+        wrapper = archive.read("sources/CreepSpecimen_wrap.c")
+    assert b"cvode" not in wrapper and b"lapcam_cs_" not in wrapper
