@@ -171,10 +171,11 @@ def write_archive(path: Path, entries: dict[str, Path]) -> None:
             archive.writestr(info, Path(entries[name]).read_bytes())
 
 
-def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False) -> Path:
+def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False,
+               cosimulation: bool = True) -> Path:
     """Write ``out_dir/<model.name>.fmu``, an FMI 3.0 model-exchange FMU; returns its path.
-    It is also a co-simulation FMU (:mod:`lapcam.fmus.cosimulation`) unless
-    :func:`~lapcam.fmus.cosimulation.cosimulation_unavailable` says why not (logged).
+    With ``cosimulation`` it is also a co-simulation FMU (:mod:`lapcam.fmus.cosimulation`)
+    unless :func:`~lapcam.fmus.cosimulation.cosimulation_unavailable` says why not (logged).
 
     ``adjoint_derivatives=False`` leaves CasADi's adjoint derivative code out (see
     :func:`lapcam.fmus.wrapper.strip_adjoint`: it dominates the compile time of large models);
@@ -206,10 +207,10 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         root = md.repair((build / "modelDescription.xml").read_text(), model)
         root.find("ModelExchange").set("providesAdjointDerivatives",
                                        "true" if adjoint_derivatives else "false")
-        without_cs = cs.cosimulation_unavailable()
+        without_cs = cs.cosimulation_unavailable() if cosimulation else "not requested"
         if without_cs is None:
             cs.add_cosimulation_element(root)
-        else:
+        elif cosimulation:
             log.warning("%s: model exchange only, no co-simulation interface: %s", name,
                         without_cs)
         # a token derived from the content (CasADi's is random), no generation date
@@ -292,6 +293,13 @@ COMPONENTS = (
 #: experiments: with its 1088 states the adjoint took 114 s and 10 GB to build (measured),
 #: against 16 s for PlantTissue (export with adjoint, in the pipeline's fmus stage).
 ADJOINT_FMUS = frozenset({"Plant", "PlantTissue"})
+
+
+#: FMUs exported for model exchange only: the interaction experiments' Tissue bed, whose 1088
+#: states make the co-simulation interface's dense CVODE Newton matrix slow (`fmpy simulate`
+#: of its README example: 30 s of CPU against 0.3 s through model exchange, measured); the
+#: co-simulation systems use PlantTissue.
+MODEL_EXCHANGE_ONLY = frozenset({"Tissue"})
 
 
 #: Fields of a builder's parameter dataclass that one FMU sets away from the defaults (FMU name

@@ -46,6 +46,9 @@ SSV = "http://ssp-standard.org/SSP1/SystemStructureParameterValues"
 #: The annotation (reverse domain name, SSP 1.0 section 2.2.5) with what SSP cannot express.
 ANNOTATION_TYPE = "org.lapcam.cosim"
 SUFFIXES = (".ssp", ".ssd")
+#: The name of every parameter set written: an importer that applies parameter sets by name
+#: (Ecos: ``init(parameter_set=...)``) selects the start values with it.
+PARAMETER_SET = "initial"
 _FMU_TYPE = "application/x-fmu-sharedlibrary"
 _KINDS = {"input": "input", "output": "output", "parameter": "parameter"}
 
@@ -115,12 +118,12 @@ class _SsdReader:
     def document(self) -> dict:
         extra = self.annotation()
         components = self.components()
-        variables = {inst: _variables(path) for inst, path in components.items()}
+        variables = {inst: fmu_variables(path) for inst, path in components.items()}
         self.variables = variables
         doc: dict = {"fmus": {k: str(v) for k, v in components.items()}}
         if self.root.get("name"):
             doc["description"] = self.root.get("name")
-        signals = _Signals(variables)
+        signals = Signals(variables)
 
         def signal(inst, var):
             try:
@@ -257,7 +260,7 @@ class _SsdReader:
         return out
 
 
-def _variables(fmu: Path) -> dict[str, dict]:
+def fmu_variables(fmu: Path) -> dict[str, dict]:
     """{variable name: {causality, unit}} of an FMU's modelDescription.xml."""
     from fmpy import read_model_description
     md = read_model_description(str(fmu), validate=False)
@@ -266,7 +269,7 @@ def _variables(fmu: Path) -> dict[str, dict]:
         "type": v.type} for v in md.modelVariables}
 
 
-class _Signals:
+class Signals:
     """The master's signal name of a component's variable: the variable name where only one
     FMU has it, else ``<instance>.<variable>`` (see the master's name resolution)."""
 
@@ -311,8 +314,8 @@ def ssd_text_of(document: dict, name: str, sources: dict[str, str]) -> str:
     """SystemStructure.ssd of ``document``; ``sources``: instance -> FMU path as written in
     the SSD (relative to it)."""
     fmus = {inst: Path(p) for inst, p in document["fmus"].items()}
-    variables = {inst: _variables(p) for inst, p in fmus.items()}
-    signals = _Signals(variables)
+    variables = {inst: fmu_variables(p) for inst, p in fmus.items()}
+    signals = Signals(variables)
     root = ET.Element(_q(SSD, "SystemStructureDescription"),
                       {"version": "1.0", "name": name,
                        "generationTool": "lapcam export-ssp"})
@@ -338,13 +341,8 @@ def ssd_text_of(document: dict, name: str, sources: dict[str, str]) -> str:
         _component(elements, inst, sources[inst], variables[inst], bindings[inst], units)
     ssd_connections, kept = [], []
     for i, pair in enumerate(document.get("connections") or []):
-        connection = _ssd_connection(pair, signals, variables)
+        connection = ssd_connection(pair, signals, variables)
         (ssd_connections if connection is not None else kept).append(connection or list(pair))
-    for signal in inputs:       # an external signal driving the FMU input of its name
-        where = signals.resolve(signal)
-        if where is not None and variables[where[0]][where[1]]["causality"] == "input":
-            ssd_connections.append(({"startConnector": signal, "endElement": where[0],
-                                     "endConnector": where[1]}, None))
     if ssd_connections:
         connections = ET.SubElement(system, _q(SSD, "Connections"))
         for attributes, linear in ssd_connections:
@@ -390,14 +388,14 @@ def _component(elements, inst, source, variables, values, units) -> None:
         binding = ET.SubElement(ET.SubElement(component, _q(SSD, "ParameterBindings")),
                                 _q(SSD, "ParameterBinding"))
         pset = ET.SubElement(ET.SubElement(binding, _q(SSD, "ParameterValues")),
-                             _q(SSV, "ParameterSet"), {"version": "1.0", "name": inst})
+                             _q(SSV, "ParameterSet"), {"version": "1.0", "name": PARAMETER_SET})
         parameters = ET.SubElement(pset, _q(SSV, "Parameters"))
         for var, value in values.items():
             parameter = ET.SubElement(parameters, _q(SSV, "Parameter"), {"name": var})
             ET.SubElement(parameter, _q(SSV, "Real"), {"value": repr(value)})
 
 
-def _ssd_connection(pair, signals: _Signals, variables):
+def ssd_connection(pair, signals: Signals, variables):
     """(Connection attributes, (factor, offset) or None) of a connection SSP 1.0 can express:
     one FMU output, scaled and offset, into an FMU input; else None."""
     source, target = pair

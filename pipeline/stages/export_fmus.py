@@ -10,6 +10,7 @@ from pathlib import Path
 
 from lapcam.fmus.export import (
     ADJOINT_FMUS,
+    MODEL_EXCHANGE_ONLY,
     ExportFmusConfig,
     build_components,
     export_fmu,
@@ -38,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     for name, model in build_components(chain).items():
         started = time.perf_counter()
         try:
-            path = export_fmu(model, args.out, adjoint_derivatives=name in ADJOINT_FMUS)
+            path = export_fmu(model, args.out, adjoint_derivatives=name in ADJOINT_FMUS,
+                              cosimulation=name not in MODEL_EXCHANGE_ONLY)
         except LapcamError:
             raise
         except Exception as exc:  # CasADi or the compiler failed in an unexpected way

@@ -12,7 +12,6 @@ from pathlib import Path
 import fmpy
 import numpy as np
 import pytest
-from fmpy.validation import validate_fmu
 from lapcam.fmus import cosimulation as cs
 from lapcam.fmus import export as ex
 from lapcam.models.parameters import table1
@@ -21,8 +20,8 @@ from lapcam.pipeline.cosim import System, run
 
 ROOT = Path(__file__).resolve().parents[2]
 INPUTS = ROOT / "experiments" / "fmu_inputs"
-#: the FMUs that must offer co-simulation (the interaction experiments' Tissue may too)
-CS_FMUS = ("CreepSpecimen", "Plant", "Capsule", "PlantTissue", "Magnet")
+#: every FMU but the model-exchange-only Tissue (fmus/export.py MODEL_EXCHANGE_ONLY)
+CS_FMUS = tuple(name for name, _builder in ex.COMPONENTS if name not in ex.MODEL_EXCHANGE_ONLY)
 
 
 def cs_fmu(pipeline_fmus, name: str) -> Path:
@@ -37,9 +36,9 @@ def cs_fmu(pipeline_fmus, name: str) -> Path:
 
 
 @pytest.mark.parametrize("name", CS_FMUS)
-def test_both_interfaces_declared_and_valid(pipeline_fmus, name):
+def test_both_interfaces_declared(pipeline_fmus, name):
+    """(FMPy's validation of each FMU is part of its export.)"""
     fmu = cs_fmu(pipeline_fmus, name)
-    assert validate_fmu(str(fmu)) == []
     description = fmpy.read_model_description(str(fmu))
     assert description.modelExchange.modelIdentifier == name
     assert description.coSimulation.modelIdentifier == name
@@ -138,3 +137,8 @@ def test_without_sundials_the_fmu_is_model_exchange_only(tmp_path, monkeypatch, 
     with zipfile.ZipFile(fmu) as archive:   # CasADi's stubs, no CVODE code
         wrapper = archive.read("sources/CreepSpecimen_wrap.c")
     assert b"cvode" not in wrapper and b"lapcam_cs_" not in wrapper
+
+
+def test_tissue_is_model_exchange_only(pipeline_fmus):
+    description = fmpy.read_model_description(str(pipeline_fmus["Tissue"]))
+    assert description.coSimulation is None and description.modelExchange is not None

@@ -1,0 +1,219 @@
+"""Fixed communication steps against the adaptive master: the contact force of plant.yaml and
+components.yaml, written as SSP archives with the FMUs' co-simulation interface (CVODE inside
+each FMU), run by Ecos (ecospy) and by a fixed-step loop over FMPy's co-simulation API, compared
+with `lapcam cosim` (Radau on the FMUs' model-exchange interface). Prints a table of the largest
+force difference and the wall time per communication step (docs/fmi_tools.md).
+
+    .venv/bin/python benchmarks/cosim_comm_step.py [--systems plant components]
+        [--steps 0.01 0.005 0.002 0.001] [--stop 3.0] [--engines ecos fmpy]
+
+Both fixed-step masters exchange values once per communication step (Jacobi: every FMU steps
+from the values at the start of the step). Ecos moves the values of the SSD's connections
+itself; what SSP 1.0 cannot say (lapcam.pipeline.cosim.ssp: the stator's functions of time, the
+force controller, the stator geometry summing several signals) is evaluated here between Ecos
+steps and set with ``set_real``. The controller steps at its sample instants that fall on a
+communication point (every one for steps of 10 ms and below).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from lapcam.pipeline.cosim import System, run  # noqa: E402
+from lapcam.pipeline.cosim.names import parse_linear  # noqa: E402
+from lapcam.pipeline.cosim.ssp import (PARAMETER_SET, Signals, fmu_variables,  # noqa: E402
+                                       read_document, ssd_connection)
+from lapcam.pipeline.cosim.system_file import make_block, time_function  # noqa: E402
+from lapcam.pipeline.stages.export_ssp import system_document, write_ssp  # noqa: E402
+
+#: system -> contact-force signal
+FORCE = {"plant": "plant.F_c", "components": "tissue.F_n"}
+
+
+class FmpyEngine:
+    """Every FMU as an FMPy FMU3Slave; every connection made by the loop."""
+
+    name = "FMPy CS"
+    makes_ssd_connections = False
+
+    def __init__(self, document, step_s, stop_s, rtol):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi3 import FMU3Slave
+        self.slaves, self.refs = {}, {}
+        for inst, fmu in document["fmus"].items():
+            md = read_model_description(fmu)
+            slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(fmu),
+                              modelIdentifier=md.coSimulation.modelIdentifier, instanceName=inst)
+            slave.instantiate()
+            slave.enterInitializationMode(tolerance=rtol, startTime=0.0, stopTime=stop_s)
+            self.slaves[inst] = slave
+            self.refs[inst] = {v.name: v.valueReference for v in md.modelVariables}
+
+    def set(self, inst, var, value):
+        self.slaves[inst].setFloat64([self.refs[inst][var]], [value])
+
+    def get(self, inst, var):
+        return self.slaves[inst].getFloat64([self.refs[inst][var]])[0]
+
+    def start(self):
+        for slave in self.slaves.values():
+            slave.exitInitializationMode()
+
+    def step(self, t, h):
+        for slave in self.slaves.values():
+            slave.doStep(currentCommunicationPoint=t, communicationStepSize=h)
+
+    def close(self):
+        for slave in self.slaves.values():
+            slave.terminate()
+            slave.freeInstance()
+
+
+class EcosEngine:
+    """The .ssp loaded by Ecos (its connections and parameter bindings); the loop sets the
+    rest through ``set_real``."""
+
+    name = "Ecos"
+    makes_ssd_connections = True
+
+    def __init__(self, ssp_path, step_s):
+        from ecospy import EcosSimulation
+        self.sim = EcosSimulation(step_size=step_s, ssp_path=str(ssp_path))
+        self.pending = []
+
+    def set(self, inst, var, value):
+        self.sim.set_real(f"{inst}::{var}", float(value))
+
+    def get(self, inst, var):
+        return self.sim.get_real(f"{inst}::{var}")
+
+    def start(self):
+        self.sim.init(parameter_set=PARAMETER_SET)   # the start values of lapcam export-ssp
+
+    def step(self, t, h):
+        self.sim.step(1)
+
+    def close(self):
+        self.sim.terminate()
+        self.sim.free()
+
+
+def fixed_step(document, engine, step_s, stop_s, force):
+    """Run ``engine`` on the fixed grid k * step_s -> (times, contact force)."""
+    variables = {i: fmu_variables(p) for i, p in document["fmus"].items()}
+    signals = Signals(variables)
+    inputs = {k: time_function(v, k) for k, v in (document.get("inputs") or {}).items()}
+    blocks = [make_block(b, "block") for b in document.get("blocks") or []]
+    held = {}
+    connections = []
+    for source, target in document.get("connections") or []:
+        if engine.makes_ssd_connections and ssd_connection((source, target), signals,
+                                                           variables) is not None:
+            continue
+        connections.append((parse_linear(source), signals.resolve(target)))
+    direct = [(f, signals.resolve(name)) for name, f in inputs.items()
+              if signals.resolve(name) is not None]
+
+    def value(name, t):
+        if name in inputs:
+            return inputs[name](t)
+        if name in held:
+            v = held[name]
+            return v(t) if callable(v) else v
+        where = signals.resolve(name)
+        if where is None:
+            raise KeyError(name)
+        return engine.get(*where)
+
+    if not engine.makes_ssd_connections:
+        for name, v in (document.get("start_values") or {}).items():
+            engine.set(*signals.resolve(name), v)
+    for b in blocks:
+        b.reset()
+    n = int(round(stop_s / step_s))
+    times, forces = np.arange(n + 1) * step_s, np.full(n + 1, np.nan)
+    engine.start()
+    next_sample = {b.name: 0.0 for b in blocks}
+    for k in range(n + 1):
+        t = times[k]
+        for f, where in direct:
+            engine.set(*where, f(t))
+        for b in blocks:     # at the sample instants that fall on this communication point
+            if t >= next_sample[b.name] - 1e-9 * step_s:
+                held.update(b.step(t, {name: value(name, t) for name in b.inputs}))
+                while next_sample[b.name] <= t + 1e-9 * step_s:
+                    next_sample[b.name] += b.sample_time_s
+        for terms, where in connections:
+            engine.set(*where, sum(c * (1.0 if s is None else value(s, t)) for c, s in terms))
+        forces[k] = value(force, t)
+        if k < n:
+            engine.step(t, step_s)
+    return times, forces
+
+
+def compare(system, document, ssp, steps, stop_s, engines, rtol):
+    force = FORCE[system]
+    started = time.perf_counter()
+    fine = min(steps) / 2
+    reference = run(System.from_document(document, system), stop_s, output_interval_s=fine,
+                    rtol=rtol, record=[force], progress=False)
+    wall_ref = time.perf_counter() - started
+    scale = float(np.max(np.abs(reference[force])))
+    print(f"\n{system}: {force}, reference `lapcam cosim` (Radau, model exchange, rtol {rtol:g}) "
+          f"{wall_ref:.1f} s wall, max |F| {scale:.4f} N")
+    print("| engine | step [ms] | max abs(dF) [N] | max abs(dF) [% of max F] | within 1 % | wall [s] |")
+    print("|---|---|---|---|---|---|")
+    for engine_name in engines:
+        for h in steps:
+            started = time.perf_counter()
+            try:
+                engine = EcosEngine(ssp, h) if engine_name == "ecos" else \
+                    FmpyEngine(document, h, stop_s, rtol)
+                try:
+                    t, f = fixed_step(document, engine, h, stop_s, force)
+                finally:
+                    engine.close()
+                ref = np.interp(t, reference.time_s, reference[force])
+                error = np.abs(f - ref)
+                worst = float(np.nanmax(error)) if np.isfinite(error).all() else math.inf
+                note = "yes" if worst <= 0.01 * scale else "no"
+            except Exception as exc:   # a diverging exchange: an FMU refuses its inputs
+                worst, note = math.inf, f"fails: {str(exc).splitlines()[0][:80]}"
+            wall = time.perf_counter() - started
+            print(f"| {EcosEngine.name if engine_name == 'ecos' else FmpyEngine.name} | "
+                  f"{h * 1e3:g} | {worst:.3g} | {100 * worst / scale:.3g} | {note} | {wall:.1f} |",
+                  flush=True)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--systems", nargs="+", default=["plant", "components"],
+                        choices=sorted(FORCE))
+    parser.add_argument("--steps", nargs="+", type=float, default=[0.01, 0.005, 0.002, 0.001])
+    parser.add_argument("--stop", type=float, default=3.0, help="end time [s]")
+    parser.add_argument("--engines", nargs="+", default=["ecos", "fmpy"],
+                        choices=["ecos", "fmpy"])
+    parser.add_argument("--rtol", type=float, default=1e-6)
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="lapcam-comm-step-") as tmp:
+        for system in args.systems:
+            yaml = ROOT / "experiments" / "systems" / f"{system}.yaml"
+            ssp = write_ssp(system_document(yaml), Path(tmp) / f"{system}.ssp", system)
+            document = read_document(ssp)
+            compare(system, document, ssp, sorted(args.steps, reverse=True), args.stop,
+                    args.engines, args.rtol)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
