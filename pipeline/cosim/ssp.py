@@ -135,6 +135,10 @@ class _SsdReader:
         if start:
             doc["start_values"] = start
         connections = self.connections(components) + list(extra.get("connections", []))
+        order = {target: i for i, target in enumerate(extra.get("connection_order", []))}
+        # the written order (each FMU input is driven once): the master then builds the same
+        # graph, and the same Jacobian layout, as from the YAML
+        connections.sort(key=lambda c: order.get(c[1], len(order)))
         if connections:
             doc["connections"] = connections
         for key in ("inputs", "blocks", "description"):
@@ -153,7 +157,7 @@ class _SsdReader:
         return doc
 
     def annotation(self) -> dict:
-        for element in self.system.iterfind(f"{_q(SSC, 'Annotations')}/{_q(SSC, 'Annotation')}"):
+        for element in self.system.iterfind(f"{_q(SSD, 'Annotations')}/{_q(SSC, 'Annotation')}"):
             if element.get("type") == ANNOTATION_TYPE:
                 text = "".join(element.itertext()).strip()
                 try:
@@ -251,8 +255,8 @@ class _SsdReader:
                 offset = float(linear.get("offset", "0"))
                 source = f"{factor!r}*{source}" + (f" + {offset!r}" if offset > 0 else
                                                   f" - {-offset!r}" if offset < 0 else "")
-            elif len(c) and c[0].tag != _q(SSD, "ConnectionGeometry") and \
-                    c[0].tag != _q(SSC, "Annotations"):
+            elif len(c) and c[0].tag not in (_q(SSD, "ConnectionGeometry"),
+                                             _q(SSD, "Annotations")):
                 raise self.error(f"connection to {target}: transformation "
                                  f"{c[0].tag.split('}')[-1]} is not supported "
                                  f"(only ssc:LinearTransformation)")
@@ -352,6 +356,8 @@ def ssd_text_of(document: dict, name: str, sources: dict[str, str]) -> str:
                               {"factor": repr(linear[0]), "offset": repr(linear[1])})
     if kept:
         extra["connections"] = kept
+    if document.get("connections"):
+        extra["connection_order"] = [target for _source, target in document["connections"]]
     for key in ("blocks", "description"):
         if document.get(key):
             extra[key] = document[key]
@@ -360,7 +366,7 @@ def ssd_text_of(document: dict, name: str, sources: dict[str, str]) -> str:
     if run:
         extra["run"] = run
     if extra:
-        annotations = ET.SubElement(system, _q(SSC, "Annotations"))
+        annotations = ET.SubElement(system, _q(SSD, "Annotations"))
         annotation = ET.SubElement(annotations, _q(SSC, "Annotation"), {"type": ANNOTATION_TYPE})
         content = ET.SubElement(annotation, "{urn:lapcam:cosim}system")
         content.text = json.dumps(extra, indent=1, sort_keys=True)

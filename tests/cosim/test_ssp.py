@@ -5,15 +5,14 @@ trip, a hand-written .ssd, and bad archives."""
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 from lapcam.models.errors import DataError
-from lapcam.pipeline.cosim import System, run
+from lapcam.pipeline.cli import main
+from lapcam.pipeline.cosim import System, run, state_starts
 from lapcam.pipeline.cosim.ssp import ANNOTATION_TYPE, read_document
 from lapcam.pipeline.stages.export_ssp import system_document, write_ssp
 
@@ -26,10 +25,8 @@ SCHEMA = Path(__file__).resolve().parents[1] / "data" / "ssp1" / "SystemStructur
 def archives(pipeline_fmus, tmp_path_factory):
     """plant.yaml and components.yaml as .ssp archives (`lapcam export-ssp`)."""
     out = tmp_path_factory.mktemp("ssp")
-    result = subprocess.run([sys.executable, "-m", "lapcam.pipeline.cli", "export-ssp",
-                             str(SYSTEMS / "plant.yaml"), str(SYSTEMS / "components.yaml"),
-                             "--out", str(out)], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    assert main(["export-ssp", str(SYSTEMS / "plant.yaml"), str(SYSTEMS / "components.yaml"),
+                 "--out", str(out)]) == 0
     return {"plant": out / "plant.ssp", "components": out / "components.ssp"}
 
 
@@ -45,7 +42,7 @@ def test_written_ssd_is_valid_ssp_1_0(archives, name):
     assert sources and sources <= names
 
 
-def test_components_ssp_says_in_ssp_what_ssp_can_say(archives):
+def test_components_ssp_says_in_ssp_what_ssp_can_say(archives, pipeline_fmus):
     """FMU-to-FMU connections are ssd:Connections, the Plant's rest state parameter
     bindings; only the stator's functions of time, the controller and the stator geometry
     (a sum of several signals) stay in the lapcam annotation."""
@@ -57,7 +54,8 @@ def test_components_ssp_says_in_ssp_what_ssp_can_say(archives):
     assert ("tissue", "tissue.F_n", "capsule", "capsule.F_n") in pairs
     assert ("magnet", "magnet.T", "capsule", "capsule.T_m") in pairs
     bound = {p.get("name") for p in ssd.iter("{*}Parameter")}
-    assert {"capsule.delta", "capsule.x"} <= bound
+    capsule_states = {k for k in state_starts(pipeline_fmus["Plant"]) if k.startswith("capsule.")}
+    assert capsule_states and capsule_states <= bound
     annotation = [a for a in ssd.iter("{*}Annotation") if a.get("type") == ANNOTATION_TYPE]
     assert len(annotation) == 1
     document = read_document(archives["components"])
@@ -151,14 +149,13 @@ def test_bad_ssd_is_one_line_naming_the_file(tmp_path, body, message):
     assert str(path) in str(info.value) and "\n" not in str(info.value)
 
 
-def test_cosim_on_a_broken_ssp_exits_2_and_writes_nothing(tmp_path):
+def test_cosim_on_a_broken_ssp_exits_2_and_writes_nothing(tmp_path, capsys):
     broken = tmp_path / "broken.ssp"
     with zipfile.ZipFile(broken, "w") as archive:
         archive.writestr("resources/readme.txt", "no SystemStructure.ssd")
     out = tmp_path / "out"
-    result = subprocess.run([sys.executable, "-m", "lapcam.pipeline.cli", "cosim", str(broken),
-                             "--out", str(out)], capture_output=True, text=True)
-    assert result.returncode == 2
-    assert result.stderr.strip().count("\n") == 0
-    assert "broken.ssp" in result.stderr and "SystemStructure.ssd" in result.stderr
+    assert main(["cosim", str(broken), "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert error.strip().count("\n") == 0
+    assert "broken.ssp" in error and "SystemStructure.ssd" in error
     assert not out.exists()
