@@ -74,8 +74,8 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
                               void* user_data, N_Vector tmp1, N_Vector tmp2, N_Vector tmp3) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)user_data;
   const double* x = N_VGetArrayPointer(y);
-  size_t i, j;
-  int flag = 0;
+  size_t i, j, k, p;
+  int c, flag = 0;
   double* column;
   (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
   m->t = t;
@@ -83,13 +83,21 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
   m->up_to_date = 0;
   if (evaluate(m)) return 1;
   m->up_to_date = 1;
-  /* column j = d xdot / d x_j: one forward directional derivative seeded with e_j */
+  /* One forward directional derivative per colour: the columns of a colour share no row of
+   * the sparsity pattern (ModelStructure), so seeding them together gives each of their
+   * entries exactly (lapcam_cs_colours, written by lapcam.fmus.cosimulation). */
   memset(m->d, 0, sizeof(m->d));
-  for (j = 0; j < N_X && !flag; ++j) {
-    m->d[x_vr[j]] = 1.0;
+  for (c = 0; c < LAPCAM_N_COLOURS && !flag; ++c) {
+    for (k = lapcam_colour_start[c]; k < lapcam_colour_start[c + 1]; ++k)
+      m->d[x_vr[lapcam_colour_column[k]]] = 1.0;
     flag = evaluate_forward(m);
-    column = SM_COLUMN_D(J, j);
-    for (i = 0; i < N_X; ++i) column[i] = m->d[xdot_vr[i]];
+    for (k = lapcam_colour_start[c]; k < lapcam_colour_start[c + 1]; ++k) {
+      j = lapcam_colour_column[k];
+      column = SM_COLUMN_D(J, j);
+      for (i = 0; i < N_X; ++i) column[i] = 0.0;
+      for (p = lapcam_pattern_start[j]; p < lapcam_pattern_start[j + 1]; ++p)
+        column[lapcam_pattern_row[p]] = m->d[xdot_vr[lapcam_pattern_row[p]]];
+    }
     memset(m->d, 0, sizeof(m->d));
   }
   return flag ? 1 : 0;

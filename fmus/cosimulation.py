@@ -97,18 +97,74 @@ def _replace_once(text: str, old: str, new: str) -> str:
 def _input_nominals(wrapper: str, variables: dict[int, dict]) -> str:
     """``lapcam_u_nominal``: the inputs' nominal values (the scale of an input jump that
     restarts the integrator, ``cosimulation.c``), in the order of the wrapper's ``u_vr``."""
-    match = re.search(r"fmi3ValueReference u_vr\[N_U\] = \{([0-9, ]*)\};", wrapper)
-    if match is None:
-        raise FmuExportError("adding co-simulation: u_vr not found in the generated wrapper")
-    refs = [int(r) for r in match.group(1).replace(" ", "").split(",") if r]
+    refs = _value_references(wrapper, "u_vr")
     values = [repr(abs(float(variables[vr]["nominal"])) or 1.0) for vr in refs] + ["1.0"]
     return f"static const double lapcam_u_nominal[N_U + 1] = {{{', '.join(values)}}};\n"
 
 
-def add_cosimulation(wrapper: str, variables: dict[int, dict]) -> str:
+def _value_references(wrapper: str, name: str) -> list[int]:
+    match = re.search(r"fmi3ValueReference " + name + r"\[[A-Z_]+\] = \{([0-9, ]*)\};", wrapper)
+    if match is None:
+        raise FmuExportError(f"adding co-simulation: {name} not found in the generated wrapper")
+    return [int(r) for r in match.group(1).replace(" ", "").split(",") if r]
+
+
+def colour_columns(pattern: list[set[int]], n: int) -> list[int]:
+    """Greedy colouring of the ``n`` columns of a sparse Jacobian whose row ``i`` has nonzeros
+    in the columns ``pattern[i]``: columns of one colour share no row (structurally
+    orthogonal), so one directional derivative seeded with all of them gives each exactly."""
+    rows_of = [set() for _ in range(n)]
+    for i, columns in enumerate(pattern):
+        for j in columns:
+            rows_of[j].add(i)
+    colour, taken = [0] * n, []   # taken[c]: the rows colour c covers
+    for j in range(n):
+        c = next((c for c, rows in enumerate(taken) if not rows & rows_of[j]), len(taken))
+        if c == len(taken):
+            taken.append(set())
+        taken[c] |= rows_of[j]
+        colour[j] = c
+    return colour
+
+
+def _jacobian_tables(wrapper: str, root: ET.Element) -> str:
+    """C tables of the state Jacobian's sparsity (from ModelStructure's
+    ContinuousStateDerivative dependencies; none listed = every state) and its column colours."""
+    x_vr, xdot_vr = _value_references(wrapper, "x_vr"), _value_references(wrapper, "xdot_vr")
+    column_of = {vr: j for j, vr in enumerate(x_vr)}
+    dependencies = {int(e.get("valueReference")): e.get("dependencies")
+                    for e in root.iterfind("ModelStructure/ContinuousStateDerivative")}
+    pattern = []
+    for vr in xdot_vr:
+        if vr not in dependencies:
+            raise FmuExportError(f"adding co-simulation: no ContinuousStateDerivative for "
+                                 f"value reference {vr}")
+        listed = dependencies[vr]
+        pattern.append(set(range(len(x_vr))) if listed is None else
+                       {column_of[int(d)] for d in listed.split() if int(d) in column_of})
+    colour = colour_columns(pattern, len(x_vr))
+    n_colours = max(colour, default=-1) + 1
+    by_colour = sorted(range(len(x_vr)), key=lambda j: (colour[j], j))
+    starts = [sum(1 for j in by_colour if colour[j] < c) for c in range(n_colours + 1)]
+    rows_of = [sorted(i for i, cols in enumerate(pattern) if j in cols) for j in range(len(x_vr))]
+    pattern_start = [0]
+    for rows in rows_of:
+        pattern_start.append(pattern_start[-1] + len(rows))
+
+    def array(kind, name, values):
+        return f"static const {kind} {name}[] = {{{', '.join(map(str, values or [0]))}}};\n"
+    return (f"#define LAPCAM_N_COLOURS {n_colours}\n"
+            + array("size_t", "lapcam_colour_start", starts)
+            + array("size_t", "lapcam_colour_column", by_colour)
+            + array("size_t", "lapcam_pattern_start", pattern_start)
+            + array("size_t", "lapcam_pattern_row", [i for rows in rows_of for i in rows]))
+
+
+def add_cosimulation(wrapper: str, variables: dict[int, dict], root: ET.Element) -> str:
     """The (already patched, :func:`lapcam.fmus.wrapper.patch_wrapper`) wrapper source with the
     co-simulation interface of ``cosimulation.c`` in place of CasADi's stubs. ``variables``:
-    :func:`lapcam.fmus.model_description.variable_table` of the FMU."""
+    :func:`lapcam.fmus.model_description.variable_table` of the FMU, ``root`` its repaired
+    modelDescription.xml (the Jacobian's sparsity)."""
     # the instance gets a pointer to its integrator, zeroed for model-exchange instances
     text = _replace_once(wrapper, "} casadi_fmi_memory;\n",
                          "  void* cs;  /* lapcam: co-simulation integrator, or NULL */\n"
@@ -120,7 +176,8 @@ def add_cosimulation(wrapper: str, variables: dict[int, dict]) -> str:
                       "FMI3_Export fmi3Status fmi3DoStep("):
         text = _replace_function(text, signature, "")
     text = _replace_once(text, "FMI3_Export fmi3Status fmi3Reset(",
-                         _input_nominals(wrapper, variables) + template()
+                         _input_nominals(wrapper, variables) + _jacobian_tables(wrapper, root)
+                         + template()
                          + "FMI3_Export fmi3Status fmi3Reset(")
     text = _replace_once(text, "  m->t = startTime;\n",
                          "  m->t = startTime;\n"
