@@ -100,6 +100,15 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
     }
     memset(m->d, 0, sizeof(m->d));
   }
+  /* Rows that depend on (nearly) every state - the contact forces summed over the whole tissue
+   * bed - would join every column into one colour: one adjoint derivative each instead. */
+  for (k = 0; k < LAPCAM_N_DENSE && !flag; ++k) {
+    i = lapcam_dense_row[k];
+    m->d[xdot_vr[i]] = 1.0;
+    flag = evaluate_adjoint(m);
+    for (j = 0; j < N_X; ++j) SM_ELEMENT_D(J, i, j) = m->d[x_vr[j]];
+    memset(m->d, 0, sizeof(m->d));
+  }
   return flag ? 1 : 0;
 }
 

@@ -129,7 +129,8 @@ def colour_columns(pattern: list[set[int]], n: int) -> list[int]:
 
 def _jacobian_tables(wrapper: str, root: ET.Element) -> str:
     """C tables of the state Jacobian's sparsity (from ModelStructure's
-    ContinuousStateDerivative dependencies; none listed = every state) and its column colours."""
+    ContinuousStateDerivative dependencies; none listed = every state), its column colours
+    and its dense rows (taken by adjoint derivatives, when the FMU has them)."""
     x_vr, xdot_vr = _value_references(wrapper, "x_vr"), _value_references(wrapper, "xdot_vr")
     column_of = {vr: j for j, vr in enumerate(x_vr)}
     dependencies = {int(e.get("valueReference")): e.get("dependencies")
@@ -142,6 +143,12 @@ def _jacobian_tables(wrapper: str, root: ET.Element) -> str:
         listed = dependencies[vr]
         pattern.append(set(range(len(x_vr))) if listed is None else
                        {column_of[int(d)] for d in listed.split() if int(d) in column_of})
+    # with adjoint derivatives, the rows that depend on most states are taken by one adjoint
+    # call each, and the columns are coloured for the other rows only
+    n = len(x_vr)
+    adjoint = root.find("ModelExchange").get("providesAdjointDerivatives") == "true"
+    dense = [i for i, cols in enumerate(pattern) if adjoint and len(cols) > max(8, n // 8)]
+    pattern = [set() if i in dense else cols for i, cols in enumerate(pattern)]
     colour = colour_columns(pattern, len(x_vr))
     n_colours = max(colour, default=-1) + 1
     by_colour = sorted(range(len(x_vr)), key=lambda j: (colour[j], j))
@@ -153,7 +160,8 @@ def _jacobian_tables(wrapper: str, root: ET.Element) -> str:
 
     def array(kind, name, values):
         return f"static const {kind} {name}[] = {{{', '.join(map(str, values or [0]))}}};\n"
-    return (f"#define LAPCAM_N_COLOURS {n_colours}\n"
+    return (f"#define LAPCAM_N_COLOURS {n_colours}\n#define LAPCAM_N_DENSE {len(dense)}\n"
+            + array("size_t", "lapcam_dense_row", dense)
             + array("size_t", "lapcam_colour_start", starts)
             + array("size_t", "lapcam_colour_column", by_colour)
             + array("size_t", "lapcam_pattern_start", pattern_start)

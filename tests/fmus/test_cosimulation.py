@@ -142,3 +142,20 @@ def test_without_sundials_the_fmu_is_model_exchange_only(tmp_path, monkeypatch, 
 def test_tissue_is_model_exchange_only(pipeline_fmus):
     description = fmpy.read_model_description(str(pipeline_fmus["Tissue"]))
     assert description.coSimulation is None and description.modelExchange is not None
+
+
+def test_colouring_gives_structurally_orthogonal_columns():
+    """A banded pattern with a dense border row and column (the Plant's shape): no two columns
+    of a colour share a row, and far fewer colours than columns."""
+    n = 60
+    pattern = [{j for j in (i - 1, i, i + 1) if 0 <= j < n} | {0} for i in range(n)]
+    pattern[0] = set(range(n))
+    colour = cs.colour_columns(pattern, n)
+    for c in set(colour):
+        columns = [j for j in range(n) if colour[j] == c]
+        rows = [i for i, p in enumerate(pattern) for j in columns if j in p]
+        assert len(rows) == len(set(rows)), c
+    # row 0 touches every column: they all need their own colour
+    assert len(set(colour)) == n
+    banded = [{j for j in (i - 1, i, i + 1) if 0 <= j < n} for i in range(n)]
+    assert len(set(cs.colour_columns(banded, n))) == 3
