@@ -51,8 +51,11 @@ static void lapcam_cs_free(casadi_fmi_memory* m) {
 
 static void lapcam_cs_tolerance(casadi_fmi_memory* m, fmi3Boolean defined, fmi3Float64 tolerance) {
   lapcam_cs_state* s = (lapcam_cs_state*)m->cs;
-  /* 1e-6, the co-simulation master's default, when the importer gives none */
-  if (s) s->rtol = defined && tolerance > 0 ? tolerance : 1e-6;
+  /* The importer's tolerance (1e-6, the co-simulation master's default, when it gives none)
+   * is asked of the results; BDF controls the local error, and on the stiff tissue bed the
+   * global error grew to 50 x rtol (Plant, gap step: 1.0e-4 N at rtol 1e-6, 7e-9 N at 1e-8,
+   * against the master on model exchange at 1e-9), so CVODE runs ten times tighter. */
+  if (s) s->rtol = 0.1 * (defined && tolerance > 0 ? tolerance : 1e-6);
 }
 
 static int lapcam_cs_rhs(sunrealtype t, N_Vector y, N_Vector ydot, void* user_data) {

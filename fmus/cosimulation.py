@@ -4,9 +4,11 @@ CasADi 3.8.2 generates model-exchange FMUs only; its wrapper's co-simulation ent
 stubs (``fmi3InstantiateCoSimulation`` returns NULL, ``fmi3DoStep`` ``fmi3Fatal``).
 :func:`add_cosimulation` replaces them by ``cosimulation.c`` (next to this module): the same
 instance and the same generated model code, integrated over each communication step by CVODE
-(BDF, Newton iteration, dense direct linear solver, tolerances ``rtol`` from
-``fmi3EnterInitializationMode`` - default 1e-6 - and ``rtol x nominal`` per state) with the exact
-Jacobian from the generated forward directional derivatives. The FMU then holds both interfaces:
+(BDF, Newton iteration, dense direct linear solver; relative tolerance a tenth of the one given
+to ``fmi3EnterInitializationMode`` - default 1e-6 - and ``rtol x nominal`` per state) with the
+exact Jacobian from the generated directional derivatives: forward ones seeded with structurally
+orthogonal groups of states (ModelStructure's sparsity), adjoint ones for the rows that depend
+on most states where the FMU has them. The FMU then holds both interfaces:
 :func:`add_cosimulation_element` declares ``<CoSimulation>`` beside ``<ModelExchange>``.
 
 SUNDIALS comes from Debian's ``libsundials-dev`` (6.x): linked statically, its symbols hidden

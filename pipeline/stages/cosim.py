@@ -1,6 +1,7 @@
 """The ``lapcam cosim SYSTEM_OR_EXPERIMENT_FILE --out DIR`` stage.
 
-Runs a system file (:mod:`lapcam.pipeline.cosim.system_file`) through the co-simulation
+Runs a system file (:mod:`lapcam.pipeline.cosim.system_file`; YAML, or SSP 1.0 ``.ssp``/``.ssd``:
+:mod:`lapcam.pipeline.cosim.ssp`) through the co-simulation
 master with a progress bar, writes every recorded signal to ``DIR/cosim.h5`` (``time_s`` first, units as
 attributes) and the figure ``DIR/signals.png``.
 """
@@ -16,7 +17,8 @@ from lapcam.pipeline.cosim import run as run_system
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("system", type=Path, metavar="SYSTEM_OR_EXPERIMENT_FILE",
-                        help="system or experiment YAML file (experiments/systems/*.yaml)")
+                        help="system or experiment YAML file (experiments/systems/*.yaml), or an "
+                             "SSP 1.0 .ssp archive or .ssd file")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--stop-time", type=float, default=None,
                         help="end time [s] (default: the file's run.stop_time_s)")
