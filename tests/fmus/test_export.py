@@ -151,8 +151,9 @@ def test_fmu_matches_native_integration(pipeline_fmus, pipeline_models, name):
     values, stop, n_points = EXCITATION[name]
     u = np.array([values.get(v.name, md.input_start(v)) for v in model.inputs])
     output_interval = stop / (n_points - 1)
-    result = fmpy.simulate_fmu(
-        str(fmu), stop_time=stop, output_interval=output_interval, relative_tolerance=1e-10,
+    result = fmpy.simulate_fmu(   # the model-exchange interface (tests/fmus/test_cosimulation.py)
+        str(fmu), fmi_type="ModelExchange", stop_time=stop, output_interval=output_interval,
+        relative_tolerance=1e-10,
         input=step_input({v.name: u[i] for i, v in enumerate(model.inputs)}, stop),
         output=[v.name for v in model.outputs])
     t = np.linspace(0.0, stop, n_points)
@@ -297,7 +298,9 @@ def specimen_in_metres(chain: VoigtChain, nominal_m: float | None) -> ComponentM
 
 
 def creep_error_with_defaults(fmu: Path, chain: VoigtChain, load_N: float) -> float:
-    result = fmpy.simulate_fmu(str(fmu), input=step_input({"chain.F": load_N}, 20.0))
+    # fmpy's own CVode on the model-exchange interface: what the nominals are for
+    result = fmpy.simulate_fmu(str(fmu), fmi_type="ModelExchange",
+                               input=step_input({"chain.F": load_N}, 20.0))
     return float(np.max(np.abs(result["chain.d"] - chain.creep_m(load_N, result["time"])))
                  / chain.creep_m(load_N, 20.0))
 
@@ -328,7 +331,8 @@ def test_f_euler_runs_without_event_indicators(pipeline_fmus, pipeline_chain):
     assert fmpy.read_model_description(str(fmu)).numberOfEventIndicators == 0
     chain = pipeline_chain  # the FMU's start values
     h = 1e-3  # fmpy's Euler takes one step per output interval
-    result = fmpy.simulate_fmu(str(fmu), solver="Euler", step_size=h, output_interval=h,
+    result = fmpy.simulate_fmu(str(fmu), fmi_type="ModelExchange", solver="Euler", step_size=h,
+                               output_interval=h,
                                input=step_input({"specimen.F": NOMINAL_LOAD_N}, 20.0))
     error = np.max(np.abs(result["specimen.d"] - chain.creep_m(NOMINAL_LOAD_N, result["time"])))
     # explicit Euler's global error is about h / (2 tau) of an element's deflection: about 2 %
@@ -611,7 +615,8 @@ def test_any_component_model_without_inputs_or_parameters(tmp_path):
         outputs=(Variable("decay.y", "1", "twice the state"), Variable("decay.c", "N", "constant")))
     fmu = ex.export_fmu(model, tmp_path)
     assert validate_fmu(str(fmu)) == []
-    result = fmpy.simulate_fmu(str(fmu), stop_time=1.0, relative_tolerance=1e-10)
+    result = fmpy.simulate_fmu(str(fmu), fmi_type="ModelExchange", stop_time=1.0,
+                               relative_tolerance=1e-10)
     # CVode at rtol 1e-10: 1e-8 bounds the accumulated error on 2 exp(-t)
     assert np.allclose(result["decay.y"], 2 * np.exp(-result["time"]), rtol=1e-8, atol=0)
     assert np.all(result["decay.c"] == 3.0)
