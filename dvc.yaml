@@ -75,6 +75,8 @@ stages:
       - results/fit
       - fmus/__init__.py
       - fmus/build_cache.py
+      - fmus/cosimulation.c
+      - fmus/cosimulation.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py
@@ -114,6 +116,8 @@ stages:
       - experiments/interaction
       - fmus/__init__.py
       - fmus/build_cache.py
+      - fmus/cosimulation.c
+      - fmus/cosimulation.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py
@@ -155,6 +159,7 @@ stages:
       - pipeline/cosim/plan.py
       - pipeline/cosim/radau.py
       - pipeline/cosim/recording.py
+      - pipeline/cosim/ssp.py
       - pipeline/cosim/system.py
       - pipeline/cosim/system_file.py
       - pipeline/files.py
@@ -284,6 +289,7 @@ stages:
       - pipeline/cosim/plan.py
       - pipeline/cosim/radau.py
       - pipeline/cosim/recording.py
+      - pipeline/cosim/ssp.py
       - pipeline/cosim/system.py
       - pipeline/cosim/system_file.py
       - pipeline/files.py
@@ -410,6 +416,7 @@ stages:
       - pipeline/cosim/plan.py
       - pipeline/cosim/radau.py
       - pipeline/cosim/recording.py
+      - pipeline/cosim/ssp.py
       - pipeline/cosim/system.py
       - pipeline/cosim/system_file.py
       - pipeline/estimation/__init__.py

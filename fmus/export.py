@@ -44,6 +44,7 @@ from pathlib import Path
 
 import casadi as ca
 from lapcam.fmus import build_cache
+from lapcam.fmus import cosimulation as cs
 from lapcam.fmus import model_description as md
 from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoint
 from lapcam.models.base import ComponentModel
@@ -121,9 +122,11 @@ _OPTIMISE_BELOW_BYTES = 2_000_000
 
 
 def _compile_command(sources: list[Path], header_dir: Path, library: Path, cwd: Path,
-                     optimised_bytes: int | None = None) -> list[str]:
+                     optimised_bytes: int | None = None,
+                     link: tuple[str, ...] = ()) -> list[str]:
     """``optimised_bytes``: the size of the code that is compiled with optimisation (default:
-    all of ``sources``; less when a section is marked unoptimised, the adjoint)."""
+    all of ``sources``; less when a section is marked unoptimised, the adjoint); ``link``:
+    linker arguments after the sources (libraries)."""
     compiler = os.environ.get("CC", "gcc")
     if shutil.which(compiler) is None:
         raise FmuExportError(f"C compiler {compiler!r} not found (set CC or install gcc)")
@@ -134,7 +137,8 @@ def _compile_command(sources: list[Path], header_dir: Path, library: Path, cwd: 
         optimised_bytes = sum(s.stat().st_size for s in sources)
     optimisation = "-O1" if optimised_bytes < _OPTIMISE_BELOW_BYTES else "-O0"
     return [compiler, "-shared", "-fPIC", optimisation, "-std=gnu99", f"-I{header_dir}", "-I.",
-            *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd), "-lm"]
+            *[os.path.relpath(s, cwd) for s in sources], "-o", os.path.relpath(library, cwd),
+            *link, "-lm"]
 
 
 def _compile(command: list[str], library: Path, cwd: Path) -> None:
@@ -177,8 +181,11 @@ def write_archive(path: Path, entries: dict[str, Path]) -> None:
             archive.writestr(info, Path(entries[name]).read_bytes())
 
 
-def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False) -> Path:
+def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False,
+               cosimulation: bool = True) -> Path:
     """Write ``out_dir/<model.name>.fmu``, an FMI 3.0 model-exchange FMU; returns its path.
+    With ``cosimulation`` it is also a co-simulation FMU (:mod:`lapcam.fmus.cosimulation`)
+    unless :func:`~lapcam.fmus.cosimulation.cosimulation_unavailable` says why not (logged).
 
     ``adjoint_derivatives=False`` leaves CasADi's adjoint derivative code out (see
     :func:`lapcam.fmus.wrapper.strip_adjoint`: it dominates the compile time of large models);
@@ -210,6 +217,12 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         root = md.repair((build / "modelDescription.xml").read_text(), model)
         root.find("ModelExchange").set("providesAdjointDerivatives",
                                        "true" if adjoint_derivatives else "false")
+        without_cs = cs.cosimulation_unavailable() if cosimulation else "not requested"
+        if without_cs is None:
+            cs.add_cosimulation_element(root)
+        elif cosimulation:
+            log.warning("%s: model exchange only, no co-simulation interface: %s", name,
+                        without_cs)
         # a token derived from the content (CasADi's is random), no generation date
         md.set_content_token(root)
         wrap, model_c = build / f"{name}_wrap.c", build / f"{name}.c"
@@ -220,13 +233,19 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
             model_text, unoptimised = adjoint_unoptimised(model_text, name)
         else:
             model_text, wrapper_text = strip_adjoint(model_text, wrapper_text, name)
+        if without_cs is None:
+            wrapper_text = cs.add_cosimulation(wrapper_text, md.variable_table(root),
+                                                root)
+            build_xml = build / "buildDescription.xml"
+            build_xml.write_text(cs.add_libraries(build_xml.read_text()))
         model_c.write_text(model_text)
         wrap.write_text(wrapper_text)
         # the code compiled with optimisation: all but the unoptimised adjoint section
         optimised = len(model_text.encode()) + len(wrapper_text.encode()) - unoptimised
         (build / "modelDescription.xml").write_text(md.to_text(root))
         library = build / f"{name}{suffix}"
-        command = _compile_command([model_c, wrap], fmi_headers_dir(), library, build, optimised)
+        command = _compile_command([model_c, wrap], fmi_headers_dir(), library, build, optimised,
+                                   tuple(cs.link_flags()) if without_cs is None else ())
         key = build_cache.build_key(command, [build / "modelDescription.xml", model_c, wrap])
         if not build_cache.fetch(key, library):
             _compile_and_validate(command, library, build)
@@ -301,6 +320,13 @@ COMPONENTS = (
 #: experiments: with its 1088 states the adjoint took 114 s and 10 GB to build (measured),
 #: against 16 s for PlantTissue (export with adjoint, in the pipeline's fmus stage).
 ADJOINT_FMUS = frozenset({"Plant", "PlantTissue"})
+
+
+#: FMUs exported for model exchange only: the interaction experiments' Tissue bed, whose 1088
+#: states make the co-simulation interface's dense CVODE Newton matrix slow (`fmpy simulate`
+#: of its README example: 30 s of CPU against 0.3 s through model exchange, measured); the
+#: co-simulation systems use PlantTissue.
+MODEL_EXCHANGE_ONLY = frozenset({"Tissue"})
 
 
 #: Fields of a builder's parameter dataclass that one FMU sets away from the defaults (FMU name
