@@ -7,6 +7,10 @@ STAMP  := $(VENV)/.installed-stamp
 # dvc.yaml's stages call `lapcam`, so the venv goes first on PATH; DVC must not phone home.
 export PATH := $(abspath $(BIN)):$(PATH)
 export DVC_NO_ANALYTICS := 1
+# Compiled, validated FMU libraries by content (fmus/build_cache.py): an export that generates
+# the code of an earlier one (the test suite's temporary pipelines, a rerun on data that leaves
+# the FMUs' tissue row unchanged) skips gcc and FMPy's validation.
+export LAPCAM_BUILD_CACHE ?= $(abspath .build-cache)
 
 .PHONY: run test test-inputs venv fmus browser sundials clean bench
 
@@ -33,8 +37,9 @@ test-inputs: $(STAMP) sundials
 	dvc repro fmus design
 
 # The report's rendering test needs Debian's chromium: installed here when missing and possible
-# (root with apt-get, as on CI); otherwise that one test is skipped and says why.
-browser:
+# (root with apt-get, as on CI); otherwise that one test is skipped and says why. After sundials:
+# one apt-get at a time.
+browser: sundials
 	@command -v chromium >/dev/null 2>&1 || \
 	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
 	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }; } || \
@@ -53,12 +58,15 @@ sundials:
 # Two pytest-xdist workers (this project's machines have two cores), a test file per work unit
 # (module fixtures are built once) in collection order: tests/conftest.py puts the slow
 # temporary-repository pipeline tests first, so one worker runs them while the other runs the rest.
+# The setup runs two jobs at a time: the Debian packages install while pip fills the venv and
+# while the pipeline builds the FMUs.
 TEST_WORKERS ?= 2
-test: test-inputs browser
+test:
+	@$(MAKE) --no-print-directory -j2 test-inputs browser
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_fit.py
 
 clean:
-	rm -rf $(VENV) data/bundled data/processed results reports $(VENV) fmus/*.fmu fmus/build
+	rm -rf $(VENV) data/bundled data/processed results reports fmus/*.fmu fmus/build .build-cache

@@ -82,7 +82,8 @@ def without_adjoints(fmu: Path, out: Path) -> Path:
         for item in source.infolist():
             data = source.read(item)
             if item.filename == "modelDescription.xml":
-                assert data.count(b'providesAdjointDerivatives="true"') == 1, fmu
+                # one per interface: model exchange, and co-simulation where the FMU has it
+                assert data.count(b'providesAdjointDerivatives="true"') >= 1, fmu
                 data = data.replace(b'providesAdjointDerivatives="true"',
                                     b'providesAdjointDerivatives="false"')
             dest.writestr(item, data)

@@ -216,7 +216,9 @@ def test_default_experiment_runs_something_physical(pipeline_fmus, pipeline_mode
     t = result["time"]
     assert t[0] == float(experiment.startTime) and t[-1] == pytest.approx(
         float(experiment.stopTime), rel=1e-12)
-    assert len(t) > 100    # a time series (fmpy picks the grid of a model-exchange run)
+    # a time series: fmpy's grid of a model-exchange run, or the DefaultExperiment's stepSize
+    # through the co-simulation interface (the Magnet: 1 s in 0.1 s steps)
+    assert len(t) > 10
     model = pipeline_models[name]
     for var in model.outputs:
         assert np.isfinite(result[var.name]).all() and \

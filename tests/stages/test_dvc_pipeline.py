@@ -43,8 +43,9 @@ MODULES = {name: module for name, module, _ in STAGES}
 
 # Smaller runs for the temporary repository: params.yaml overrides per section. Only sizes
 # (how many runs, how long, how fine the FE mesh and steps), never the physics.
+# The bundled data and the fit keep their size: the FMUs then come out as those of the
+# pipeline that ``make test`` builds first, from its FMU build cache.
 SMALL = {
-    "make_creep_data": {"n_specimens": 2, "n_repeats": 2, "duration_s": 10.0},
     "design": {"n_grid": 12},
     "estimation": {"cohort_size": 2, "retune_n_grid": 6},
     "fe": {"fig4a_speeds_m_per_s": [0.010, 0.100], "fig4b_forces_N": [1.0, 5.0],
@@ -227,12 +228,15 @@ def _copy_repo(dest: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def build_cache(tmp_path_factory):
-    """One FMU build cache (fmus/build_cache.py) for every DVC run of this module: the reruns
-    and the second run from nothing export FMUs whose code was compiled and validated before
-    (what the runs compare is everything lapcam writes; gcc's own determinism for the same
-    source and flags is not this test's subject)."""
+    """One FMU build cache (fmus/build_cache.py) for every DVC run of this module: make's
+    (``make test`` builds the pipeline's FMUs first, from the same data and fit, so the first
+    run's export finds them there), else a new one. The reruns and the second run from nothing
+    export FMUs whose code was compiled and validated before: what the runs compare is
+    everything lapcam writes; gcc's own determinism for the same source and flags is not this
+    test's subject."""
+    folder = os.environ.get("LAPCAM_BUILD_CACHE") or str(tmp_path_factory.mktemp("build_cache"))
     with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("LAPCAM_BUILD_CACHE", str(tmp_path_factory.mktemp("build_cache")))
+        patch.setenv("LAPCAM_BUILD_CACHE", folder)
         yield
 
 
