@@ -30,3 +30,10 @@ class FitError(LapcamError):
 
 class FmuExportError(LapcamError):
     """An FMU that could not be built or does not pass its own checks."""
+
+
+def close_matches(name: str, known, n: int = 3) -> str:
+    """Up to ``n`` of ``known`` that look like ``name`` (difflib, ratio >= 0.5), comma-separated;
+    "" when none does: the hint of every unknown-name error."""
+    import difflib
+    return ", ".join(difflib.get_close_matches(str(name), sorted(known), n=n, cutoff=0.5))

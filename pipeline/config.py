@@ -10,12 +10,11 @@ close matches (a misspelt section would otherwise leave its stage on the default
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import logging
 import math
 from pathlib import Path
 
-from lapcam.models.errors import LapcamError, ParameterError
+from lapcam.models.errors import LapcamError, ParameterError, close_matches
 from lapcam.pipeline.files import read_yaml
 
 log = logging.getLogger(__name__)
@@ -51,8 +50,8 @@ def read_params(path: str | Path) -> dict:
         raise ParameterError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
     for name in data:
         if name not in SECTIONS:
-            close = difflib.get_close_matches(str(name), SECTIONS, n=3, cutoff=0.5)
-            hint = f"close matches: {', '.join(close)}; " if close else ""
+            close = close_matches(name, SECTIONS)
+            hint = f"close matches: {close}; " if close else ""
             raise ParameterError(f"{path}: unknown section {name!r}; {hint}the sections are "
                                  f"{', '.join(SECTIONS)}")
     return data
@@ -116,8 +115,8 @@ def load_section(path: str | Path, section: str, config_cls, inherited: dict | N
     allowed = {f.name for f in dataclasses.fields(config_cls)} - set(inherited)
     unknown = sorted(set(values) - allowed)
     if unknown:
-        close = difflib.get_close_matches(str(unknown[0]), sorted(allowed), n=3, cutoff=0.5)
-        hint = f"; close matches for {unknown[0]!r}: {', '.join(close)}" if close else ""
+        close = close_matches(unknown[0], allowed)
+        hint = f"; close matches for {unknown[0]!r}: {close}" if close else ""
         raise ParameterError(f"{path}: section '{section}': unknown key(s) {unknown}{hint}; "
                              f"expected some of {sorted(allowed)}")
     _check_types(path, section, config_cls, values)

@@ -3,16 +3,15 @@ written as linear combinations of signals."""
 
 from __future__ import annotations
 
-import difflib
 import re
 
-from lapcam.models.errors import ParameterError
+from lapcam.models.errors import ParameterError, close_matches
 
 
 def unknown_name(kind: str, name: str, known: list[str]) -> str:
     """``unknown <kind> '<name>'``, with up to five close matches among ``known``."""
-    close = difflib.get_close_matches(name, known, n=5, cutoff=0.5)
-    hint = f"; close matches: {', '.join(close)}" if close else ""
+    close = close_matches(name, known, n=5)
+    hint = f"; close matches: {close}" if close else ""
     return f"unknown {kind} {name!r}{hint}"
 
 

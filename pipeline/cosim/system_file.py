@@ -42,7 +42,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError
+from lapcam.models.errors import DataError, close_matches
 from lapcam.pipeline.cosim import ssp
 from lapcam.pipeline.files import read_yaml
 
@@ -257,14 +257,13 @@ TIME_FUNCTION_KEYS = {"step": {"time_s", "before", "after"},
 def check_time_function_keys(kind, parameters, where: str) -> None:
     """A misspelt parameter of a step, ramp or table (``aftr:``) is an error with the close
     matches; an unknown kind is left to :func:`time_function`'s own message."""
-    import difflib
     allowed = TIME_FUNCTION_KEYS.get(kind)
     if allowed is None or not isinstance(parameters, dict):
         return
     for key in parameters:
         if key not in allowed:
-            close = difflib.get_close_matches(str(key), sorted(allowed), n=3, cutoff=0.5)
-            hint = f"; close matches: {', '.join(close)}" if close else ""
+            close = close_matches(key, allowed)
+            hint = f"; close matches: {close}" if close else ""
             raise DataError(f"{where}: unknown {kind} parameter {key!r}{hint}; expected some "
                             f"of {sorted(allowed)}")
 
