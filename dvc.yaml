@@ -354,8 +354,9 @@ stages:
       - results/estimation
   report:
     desc: "the tuning report (reports/index.html)"
-    cmd: lapcam report --out reports --fit results/fit --interaction results/interaction --fe results/fe --controller results/controller --closed-loop results/closed_loop --estimation results/estimation
+    cmd: lapcam report --out reports --fit results/fit --interaction results/interaction --fe results/fe --controller results/controller --closed-loop results/closed_loop --estimation results/estimation --fmi-tools benchmarks/results/cosim_comm_step.csv
     deps:
+      - benchmarks/results/cosim_comm_step.csv
       - results/fit
       - results/interaction
       - results/fe

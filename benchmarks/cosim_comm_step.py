@@ -115,12 +115,13 @@ def fixed_step(document, engine, step_s, stop_s, force):
     inputs = {k: time_function(v, k) for k, v in (document.get("inputs") or {}).items()}
     blocks = [make_block(b, "block") for b in document.get("blocks") or []]
     held = {}
-    connections = []
+    connections, every_connection = [], []
     for source, target in document.get("connections") or []:
+        every_connection.append((parse_linear(source), signals.resolve(target)))
         if engine.makes_ssd_connections and ssd_connection((source, target), signals,
                                                            variables) is not None:
             continue
-        connections.append((parse_linear(source), signals.resolve(target)))
+        connections.append(every_connection[-1])
     direct = [(f, signals.resolve(name)) for name, f in inputs.items()
               if signals.resolve(name) is not None]
 
@@ -148,6 +149,16 @@ def fixed_step(document, engine, step_s, stop_s, force):
         t = times[k]
         for f, where in direct:
             engine.set(*where, f(t))
+        if k == 0:
+            # The start: every input an FMU-to-FMU connection feeds takes its connected value
+            # before the controller's first sample reads a force (an input still at its
+            # declared start would give the tissue delta = 0 and the controller F_c = 0).
+            for terms, where in every_connection:
+                try:
+                    engine.set(*where, sum(c * (1.0 if s is None else value(s, t))
+                                           for c, s in terms))
+                except KeyError:      # fed by a block: set after the block's first sample
+                    pass
         for b in blocks:     # at the sample instants that fall on this communication point
             if t >= next_sample[b.name] - 1e-9 * step_s:
                 held.update(b.step(t, {name: value(name, t) for name in b.inputs}))
@@ -173,6 +184,7 @@ def compare(system, document, ssp, steps, stop_s, engines, rtol):
           f"{wall_ref:.1f} s wall, max |F| {scale:.4f} N")
     print("| engine | step [ms] | max abs(dF) [N] | max abs(dF) [% of max F] | within 1 % | wall [s] |")
     print("|---|---|---|---|---|---|")
+    rows = []
     for engine_name in engines:
         for h in steps:
             started = time.perf_counter()
@@ -190,9 +202,39 @@ def compare(system, document, ssp, steps, stop_s, engines, rtol):
             except Exception as exc:   # a diverging exchange: an FMU refuses its inputs
                 worst, note = math.inf, f"fails: {str(exc).splitlines()[0][:80]}"
             wall = time.perf_counter() - started
-            print(f"| {EcosEngine.name if engine_name == 'ecos' else FmpyEngine.name} | "
-                  f"{h * 1e3:g} | {worst:.3g} | {100 * worst / scale:.3g} | {note} | {wall:.1f} |",
-                  flush=True)
+            label = EcosEngine.name if engine_name == "ecos" else FmpyEngine.name
+            print(f"| {label} | {h * 1e3:g} | {worst:.3g} | {100 * worst / scale:.3g} | {note} "
+                  f"| {wall:.1f} |", flush=True)
+            rows.append({"system": system, "engine": label, "stop_time_s": stop_s,
+                         "comm_step_s": h, "max_abs_dF_N": worst,
+                         "max_abs_dF_pct_of_max_F": 100 * worst / scale,
+                         "within_1_pct": note == "yes", "wall_s": round(wall, 1),
+                         "reference_wall_s": round(wall_ref, 1), "note": note})
+    return rows
+
+
+def machine() -> str:
+    """CPU model and core count, as docs/benchmarks.md names machines."""
+    import os
+    model = next((line.split(":", 1)[1].strip() for line in
+                  Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), "unknown CPU")
+    return f"{model}, {os.cpu_count()} cores"
+
+
+def write_csv(rows, path: Path, argv) -> None:
+    """The table, one row per engine and step, with the date, machine and command that
+    measured it (``lapcam report --fmi-tools`` shows it)."""
+    import datetime
+    import shlex
+
+    import pandas as pd
+    from lapcam.pipeline.files import atomic_write
+    frame = pd.DataFrame(rows)
+    frame["recorded"] = datetime.date.today().isoformat()
+    frame["machine"] = machine()
+    frame["command"] = "benchmarks/cosim_comm_step.py " + shlex.join(argv)
+    atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.4g"))
 
 
 def main(argv=None):
@@ -204,14 +246,21 @@ def main(argv=None):
     parser.add_argument("--engines", nargs="+", default=["ecos", "fmpy"],
                         choices=["ecos", "fmpy"])
     parser.add_argument("--rtol", type=float, default=1e-6)
+    parser.add_argument("--csv", type=Path, default=None,
+                        help="also write the table here (e.g. benchmarks/results/"
+                             "cosim_comm_step.csv, which the report shows)")
     args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    rows = []
     with tempfile.TemporaryDirectory(prefix="lapcam-comm-step-") as tmp:
         for system in args.systems:
             yaml = ROOT / "experiments" / "systems" / f"{system}.yaml"
             ssp = write_ssp(system_document(yaml), Path(tmp) / f"{system}.ssp", system)
             document = read_document(ssp)
-            compare(system, document, ssp, sorted(args.steps, reverse=True), args.stop,
-                    args.engines, args.rtol)
+            rows += compare(system, document, ssp, sorted(args.steps, reverse=True), args.stop,
+                            args.engines, args.rtol)
+            if args.csv:     # after each system: a long run keeps what it measured
+                write_csv(rows, args.csv, argv)
     return 0
 
 

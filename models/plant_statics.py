@@ -18,13 +18,16 @@ from lapcam.models.plant import (
     rest_state,
     static_bed_force_N,
 )
-from lapcam.models.tissue import build_tissue
+from lapcam.models.tissue import build_tissue, chain_start_values
 from scipy.optimize import brentq
+
+# (number of Voigt elements, pan slices) -> the PlantCase built for that structure
+_BUILT: dict[tuple[int, int], "PlantCase"] = {}
 
 
 @dataclass
 class PlantCase:
-    """A plant (one tissue chain) and its components, built once."""
+    """A plant (one tissue chain) and its components."""
 
     params: PlantParams
     plant: ComponentModel
@@ -32,12 +35,38 @@ class PlantCase:
     magnet: ComponentModel
 
     @classmethod
-    def build(cls, chain: VoigtChain | None = None) -> "PlantCase":
-        tissue_params = default_plant_tissue() if chain is None \
-            else replace(default_plant_tissue(), chain=chain)
-        params = PlantParams(tissue=tissue_params)
-        return cls(params, build_plant(params), build_tissue(params.tissue),
-                   build_magnet(params.magnet))
+    def build(cls, chain: VoigtChain | None = None, n_slices: int | None = None) -> "PlantCase":
+        """The plant on its default mesh with ``chain`` as the tissue (default: the default
+        chain) and ``n_slices`` pan slices (default: the plant's).
+
+        The composed model is built once per process and structure (number of Voigt
+        elements, slices); a chain is a copy with the tissue parameters' start values (hence
+        ``p0()``) and ``params.tissue.chain`` replaced. The copies share the expressions, and
+        with them every rootfinder and Jacobian built on them (models.base.SymbolicCache):
+        building those for the 390-state plant costs more than using them. The copy's state
+        start values stay the rest of the chain the model was built with; rest states come
+        from :meth:`rest`."""
+        tissue = default_plant_tissue()
+        if n_slices is not None:
+            tissue = replace(tissue, n_slices=n_slices)
+        if chain is not None:
+            tissue = replace(tissue, chain=chain)
+        key = (tissue.chain.n_elements, tissue.n_slices)
+        if key not in _BUILT:
+            params = PlantParams(tissue=tissue)
+            _BUILT[key] = cls(params, build_plant(params), build_tissue(params.tissue),
+                              build_magnet(params.magnet))
+        base = _BUILT[key]
+        if chain is None or chain == base.params.tissue.chain:
+            return base
+        values = chain_start_values(chain)
+
+        def swap(model):
+            return replace(model, parameters=tuple(replace(v, start=values[v.name])
+                                                   if v.name in values else v
+                                                   for v in model.parameters))
+        params = replace(base.params, tissue=replace(base.params.tissue, chain=chain))
+        return cls(params, swap(base.plant), swap(base.tissue), base.magnet)
 
     def inputs(self, D_m: float, H_m: float) -> np.ndarray:
         u = np.array([v.start for v in self.plant.inputs], dtype=float)

@@ -57,7 +57,10 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every stage; with ``only`` (a subcommand), only that stage's module is
+    imported and its options known, the others listed with their one-line help: a stage's run
+    does not pay for importing every other stage's libraries (seconds per ``dvc repro`` stage)."""
     parser = _Parser(
         prog="lapcam",
         description="Tissue, capsule and magnet models of a magnetically anchored laparoscopic "
@@ -65,15 +68,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="STAGE", required=True)
     for name, module_name, help_text in STAGES:
-        module = importlib.import_module(module_name)
         stage = sub.add_parser(name, help=help_text, description=help_text)
-        module.add_arguments(stage)
-        stage.set_defaults(_run=module.run)
+        if only is None or name == only:
+            module = importlib.import_module(module_name)
+            module.add_arguments(stage)
+            stage.set_defaults(_run=module.run)
     return parser
 
 
+def _subcommand(argv: list[str]) -> str | None:
+    """The stage named on the command line (the first word that is not an option), if any."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in {name for name, _, _ in STAGES} else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(_subcommand(argv)).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     started = time.perf_counter()

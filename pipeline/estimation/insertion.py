@@ -5,50 +5,35 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 from lapcam.models.base import simulate
 from lapcam.models.errors import ParameterError
 from lapcam.models.geometry import centre_distance_m, stator_gap_m, wall_thickness_m
-from lapcam.models.magnet import build_magnet
 from lapcam.models.parameters import VoigtChain
-from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
-from lapcam.models.tissue import TissueParams, build_tissue, chain_start_values
+from lapcam.models.plant_statics import PlantCase
+from lapcam.models.tissue import TissueParams
 from lapcam.models.tissue_steady import delta_for_normal_force
 from lapcam.pipeline.estimation.config import EstimationConfig, estimator_template
 from lapcam.pipeline.estimation.patients import Patient
-
-_PLANTS: dict = {}
 
 
 def _base_case(n_slices: int):
     """The controller-design PlantCase on the plant's default mesh with ``n_slices`` slices
     (built once per process)."""
-    from lapcam.models.plant_statics import PlantCase
-    if n_slices not in _PLANTS:
-        params = PlantParams(tissue=replace(default_plant_tissue(), n_slices=n_slices))
-        _PLANTS[n_slices] = PlantCase(params, build_plant(params), build_tissue(params.tissue),
-                                      build_magnet(params.magnet))
-    return _PLANTS[n_slices]
+    return PlantCase.build(n_slices=n_slices)
 
 
 def plant_case(chain: VoigtChain, n_slices: int = 2):
     """A PlantCase with ``chain`` as the tissue: the same composed model (no rebuild), its
     tissue parameters' start values (hence ``p0()``) and ``params.tissue.chain`` replaced."""
     base = _base_case(n_slices)
-    values = chain_start_values(chain)
     if chain.n_elements != base.params.tissue.chain.n_elements:
         raise ParameterError(f"plant_case: the plant has {base.params.tissue.chain.n_elements} "
                              f"Voigt elements, the chain {chain.n_elements}")
-
-    def swap(model):
-        return replace(model, parameters=tuple(replace(v, start=float(values[v.name]))
-                                               if v.name in values else v
-                                               for v in model.parameters))
-    params = replace(base.params, tissue=replace(base.params.tissue, chain=chain))
-    return type(base)(params, swap(base.plant), swap(base.tissue), base.magnet)
+    return PlantCase.build(chain, n_slices=n_slices)
 
 
 def indentation_from_arc_m(arc_m, radius_m: float):

@@ -79,6 +79,7 @@ class ReportInputs:
     estimation: Path | None = None
     sweep: Path | None = None
     fe: Path | None = None
+    fmi_tools: Path | None = None
 
     def check(self) -> None:
         """Every required file exists, or a DataError naming it and the stage that makes it."""
@@ -94,6 +95,10 @@ class ReportInputs:
             if folder is not None and not Path(folder).is_dir():
                 raise DataError(f"--{key} names no folder (leave the option out to omit its "
                                 f"section)", file=str(folder))
+        if self.fmi_tools is not None and not Path(self.fmi_tools).is_file():
+            raise DataError("--fmi-tools names no file (benchmarks/cosim_comm_step.py --csv "
+                            "writes it; leave the option out to omit its section)",
+                            file=str(self.fmi_tools))
 
 
 def esc(value) -> str:
@@ -537,6 +542,40 @@ def section_fe(inputs: ReportInputs) -> str:
     return "".join(parts)
 
 
+FMI_TOOLS_COLUMNS = ("system", "engine", "stop_time_s", "comm_step_s", "max_abs_dF_N",
+                     "max_abs_dF_pct_of_max_F", "within_1_pct", "wall_s", "reference_wall_s",
+                     "note", "recorded", "machine", "command")
+
+
+def section_fmi_tools(inputs: ReportInputs) -> str:
+    """The systems as SSP archives of co-simulation FMUs in fixed-step engines (Ecos, FMPy's
+    co-simulation API) against ``lapcam cosim``: a measurement of benchmarks/cosim_comm_step.py,
+    shown with its date, machine and command (too slow to rerun in the pipeline)."""
+    frame = read_csv(Path(inputs.fmi_tools), FMI_TOOLS_COLUMNS, "benchmarks/cosim_comm_step.py")
+    shown = pd.DataFrame({
+        "system": frame["system"], "engine": frame["engine"],
+        "until [s]": frame["stop_time_s"], "comm. step [ms]": 1e3 * frame["comm_step_s"],
+        "max |dF| [N]": frame["max_abs_dF_N"], "max |dF| [% of max F]":
+        frame["max_abs_dF_pct_of_max_F"], "within 1 %": frame["within_1_pct"],
+        "wall [s]": frame["wall_s"], "lapcam cosim wall [s]": frame["reference_wall_s"],
+        "note": frame["note"]})
+    measured = "; ".join(sorted({f"{r.recorded}, {r.machine}: {r.command}"
+                                 for r in frame.itertuples()}))
+    verdict = []
+    for (system, engine), rows in frame.groupby(["system", "engine"], sort=False):
+        good = rows[rows["within_1_pct"].map(_as_bool)]
+        verdict.append(f"{esc(system)} in {esc(engine)}: " + (
+            f"within 1 % up to a {1e3 * good['comm_step_s'].max():g} ms step"
+            if len(good) else "not within 1 % at any step tried"))
+    return ('<h2 id="fmi-tools">The FMUs in other tools: fixed communication steps</h2>'
+            "<p>The systems of experiments/systems as SSP archives of the co-simulation FMUs "
+            "(CVODE inside each FMU), exchanged once per communication step by Ecos and by a "
+            "loop over FMPy's co-simulation API, against <code>lapcam cosim</code> (Radau across "
+            "the model-exchange FMUs, adaptive steps): the largest difference of the contact "
+            "force. " + "; ".join(verdict) + f".</p><p>Measured {esc(measured)}.</p>"
+            + table(shown, flag_columns=("within 1 %",)))
+
+
 # (title in the contents, function, input that must be given and exist; None: always)
 SECTIONS = [
     ("Verdict", section_verdict, None),
@@ -548,6 +587,7 @@ SECTIONS = [
     ("Finite-element study", section_fe, "fe"),
     ("Online estimation", section_estimation, "estimation"),
     ("Cohort sweep", section_sweep, "sweep"),
+    ("The FMUs in other tools", section_fmi_tools, "fmi_tools"),
 ]
 
 
@@ -569,15 +609,15 @@ def build_html(inputs: ReportInputs) -> str:
     body, toc = [], []
     for title, fn, need in SECTIONS:
         if need is not None:
-            folder = getattr(inputs, need)
-            if folder is None or not Path(folder).is_dir():
+            given = getattr(inputs, need)
+            if given is None or not Path(given).exists():
                 continue
         body.append(f'<section>{fn(inputs)}</section>')
         toc.append(title)
     contents = "".join(f"<li>{esc(t)}</li>" for t in toc)
     srcs = ", ".join(f"{k}: {esc(getattr(inputs, k))}" for k in
                      ("controller", "closed_loop", "fit", "interaction", "fe", "estimation",
-                      "sweep")
+                      "sweep", "fmi_tools")
                      if getattr(inputs, k) is not None)
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             "<title>lapcam: force-controller tuning report</title>"
@@ -619,12 +659,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep", type=Path, default=None,
                         help="optional: cohort-sweep output (e.g. results/sweep); its section "
                              "appears when given (the folder must exist)")
+    parser.add_argument("--fmi-tools", dest="fmi_tools", type=Path, default=None,
+                        help="optional: the communication-step table of "
+                             "benchmarks/cosim_comm_step.py --csv (e.g. "
+                             "benchmarks/results/cosim_comm_step.csv), shown as measured")
 
 
 def run(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
     inputs = ReportInputs(args.controller, args.closed_loop, args.fit, args.interaction,
-                          args.estimation, args.sweep, args.fe)
+                          args.estimation, args.sweep, args.fe, args.fmi_tools)
     page = build_html(inputs)
     out = Path(args.out) / "index.html"
     atomic_write(out, lambda tmp: Path(tmp).write_text(page, encoding="utf-8"))

@@ -244,9 +244,9 @@ def previous_store(tmp_path_factory) -> Path:
 def cached_parser():
     """The command-line parser, built once: cli.main builds it per call, which would be most
     of the time of an example; parsing and running are unchanged."""
-    parser = cli.build_parser()
+    parser = cli.build_parser("ingest")
     original = cli.build_parser
-    cli.build_parser = lambda: parser
+    cli.build_parser = lambda only=None: parser
     yield
     cli.build_parser = original
 
