@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import DataError, ParameterError
+from lapcam.models.parameters import VoigtChain
+from lapcam.models.plant_statics import PlantCase
 from lapcam.models.tissue import chain_parameter_names, chain_start_values
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.control.design_config import DesignConfig
@@ -137,7 +139,7 @@ def _initial_rest_states(system, loop_name: str) -> dict:
         if x is None:
             raise DataError(f"no rest state at D = {D0 * 1e3:.1f} mm, H = {H0 * 1e3:.1f} mm: "
                             f"the capsule would fall at the start", file=system.source)
-        plant = _CASE_CACHE["plant"].plant
+        plant = PlantCase.build().plant
         _REST_CACHE[key] = {v.name: float(xi) for v, xi in zip(plant.states, x)}
     return dict(_REST_CACHE[key])
 
@@ -147,29 +149,14 @@ def plant_rest_state(E, eta, D0_m: float, H0_m: float):
     at gap D0 and wall H0, or None if the capsule falls.
 
     The tissue's E and eta are run-time parameters of the plant (symbols, as in its FMU), so
-    one plant build per process serves every tissue: the rest state is solved with the
-    tissue's values in p, the same equations as on a plant built with that chain (whose p0
-    holds them; tests/test_sweep.py compares the two). Saves the plant build (~0.8 s) per
-    patient of a sweep."""
-    from lapcam.models.plant import rest_state
-    from lapcam.models.plant_statics import PlantCase
-    if "plant" not in _CASE_CACHE:
-        _CASE_CACHE["plant"] = PlantCase.build()
-    case = _CASE_CACHE["plant"]
-    p = case.plant.p0()
-    E_names, eta_names = chain_parameter_names(4)
-    for i in range(4):
-        p[case.plant.index("parameters", E_names[i])] = float(E[i])
-        p[case.plant.index("parameters", eta_names[i])] = float(eta[i])
-    return rest_state(case.plant, case.tissue, case.magnet, u=case.inputs(D0_m, H0_m), p=p)
+    one plant build per process serves every tissue (:meth:`PlantCase.build`): a sweep does
+    not rebuild the plant per patient."""
+    rest = PlantCase.build(VoigtChain(E, eta)).rest(D0_m, H0_m)
+    return None if rest is None else rest[0]
 
 
-# per process: one plant build for every tissue (see above); the closed and open runs of a
-# scenario, and scenarios sharing a tissue and start, share the rest state (a worker runs many
-# scenarios)
-_CASE_CACHE: dict = {}
-
-
+# per process: the closed and open runs of a scenario, and scenarios sharing a tissue and
+# start, share the rest state (a worker runs many scenarios)
 _REST_CACHE: dict = {}
 
 

@@ -503,18 +503,26 @@ def test_summary_counts_rates_per_controller_and_pairs_patients():
 
 def test_rest_state_on_the_shared_plant_is_the_rest_state_of_a_plant_built_for_the_tissue():
     """Each worker builds the plant once and solves every patient's rest state with the
-    tissue's E, eta as parameter values (closed_loop.plant_rest_state); a plant built with the
-    patient's chain (the earlier per-patient build) must give the same state. Stiff and soft,
-    slow and fast tissues, thin and thick walls."""
+    tissue's E, eta as parameter values (PlantCase.build, closed_loop.plant_rest_state); a
+    plant built from scratch with the patient's chain must give the same state. Stiff and
+    soft, slow and fast tissues, thin and thick walls."""
+    from dataclasses import replace
+
+    from lapcam.models.magnet import build_magnet
     from lapcam.models.parameters import VoigtChain
-    from lapcam.models.plant import default_plant_tissue
+    from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
     from lapcam.models.plant_statics import PlantCase
+    from lapcam.models.tissue import build_tissue
     from lapcam.pipeline.scenarios.closed_loop import plant_rest_state
     chain = default_plant_tissue().chain
     for s_E, s_eta, D0, H0 in [(2.1, 0.5, 0.004, 0.040), (0.5, 3.0, 0.020, 0.020)]:
         E = tuple(s_E * k for k in chain.stiffness_N_per_m)
         eta = tuple(s_eta * c for c in chain.viscosity_Ns_per_m)
-        ref = PlantCase.build(VoigtChain(E, eta)).rest(D0, H0)
+        params = PlantParams(tissue=replace(default_plant_tissue(), chain=VoigtChain(E, eta)))
+        own = PlantCase(params, build_plant(params), build_tissue(params.tissue),
+                        build_magnet(params.magnet))
+        assert own.plant.x is not PlantCase.build(VoigtChain(E, eta)).plant.x  # a new build
+        ref = own.rest(D0, H0)
         x = plant_rest_state(E, eta, D0, H0)
         assert ref is not None and x is not None
         # the same equations and the same Newton/brentq sequence: equal up to rounding
