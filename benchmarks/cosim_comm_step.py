@@ -233,6 +233,9 @@ def write_csv(rows, path: Path, argv) -> None:
     frame = pd.DataFrame(rows)
     frame["recorded"] = datetime.date.today().isoformat()
     frame["machine"] = machine()
+    if "--csv" in argv:       # where the table went is not part of what was measured
+        i = argv.index("--csv")
+        argv = argv[:i] + argv[i + 2:]
     frame["command"] = "benchmarks/cosim_comm_step.py " + shlex.join(argv)
     atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.4g"))
 
