@@ -37,3 +37,10 @@ def close_matches(name: str, known, n: int = 3) -> str:
     "" when none does: the hint of every unknown-name error."""
     import difflib
     return ", ".join(difflib.get_close_matches(str(name), sorted(known), n=n, cutoff=0.5))
+
+
+def unknown_name(kind: str, name: str, known, n: int = 5) -> str:
+    """``unknown <kind> '<name>'``, with up to ``n`` close matches among ``known``."""
+    close = close_matches(name, known, n=n)
+    hint = f"; close matches: {close}" if close else ""
+    return f"unknown {kind} {name!r}{hint}"

@@ -14,7 +14,12 @@ import logging
 import math
 from pathlib import Path
 
-from lapcam.models.errors import LapcamError, ParameterError, close_matches
+from lapcam.models.errors import (
+    LapcamError,
+    ParameterError,
+    close_matches,
+    unknown_name,
+)
 from lapcam.pipeline.files import read_yaml
 
 log = logging.getLogger(__name__)
@@ -50,10 +55,8 @@ def read_params(path: str | Path) -> dict:
         raise ParameterError(f"{path}: expected a mapping of sections, got {type(data).__name__}")
     for name in data:
         if name not in SECTIONS:
-            close = close_matches(name, SECTIONS)
-            hint = f"close matches: {close}; " if close else ""
-            raise ParameterError(f"{path}: unknown section {name!r}; {hint}the sections are "
-                                 f"{', '.join(SECTIONS)}")
+            raise ParameterError(f"{path}: {unknown_name('section', name, SECTIONS, n=3)}; the "
+                                 f"sections are {', '.join(SECTIONS)}")
     return data
 
 

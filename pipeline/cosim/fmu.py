@@ -13,9 +13,8 @@ from ctypes import POINTER, c_double, c_uint32
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import ParameterError
+from lapcam.models.errors import ParameterError, unknown_name
 from lapcam.pipeline.cosim.errors import CosimError
-from lapcam.pipeline.cosim.names import unknown_name
 
 DBL = POINTER(c_double)
 STATUS = ("OK", "Warning", "Discard", "Error", "Fatal")

@@ -16,9 +16,9 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from lapcam.models.errors import ParameterError
+from lapcam.models.errors import ParameterError, unknown_name
 from lapcam.pipeline.cosim.fmu import FmuInstance
-from lapcam.pipeline.cosim.names import parse_linear, unknown_name
+from lapcam.pipeline.cosim.names import parse_linear
 
 
 class SignalGraph:

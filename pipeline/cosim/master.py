@@ -14,14 +14,13 @@ import time as _time
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import ParameterError
+from lapcam.models.errors import ParameterError, unknown_name
 from lapcam.pipeline.cosim.evaluation import Evaluator
 from lapcam.pipeline.cosim.events import BlockSchedule
 from lapcam.pipeline.cosim.fmu import FmuInstance
 from lapcam.pipeline.cosim.graph import SignalGraph
 from lapcam.pipeline.cosim.integration import BdfIntegration, RadauIntegration
 from lapcam.pipeline.cosim.jacobian import JacobianAssembler
-from lapcam.pipeline.cosim.names import unknown_name
 from lapcam.pipeline.cosim.plan import Plan
 from lapcam.pipeline.cosim.recording import Recorder, checked_record, fmu_output_names
 from lapcam.pipeline.cosim.system import CosimResult, System

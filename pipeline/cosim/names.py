@@ -1,18 +1,10 @@
-"""Signal names: the message for an unknown name (with close matches) and connection sources
-written as linear combinations of signals."""
+"""Signal names: connection sources written as linear combinations of signals."""
 
 from __future__ import annotations
 
 import re
 
-from lapcam.models.errors import ParameterError, close_matches
-
-
-def unknown_name(kind: str, name: str, known: list[str]) -> str:
-    """``unknown <kind> '<name>'``, with up to five close matches among ``known``."""
-    close = close_matches(name, known, n=5)
-    hint = f"; close matches: {close}" if close else ""
-    return f"unknown {kind} {name!r}{hint}"
+from lapcam.models.errors import ParameterError
 
 
 def parse_linear(expression: str) -> list[tuple[float, str | None]]:

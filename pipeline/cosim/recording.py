@@ -45,8 +45,7 @@ def fmu_output_names(graph) -> list[str]:
 def checked_record(graph, names, where: str) -> list[str]:
     """``names`` (a list of signal names) without repeats, each one a signal of ``graph``; an
     unknown one is a :class:`ParameterError` naming ``where`` and the close matches."""
-    from lapcam.models.errors import ParameterError
-    from lapcam.pipeline.cosim.names import unknown_name
+    from lapcam.models.errors import ParameterError, unknown_name
     if isinstance(names, str) or not all(isinstance(n, str) for n in names):
         raise ParameterError(f"{where}: the signals to record must be a list of names, "
                              f"got {names!r}")

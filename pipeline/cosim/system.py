@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
-from lapcam.pipeline.cosim.names import unknown_name
+from lapcam.models.errors import unknown_name
 from lapcam.pipeline.cosim.system_file import document_arguments, system_arguments
 from lapcam.pipeline.files import atomic_write, save_png
 

@@ -42,7 +42,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError, close_matches
+from lapcam.models.errors import DataError, unknown_name
 from lapcam.pipeline.cosim import ssp
 from lapcam.pipeline.files import read_yaml
 
@@ -262,10 +262,8 @@ def check_time_function_keys(kind, parameters, where: str) -> None:
         return
     for key in parameters:
         if key not in allowed:
-            close = close_matches(key, allowed)
-            hint = f"; close matches: {close}" if close else ""
-            raise DataError(f"{where}: unknown {kind} parameter {key!r}{hint}; expected some "
-                            f"of {sorted(allowed)}")
+            raise DataError(f"{where}: {unknown_name(f'{kind} parameter', key, allowed, n=3)}; "
+                            f"expected some of {sorted(allowed)}")
 
 
 def check_document_shapes(data: dict, file: str) -> None:

@@ -76,10 +76,10 @@ from lapcam.models.parameters import (
     VoigtChain,
 )
 from lapcam.models.plant import default_plant_tissue
+from lapcam.models.plant_statics import PlantCase
 from lapcam.pipeline.estimation.config import EstimationConfig, estimator_template
 from lapcam.pipeline.estimation.insertion import (
     Window,
-    _base_case,
     _phi_of_area,
     indentation_from_arc_m,
 )
@@ -219,7 +219,7 @@ def estimate_from_window(window: Window, config: EstimationConfig, name: str = "
     if len(window.time_s) != model.n:
         raise ParameterError(f"window has {len(window.time_s)} samples, the estimator expects "
                              f"{model.n}")
-    case = _base_case(1)
+    case = PlantCase.build(n_slices=1)
     mp, cp = case.params.magnet, case.params.capsule
     weight_N = cp.mass_kg * cp.g_m_per_s2
     magnet = MagnetModel(mp)

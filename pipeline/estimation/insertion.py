@@ -20,16 +20,10 @@ from lapcam.pipeline.estimation.config import EstimationConfig, estimator_templa
 from lapcam.pipeline.estimation.patients import Patient
 
 
-def _base_case(n_slices: int):
-    """The controller-design PlantCase on the plant's default mesh with ``n_slices`` slices
-    (built once per process)."""
-    return PlantCase.build(n_slices=n_slices)
-
-
 def plant_case(chain: VoigtChain, n_slices: int = 2):
     """A PlantCase with ``chain`` as the tissue: the same composed model (no rebuild), its
     tissue parameters' start values (hence ``p0()``) and ``params.tissue.chain`` replaced."""
-    base = _base_case(n_slices)
+    base = PlantCase.build(n_slices=n_slices)
     if chain.n_elements != base.params.tissue.chain.n_elements:
         raise ParameterError(f"plant_case: the plant has {base.params.tissue.chain.n_elements} "
                              f"Voigt elements, the chain {chain.n_elements}")
@@ -84,7 +78,7 @@ def hold_gap_m(patient: Patient, config: EstimationConfig, rng, D_range_m=None) 
     if D_range_m is None:
         from lapcam.pipeline.control.design_config import DesignConfig
         D_range_m = (DesignConfig().D_min_m, DesignConfig().D_max_m)
-    case = _base_case(1)
+    case = PlantCase.build(n_slices=1)
     mp, cp = case.params.magnet, case.params.capsule
     h_touch = centre_distance_m(patient.wall_thickness_m, 0.0, mp.e_s_m, mp.e_r_m, 0.0)
     seen = h_touch + patient.hall_noise_m * rng.standard_normal(config.n_hall_at_touch).mean()

@@ -10,12 +10,13 @@ from dataclasses import replace
 import numpy as np
 from lapcam.models.errors import FitError
 from lapcam.models.parameters import VoigtChain
+from lapcam.models.plant_statics import PlantCase
 from lapcam.models.tissue import TissueParams
 from lapcam.models.tissue_steady import delta_for_normal_force
 from lapcam.pipeline.control.design import judge
 from lapcam.pipeline.estimation.config import EstimationConfig
 from lapcam.pipeline.estimation.estimator import EstimationResult, estimate_from_window
-from lapcam.pipeline.estimation.insertion import _base_case, measure_window, plant_case
+from lapcam.pipeline.estimation.insertion import measure_window, plant_case
 from lapcam.pipeline.estimation.patients import Patient
 
 
@@ -41,7 +42,7 @@ def operating_point(name: str, chain: VoigtChain, wall_m: float, F_target_N: flo
         raise FitError(f"operating point {name}: the one-slice rest state is not a rest state "
                        f"of the two-slice plant (max |dx/dt| {np.max(np.abs(xdot)):.2e})")
     # the base plant object with the chain's parameter vector: its Jacobian function is cached
-    lin = linearise(_base_case(2).plant, x2, u2, p=c2.plant.p0())
+    lin = linearise(PlantCase.build(n_slices=2).plant, x2, u2, p=c2.plant.p0())
     return OperatingPoint(name, load_row_N, wall_m, op1.D_m, F_target_N, op1.F_c_N, op1.h_m,
                           op1.delta_m, op1.reachable, lin, c2)
 

@@ -207,7 +207,7 @@ def run_stage(args: argparse.Namespace) -> int:
     if args.only:
         unknown = sorted(set(args.only) - {p.stem for p in files})
         if unknown:
-            from lapcam.pipeline.cosim.names import unknown_name
+            from lapcam.models.errors import unknown_name
             raise DataError(unknown_name("scenario", unknown[0], [p.stem for p in every])
                             + " (--only names scenario files by their stem)",
                             file=str(args.scenarios))
