@@ -563,10 +563,16 @@ def section_fmi_tools(inputs: ReportInputs) -> str:
                                  for r in frame.itertuples()}))
     verdict = []
     for (system, engine), rows in frame.groupby(["system", "engine"], sort=False):
-        good = rows[rows["within_1_pct"].map(_as_bool)]
-        verdict.append(f"{esc(system)} in {esc(engine)}: " + (
-            f"within 1 % up to a {1e3 * good['comm_step_s'].max():g} ms step"
-            if len(good) else "not within 1 % at any step tried"))
+        # per simulated span, longest first: a step that holds at rest can fail once the
+        # stator moves, so one verdict over every span would claim too much
+        spans = []
+        for stop_s, span in sorted(rows.groupby("stop_time_s"), key=lambda g: -g[0]):
+            good = span[span["within_1_pct"].map(_as_bool)]
+            spans.append(f"over 0-{stop_s:g} s " + (
+                f"within 1 % up to a {1e3 * good['comm_step_s'].max():g} ms step" if len(good)
+                else "not within 1 % at any step tried (the smallest "
+                     f"{1e3 * span['comm_step_s'].min():g} ms)"))
+        verdict.append(f"{esc(system)} in {esc(engine)}: " + ", ".join(spans))
     return ('<h2 id="fmi-tools">The FMUs in other tools: fixed communication steps</h2>'
             "<p>The systems of experiments/systems as SSP archives of the co-simulation FMUs "
             "(CVODE inside each FMU), exchanged once per communication step by Ecos and by a "

@@ -151,28 +151,34 @@ def test_optional_sections_appear_only_when_present(stage_outputs, tmp_path):
 
 def test_fmi_tools_section_reads_the_benchmark_table(stage_outputs, tmp_path):
     """The communication-step table (benchmarks/cosim_comm_step.py --csv): the largest step
-    within 1 % per system and engine is read from the rows, the measurement's date and command
-    are shown; a table without its columns, or a file that is not there, names the file."""
+    within 1 % per system, engine and simulated span is read from the rows, the measurement's
+    date and command are shown; a table without its columns, or a file that is not there, names the file."""
     from dataclasses import replace
 
     from lapcam.pipeline.stages.report import FMI_TOOLS_COLUMNS
     rows = []
-    for system, engine, step, dF, within in (("plant", "Ecos", 0.02, 0.05, False),
-                                             ("plant", "Ecos", 0.01, 0.0014, True),
-                                             ("plant", "Ecos", 0.005, 0.0007, True),
-                                             ("components", "FMPy CS", 0.002, float("inf"),
-                                              False)):
+    for system, engine, stop, step, dF, within in (
+            ("plant", "Ecos", 1.0, 0.02, 0.05, False),
+            ("plant", "Ecos", 1.0, 0.01, 0.0014, True),
+            ("plant", "Ecos", 1.0, 0.005, 0.0007, True),
+            ("components", "FMPy CS", 1.0, 0.002, float("inf"), False),
+            ("components", "FMPy CS", 1.5, 0.0001, 0.3, False),
+            ("components", "FMPy CS", 1.5, 0.0002, 3.0, False),
+            ("components", "FMPy CS", 0.5, 0.0001, 0.001, True)):
         row = dict.fromkeys(FMI_TOOLS_COLUMNS, 1.0)
-        row.update(system=system, engine=engine, comm_step_s=step, max_abs_dF_N=dF,
-                   within_1_pct=within, note="yes" if within else "no", recorded="2026-12-17",
+        row.update(system=system, engine=engine, stop_time_s=stop, comm_step_s=step,
+                   max_abs_dF_N=dF, within_1_pct=within, note="yes" if within else "no", recorded="2026-12-17",
                    machine="test CPU, 2 cores", command="benchmarks/cosim_comm_step.py --csv x")
         rows.append(row)
     path = tmp_path / "cosim_comm_step.csv"
     pd.DataFrame(rows).to_csv(path, index=False)
     page = build_html(replace(stage_outputs, fmi_tools=path))
     assert 'id="fmi-tools"' in page
-    assert "plant in Ecos: within 1 % up to a 10 ms step" in page
-    assert "components in FMPy CS: not within 1 % at any step tried" in page
+    assert "plant in Ecos: over 0-1 s within 1 % up to a 10 ms step" in page
+    # each simulated span on its own, the longest first
+    assert ("components in FMPy CS: over 0-1.5 s not within 1 % at any step tried (the "
+            "smallest 0.1 ms), over 0-1 s not within 1 % at any step tried (the smallest 2 ms), "
+            "over 0-0.5 s within 1 % up to a 0.1 ms step") in page
     assert "Measured 2026-12-17, test CPU, 2 cores: benchmarks/cosim_comm_step.py --csv x" in page
     assert 'id="fmi-tools"' not in build_html(stage_outputs)
     pd.DataFrame(rows).drop(columns="wall_s").to_csv(path, index=False)
