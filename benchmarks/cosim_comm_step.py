@@ -58,9 +58,11 @@ class FmpyEngine:
             slave.enterInitializationMode(tolerance=rtol, startTime=0.0, stopTime=stop_s)
             self.slaves[inst] = slave
             self.refs[inst] = {v.name: v.valueReference for v in md.modelVariables}
+        self.last_set = {}
 
     def set(self, inst, var, value):
         self.slaves[inst].setFloat64([self.refs[inst][var]], [value])
+        self.last_set[inst, var] = value
 
     def get(self, inst, var):
         return self.slaves[inst].getFloat64([self.refs[inst][var]])[0]
@@ -81,15 +83,22 @@ class FmpyEngine:
 
 class EcosEngine:
     """The .ssp loaded by Ecos (its connections and parameter bindings); the loop sets the
-    rest through ``set_real``."""
+    rest through ``set_real``.
+
+    Ecos applies a ``set_real`` at the start of its next step, not at once: a value the loop
+    sets at t = 0 would reach the FMUs only after Ecos's initialisation has computed and moved
+    the outputs from the inputs' declared start values (the magnet's force from a wrong gap), a
+    start transient of the loop's making. So the inputs at t = 0 (``initial``: what the same
+    loop sets at t = 0 on FMPy, whose sets are immediate) are set before ``init``, which
+    applies them in initialisation mode."""
 
     name = "Ecos"
     makes_ssd_connections = True
 
-    def __init__(self, ssp_path, step_s):
+    def __init__(self, ssp_path, step_s, initial=None):
         from ecospy import EcosSimulation
         self.sim = EcosSimulation(step_size=step_s, ssp_path=str(ssp_path))
-        self.pending = []
+        self.initial = initial or {}
 
     def set(self, inst, var, value):
         self.sim.set_real(f"{inst}::{var}", float(value))
@@ -98,6 +107,8 @@ class EcosEngine:
         return self.sim.get_real(f"{inst}::{var}")
 
     def start(self):
+        for (inst, var), value in self.initial.items():
+            self.set(inst, var, value)
         self.sim.init(parameter_set=PARAMETER_SET)   # the start values of lapcam export-ssp
 
     def step(self, t, h):
@@ -172,6 +183,17 @@ def fixed_step(document, engine, step_s, stop_s, force):
     return times, forces
 
 
+def initial_inputs(document, step_s, stop_s, rtol, force):
+    """{(instance, variable): value} the fixed-step loop sets at t = 0, run on FMPy up to its
+    first sample and no step."""
+    probe = FmpyEngine(document, step_s, stop_s, rtol)
+    try:
+        fixed_step(document, probe, step_s, 0.0, force)
+    finally:
+        probe.close()
+    return probe.last_set
+
+
 def compare(system, document, ssp, steps, stop_s, engines, rtol):
     force = FORCE[system]
     started = time.perf_counter()
@@ -189,8 +211,8 @@ def compare(system, document, ssp, steps, stop_s, engines, rtol):
         for h in steps:
             started = time.perf_counter()
             try:
-                engine = EcosEngine(ssp, h) if engine_name == "ecos" else \
-                    FmpyEngine(document, h, stop_s, rtol)
+                engine = EcosEngine(ssp, h, initial_inputs(document, h, stop_s, rtol, force)) \
+                    if engine_name == "ecos" else FmpyEngine(document, h, stop_s, rtol)
                 try:
                     t, f = fixed_step(document, engine, h, stop_s, force)
                 finally:
@@ -222,9 +244,14 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores"
 
 
+#: what one row of the table measured: a newer measurement of the same replaces it
+ROW_KEY = ["system", "engine", "stop_time_s", "comm_step_s"]
+
+
 def write_csv(rows, path: Path, argv) -> None:
-    """The table, one row per engine and step, with the date, machine and command that
-    measured it (``lapcam report --fmi-tools`` shows it)."""
+    """The table, one row per system, engine, end time and step, with the date, machine and
+    command that measured it (``lapcam report --fmi-tools`` shows it). The rows of an existing
+    table that this run did not measure are kept, so the table grows run by run."""
     import datetime
     import shlex
 
@@ -237,6 +264,15 @@ def write_csv(rows, path: Path, argv) -> None:
         i = argv.index("--csv")
         argv = argv[:i] + argv[i + 2:]
     frame["command"] = "benchmarks/cosim_comm_step.py " + shlex.join(argv)
+    if path.is_file():
+        earlier = pd.read_csv(path)
+        measured = frame.set_index(ROW_KEY).index
+        earlier = earlier[~earlier.set_index(ROW_KEY).index.isin(measured)]
+        frame = pd.concat([earlier, frame], ignore_index=True)
+    order = {"plant": 0, "components": 1}
+    frame = frame.sort_values(["system", "engine", "stop_time_s", "comm_step_s"],
+                              key=lambda c: c.map(order) if c.name == "system" else c,
+                              ascending=[True, False, True, False], kind="stable")
     atomic_write(path, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.4g"))
 
 
