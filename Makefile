@@ -58,12 +58,13 @@ sundials:
 # Two pytest-xdist workers (this project's machines have two cores), a test file per work unit
 # (module fixtures are built once) in collection order: tests/conftest.py puts the slow
 # temporary-repository pipeline tests first, so one worker runs them while the other runs the rest.
+# The 20 slowest tests are listed at the end (where the suite's time goes, on any machine).
 # The setup runs two jobs at a time: the Debian packages install while pip fills the venv and
 # while the pipeline builds the FMUs.
 TEST_WORKERS ?= 2
 test:
 	@$(MAKE) --no-print-directory -j2 test-inputs browser
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=20
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_fit.py
