@@ -207,12 +207,17 @@ def compare(system, document, ssp, steps, stop_s, engines, rtol):
     print("| engine | step [ms] | max abs(dF) [N] | max abs(dF) [% of max F] | within 1 % | wall [s] |")
     print("|---|---|---|---|---|---|")
     rows = []
+    initial = None      # Ecos's inputs at t = 0: the same for every step size
     for engine_name in engines:
         for h in steps:
             started = time.perf_counter()
             try:
-                engine = EcosEngine(ssp, h, initial_inputs(document, h, stop_s, rtol, force)) \
-                    if engine_name == "ecos" else FmpyEngine(document, h, stop_s, rtol)
+                if engine_name == "ecos":
+                    if initial is None:
+                        initial = initial_inputs(document, h, stop_s, rtol, force)
+                    engine = EcosEngine(ssp, h, initial)
+                else:
+                    engine = FmpyEngine(document, h, stop_s, rtol)
                 try:
                     t, f = fixed_step(document, engine, h, stop_s, force)
                 finally:
