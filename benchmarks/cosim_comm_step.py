@@ -274,7 +274,7 @@ def write_csv(rows, path: Path, argv) -> None:
         measured = frame.set_index(ROW_KEY).index
         earlier = earlier[~earlier.set_index(ROW_KEY).index.isin(measured)]
         frame = pd.concat([earlier, frame], ignore_index=True)
-    order = {"plant": 0, "components": 1}
+    order = {system: i for i, system in enumerate(FORCE)}
     frame = frame.sort_values(["system", "engine", "stop_time_s", "comm_step_s"],
                               key=lambda c: c.map(order) if c.name == "system" else c,
                               ascending=[True, False, True, False], kind="stable")
