@@ -56,6 +56,7 @@ from lapcam.models.parameters import (
     chain_for_load,
     read_fitted_parameters,
     table1,
+    warn_extrapolated,
 )
 from lapcam.models.plant import build_plant
 from lapcam.models.plant_tissue import build_plant_tissue
@@ -335,9 +336,14 @@ MODEL_EXCHANGE_ONLY = frozenset({"Tissue"})
 PARAMETER_OVERRIDES = {"Tissue": TISSUE_FMU_GRID}
 
 
-def tissue_chain(parameters_csv: str | Path | None, nominal_load_N: float) -> VoigtChain:
-    """The four-element chain at the nominal load: from a fit's parameters.csv, else Table I."""
+def tissue_chain(parameters_csv: str | Path | None, nominal_load_N: float,
+                 logger=None) -> VoigtChain:
+    """The four-element chain at the nominal load: from a fit's parameters.csv, else Table I
+    (outside the file's loads: the nearest row's, said at WARNING on ``logger``)."""
     chains = read_fitted_parameters(parameters_csv) if parameters_csv else table1()
+    if logger is not None:
+        warn_extrapolated(logger, "the FMUs' tissue (export_fmus.nominal_load_N)",
+                          [nominal_load_N], chains)
     return chain_for_load(nominal_load_N, chains)
 
 

@@ -112,23 +112,80 @@ def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float,
             for _, r in rows.iterrows()}
 
 
-def chain_for_load(load_N: float, chains: dict[float, VoigtChain]) -> VoigtChain:
+#: The one rule for a normal force outside the loads of the parameter table (docs/models.md 1,
+#: "Loads the data do not cover"): the chain of the nearest tabulated load, held constant.
+EXTRAPOLATION_RULE = ("outside the fitted loads the tissue is the chain of the nearest fitted "
+                      "load (the load dependence is not extrapolated)")
+
+
+@dataclass(frozen=True)
+class TissueAtLoad:
+    """The chain a stage uses at a normal force, and where it comes from.
+
+    ``extrapolated`` is true when ``load_N`` lies outside the table's loads; ``from_load_N`` is
+    then the nearest tabulated load whose chain is used, else ``load_N`` itself."""
+
+    load_N: float
+    chain: VoigtChain
+    extrapolated: bool
+    from_load_N: float
+
+
+def tissue_at_load(load_N: float, chains: dict[float, VoigtChain]) -> TissueAtLoad:
     """The chain for a nominal normal force (docs/models.md 1, quasi-linear viscoelasticity).
 
     Between tabulated loads, compliance 1/E_i and retardation time tau_i are interpolated
-    linearly, element by element (elements sorted by tau first); outside the table the nearest
-    row is used only if the load is within it, otherwise this is an error (no silent clipping).
-    """
+    linearly, element by element (elements sorted by tau first). Outside the table the chain
+    of the nearest tabulated load is used (:data:`EXTRAPOLATION_RULE`) and the result says so:
+    a linear extrapolation of compliance can turn negative and, on Table I, misses by more
+    than holding the edge row does (docs/models.md 1)."""
+    try:
+        load_N = float(load_N)
+    except (TypeError, ValueError):
+        raise ParameterError(f"nominal load must be a force in N, got {load_N!r}") from None
+    if not (math.isfinite(load_N) and load_N > 0):
+        raise ParameterError(f"nominal load must be a finite force > 0 N, got {load_N!r}")
+    if not chains:
+        raise ParameterError("the parameter table has no load rows")
     loads = sorted(chains)
-    if not loads[0] <= load_N <= loads[-1]:
-        raise ParameterError(f"nominal load {load_N} N is outside the parameter table's range "
-                             f"[{loads[0]}, {loads[-1]}] N")
     sorted_chains = [chains[load].sorted_by_retardation() for load in loads]
     n = {c.n_elements for c in sorted_chains}
     if len(n) != 1:
         raise ParameterError(f"parameter rows have different numbers of elements: {sorted(n)}")
+    extrapolated = not loads[0] <= load_N <= loads[-1]
+    if extrapolated:
+        nearest = loads[0] if load_N < loads[0] else loads[-1]
+        return TissueAtLoad(float(load_N), chains[nearest], True, float(nearest))
     compliance = np.array([[1.0 / E for E in c.stiffness_N_per_m] for c in sorted_chains])
     tau = np.array([c.retardation_time_s for c in sorted_chains])
     c_i = [np.interp(load_N, loads, compliance[:, i]) for i in range(compliance.shape[1])]
     t_i = [np.interp(load_N, loads, tau[:, i]) for i in range(tau.shape[1])]
-    return VoigtChain.from_tau([1.0 / c for c in c_i], t_i)
+    return TissueAtLoad(float(load_N), VoigtChain.from_tau([1.0 / c for c in c_i], t_i), False,
+                        float(load_N))
+
+
+def chain_for_load(load_N: float, chains: dict[float, VoigtChain]) -> VoigtChain:
+    """The chain of :func:`tissue_at_load` (interpolated inside the table, nearest row outside)."""
+    return tissue_at_load(load_N, chains).chain
+
+
+def extrapolated_loads(loads, chains: dict[float, VoigtChain]) -> list[float]:
+    """The loads among ``loads`` that the table does not cover, sorted, each once."""
+    lo, hi = min(chains), max(chains)
+    return sorted({float(F) for F in loads if not lo <= F <= hi})
+
+
+def warn_extrapolated(logger, where: str, loads, chains: dict[float, VoigtChain]) -> list[float]:
+    """One WARNING naming the forces ``where`` needs outside the table and the rule applied to
+    them; returns those forces (empty: nothing said)."""
+    outside = extrapolated_loads(loads, chains)
+    if outside:
+        table = sorted(chains)
+        used = {F: tissue_at_load(F, chains).from_load_N for F in outside}
+        logger.warning("%s: tissue needed at %s N, outside the fitted loads %s N; %s (the "
+                       "rule: %s); the values computed there are flagged tissue_extrapolated",
+                       where, ", ".join(f"{F:g}" for F in outside),
+                       ", ".join(f"{F:g}" for F in table),
+                       ", ".join(f"{F:g} N takes the {u:g} N row" for F, u in used.items()),
+                       EXTRAPOLATION_RULE)
+    return outside

@@ -19,7 +19,8 @@ COMPARISON_COLUMNS = ("experiment", "eta_reading", "normal_force_N", "speed_m_pe
                       "cf_pressure_drag_N", "cf_normal_force_at_fe_geometry_N",
                       "cf_normal_force_at_bed_geometry_N", "cf_horizontal_at_bed_geometry_N",
                       "fe_theta_F_deg", "fe_theta_B_deg", "bed_theta_F_deg", "bed_theta_B_deg",
-                      "bed_rig_horizontal_force_N", "bed_rig_depth_mm")
+                      "bed_rig_horizontal_force_N", "bed_rig_depth_mm",
+                      "tissue_extrapolated", "tissue_from_load_N")
 
 
 def bed_steady(chain: VoigtChain, F: float, v: float, config: FEConfig, stiffness=1.0) -> dict:
@@ -131,7 +132,10 @@ class BedCurve:
         from lapcam.models.tissue_steady import steady_contact
         params = TissueParams(chain=chain, radius_m=config.radius_m, length_m=config.length_m,
                               mu_static=config.mu_static, mu_dynamic=config.mu_dynamic)
-        self.delta = np.geomspace(5e-6, 0.45 * config.radius_m, n)
+        # 5 um up: the grid the bundled data's calibration was computed on; below it, down to
+        # 10 nm, the small forces F / s of a stiff tissue at the search's largest factor
+        self.delta = np.concatenate([np.geomspace(1e-8, 5e-6, 12, endpoint=False),
+                                     np.geomspace(5e-6, 0.45 * config.radius_m, n)])
         cs = [steady_contact(params, d, v) for d in self.delta]
         self.F_n = np.array([c.F_n_N for c in cs])
         self.F_p = np.array([c.F_p_N for c in cs])
@@ -177,7 +181,7 @@ def calibration_rows(comparison: list[dict], config: FEConfig, chains) -> list[d
             def cost(log_s):
                 return sum(math.log(scale * bed_at(log_s, c)[bed_key] / c[fe_key]) ** 2
                            for c in sel)
-            res = minimize_scalar(cost, bounds=(math.log(0.2), math.log(50.0)),
+            res = minimize_scalar(cost, bounds=search_bounds(curves, sel),
                                   method="bounded", options={"xatol": 1e-4})
             s_fit = math.exp(res.x)
             one = [bed_at(0.0, c) for c in sel]
@@ -207,6 +211,19 @@ def calibration_rows(comparison: list[dict], config: FEConfig, chains) -> list[d
                         "speed_trend_fe": trend([sel[i]["fe_horizontal_force_N"]
                                                   for i in lin])})
     return out
+
+
+def search_bounds(curves, rows, lo: float = 0.2, hi: float = 50.0) -> tuple[float, float]:
+    """log bounds of the stiffness factor: [lo, hi], narrowed to the factors at which every
+    run's force stays on its bed curve's depth grid (F / s inside the grid's forces)."""
+    for c in rows:
+        curve = curves[(c["normal_force_N"], c["speed_m_per_s"])]
+        F = c["normal_force_N"]
+        lo, hi = max(lo, F / curve.F_n[-1]), min(hi, F / curve.F_n[0])
+    if not lo < hi:
+        raise ParameterError(f"bed calibration: no stiffness factor keeps every Fig. 4 run on "
+                             f"the bed's depth grid (factors {lo:.3g}-{hi:.3g})")
+    return math.log(lo) + 1e-9, math.log(hi) - 1e-9      # inside: the grid check is inclusive
 
 
 def trend(values) -> str:

@@ -9,13 +9,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError, LapcamError
+from lapcam.models.errors import LapcamError
 from lapcam.models.fe.config import FEConfig
 from lapcam.models.parameters import (
     VoigtChain,
     chain_for_load,
     read_fitted_parameters,
     table1,
+    tissue_at_load,
 )
 
 log = logging.getLogger(__name__)
@@ -23,7 +24,7 @@ log = logging.getLogger(__name__)
 SUMMARY_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "omega_rad_per_s",
                    "depth_mm", "pressure_drag_N", "friction_N", "viscous_N",
                    "horizontal_force_N", "torque_Nm", "theta_F_deg", "theta_B_deg",
-                   "wall_thickness_mm")
+                   "wall_thickness_mm", "tissue_extrapolated", "tissue_from_load_N")
 
 
 RUN_COLUMNS = ("experiment", "run", "eta_reading", "settle_time_s", "settled",
@@ -34,21 +35,36 @@ VERIFICATION_COLUMNS = ("check", "quantity", "fe", "reference", "relative_error"
 
 
 def load_chains(parameters: Path | None, config: FEConfig) -> dict[str, dict[float, VoigtChain]]:
-    """{reading: {load: chain}}; the fitted file replaces Table I for the project's reading."""
+    """{reading: {load: chain}}; the fitted file replaces Table I for the project's reading.
+
+    The fit may cover any loads: a run at a force outside them takes the nearest fitted row's
+    chain (``models.parameters.tissue_at_load``) and its rows say so (:func:`tissue_flags`)."""
     chains = {"kNs_per_m": table1("kNs_per_m"), "tau_s": table1("tau_s")}
     if parameters is not None:
-        path = Path(parameters)
-        fitted = read_fitted_parameters(path)
-        needed = sorted(set(config.fig4b_forces_N) | {config.fig4a_force_N,
-                                                        config.thickness_force_N})
-        loads = sorted(fitted)
-        missing = [F for F in needed if not loads or not loads[0] <= F <= loads[-1]]
-        if missing:
-            raise DataError(f"no 4-element rows covering the normal force(s) {missing} N: the "
-                            f"file has loads {loads}; expected rows spanning "
-                            f"{needed[0]}-{needed[-1]} N", file=path)
-        chains["kNs_per_m"] = fitted
+        chains["kNs_per_m"] = read_fitted_parameters(Path(parameters))
     return chains
+
+
+def reading_of(experiment: str) -> str:
+    return "tau_s" if experiment.endswith("_tau_s") else "kNs_per_m"
+
+
+def tissue_flags(experiment: str, normal_force_N: float, chains) -> dict:
+    """The columns that say where a row's tissue comes from: ``tissue_extrapolated`` ("true"
+    when the force is outside the loads of the row's parameter table) and
+    ``tissue_from_load_N`` (the load whose chain was used: the force itself inside the table,
+    the nearest row outside it)."""
+    t = tissue_at_load(float(normal_force_N), chains[reading_of(experiment)])
+    return {"tissue_extrapolated": "true" if t.extrapolated else "false",
+            "tissue_from_load_N": t.from_load_N}
+
+
+def needed_loads(runs, groups, config: FEConfig) -> list[float]:
+    """Forces at which the selected groups use the project's reading's table."""
+    loads = {r.normal_force_N for r in runs if r.eta_reading == "kNs_per_m"}
+    if "verification" in groups:
+        loads.add(5.0)
+    return sorted(loads)
 
 
 def capsule_runs(config: FEConfig, chains, groups) -> list:

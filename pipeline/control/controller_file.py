@@ -79,6 +79,7 @@ def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
                                   for k, v in r.items()} for r in rows],
         },
         "tissue_parameters": result.get("tissue_parameters", "Table I"),
+        "tissue_extrapolation": result.get("tissue_extrapolation", {}),
         "feasibility": result.get("feasibility", {}),
         "operating_point_reading": (
             "row_<L>N: the tissue of Table I row L at the set point (the loop regulates every "
@@ -95,5 +96,6 @@ MARGIN_COLUMNS = ["operating_point", "phase_margin_deg", "gain_margin_db", "cros
 
 
 # after the issue's columns: which specs apply, whether they hold, and what no controller can do
-MARGIN_FLAG_COLUMNS = ["specs_judged", "all_met", "physically_infeasible", "note"]
+MARGIN_FLAG_COLUMNS = ["specs_judged", "all_met", "physically_infeasible", "tissue_extrapolated",
+                       "tissue_from_load_N", "note"]
 

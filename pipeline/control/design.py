@@ -42,7 +42,10 @@ band in transients, so its stability is checked at the band's edges too: ``band_
 F_min and F_max, each with the chain of its own load (quasi-linear viscoelasticity: the row of
 the force actually carried), judged on the margins only. The walls: ``wall_<H>mm_default``
 (the same point as the set point's row), ``_thinnest`` (18 mm) and ``_thickest`` (46 mm), at
-the set point with the set point's row.
+the set point with the set point's row. Where the set point or a band edge lies outside the
+fitted loads, the tissue there is the nearest fitted row's chain
+(``models.parameters.EXTRAPOLATION_RULE``): the point says so in ``tissue_extrapolated``,
+``tissue_from_load_N`` and its note.
 
 D comes from the rest relation (:meth:`PlantCase.gap_for_force_m`): the indentation where the
 bed carries F and the distance where the pull is F + m g fix ``D = h - H - e_s - e_r +
@@ -74,7 +77,7 @@ from dataclasses import replace
 import control as ct
 import numpy as np
 from lapcam.models.errors import FitError
-from lapcam.models.parameters import VoigtChain
+from lapcam.models.parameters import EXTRAPOLATION_RULE, VoigtChain
 from lapcam.models.plant import (
     default_plant_tissue,
 )
@@ -201,6 +204,11 @@ def judge(gains, lp: LoopModel, config: DesignConfig, feas: dict | None = None) 
                      f"{op.target_F_c_N:g} N needs D = "
                      f"{r['D_after_step_needed_m'] * 1e3:.2f} mm; at the "
                      f"range's end the force is {r['F_c_at_range_end_after_step_N']:.3f} N")
+    r["tissue_extrapolated"] = bool(op.tissue_extrapolated)
+    r["tissue_from_load_N"] = op.tissue_from_load_N
+    if op.tissue_extrapolated:
+        notes.append(f"tissue at {op.target_F_c_N:g} N: the {op.tissue_from_load_N:g} N row's "
+                     f"chain ({EXTRAPOLATION_RULE})")
     if op.judged == "margins":
         r["physically_infeasible"] = False     # settling/overshoot are not specs here
         notes.append("band edge: the loop passes through this force but does not regulate "

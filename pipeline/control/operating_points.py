@@ -40,12 +40,16 @@ class OperatingPoint:
     case: PlantCase = field(repr=False)
     D_needed_m: float = math.nan
     judged: str = "all"
+    tissue_extrapolated: bool = False
+    tissue_from_load_N: float = math.nan
 
     def summary(self) -> dict:
         return {"name": self.name, "load_row_N": self.load_row_N, "wall_m": self.wall_m,
                 "D_m": self.D_m, "target_F_c_N": self.target_F_c_N, "F_c_N": self.F_c_N,
                 "h_m": self.h_m, "delta_m": self.delta_m, "reachable": self.reachable,
-                "D_needed_m": self.D_needed_m, "judged": self.judged}
+                "D_needed_m": self.D_needed_m, "judged": self.judged,
+                "tissue_extrapolated": self.tissue_extrapolated,
+                "tissue_from_load_N": self.tissue_from_load_N}
 
 
 def _gap_guess_m(case: PlantCase, wall_m: float, F_target_N: float) -> float:
@@ -129,38 +133,53 @@ def operating_points(config: DesignConfig,
     1. ``row_<L>N``: the tissue of every Table I row L at the set point on the default wall
        (all specs: a patient's wall may be like any row, the loop holds it at the set point);
     2. ``band_<F>N``: the band's edges F_min and F_max, each with the tissue of its own load
-       (chain_for_load), default wall: margins only (the loop passes through them);
+       (tissue_at_load: interpolated between rows, the nearest row's outside them, flagged
+       ``tissue_extrapolated``), default wall: margins only (the loop passes through them);
     3. ``wall_<H>mm_<label>``: the default, thinnest and thickest walls at the set point with
-       the set point's tissue row (all specs; the default wall is the same point as the set
-       point's row, kept under its own name).
+       the set point's tissue (as the band's; all specs; the default wall is the same point as
+       the set point's row, kept under its own name).
 
     ``chains``: {load [N]: VoigtChain}, the tissue rows (default Table I; the pipeline passes
     the fit's parameters.csv).
     """
-    from lapcam.models.parameters import chain_for_load
+    from lapcam.models.parameters import tissue_at_load
     chains = table1() if chains is None else dict(chains)
     cases = {load: PlantCase.build(chain) for load, chain in chains.items()}
     sp = config.set_point_N
+
+    def tissue(F):
+        """(case, extrapolated, from load) at force F: a tabulated row's own case, the nearest
+        row's outside the table (models.parameters.tissue_at_load), else an interpolated one."""
+        t = tissue_at_load(F, chains)
+        if t.from_load_N in cases:
+            return cases[t.from_load_N], t.extrapolated, t.from_load_N
+        return PlantCase.build(t.chain), False, F
+
     points = []
     for load, case in cases.items():
-        points.append(find_operating_point(f"row_{load:g}N", case, load, config.default_wall_m,
-                                           sp, config.D_min_m, config.D_max_m))
+        points.append(replace(find_operating_point(f"row_{load:g}N", case, load,
+                                                   config.default_wall_m, sp, config.D_min_m,
+                                                   config.D_max_m), tissue_from_load_N=load))
     for F in (config.F_min_N, config.F_max_N):
-        case = cases.get(F) or PlantCase.build(chain_for_load(F, chains))
-        points.append(find_operating_point(f"band_{F:g}N", case, F, config.default_wall_m, F,
-                                           config.D_min_m, config.D_max_m, judged="margins"))
-    row = sp if sp in cases else None
-    nominal = cases[row] if row is not None else PlantCase.build(chain_for_load(sp, chains))
+        case, extrapolated, from_load = tissue(F)
+        points.append(replace(find_operating_point(f"band_{F:g}N", case, F,
+                                                   config.default_wall_m, F, config.D_min_m,
+                                                   config.D_max_m, judged="margins"),
+                              tissue_extrapolated=extrapolated, tissue_from_load_N=from_load))
+    nominal, extrapolated, from_load = tissue(sp)
     row = sp
     same = next((op for op in points if op.case is nominal and op.judged == "all"), None)
     for label, wall in (("default", config.default_wall_m), ("thinnest", config.thin_wall_m),
                         ("thickest", config.thick_wall_m)):
         name = f"wall_{wall * 1e3:g}mm_{label}"
         if same is not None and wall == config.default_wall_m:
-            points.append(replace(same, name=name))
+            points.append(replace(same, name=name, load_row_N=row,
+                                  tissue_extrapolated=extrapolated,
+                                  tissue_from_load_N=from_load))
             continue
-        points.append(find_operating_point(name, nominal, row, wall, sp, config.D_min_m,
-                                           config.D_max_m))
+        points.append(replace(find_operating_point(name, nominal, row, wall, sp, config.D_min_m,
+                                                   config.D_max_m),
+                              tissue_extrapolated=extrapolated, tissue_from_load_N=from_load))
     return points
 
 

@@ -53,6 +53,7 @@ from lapcam.models.parameters import (
     chain_for_load,
     read_fitted_parameters,
     table1,
+    warn_extrapolated,
 )
 from lapcam.models.rig import (
     RigParams,
@@ -223,6 +224,8 @@ def load_experiment(path: str | Path) -> list[Run]:
         except ParameterError as exc:
             raise DataError(f"{where}normal_force_N: {exc}", file=path) from None
         runs.append(Run(name, motion, F, v, w, indentation, T, interval, chain, reading))
+    warn_extrapolated(log, f"{path}", [r.normal_force_N for r in runs],
+                      chains)
     labels = [r.label for r in runs]
     if len(set(labels)) != len(labels):
         raise DataError(f"two runs with the same force and speed: {labels}", file=path)

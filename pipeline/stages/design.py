@@ -149,7 +149,7 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
     doc = controller_json(result, config, checks)
     cols = MARGIN_COLUMNS + MARGIN_FLAG_COLUMNS
     frame = pd.DataFrame([{k: r.get(k, "") for k in cols} for r in result["rows"]], columns=cols)
-    for c in ("all_met", "physically_infeasible"):
+    for c in ("all_met", "physically_infeasible", "tissue_extrapolated"):
         frame[c] = frame[c].map(lambda b: "true" if b else "false")
     atomic_write(out_dir / "margins.csv",
                  lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
@@ -184,7 +184,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lapcam.models.parameters import read_fitted_parameters
+    from lapcam.models.parameters import (
+        EXTRAPOLATION_RULE,
+        read_fitted_parameters,
+        table1,
+        warn_extrapolated,
+    )
     config = load_section(args.params, "design", DesignConfig)
     check_output_folder(args.out)   # before the gain search, not after it
     chains = None
@@ -192,8 +197,14 @@ def run(args: argparse.Namespace) -> int:
         chains, notes = within_model_range(read_fitted_parameters(args.parameters))
         for n in notes:
             log.warning("%s: %s", args.parameters, n)
+    outside = warn_extrapolated(log, "operating points (F_min, set point, F_max)",
+                                (config.F_min_N, config.set_point_N, config.F_max_N),
+                                table1() if chains is None else chains)
     result = design(config, chains)
     result["tissue_parameters"] = str(args.parameters) if args.parameters else "Table I"
+    result["tissue_extrapolation"] = {"loads_N": outside,
+                                      "fitted_loads_N": sorted(chains or table1()),
+                                      "rule": EXTRAPOLATION_RULE}
     doc = write_outputs(result, config, args.out)
     g = result["gains"]
     log.info("gains: Kp = %.4g m/N, Ki = %.4g m/(N.s), Kd = %.4g m.s/N (%s, Ts = %g s)",

@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "export_fmus", ExportFmusConfig)
     check_output_folder(args.out)
-    chain = tissue_chain(args.parameters, config.nominal_load_N)
+    chain = tissue_chain(args.parameters, config.nominal_load_N, log)
     source = args.parameters or "Table I"
     log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,
              source, [round(e, 1) for e in chain.stiffness_N_per_m],

@@ -47,6 +47,7 @@ import pandas as pd
 from lapcam.models.errors import DataError
 from lapcam.models.fe.comparison import COMPARISON_COLUMNS, describe_trend, trend
 from lapcam.models.fe.experiments import VERIFICATION_COLUMNS
+from lapcam.models.parameters import EXTRAPOLATION_RULE
 from lapcam.pipeline.estimation.results import (
     report_section as estimation_report_section,
 )
@@ -209,6 +210,16 @@ def _key(doc: dict, path: str, file: Path):
     return v
 
 
+def extrapolation_text(loads, fitted_loads, rule: str, where: str) -> str:
+    """One paragraph naming the forces at which ``where`` rests on the extrapolation rule
+    (models.parameters.EXTRAPOLATION_RULE), or "" when there are none."""
+    if not loads:
+        return ""
+    return (f'<p class="badtxt">{esc(where)}: the tissue at {esc(", ".join(f"{F:g}" for F in loads))}'
+            f' N lies outside the fitted loads ({esc(", ".join(f"{F:g}" for F in fitted_loads))}'
+            f" N); {esc(rule)}. The values there are marked tissue extrapolated.</p>")
+
+
 def section_verdict(inputs: ReportInputs) -> str:
     """Summary at the top: specs per operating point, closed vs open loop outcome."""
     doc = read_json(inputs.controller / "controller.json")
@@ -226,6 +237,12 @@ def section_verdict(inputs: ReportInputs) -> str:
     for p in infeasible:
         items.append(f"<li>{esc(p.get('operating_point'))}: no controller can meet the spec "
                      f"here: {esc(p.get('note', ''))}</li>")
+    extrapolated = [p.get("operating_point") for p in ach.get("operating_points", [])
+                    if p.get("tissue_extrapolated")]
+    if extrapolated:
+        items.append(f"<li>Operating points whose tissue rests on the extrapolation rule (a "
+                     f"force outside the fitted loads): {esc(', '.join(extrapolated))}; see "
+                     f"Plant and operating points.</li>")
     for mode in ("closed", "open"):
         s = summary[summary["mode"] == mode]
         if s.empty:
@@ -251,6 +268,8 @@ def section_plant(inputs: ReportInputs) -> str:
         op = p.get("op", {})
         rows.append({"operating point": p.get("operating_point"),
                      "tissue row [N]": op.get("load_row_N"),
+                     "tissue from [N]": op.get("tissue_from_load_N"),
+                     "tissue extrapolated": op.get("tissue_extrapolated", False),
                      "wall H [mm]": _mm(op.get("wall_m")), "gap D [mm]": _mm(op.get("D_m")),
                      "target F_c [N]": op.get("target_F_c_N"), "F_c [N]": op.get("F_c_N"),
                      "h [mm]": _mm(op.get("h_m")), "indentation [mm]": _mm(op.get("delta_m")),
@@ -298,8 +317,14 @@ def section_plant(inputs: ReportInputs) -> str:
             "reduced by balanced truncation, and closed through the arm, the force sensor and "
             "the computation delay (see the design stage's documentation).</p>"
             + "<h3>Controller</h3>" + table(gains)
-            + "<h3>Operating points</h3>" + table(frame, flag_columns=("reachable",))
-            + check_txt + extra)
+            + "<h3>Operating points</h3>" + _design_extrapolation(doc)
+            + table(frame, flag_columns=("reachable",)) + check_txt + extra)
+
+
+def _design_extrapolation(doc: dict) -> str:
+    ex = doc.get("tissue_extrapolation") or {}
+    return extrapolation_text(ex.get("loads_N", []), ex.get("fitted_loads_N", []),
+                              ex.get("rule", ""), "Design")
 
 
 def section_margins(inputs: ReportInputs) -> str:
@@ -442,7 +467,11 @@ def section_fit(inputs: ReportInputs) -> str:
     figs = [png_file(folder / "creep_fit.png", "Creep tests and fitted Voigt chains (Fig. 2a)")]
     if (folder / "residuals.png").is_file():
         figs.append(png_file(folder / "residuals.png", "Residuals of the fits"))
-    return ("<h2 id=\"fit\">Tissue fit (creep tests, Eq. 1)</h2>"
+    loads = sorted(float(F) for F in sel["load_N"].unique())
+    cover = (f"<p>The fit covers the loads {esc(', '.join(f'{F:g}' for F in loads))} N; a stage "
+             f"that needs the tissue at a force between them interpolates, and {esc(EXTRAPOLATION_RULE)} "
+             f"(the sections below name the values that rest on this).</p>")
+    return ("<h2 id=\"fit\">Tissue fit (creep tests, Eq. 1)</h2>" + cover +
             f"<p>The table shows the {n_rep}-element fits (the fit's time is in "
             f"results/timings/fit.json, outside the tracked outputs). {esc(metrics.get('confidence_intervals', ''))}</p>"
             + table(pd.DataFrame(m_rows)) + f"<h3>Parameters ({n_rep} elements, SI)</h3>"
@@ -502,7 +531,16 @@ def _fe_answers(comp: pd.DataFrame) -> str:
                      f"the bed {describe_trend(bed, v, 'mm/s')}: "
                      f"{', '.join(f'{x:.3f}' for x in bed)} N). The paper says it falls: "
                      f"{verdict}. ")
-        if len(nf):
+        covered = nf[~nf["tissue_extrapolated"].map(_as_bool).fillna(False).astype(bool)] \
+            if "tissue_extrapolated" in nf.columns else nf
+        if len(nf) and len(covered) < 2:
+            text += (f"With the normal force: not judged: the trend needs at least two Fig. 4(b) "
+                     f"forces inside the fitted loads, and only "
+                     f"{len(covered)} of {len(nf)} are (the others use the nearest fitted "
+                     f"row's chain, so a trend over them would show the rule, not the "
+                     f"tissue).")
+        elif len(nf):
+            nf = covered
             fe = nf["fe_horizontal_force_N"].tolist()
             text += (f"With the normal force ({nf['normal_force_N'].iloc[0]:g} to "
                      f"{nf['normal_force_N'].iloc[-1]:g} N) it {describe_trend(fe, [], 'N')} "
@@ -517,8 +555,18 @@ def section_fe(inputs: ReportInputs) -> str:
     folder = Path(inputs.fe)
     comp = read_csv(folder / "comparison.csv", COMPARISON_COLUMNS, "`lapcam fe`")
     checks = read_csv(folder / "verification.csv", VERIFICATION_COLUMNS, "`lapcam fe`")
+    ex = comp[comp["tissue_extrapolated"].map(_as_bool).fillna(False).astype(bool)] \
+        if "tissue_extrapolated" in comp.columns else comp.iloc[0:0]
+    ex_txt = ""
+    if len(ex):
+        runs = ", ".join(f"{r.experiment} {r.normal_force_N:g} N (from the "
+                         f"{r.tissue_from_load_N:g} N row)" for r in ex.itertuples())
+        ex_txt = (f'<p class="badtxt">Runs whose tissue lies outside the fitted loads: {esc(runs)}'
+                  f"; {esc(EXTRAPOLATION_RULE)}. The FE and the bed share that chain, so their "
+                  f"comparison holds; what the runs say about the tissue at that force rests "
+                  f"on the rule.</p>")
     parts = ['<h2 id="fe">Finite-element study (continuum reference, Section IV)</h2>',
-             _fe_answers(comp),
+             ex_txt, _fe_answers(comp),
              f"<p>Over the Fig. 4 runs the bed's horizontal force is "
              f"{comp['bed_over_fe_horizontal'].min():.2f}-{comp['bed_over_fe_horizontal'].max():.2f}"
              f" times the FE's and its depth {comp['bed_over_fe_depth'].min():.2f}-"
@@ -529,7 +577,8 @@ def section_fe(inputs: ReportInputs) -> str:
              table(comp[["experiment", "normal_force_N", "speed_m_per_s", "fe_depth_mm",
                          "bed_depth_mm", "fe_horizontal_force_N", "bed_horizontal_force_N",
                          "cf_horizontal_force_N", "bed_over_fe_horizontal",
-                         "cf_over_fe_horizontal"]])]
+                         "cf_over_fe_horizontal"]
+                        + [c for c in ("tissue_extrapolated",) if c in comp.columns]])]
     calibration = folder / "calibration.csv"
     if calibration.is_file():
         parts.append("<h3>A bed calibrated to the FE (computed, not used by the pipeline)</h3>"

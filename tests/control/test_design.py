@@ -351,3 +351,24 @@ def test_judged_settling_respects_the_arm_rate_limit(default_loop):
     # (0.02 mm = 4 mN at dF/dD = 210 N/m: the integral action has removed the error by the
     # end of the 3 s run and the arm does not undershoot its final gap; measured 2.4 um)
     assert r["step_feasible"] and r["all_met"] and not r["physically_infeasible"]
+
+
+def test_band_edges_outside_the_fitted_loads_take_the_nearest_row():
+    """A fit at 1 and 4 N only: F_min = 0.5 N and F_max = 5 N lie outside it, so the band's
+    points take the 1 N and 4 N rows' tissue (the same plant as those rows, nothing
+    extrapolated in load) and are flagged; the set point (2 N) is inside and interpolated."""
+    from lapcam.pipeline.control.operating_points import operating_points
+    t1 = table1()
+    chains = {1.0: t1[1.0], 4.0: t1[4.0]}
+    points = {op.name: op for op in operating_points(DesignConfig(), chains)}
+    assert set(points) == {"row_1N", "row_4N", "band_0.5N", "band_5N", "wall_26mm_default",
+                           "wall_18mm_thinnest", "wall_46mm_thickest"}
+    for name, row in (("band_0.5N", 1.0), ("band_5N", 4.0)):
+        op = points[name]
+        assert op.tissue_extrapolated and op.tissue_from_load_N == row
+        assert op.case is points[f"row_{row:g}N"].case
+        assert op.F_c_N == pytest.approx(op.target_F_c_N, abs=1e-6)
+    for name in ("row_1N", "row_4N", "wall_26mm_default", "wall_46mm_thickest"):
+        assert not points[name].tissue_extrapolated
+    assert points["wall_26mm_default"].tissue_from_load_N == 2.0
+    assert points["wall_26mm_default"].case is not points["row_1N"].case

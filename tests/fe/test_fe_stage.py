@@ -9,7 +9,6 @@ import pandas as pd
 import pytest
 from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.models.fe.config import EXPERIMENT_GROUP, FEConfig
-from lapcam.models.fe.experiments import load_chains
 from lapcam.pipeline.cli import main
 from lapcam.pipeline.stages import fe as stage
 
@@ -28,22 +27,64 @@ def run_cli(tmp_path, *extra, params=None):
     return main(argv), out
 
 
-def test_parameters_file_without_the_needed_load_rows(tmp_path, capsys):
-    bad = tmp_path / "parameters.csv"
+SMALL = dict(h_surface_m=0.001, travel_step_m=0.0001, creep_duration_s=5.0)
+
+
+def fitted_file(tmp_path: Path, loads) -> Path:
+    """A fit's parameters.csv with 4-element rows at ``loads`` only (a chain unlike Table I)."""
+    path = tmp_path / "parameters.csv"
     cols = ["load_N", "n_elements"] + [f"E{i}_N_per_m" for i in range(1, 5)] \
         + [f"eta{i}_Ns_per_m" for i in range(1, 5)]
-    with open(bad, "w", newline="") as fh:
+    with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
-        for load in (2.0, 3.0):             # no rows at 1, 4 or 5 N
-            w.writerow([load, 4, 13000, 3900, 3900, 9800, 350, 330, 330, 99900])
-    status, out = run_cli(tmp_path, "--parameters", str(bad), "--only", "normal_force")
-    err = capsys.readouterr().err
-    assert status == 2
-    assert str(bad) in err and "1.0" in err and "expected" in err
-    assert not out.exists()
-    with pytest.raises(DataError):
-        load_chains(bad, FEConfig())
+        for k, load in enumerate(loads):
+            w.writerow([load, 4, 16000 - 1000 * k, 5000, 4200, 9000, 500, 250, 600, 90000])
+    return path
+
+
+def test_forces_outside_the_fitted_loads_use_the_nearest_row_and_are_flagged(tmp_path, caplog):
+    """A fit at 2 and 3 N only: the Fig. 4(b) runs at 1 and 5 N take the 2 N and 3 N rows'
+    chains (models.parameters.EXTRAPOLATION_RULE), say so in summary.csv and comparison.csv,
+    and the stage warns once naming the forces; a run inside the loads is interpolated."""
+    from lapcam.models.parameters import EXTRAPOLATION_RULE, read_fitted_parameters
+    fitted = fitted_file(tmp_path, (2.0, 3.0))
+    params = params_with(tmp_path, fig4b_forces_N="[1.0, 2.5, 5.0]", **SMALL)
+    with caplog.at_level("WARNING"):
+        status, out = run_cli(tmp_path, "--parameters", str(fitted), "--only", "normal_force",
+                              params=params)
+    assert status == 0
+    warnings = [r.getMessage() for r in caplog.records
+                if r.levelname == "WARNING" and "outside the fitted loads" in r.getMessage()]
+    assert len(warnings) == 1 and "1, 5 N" in warnings[0] and EXTRAPOLATION_RULE in warnings[0]
+    summary = pd.read_csv(out / "summary.csv")
+    ours = summary[summary["experiment"] == "normal_force"].set_index("normal_force_N")
+    assert ours["tissue_extrapolated"].to_dict() == {1.0: True, 2.5: False, 5.0: True}
+    assert ours["tissue_from_load_N"].to_dict() == {1.0: 2.0, 2.5: 2.5, 5.0: 3.0}
+    # the tau reading runs on Table I, which covers 1-5 N
+    assert not summary[summary["experiment"] == "normal_force_tau_s"]["tissue_extrapolated"].any()
+    comp = pd.read_csv(out / "comparison.csv")
+    flagged = comp[comp["tissue_extrapolated"]]
+    assert sorted(flagged["normal_force_N"]) == [1.0, 5.0]
+    assert set(flagged["experiment"]) == {"normal_force"}
+    # the run at 1 N is the 2 N row's chain: its FE record carries that chain
+    import h5py
+    chains = read_fitted_parameters(fitted)
+    with h5py.File(out / "timeseries.h5") as h5:
+        g = h5["normal_force"]["F1N_v50mm_per_s"]
+        assert tuple(g.attrs["E_N_per_m"]) == pytest.approx(chains[2.0].stiffness_N_per_m)
+
+
+def test_creep_group_needs_no_fig4_load(tmp_path):
+    """The creep group runs at the fit's own loads: a fit at 1-4 N is not refused for want of
+    a 5 N row, and its rows are exactly the fit's loads."""
+    fitted = fitted_file(tmp_path, (1.0, 2.5, 4.0))
+    status, out = run_cli(tmp_path, "--parameters", str(fitted), "--only", "creep",
+                          params=params_with(tmp_path, **SMALL))
+    assert status == 0
+    summary = pd.read_csv(out / "summary.csv")
+    assert sorted(summary[summary["experiment"] == "creep"]["normal_force_N"]) == [1.0, 2.5, 4.0]
+    assert not summary["tissue_extrapolated"].any()
 
 
 def test_missing_parameters_file(tmp_path, capsys):
@@ -104,3 +145,28 @@ def test_report_states_the_answer_from_the_comparison():
     html = _fe_answers(pd.DataFrame(rows))
     assert "falls (0.900, 0.800, 0.700 N" in html and "reproduced." in html
     assert "the bed rises" in html
+
+
+def test_the_bed_calibration_search_stays_on_the_bed_curves():
+    """The stiffness-factor search of calibration.csv is narrowed to the factors at which every
+    run's force F / s lies on its bed curve (a stiff tissue's 1 N run at s = 50 fell below the
+    curve's smallest force); a search with no such factor is one clear error."""
+    import math
+
+    import numpy as np
+    from lapcam.models.fe.comparison import search_bounds
+
+    class Curve:
+        F_n = np.array([0.01, 10.0])      # forces [N] at the curve's shallowest/deepest depth
+
+    rows = [{"normal_force_N": 1.0, "speed_m_per_s": 0.05}]
+    lo, hi = search_bounds({(1.0, 0.05): Curve()}, rows)
+    assert math.exp(lo) == pytest.approx(0.2) and math.exp(hi) == pytest.approx(50.0)
+    Curve.F_n = np.array([0.05, 2.0])
+    lo, hi = search_bounds({(1.0, 0.05): Curve()}, rows)
+    assert math.exp(lo) == pytest.approx(0.5) and math.exp(hi) == pytest.approx(20.0)
+    # 1 N needs s in [1.67, 2], 5 N needs s in [8.3, 10]: no factor serves both
+    Curve.F_n = np.array([0.5, 0.6])
+    rows2 = rows + [{"normal_force_N": 5.0, "speed_m_per_s": 0.05}]
+    with pytest.raises(ParameterError, match="no stiffness factor"):
+        search_bounds({(1.0, 0.05): Curve(), (5.0, 0.05): Curve()}, rows2)

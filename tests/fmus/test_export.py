@@ -464,6 +464,34 @@ def test_stage_uses_fitted_parameters(tmp_path, monkeypatch, capsys):
         assert float(fixed[f"specimen.E{i}"].start) == pytest.approx(expected, rel=1e-12)
 
 
+def test_stage_outside_the_fitted_loads_takes_the_nearest_row(tmp_path, monkeypatch, caplog):
+    """A fit at 0.5 and 1 N only, nominal load 2 N: the FMUs carry the 1 N row's chain (the
+    pipeline's one rule, models.parameters.EXTRAPOLATION_RULE) and the stage warns once."""
+    from lapcam.models.parameters import EXTRAPOLATION_RULE
+    rows = []
+    for load, scale in ((0.5, 1.0), (1.0, 2.0)):
+        row = {"load_N": load, "n_elements": 4}
+        for i in range(1, 5):
+            row[f"E{i}_N_per_m"] = 1000.0 * i * scale
+            row[f"eta{i}_Ns_per_m"] = 10.0 * i ** 3
+        rows.append(row)
+    csv = tmp_path / "parameters.csv"
+    pd.DataFrame(rows).to_csv(csv, index=False)
+    params = tmp_path / "params.yaml"
+    params.write_text("export_fmus:\n  nominal_load_N: 2.0\n")
+    monkeypatch.setattr(ex, "COMPONENTS", ex.COMPONENTS[:1])  # CreepSpecimen only: fast
+    from lapcam.pipeline.cli import main
+    with caplog.at_level("WARNING"):
+        assert main(["export-fmus", "--out", str(tmp_path / "out"), "--parameters", str(csv),
+                     "--params", str(params)]) == 0
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and "2 N" in warned[0] and EXTRAPOLATION_RULE in warned[0]
+    fixed = {v.name: v for v in fmpy.read_model_description(
+        str(tmp_path / "out" / "CreepSpecimen.fmu")).modelVariables}
+    for i in range(1, 5):
+        assert float(fixed[f"specimen.E{i}"].start) == pytest.approx(2000.0 * i, rel=1e-12)
+
+
 def test_stage_rejects_unknown_params_key(tmp_path):
     params = tmp_path / "params.yaml"
     params.write_text("export_fmus:\n  nominal_load: 2.0\n")

@@ -9,65 +9,36 @@ stages' sizes through params.yaml (fewer runs, not other physics) and runs DVC f
    (models/tissue.py) puts the FMU export out of date;
 2. a changed controller parameter: ``dvc status`` names design and not fit; a changed scenario
    parameter: the rerun runs the closed loop and the stages downstream of it, nothing upstream;
-3. a new raw data file: ``dvc status`` names ingest only (not the bundled-data stage); the rerun
-   runs ingest and every stage downstream of it;
-4. a malformed raw file: ``dvc repro`` stops at ingest with ingest's error and every output
+3. a malformed raw file: ``dvc repro`` stops at ingest with ingest's error and every output
    stays byte-identical;
-5. a second full run from nothing in another folder gives the same bytes in every output and
+4. a second full run from nothing in another folder gives the same bytes in every output and
    the same output hashes in dvc.lock (the first run is that of 1.).
 
-"Downstream" is computed here from dvc.yaml's deps and outs, independently of DVC.
+"Downstream" is computed from dvc.yaml's deps and outs, independently of DVC. A user's own
+data at other loads, and what a new data set reruns: test_own_data.py.
 """
 
 from __future__ import annotations
 
 import ast
-import hashlib
-import os
 import re
-import shutil
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import yaml
 from lapcam.pipeline.cli import STAGES
 from lapcam.pipeline.stage_deps import module_file, stage_code_deps
+from pipeline_repo import DVC, PIPELINE, ROOT, downstream_of
+from pipeline_repo import changed as _changed
+from pipeline_repo import copy_repo as _copy_repo
+from pipeline_repo import deps as _deps
+from pipeline_repo import digest as _digest
+from pipeline_repo import lock_outs as _lock_outs
+from pipeline_repo import outs as _outs
+from pipeline_repo import ran as _ran
+from pipeline_repo import run as _run
+from pipeline_repo import under as _under
 
-ROOT = Path(__file__).resolve().parents[2]
-BIN = Path(sys.executable).parent
-DVC = BIN / "dvc"
-PIPELINE = yaml.safe_load((ROOT / "dvc.yaml").read_text())
 MODULES = {name: module for name, module, _ in STAGES}
-
-# Smaller runs for the temporary repository: params.yaml overrides per section. Only sizes
-# (how many runs, how long, how fine the FE mesh and steps), never the physics.
-# The bundled data and the fit keep their size: the FMUs then come out as those of the
-# pipeline that ``make test`` builds first, from its FMU build cache.
-SMALL = {
-    "design": {"n_grid": 12},
-    "estimation": {"cohort_size": 2, "retune_n_grid": 6},
-    "fe": {"fig4a_speeds_m_per_s": [0.010, 0.100], "fig4b_forces_N": [1.0, 5.0],
-           "thickness_study_m": [0.030], "creep_duration_s": 5.0, "h_surface_m": 0.001,
-           "travel_step_m": 0.0001, "hertz_h_surface_m": 0.0004},
-}
-# ... and fewer experiment files: the interaction stage runs the first run of Fig. 4(b), the
-# closed loop the thickness scenario (closed and open).
-KEEP_EXPERIMENTS = {"experiments/interaction": {"normal_force.yaml": 1},
-                    "experiments/closed_loop": {"system.yaml": None, "thickness_step.yaml": None}}
-
-
-def _shrink_experiments(repo: Path) -> None:
-    for folder, keep in KEEP_EXPERIMENTS.items():
-        for path in sorted((repo / folder).glob("*.yaml")):
-            if path.name not in keep:
-                path.unlink()
-            elif keep[path.name] is not None:
-                doc = yaml.safe_load(path.read_text())
-                doc["runs"] = doc["runs"][:keep[path.name]]
-                path.write_text(yaml.safe_dump(doc, sort_keys=False))
-
 
 def _stage_items():
     return list(PIPELINE["stages"].items())
@@ -77,33 +48,6 @@ def _subcommand(cmd: str) -> str:
     words = cmd.split()
     assert words[0] == "lapcam", f"stage command {cmd!r} should call lapcam"
     return words[1]
-
-
-def _deps(stage: dict) -> list[str]:
-    return [d if isinstance(d, str) else next(iter(d)) for d in stage.get("deps", [])]
-
-
-def _outs(stage: dict) -> list[str]:
-    return [o if isinstance(o, str) else next(iter(o)) for o in stage.get("outs", [])]
-
-
-def _under(path: str, folder: str) -> bool:
-    return path == folder or path.startswith(folder.rstrip("/") + "/")
-
-
-def downstream_of(name: str) -> set[str]:
-    """``name`` and every stage that depends, directly or not, on one of its outputs."""
-    found = {name}
-    changed = True
-    while changed:
-        changed = False
-        outs = [o for s in found for o in _outs(PIPELINE["stages"][s])]
-        for other, stage in _stage_items():
-            if other not in found and any(_under(d, o) or _under(o, d)
-                                          for d in _deps(stage) for o in outs):
-                found.add(other)
-                changed = True
-    return found
 
 
 @pytest.mark.parametrize("name,stage", _stage_items(), ids=[n for n, _ in _stage_items()])
@@ -170,82 +114,8 @@ def test_downstream_analysis_on_known_edges():
 
 # --------------------------------------------------------------------------- the real DVC run
 
-def _run(args, cwd, check=True):
-    env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ['PATH']}", DVC_NO_ANALYTICS="1",
-               GIT_AUTHOR_NAME="t", GIT_AUTHOR_EMAIL="t@t", GIT_COMMITTER_NAME="t",
-               GIT_COMMITTER_EMAIL="t@t")
-    proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"{' '.join(map(str, args))} failed ({proc.returncode}):\n"
-                             f"{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}")
-    return proc
-
-
-def _ran(output: str) -> set[str]:
-    return set(re.findall(r"Running stage '([\w-]+)'", output))
-
-
-def _changed(status_output: str) -> set[str]:
-    return set(re.findall(r"^([\w-]+):\s*$", status_output, flags=re.M))
-
-
-def _digest(repo: Path) -> dict[str, str]:
-    """SHA-256 of every file under every stage output."""
-    files = {}
-    for stage in PIPELINE["stages"].values():
-        for out in _outs(stage):
-            path = repo / out
-            for f in ([path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())):
-                files[f.relative_to(repo).as_posix()] = hashlib.sha256(f.read_bytes()).hexdigest()
-    return files
-
-
-def _lock_outs(repo: Path) -> dict[str, str]:
-    """dvc.lock's hash of every stage output: ``{"stage: path": md5}``."""
-    lock = yaml.safe_load((repo / "dvc.lock").read_text())
-    return {f"{name}: {out['path']}": out.get("md5") or out.get("hash")
-            for name, stage in lock["stages"].items() for out in stage.get("outs", [])}
-
-
-def _copy_repo(dest: Path) -> Path:
-    """A git repository at ``dest`` with this worktree's files (no dvc.lock), sizes shrunk."""
-    files = _run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], ROOT).stdout
-    for rel in files.split():
-        src = ROOT / rel
-        if src.is_file() and not rel.startswith("dvc.lock"):
-            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dest / rel)
-    params = yaml.safe_load((dest / "params.yaml").read_text())
-    for section, values in SMALL.items():
-        params[section].update(values)
-    (dest / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    _shrink_experiments(dest)
-    _run(["git", "init", "-q"], dest)
-    _run(["git", "add", "-A"], dest)
-    _run(["git", "commit", "-qm", "lapcam copy"], dest)
-    return dest
-
-
 @pytest.fixture(scope="module")
-def build_cache(tmp_path_factory):
-    """One FMU build cache (fmus/build_cache.py) for every DVC run of this module: make's
-    (``make test`` builds the pipeline's FMUs first, from the same data and fit, so the first
-    run's export finds them there), else a new one. The reruns and the second run from nothing
-    export FMUs whose code was compiled and validated before: what the runs compare is
-    everything lapcam writes; gcc's own determinism for the same source and flags is not this
-    test's subject."""
-    folder = os.environ.get("LAPCAM_BUILD_CACHE") or str(tmp_path_factory.mktemp("build_cache"))
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("LAPCAM_BUILD_CACHE", folder)
-        yield
-
-
-@pytest.fixture(scope="module")
-def repo(tmp_path_factory, build_cache):
-    if not DVC.exists():
-        pytest.skip(f"dvc not installed in {BIN} (make venv installs it)")
-    if shutil.which("git") is None:
-        pytest.skip("git is not installed")
+def repo(tmp_path_factory, build_cache, dvc_ready):
     return _copy_repo(tmp_path_factory.mktemp("pipeline") / "lapcam")
 
 
@@ -294,26 +164,10 @@ def test_pipeline_reruns_only_what_changed(repo, first_run):
     ran = _ran(rerun.stdout)
     assert "closed_loop" in ran and ran <= downstream_of("closed_loop"), rerun.stdout[-3000:]
 
-    # New raw data (the user's own set: the bundled tests minus one specimen's at the first
-    # load, 0.5 N): ingest and what follows, nothing upstream. The outputs are functions of
-    # their inputs, so a stage whose inputs come out byte-identical does not rerun: the fit's
-    # 2 N row (the FMUs' tissue) is unchanged, the rebuilt FMUs are identical, and the
-    # interaction stage (Tissue.fmu and its experiments only) is skipped.
-    bundled = sorted((repo / "data/bundled/creep").glob("*.csv"))
-    for path in bundled[1:]:
-        shutil.copy2(path, repo / "data/raw/creep" / path.name)
-    status = _run([DVC, "status"], repo).stdout
-    assert _changed(status) == {"ingest"}, status
-    rerun = _run([DVC, "repro"], repo)
-    ran = _ran(rerun.stdout)
-    assert {"ingest", "fit", "fmus", "design", "fe", "report"} <= ran, rerun.stdout[-3000:]
-    assert ran <= downstream_of("ingest") and "interaction" not in ran, rerun.stdout[-3000:]
-    assert _run([DVC, "repro"], repo).stdout.count("Running stage") == 0
-
     # Malformed data: stops at ingest with its error; every output is left as it was.
     before = _digest(repo)
-    bad = bundled[1].read_text().replace("displacement_mm",
-                                                                       "displacment_mm", 1)
+    bundled = sorted((repo / "data/bundled/creep").glob("*.csv"))
+    bad = bundled[1].read_text().replace("displacement_mm", "displacment_mm", 1)
     (repo / "data/raw/creep" / "bad.csv").write_text(bad)
     failed = _run([DVC, "repro"], repo, check=False)
     assert failed.returncode != 0
