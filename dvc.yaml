@@ -143,6 +143,7 @@ stages:
       - pipeline/control/arguments.py
       - pipeline/control/arm.py
       - pipeline/cosim/__init__.py
+      - pipeline/cosim/block_types.py
       - pipeline/cosim/blocks.py
       - pipeline/cosim/compiled_step.py
       - pipeline/cosim/errors.py
@@ -273,6 +274,7 @@ stages:
       - pipeline/control/safety.py
       - pipeline/control/sensors.py
       - pipeline/cosim/__init__.py
+      - pipeline/cosim/block_types.py
       - pipeline/cosim/blocks.py
       - pipeline/cosim/compiled_step.py
       - pipeline/cosim/errors.py
@@ -401,6 +403,7 @@ stages:
       - pipeline/control/operating_points.py
       - pipeline/control/sensors.py
       - pipeline/cosim/__init__.py
+      - pipeline/cosim/block_types.py
       - pipeline/cosim/blocks.py
       - pipeline/cosim/compiled_step.py
       - pipeline/cosim/errors.py

@@ -2,9 +2,11 @@
 
 DVC reruns a stage when one of its dependencies changes, so a stage must list every source
 file whose change can change its outputs: the stage module and, transitively, every
-``lapcam.*`` module it imports (at module level or inside a function), the modules that the
-stage's experiment files name as ``"module:Class"`` blocks, and the package data those modules
-read. The analysis is static (``ast``), so nothing is imported to compute it.
+``lapcam.*`` module it imports (at module level or inside a function), the modules of the
+block types that the stage's experiment files name (``class: ForceControlLoop``, through the
+registry :data:`lapcam.pipeline.cosim.block_types.BLOCK_TYPES`, read here as text), and the
+package data those modules read. The analysis is static (``ast``), so nothing is imported to
+compute it.
 
 Not counted: the other stages that ``lapcam.pipeline.cli`` imports to build its argument parser
 (they do not change this stage's outputs).
@@ -27,8 +29,28 @@ PACKAGES = {"lapcam.models": "models", "lapcam.pipeline": "pipeline", "lapcam.fm
 # Package data read at run time by a module: module -> files.
 PACKAGE_DATA = {"lapcam.models.parameters": ["models/table1_creep_parameters.csv"],
                 "lapcam.fmus.cosimulation": ["fmus/cosimulation.c"]}
-# Blocks named in experiment files ("lapcam.pipeline.control.force_control:ForceControlLoop").
-_BLOCK_CLASS = re.compile(r"(lapcam\.[A-Za-z_][\w.]*):[A-Za-z_]\w*")
+# Blocks named in experiment files (``class: ForceControlLoop``: a registered type).
+_BLOCK_CLASS = re.compile(r"^[\s{-]*class:\s*[\"']?([A-Za-z_][\w.:]*)", re.MULTILINE)
+_BLOCK_TYPES_FILE = ROOT / "pipeline" / "cosim" / "block_types.py"
+
+
+def block_type_modules() -> dict[str, str]:
+    """{registered block type: its module}, from the ``BLOCK_TYPES`` table of
+    ``pipeline/cosim/block_types.py`` (parsed, not imported)."""
+    tree = ast.parse(_BLOCK_TYPES_FILE.read_text(), filename=str(_BLOCK_TYPES_FILE))
+    for node in tree.body:
+        target = getattr(node, "target", None) or (node.targets[0] if isinstance(
+            node, ast.Assign) else None)
+        if isinstance(target, ast.Name) and target.id == "BLOCK_TYPES":
+            table = ast.literal_eval(node.value)
+            return {name: path.partition(":")[0] for name, path in table.items()}
+    raise RuntimeError(f"{_BLOCK_TYPES_FILE}: no BLOCK_TYPES table")
+
+
+def experiment_block_modules(yaml_text: str) -> list[str]:
+    """The modules of the blocks an experiment file names (registered types)."""
+    types = block_type_modules()
+    return [types[name] for name in _BLOCK_CLASS.findall(yaml_text) if name in types]
 
 
 def module_file(name: str) -> Path | None:
@@ -64,7 +86,7 @@ def imported_modules(module: str, experiment_dirs: tuple[Path, ...] = ()) -> set
     todo = [module]
     for folder in experiment_dirs:
         for yaml_file in sorted(Path(folder).rglob("*.yaml")):
-            todo += _BLOCK_CLASS.findall(yaml_file.read_text())
+            todo += experiment_block_modules(yaml_file.read_text())
     seen: set[str] = set()
     while todo:
         name = todo.pop()

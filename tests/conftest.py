@@ -81,11 +81,11 @@ fmus: {{plant: {fmu}}}
 inputs:
   plant.H: {{step: {{time_s: {step_time_s}, before: 0.026, after: 0.036}}}}
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1{sensor}
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: 0.005
     controller: {controller}

@@ -2,12 +2,12 @@
 system: system.yaml
 description: burst of sensor noise
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
     noise_bursts: [[1.0, 2.0, 0.5]]
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.010}

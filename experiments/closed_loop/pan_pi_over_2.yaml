@@ -2,11 +2,11 @@
 system: system.yaml
 description: pan at pi/2 rad/s
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.010}

@@ -5,12 +5,12 @@ description: force-sensor dropout 0.5 s during a wall change
 inputs:
   plant.H: {table: {time_s: [0.0, 1.0, 2.0], value: [0.026, 0.026, 0.030]}}
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
     dropouts: [[1.2, 1.7, stale]]   # the reading freezes (the master takes no NaN outputs)
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.010}

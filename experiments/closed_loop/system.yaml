@@ -1,5 +1,5 @@
 # Closed-loop system: Plant.fmu, the FlexiForce sensor block, and one block
-# (lapcam.pipeline.control.force_control:ForceControlLoop) holding the Hall sensor, the force controller
+# (class: ForceControlLoop) holding the Hall sensor, the force controller
 # with its safety layer (gains from `lapcam design`), the robot arm on D and the motion plan.
 # Scenario files name this file (system: system.yaml) and add the force sensor and the loop
 # (their parameters differ per scenario) and the wall thickness.

@@ -15,11 +15,11 @@ start_values:
 inputs:
   plant.H: {table: {time_s: [0.0, 0.5, 1.0], value: [0.030, 0.030, 0.020]}}
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.006}

@@ -9,11 +9,11 @@ description: 100 mm traverse at 10 mm/s, wall 20 -> 46 mm
 inputs:
   plant.H: {table: {time_s: [0.0, 0.5, 10.5], value: [0.020, 0.020, 0.046]}}
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.016}

@@ -30,7 +30,7 @@ connections:
   - [tissue.F_x, capsule.F_x]
   - [tissue.T, capsule.T_t]
 blocks:
-  - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
+  - class: ProportionalForceController
     arm: {}
     name: controller
     sample_time_s: 0.01

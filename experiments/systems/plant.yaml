@@ -9,7 +9,7 @@ inputs:
 connections:
   - [controller.D, plant.D]
 blocks:
-  - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
+  - class: ProportionalForceController
     name: controller
     sample_time_s: 0.01
     force_input: plant.F_c

@@ -13,7 +13,7 @@ inputs:
 connections:
   - [controller.D, plant.D]
 blocks:
-  - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
+  - class: ProportionalForceController
     arm: {}
     name: controller
     sample_time_s: 0.01

@@ -51,7 +51,7 @@ System files (YAML, under ``experiments/``) are described in :mod:`.system_file`
 
 The modules, each depending only on those above it: :mod:`.errors`, :mod:`.names` (close
 matches, linear-combination sources), :mod:`.native` (the compiled kernel), :mod:`.linalg`,
-:mod:`.radau`, :mod:`.ssp`, :mod:`.system_file`, :mod:`.system`, :mod:`.blocks`, :mod:`.fmu`,
+:mod:`.radau`, :mod:`.ssp`, :mod:`.block_types`, :mod:`.system_file`, :mod:`.system`, :mod:`.blocks`, :mod:`.fmu`,
 :mod:`.graph`, :mod:`.plan`, :mod:`.evaluation`, :mod:`.compiled_step`, :mod:`.jacobian`,
 :mod:`.recording`, :mod:`.events`, :mod:`.integration`, :mod:`.master`.
 """

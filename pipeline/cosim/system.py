@@ -64,15 +64,19 @@ class System:
     record: list[str] | None = None
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "System":
-        """Read a system (or experiment) file; see :mod:`lapcam.pipeline.cosim.system_file`."""
-        return cls(**system_arguments(path))
+    def from_yaml(cls, path: str | Path, allow_python_blocks: bool = False) -> "System":
+        """Read a system (or experiment) file; see :mod:`lapcam.pipeline.cosim.system_file`.
+        Its blocks are registered types (:mod:`lapcam.pipeline.cosim.block_types`); with
+        ``allow_python_blocks`` (the caller's explicit opt-in) a block may also name a Python
+        class as ``module:Class``, which is then imported."""
+        return cls(**system_arguments(path, allow_python_blocks))
 
     @classmethod
     def from_document(cls, document: dict, source: str) -> "System":
         """A system from a merged system document held in memory (the mapping a system file
         reads as, :func:`~lapcam.pipeline.cosim.system_file.merged_document`); ``source``
-        names it in errors."""
+        names it in errors. Blocks are built from registered types only (a cohort's
+        scenarios and overrides come this way: never a Python class)."""
         return cls(**document_arguments(document, source))
 
 

@@ -17,8 +17,8 @@ Format (every key but ``fmus`` optional; paths relative to the file)::
     connections:               # [source, FMU input]; source: a signal or a linear combination
       - [controller.D, plant.D]
       - [stator.H + stator.D + 0.016 - capsule.delta, magnet.h]
-    blocks:                    # discrete blocks: "module:Class" plus keyword parameters
-      - class: lapcam.pipeline.cosim.blocks:ProportionalForceController
+    blocks:                    # discrete blocks: a registered type plus keyword parameters
+      - class: ProportionalForceController      # (lapcam.pipeline.cosim.block_types)
         name: controller
         sample_time_s: 0.01
         force_input: plant.F_c
@@ -44,6 +44,12 @@ from pathlib import Path
 import numpy as np
 from lapcam.models.errors import DataError, unknown_name
 from lapcam.pipeline.cosim import ssp
+from lapcam.pipeline.cosim.block_types import (
+    ALLOW_OPTION,
+    BLOCK_TYPES,
+    registered_type_of,
+    types_text,
+)
 from lapcam.pipeline.files import read_yaml
 
 KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
@@ -53,7 +59,10 @@ RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
 
 def _read(path: Path) -> dict:
     if path.suffix.lower() in ssp.SUFFIXES:
-        return ssp.read_document(path)
+        document = ssp.read_document(path)
+        check_registered_blocks(document.get("blocks"), str(path),
+                                f"an SSP archive's annotation {ssp.ANNOTATION_TYPE}")
+        return document
     data = read_yaml(path, "system file")
     if not isinstance(data, dict):
         raise DataError("a system file must be a mapping with at least 'fmus'", file=str(path))
@@ -156,20 +165,73 @@ def time_function(spec, where: str):
                     f"{{table: {{time_s, value}}}}; got {spec!r}")
 
 
-def make_block(spec: dict, where: str):
-    if not isinstance(spec, dict) or "class" not in spec:
-        raise DataError(f"{where}: a block needs 'class: module:Class' and its parameters")
-    target = spec["class"]
-    module_name, _, cls_name = str(target).partition(":")
+def block_class(target, where: str, allow_python_blocks: bool = False):
+    """The class a block's ``class:`` names: a registered type of
+    :data:`~lapcam.pipeline.cosim.block_types.BLOCK_TYPES` (only the table's own import
+    paths are imported); an import path only with ``allow_python_blocks`` (the user's
+    explicit ``--allow-python-blocks``). Anything else is a :class:`DataError` naming
+    ``where`` and the registered types, raised before anything is imported."""
+    if not isinstance(target, str) or not target.strip():
+        raise DataError(f"{where}: class must name a registered block type ({types_text()}), "
+                        f"got {target!r}")
+    target = target.strip()
+    if target in BLOCK_TYPES:
+        module_name, _, cls_name = BLOCK_TYPES[target].partition(":")
+        return getattr(importlib.import_module(module_name), cls_name)
+    alias = registered_type_of(target)
+    if alias is not None:
+        raise DataError(f"{where}: class {target!r} is an import path; blocks are named by "
+                        f"their registered type: write 'class: {alias}'")
+    if not allow_python_blocks:
+        if ":" in target or "." in target:
+            raise DataError(f"{where}: class {target!r} is not a registered block type (a file "
+                            f"imports no Python code); use one of {types_text()}, or for a "
+                            f"Python block class of your own give {ALLOW_OPTION} to lapcam "
+                            f"cosim or lapcam closed-loop")
+        raise DataError(f"{where}: {unknown_name('block type', target, BLOCK_TYPES)}; the "
+                        f"registered types are {types_text()}")
+    module_name, sep, cls_name = target.partition(":")   # the user's own class, opted in
+    if not (sep and module_name and cls_name):
+        raise DataError(f"{where}: class {target!r}: expected a registered block type or, with "
+                        f"{ALLOW_OPTION}, a Python class as 'module:Class'")
     try:
-        cls = getattr(importlib.import_module(module_name), cls_name)
+        return getattr(importlib.import_module(module_name), cls_name)
     except (ImportError, AttributeError) as exc:
         raise DataError(f"{where}: cannot import block class {target!r} ({exc})") from None
+
+
+def block_where(spec, where: str) -> str:
+    """``where`` with the block's name, when it has one (``<file>: blocks[1] 'loop'``)."""
+    name = spec.get("name") if isinstance(spec, dict) else None
+    return f"{where} {name!r}" if isinstance(name, str) and name else where
+
+
+def make_block(spec: dict, where: str, allow_python_blocks: bool = False):
+    """The block a ``blocks:`` entry describes (:func:`block_class`, then the class called
+    with the entry's other keys)."""
+    if not isinstance(spec, dict) or "class" not in spec:
+        raise DataError(f"{where}: a block needs 'class: <block type>' (one of {types_text()}) "
+                        f"and its parameters")
+    where = block_where(spec, where)
+    cls = block_class(spec["class"], where, allow_python_blocks)
     kwargs = {k: v for k, v in spec.items() if k != "class"}
     try:
         return cls(**kwargs)
     except TypeError as exc:
-        raise DataError(f"{where}: {target}({', '.join(kwargs)}): {exc}") from None
+        raise DataError(f"{where}: {spec['class']}({', '.join(kwargs)}): {exc}") from None
+
+
+def check_registered_blocks(blocks, file: str, origin: str) -> None:
+    """Every entry of ``blocks`` names a registered type (``origin``, e.g. "an SSP archive",
+    says where Python block classes are never taken from); checked before anything is built."""
+    for i, spec in enumerate(blocks or []):
+        target = spec.get("class") if isinstance(spec, dict) else None
+        if not (isinstance(target, str) and target.strip() in BLOCK_TYPES):
+            alias = registered_type_of(target) if isinstance(target, str) else None
+            use = f"write 'class: {alias}'" if alias else f"use one of {types_text()}"
+            raise DataError(f"{block_where(spec, f'blocks[{i}]')}: class {target!r} is not a "
+                            f"registered block type, and {origin} names registered types "
+                            f"only (never a Python class); {use}", file=file)
 
 
 def state_starts(fmu_path: str | Path) -> dict[str, float]:
@@ -180,15 +242,18 @@ def state_starts(fmu_path: str | Path) -> dict[str, float]:
             for d in md.derivatives}
 
 
-def system_arguments(path: str | Path) -> dict:
+def system_arguments(path: str | Path, allow_python_blocks: bool = False) -> dict:
     """The keyword arguments of :class:`lapcam.pipeline.cosim.System` that a system or
-    experiment file describes (``System.from_yaml`` builds the system from them)."""
-    return document_arguments(merged_document(path), str(path))
+    experiment file describes (``System.from_yaml`` builds the system from them).
+    ``allow_python_blocks``: the user's opt-in to blocks named by a Python import path
+    (:func:`block_class`)."""
+    return document_arguments(merged_document(path), str(path), allow_python_blocks)
 
 
-def document_arguments(data: dict, file: str) -> dict:
+def document_arguments(data: dict, file: str, allow_python_blocks: bool = False) -> dict:
     """The keyword arguments of :class:`lapcam.pipeline.cosim.System` of a merged system
-    document (:func:`merged_document`, or one built in memory); ``file`` names it in errors."""
+    document (:func:`merged_document`, or one built in memory); ``file`` names it in errors.
+    Blocks are built from registered types only unless ``allow_python_blocks``."""
     fmus = data.get("fmus")
     if not isinstance(fmus, dict) or not fmus:
         raise DataError("'fmus' must map instance names to .fmu files", file=file)
@@ -212,8 +277,12 @@ def document_arguments(data: dict, file: str) -> dict:
         if not (isinstance(c, list) and len(c) == 2 and all(isinstance(s, str) for s in c)):
             raise DataError(f"connections[{i}] must be [source, target], got {c!r}", file=file)
         conns.append((c[0], c[1]))
-    blocks = [make_block(b, f"{file}: blocks[{i}]")
-              for i, b in enumerate(data.get("blocks") or [])]
+    specs = data.get("blocks") or []
+    for i, b in enumerate(specs):       # every class resolved before any block is built
+        if isinstance(b, dict) and "class" in b:
+            block_class(b["class"], block_where(b, f"{file}: blocks[{i}]"), allow_python_blocks)
+    blocks = [make_block(b, f"{file}: blocks[{i}]", allow_python_blocks)
+              for i, b in enumerate(specs)]
     run = data.get("run") or {}
     unknown = set(run) - RUN_KEYS
     if unknown:

@@ -163,14 +163,17 @@ _REST_CACHE: dict = {}
 _FMU_STARTS: dict = {}
 
 
-def run_scenario(scenario, mode: str, config: ClosedLoopConfig, progress: bool = False):
+def run_scenario(scenario, mode: str, config: ClosedLoopConfig, progress: bool = False,
+                 allow_python_blocks: bool = False):
     """One run of a scenario in ``mode`` "closed" or "open"; returns (CosimResult, row).
-    ``scenario``: a scenario file, or a System built from one (named by its source)."""
+    ``scenario``: a scenario file, or a System built from one (named by its source);
+    ``allow_python_blocks``: the user's opt-in to blocks named by a Python import path."""
     from lapcam.pipeline.cosim import System, run
     if isinstance(scenario, System):
         system, name = scenario, scenario.source
     else:
-        system, name = System.from_yaml(scenario), Path(scenario).stem
+        system = System.from_yaml(scenario, allow_python_blocks=allow_python_blocks)
+        name = Path(scenario).stem
     loop = next((b for b in system.blocks if b.name == config.loop_block), None)
     if loop is None:
         raise DataError(f"no block named {config.loop_block!r}", file=str(system.source))

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument, positive_int
+from lapcam.pipeline.cosim.block_types import ALLOW_OPTION
 from lapcam.pipeline.files import (
     atomic_write,
     check_output_folder,
@@ -80,26 +81,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         choices=["closed", "open"], help="which runs (default: both)")
     parser.add_argument("--workers", type=positive_int, default=None,
                         help="parallel processes (default: params.yaml closed_loop.workers)")
+    parser.add_argument(ALLOW_OPTION, action="store_true",
+                        help="let scenario files name blocks by a Python import path "
+                             "(module:Class), importing and running that code; without it only "
+                             "the registered block types are built")
     add_params_argument(parser, "closed_loop", "design")
 
 
-def _run_one(path: str, mode: str, config: ClosedLoopConfig, out_dir: str) -> dict:
+def _run_one(path: str, mode: str, config: ClosedLoopConfig, out_dir: str,
+             allow_python_blocks: bool = False) -> dict:
     """One run in a worker process: simulate, write ``<scenario>_<mode>.h5``, return the row
     and the wall times (the whole run, and the master's integration alone)."""
     import time
     t0 = time.perf_counter()
-    res, row = run_scenario(Path(path), mode, config)
+    res, row = run_scenario(Path(path), mode, config, allow_python_blocks=allow_python_blocks)
     res.to_hdf5(Path(out_dir) / f"{Path(path).stem}_{mode}.h5")
     return {"row": row, "wall_s": time.perf_counter() - t0,
             "master_wall_s": float(res.stats.get("wall_time_s", math.nan))}
 
 
 def _estimated_cost(path: Path) -> float:
-    """Simulated time of a scenario (longest first balances the pool)."""
-    from lapcam.pipeline.cosim import System
+    """Simulated time of a scenario (longest first balances the pool); read from the file's
+    ``run:``, nothing built (a bad file fails in its run, with its message)."""
+    from lapcam.pipeline.cosim.system_file import merged_document
     try:
-        return float(System.from_yaml(path).run_settings.get("stop_time_s", 2.0))
-    except LapcamError:
+        run = merged_document(path).get("run") or {}
+        return float(run.get("stop_time_s", 2.0))
+    except (LapcamError, TypeError, ValueError):
         return 0.0
 
 
@@ -143,13 +151,15 @@ def kept_rows(previous: list[dict], planned: set, merge: bool, out_dir: Path,
 
 def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
             workers: int, report=print, timings: dict | None = None,
-            kept: list[dict] = ()) -> tuple[list[dict], list[str]]:
+            kept: list[dict] = (), allow_python_blocks: bool = False
+            ) -> tuple[list[dict], list[str]]:
     """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each); the
     summary is rewritten after every finished run, so an interrupted stage keeps what ran.
     Returns (rows in scenario/mode order, failures as text); ``timings`` (a dict, if given)
     receives the wall times, ``{"runs": {"<scenario> <mode>": {...}}, "total_wall_s": ...}``
     (they go to the stage's timing file, not to its outputs); ``kept``: rows of earlier runs
-    that the summary keeps beside these (:func:`kept_rows`)."""
+    that the summary keeps beside these (:func:`kept_rows`); ``allow_python_blocks``: the
+    user's opt-in to blocks named by a Python import path (``--allow-python-blocks``)."""
     import time
     from concurrent.futures import as_completed
 
@@ -174,14 +184,15 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
     if workers <= 1:
         for path, mode in tasks:
             try:
-                done(path, mode, _run_one(str(path), mode, config, str(out_dir)))
+                done(path, mode, _run_one(str(path), mode, config, str(out_dir),
+                                          allow_python_blocks))
             except LapcamError as exc:
                 failures.append(f"{path.stem} {mode}: {exc}")
                 report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
     else:
         with process_pool(workers) as pool:
-            futures = {pool.submit(_run_one, str(p), m, config, str(out_dir)): (p, m)
-                       for p, m in tasks}
+            futures = {pool.submit(_run_one, str(p), m, config, str(out_dir),
+                                   allow_python_blocks): (p, m) for p, m in tasks}
             for fut in as_completed(futures):
                 path, mode = futures[fut]
                 try:
@@ -218,7 +229,7 @@ def run_stage(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
     rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings,
-                             kept=kept)
+                             kept=kept, allow_python_blocks=args.allow_python_blocks)
     write_timings(args.out, "closed_loop", timings)
     for path in files:
         runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes

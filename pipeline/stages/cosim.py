@@ -16,6 +16,7 @@ from pathlib import Path
 from lapcam.pipeline.config import fraction, positive_float
 from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim import run as run_system
+from lapcam.pipeline.cosim.block_types import ALLOW_OPTION, types_text
 from lapcam.pipeline.files import check_output_folder
 
 
@@ -34,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the signals to record (default: the file's record list, else "
                              "the connected signals and every FMU output)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(ALLOW_OPTION, action="store_true",
+                        help="let the file name blocks by a Python import path (module:Class), "
+                             "importing and running that code; without it only the registered "
+                             "block types are built (" + types_text() + ")")
 
 
 def record_names(text: str) -> list[str]:
@@ -47,7 +52,7 @@ def record_names(text: str) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from lapcam.models.errors import ParameterError
     check_output_folder(args.out)
-    system = System.from_yaml(args.system)
+    system = System.from_yaml(args.system, allow_python_blocks=args.allow_python_blocks)
     settings = system.run_settings
     stop = args.stop_time if args.stop_time is not None else settings.get("stop_time_s")
     if stop is None:

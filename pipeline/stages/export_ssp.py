@@ -23,9 +23,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def system_document(path: Path) -> dict:
     """The merged document of a system file with ``initial_states_from`` resolved into
-    ``start_values`` (explicit start values win)."""
-    from lapcam.pipeline.cosim.system_file import merged_document, state_starts
+    ``start_values`` (explicit start values win). Its blocks must be registered types (the
+    archive's annotation carries their type names; a Python block class is refused)."""
+    from lapcam.pipeline.cosim.system_file import (
+        check_registered_blocks,
+        merged_document,
+        state_starts,
+    )
     document = merged_document(path)
+    check_registered_blocks(document.get("blocks"), str(path), "an SSP archive")
     source = document.pop("initial_states_from", None)
     if source:
         document["start_values"] = {**state_starts(source),

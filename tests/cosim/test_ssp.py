@@ -4,6 +4,7 @@ trip, a hand-written .ssd, and bad archives."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import zipfile
 from pathlib import Path
@@ -58,6 +59,10 @@ def test_components_ssp_says_in_ssp_what_ssp_can_say(archives, pipeline_fmus):
     assert capsule_states and capsule_states <= bound
     annotation = [a for a in ssd.iter("{*}Annotation") if a.get("type") == ANNOTATION_TYPE]
     assert len(annotation) == 1
+    # blocks by their registered type, never a Python import path
+    from lapcam.pipeline.cosim.block_types import BLOCK_TYPES
+    blocks = json.loads("".join(annotation[0].itertext()))["blocks"]
+    assert blocks and all(b["class"] in BLOCK_TYPES for b in blocks)
     document = read_document(archives["components"])
     kept = [c for c in document["connections"] if c[1] == "magnet.h"]
     assert kept == [["stator.H + controller.D + 0.010 + 0.006 - capsule.delta", "magnet.h"]]

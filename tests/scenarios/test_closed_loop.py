@@ -71,11 +71,11 @@ fmus: {{plant: {fmu}}}
 inputs:
   plant.H: {H}
 blocks:
-  - class: lapcam.pipeline.control.sensors:ForceSensor
+  - class: ForceSensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: lapcam.pipeline.control.force_control:ForceControlLoop
+  - class: ForceControlLoop
     name: loop
     tick_s: {tick_s}
     {loop_extra}
