@@ -8,25 +8,125 @@ import math
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError
-from lapcam.pipeline.control.design_config import DesignConfig
+from lapcam.models.errors import DataError, unknown_name
+from lapcam.pipeline.control.design_config import CONTROLLER_TYPES, DesignConfig
 
 
 def read_controller_file(design) -> dict:
-    """A controller document: ``design`` is the path of a controller.json, or the document
-    itself (a mapping, as a sweep hands a retuned controller to its runs)."""
+    """A controller document, checked against its schema (:func:`check_controller_document`):
+    ``design`` is the path of a controller.json, or the document itself (a mapping, as a
+    sweep hands a retuned controller to its runs)."""
     if isinstance(design, dict):
-        return design
+        return check_controller_document(design, "controller document (in memory)")
     p = Path(design)
     if not p.is_file():
         raise DataError("controller design not found; run `lapcam design` first", file=str(p))
     try:
-        return json.loads(p.read_text())
+        doc = json.loads(p.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DataError(f"not a controller file (JSON): {exc}", file=str(p)) from None
+    return check_controller_document(doc, str(p))
 
 
+#: The top-level keys of a controller file: those the controller reads (checked) and the
+#: design's record of how it was found (free form).
+DOCUMENT_KEYS = {"controller", "set_point_N", "limits", "loop", "specs", "achieved",
+                 "tissue_parameters", "feasibility", "operating_point_reading",
+                 "linearisation_checks", "design_search", "estimation"}
+#: ``controller``: key -> (required, kind); kinds below.
+CONTROLLER_KEYS = {"type": (True, "type"), "form": (False, "text"),
+                   "kp_m_per_N": (True, ">=0"), "ki_m_per_Ns": (True, ">=0"),
+                   "kd_m_s_per_N": (True, ">=0"), "derivative_filter_s": (True, ">0"),
+                   "sample_time_s": (True, ">0"), "computation_delay_samples": (True, "int>=0"),
+                   "gain_schedule": (True, "mapping")}
+SCHEDULE_KEYS = {"kind": (True, "schedule"), "formula": (False, "text"),
+                 "h_ref_m": (True, ">0"), "k_m_ref_N_per_m": (False, ">0")}
+LIMIT_KEYS = {"F_min_N": (True, ">0"), "F_max_N": (True, ">0"), "D_min_m": (True, ">=0"),
+              "D_max_m": (True, ">0"), "arm_rate_limit_m_per_s": (True, ">0")}
+LOOP_KEYS = {"arm_natural_frequency_Hz": (False, ">0"), "arm_damping": (False, ">0"),
+             "force_sensor_lag_s": (False, ">=0"), "disturbance_step_m": (False, ">0")}
+SCHEDULE_KINDS = ("magnet_stiffness",)
+_EXPECTED = {">=0": "a finite number >= 0", ">0": "a finite number > 0",
+             "int>=0": "a whole number >= 0", "text": "a text", "mapping": "a mapping",
+             "type": f"one of {list(CONTROLLER_TYPES)}",
+             "schedule": f"one of {list(SCHEDULE_KINDS)}"}
 
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _ok(kind: str, v) -> bool:
+    if kind == ">=0":
+        return _is_number(v) and v >= 0
+    if kind == ">0":
+        return _is_number(v) and v > 0
+    if kind == "int>=0":
+        return _is_number(v) and float(v).is_integer() and v >= 0
+    if kind == "text":
+        return isinstance(v, str)
+    if kind == "mapping":
+        return isinstance(v, dict)
+    if kind == "type":
+        return v in CONTROLLER_TYPES
+    return v in SCHEDULE_KINDS
+
+
+def _check_section(data, schema: dict, where: str, file: str) -> None:
+    if not isinstance(data, dict):
+        raise DataError(f"{where}: expected a mapping, got {data!r}", file=file)
+    for key in data:
+        if key not in schema:
+            raise DataError(f"{where}.{key}: {unknown_name('key', key, schema, n=3)}; expected "
+                            f"some of {sorted(schema)}", file=file)
+    for key, (required, kind) in schema.items():
+        if key not in data:
+            if required:
+                raise DataError(f"{where}.{key}: missing; expected {_EXPECTED[kind]} (a "
+                                f"controller file of `lapcam design` has it)", file=file)
+            continue
+        if not _ok(kind, data[key]):
+            raise DataError(f"{where}.{key}: expected {_EXPECTED[kind]}, got {data[key]!r}",
+                            file=file)
+
+
+def check_controller_document(doc, file: str) -> dict:
+    """``doc`` if it is a controller document the controller can run on, else a
+    :class:`DataError` naming ``file`` and the key: known keys only; gains, filter, sample
+    time and delay numbers in range; a known ``type`` and gain schedule; the limits a band
+    and a gap range; the set point inside [F_min, F_max]."""
+    if not isinstance(doc, dict):
+        raise DataError(f"expected a mapping of {sorted(DOCUMENT_KEYS)}, got "
+                        f"{type(doc).__name__}", file=file)
+    for key in doc:
+        if key not in DOCUMENT_KEYS:
+            raise DataError(f"{unknown_name('key', key, DOCUMENT_KEYS, n=3)}; expected some of "
+                            f"{sorted(DOCUMENT_KEYS)}", file=file)
+    for key in ("controller", "set_point_N", "limits"):
+        if key not in doc:
+            raise DataError(f"{key}: missing (a controller file of `lapcam design` has it)",
+                            file=file)
+    _check_section(doc["controller"], CONTROLLER_KEYS, "controller", file)
+    _check_section(doc["controller"]["gain_schedule"], SCHEDULE_KEYS,
+                   "controller.gain_schedule", file)
+    _check_section(doc["limits"], LIMIT_KEYS, "limits", file)
+    if "loop" in doc:
+        _check_section(doc["loop"], LOOP_KEYS, "loop", file)
+    lim = doc["limits"]
+    if not lim["F_min_N"] < lim["F_max_N"]:
+        raise DataError(f"limits: F_min_N ({lim['F_min_N']}) must be below F_max_N "
+                        f"({lim['F_max_N']})", file=file)
+    if not lim["D_min_m"] < lim["D_max_m"]:
+        raise DataError(f"limits: D_min_m ({lim['D_min_m']}) must be below D_max_m "
+                        f"({lim['D_max_m']})", file=file)
+    sp = doc["set_point_N"]
+    if not _is_number(sp):
+        raise DataError(f"set_point_N: expected a finite number of N, got {sp!r}", file=file)
+    if not lim["F_min_N"] <= sp <= lim["F_max_N"]:
+        raise DataError(f"set_point_N: {sp:g} N is outside the force band [limits.F_min_N, "
+                        f"limits.F_max_N] = [{lim['F_min_N']:g}, {lim['F_max_N']:g}] N; expected "
+                        f"a set point inside the band", file=file)
+    return doc
 
 
 def _finite(v):

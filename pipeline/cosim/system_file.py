@@ -42,7 +42,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError, unknown_name
+from lapcam.models.errors import DataError, LapcamError, unknown_name
 from lapcam.pipeline.cosim import ssp
 from lapcam.pipeline.cosim.block_types import (
     ALLOW_OPTION,
@@ -219,6 +219,8 @@ def make_block(spec: dict, where: str, allow_python_blocks: bool = False):
         return cls(**kwargs)
     except TypeError as exc:
         raise DataError(f"{where}: {spec['class']}({', '.join(kwargs)}): {exc}") from None
+    except LapcamError as exc:      # a bad parameter, or a file the block reads
+        raise DataError(f"{where}: {exc}") from None
 
 
 def check_registered_blocks(blocks, file: str, origin: str) -> None:

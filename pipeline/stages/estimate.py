@@ -16,6 +16,7 @@ from lapcam.pipeline.config import (
     non_negative_int,
     positive_int,
 )
+from lapcam.pipeline.control.controller_file import read_controller_file
 from lapcam.pipeline.estimation.config import EstimationConfig
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.patients import (
@@ -35,7 +36,6 @@ from lapcam.pipeline.estimation.results import (
 )
 from lapcam.pipeline.estimation.retune import (
     estimate_patient,
-    gains_of,
     judge_on_truth,
     truth_checks,
 )
@@ -115,13 +115,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.controller.is_file():
         raise DataError("default controller not found; run `lapcam design` first",
                         file=args.controller)
-    try:
-        default = json.loads(args.controller.read_text())
-        gains_of(default)
-        float(default["set_point_N"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise DataError(f"not a controller.json of `lapcam design` ({exc})",
-                        file=args.controller) from None
+    default = read_controller_file(args.controller)      # its schema: file and key named
     if args.patient is not None:
         patients = [load_patient(args.patient)]
     elif args.patients is not None:

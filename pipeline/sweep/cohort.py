@@ -205,13 +205,8 @@ def load_cohort(path: str | Path) -> Cohort:
                                      "../results/controller/controller.json"))).resolve()
     if not dc.is_file():
         raise DataError(f"default_controller {dc} not found (run `lapcam design`)", file=file)
-    try:
-        doc = json.loads(dc.read_text())
-    except json.JSONDecodeError as exc:
-        raise DataError(f"not valid JSON: {exc}", file=str(dc)) from None
-    if not isinstance(doc, dict) or "controller" not in doc:
-        raise DataError("a controller design needs a 'controller' mapping (lapcam design "
-                        "output)", file=str(dc))
+    from lapcam.pipeline.control.controller_file import read_controller_file
+    doc = read_controller_file(dc)          # checked against its schema, file and key named
     scen = data.get("scenarios")
     if not isinstance(scen, list) or not scen:
         raise DataError("scenarios must be a non-empty list of scenario files", file=file)

@@ -44,7 +44,9 @@ DEFAULT_CONTROLLER = {
                    "derivative_filter_s": 0.02, "sample_time_s": 0.01,
                    "computation_delay_samples": 1,
                    "gain_schedule": {"kind": "magnet_stiffness", "h_ref_m": 0.05098581810563971}},
-    "set_point_N": 2.0}
+    "set_point_N": 2.0,
+    "limits": {"F_min_N": 0.5, "F_max_N": 5.0, "D_min_m": 0.0, "D_max_m": 0.06,
+               "arm_rate_limit_m_per_s": 0.03}}
 
 
 def test_contact_geometry_against_the_static_closed_form():
