@@ -27,9 +27,12 @@ Safety layer (:class:`SafetyLayer`), applied to every command, in this order of 
   2. fall prevention: the pull predicted by the magnet model at the measured h, moved by the
      commanded change of D (``h' = h + D_cmd - D_now``), must stay >= m g + F_min: D is bounded
      from above by ``D_now + h_fall - h_meas - margin`` with ``F_my(h_fall) = m g + F_min``;
-  3. damage prevention: if the contact force (measured, or estimated) exceeds F_max the gap
-     opens at the arm's full rate, overriding the controller (and the controller's held
-     command follows);
+  3. damage prevention: D is bounded from below so that the force predicted at the measured
+     h stays <= F_max, and so that the force predicted from the wall part ``w = h - D``
+     (filtered, moved by its closing rate over the loop's lag ``damage_lead_s``) stays <=
+     ``F_max - DAMAGE_MARGIN_N`` (the damage cap: it holds whatever the set point);
+     if the contact force (measured, or estimated) exceeds F_max the gap opens at the arm's
+     full rate, overriding the controller (and the controller's held command follows);
   4. sensor fallback: a force reading that is NaN, stale (older than ``stale_after_s``) or
      outside the sensor's physical range [-tol, full scale) is replaced by the estimate from the
      Hall-sensor distance, ``F_c ~= F_my(h) - m g`` (exact at rest), low-pass filtered, and the
@@ -52,6 +55,11 @@ from lapcam.pipeline.control.controller_file import read_controller_file
 from lapcam.pipeline.control.law import PidGains, PidLaw
 from lapcam.pipeline.control.safety import SafetyConfig, SafetyLayer
 from lapcam.pipeline.control.sensors import HallSensor
+
+#: Contact force [N] that the damage cap keeps below F_max: what its lead does not cover when
+#: a wall starts to close at 20 mm/s with the arm at rest, plus the filtered Hall noise
+#: (docs/models.md 2.6, "The damage limit holds whatever the controller file says").
+DAMAGE_MARGIN_N = 0.6
 
 
 class ForceController:
@@ -96,15 +104,34 @@ class ForceController:
                               float(ctl.get("kd_m_s_per_N", kd_m_s_per_N)),
                               float(ctl.get("derivative_filter_s", derivative_filter_s)), Ts)
         self.set_point_N = float(pick(set_point_N, "set_point_N", doc if design else {}))
-        self.delay = int(pick(computation_delay_samples, "computation_delay_samples"))
+        delay = pick(computation_delay_samples, "computation_delay_samples")
+        if isinstance(delay, bool) or not isinstance(delay, (int, float)) \
+                or not math.isfinite(delay) or not float(delay).is_integer() or delay < 0:
+            raise ParameterError(f"ForceController: computation_delay_samples must be a whole "
+                                 f"number >= 0, got {delay!r}")
+        self.delay = int(delay)
         sched = ctl.get("gain_schedule", {})
         self.h_ref_m = float(h_ref_m if h_ref_m is not None else sched.get("h_ref_m", 0.051))
         safety_kw = {k: lim[k] for k in ("F_min_N", "F_max_N", "D_min_m", "D_max_m") if k in lim}
         if "arm_rate_limit_m_per_s" in lim:
             safety_kw["rate_limit_m_per_s"] = lim["arm_rate_limit_m_per_s"]
+        loop = doc.get("loop", {})
+        # the damage cap leads the wall by the time until the arm has followed a reading: the
+        # Hall filter and the rate filter, a sample, the computation delay and the arm's lag
+        # 2 zeta / w_n
+        arm_wn = 2.0 * math.pi * float(loop.get("arm_natural_frequency_Hz", 4.0))
+        arm_lag_s = 2.0 * float(loop.get("arm_damping", 0.8)) / arm_wn
+        filter_s = float((safety or {}).get("fallback_filter_s",
+                                            SafetyConfig.fallback_filter_s))
+        safety_kw["damage_lead_s"] = 2.0 * filter_s + (self.delay + 1) * Ts + arm_lag_s
+        safety_kw["damage_margin_N"] = DAMAGE_MARGIN_N
         safety_kw.update(safety or {})
         self.safety = SafetyLayer(SafetyConfig(**safety_kw), magnet)
         c = self.safety.config
+        if not (math.isfinite(self.set_point_N) and c.F_min_N <= self.set_point_N <= c.F_max_N):
+            raise ParameterError(f"ForceController: set_point_N {self.set_point_N:g} N is outside "
+                                 f"the force band [F_min_N, F_max_N] = [{c.F_min_N:g}, "
+                                 f"{c.F_max_N:g}] N; expected a set point inside the band")
         if not c.D_min_m <= D0_m <= c.D_max_m:
             raise ParameterError(f"ForceController: D0_m {D0_m} outside [{c.D_min_m}, "
                                  f"{c.D_max_m}]")
@@ -125,17 +152,22 @@ class ForceController:
     def reset(self):
         self.law.reset()
         self._h_f = math.nan
+        self._w_f = math.nan              # the wall part h - D of the distance, filtered
+        self._w_rate = 0.0                # its rate [m/s], filtered
         self._t_prev = None
         self._queue = [self.D0_m] * self.delay
         self._decoupled = False
 
     def step(self, t_s, inputs):
         F, t_F, h, D_now = (float(inputs[n]) for n in self.inputs[:4])
-        dt = self.sample_time_s if self._t_prev is None else t_s - self._t_prev
+        first = self._t_prev is None
+        dt = self.sample_time_s if first else t_s - self._t_prev
         self._t_prev = t_s
         if math.isfinite(h):
             a = dt / (self.safety.config.fallback_filter_s + dt)
             self._h_f = h if not math.isfinite(self._h_f) else self._h_f + a * (h - self._h_f)
+            if not first:          # the first reading precedes the first command
+                self._update_wall(h - D_now, a, dt)
         h_use = self._h_f
         valid = self.safety.force_valid(F, t_s - t_F)
         if valid:
@@ -156,7 +188,7 @@ class ForceController:
             request = prev
         decision = self.safety.limit(request, prev, D_now, h_use,
                                      F_used if math.isfinite(F_used) else 0.0, not valid,
-                                     self.sample_time_s)
+                                     self.sample_time_s, self.damage_distance_m(D_now))
         self.law.track(decision.D_cmd_m)
         if len(self.inputs) == 6:
             x_s, x = float(inputs[self.inputs[4]]), float(inputs[self.inputs[5]])
@@ -174,6 +206,26 @@ class ForceController:
                 f"{n}.damage_limited": float(decision.damage_limited),
                 f"{n}.backoff": float(decision.backoff),
                 f"{n}.decoupled": float(self._decoupled)}
+
+    def _update_wall(self, w_m: float, a: float, dt: float) -> None:
+        """Filter the wall part ``w = h - D`` of the measured distance (the arm's own D is
+        known exactly, so filtering w instead of h puts no lag on the arm's motion) and its
+        rate (a second filter of the same time constant on the filtered value's increments)."""
+        if not math.isfinite(self._w_f):
+            self._w_f = w_m
+            return
+        w_new = self._w_f + a * (w_m - self._w_f)
+        if dt > 0:
+            self._w_rate += a * ((w_new - self._w_f) / dt - self._w_rate)
+        self._w_f = w_new
+
+    def damage_distance_m(self, D_now_m: float) -> float:
+        """The distance the damage cap predicts at the arm's position ``D_now_m``: the
+        filtered wall part, moved by its closing rate over ``damage_lead_s`` (a wall that
+        closes in is met where it will be once the arm has followed; one that opens is not
+        counted), NaN without a Hall reading yet."""
+        lead = self.safety.config.damage_lead_s
+        return D_now_m + self._w_f + min(self._w_rate, 0.0) * lead
 
 
 class ForceControlLoop:

@@ -19,7 +19,14 @@ class SafetyConfig:
     A101 of 4.4 N summed; a reading at or above full scale is saturated, below the minimum is
     impossible); ``stale_after_s`` the age at which a force sample is stale; ``fallback_filter_s``
     the low-pass time constant of the Hall distance used for the estimate and the schedule;
-    ``backoff_above_N`` the force above which the gap opens at full rate (default F_max)."""
+    ``backoff_above_N`` the force above which the gap opens at full rate (default F_max).
+
+    Damage cap: the gap is bounded so that the contact force predicted for the command stays
+    at or below ``F_max_N - damage_margin_N`` (the margin covers the Hall noise left after
+    the filter and the rest relation's error while moving); the prediction leads the wall's
+    closing by ``damage_lead_s`` (the time from a Hall reading until the arm has followed a
+    command: filter, sampling, computation delay, the arm's lag; set from the controller
+    file by the force controller)."""
 
     F_min_N: float = 0.5
     F_max_N: float = 5.0
@@ -35,6 +42,8 @@ class SafetyConfig:
     backoff_above_N: float | None = None
     decoupling_offset_m: float = 0.010
     decoupling_peak_fraction: float = 0.8
+    damage_margin_N: float = 0.0
+    damage_lead_s: float = 0.0
 
     def __post_init__(self):
         for name in ("F_min_N", "F_max_N", "rate_limit_m_per_s", "weight_N", "sensor_full_scale_N",
@@ -50,9 +59,15 @@ class SafetyConfig:
         if not 0 <= self.D_min_m < self.D_max_m:
             raise ParameterError(f"SafetyConfig: need 0 <= D_min_m < D_max_m, got "
                                  f"{self.D_min_m}, {self.D_max_m}")
-        if self.fall_margin_m < 0:
-            raise ParameterError(f"SafetyConfig.fall_margin_m must be >= 0, got "
-                                 f"{self.fall_margin_m}")
+        for name in ("fall_margin_m", "damage_margin_N", "damage_lead_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < 0:
+                raise ParameterError(f"SafetyConfig.{name} must be a finite number >= 0, got "
+                                     f"{v!r}")
+        if not self.damage_margin_N < self.F_max_N - self.F_min_N:
+            raise ParameterError(f"SafetyConfig.damage_margin_N ({self.damage_margin_N}) must be "
+                                 f"below F_max_N - F_min_N ({self.F_max_N - self.F_min_N})")
 
     @property
     def backoff_N(self) -> float:
@@ -90,6 +105,8 @@ class SafetyLayer:
         c = self.config
         self.h_fall_m = self.magnet.distance_for_pull_m(c.weight_N + c.F_min_N)
         self.h_damage_m = self.magnet.distance_for_pull_m(c.weight_N + c.F_max_N)
+        self.h_cap_m = self.magnet.distance_for_pull_m(c.weight_N + c.F_max_N
+                                                       - c.damage_margin_N)
         h_ref = 0.05
         # the dipole field's shape scales with h (the table model keeps the dipole's shape)
         self.peak_offset_per_h = self.magnet.lateral_peak_offset_m(h_ref) / h_ref
@@ -112,12 +129,23 @@ class SafetyLayer:
     def D_lower_m(self, h_meas_m: float, D_now_m: float) -> float:
         return D_now_m + self.h_damage_m - h_meas_m
 
+    def D_cap_m(self, h_predicted_m: float, D_now_m: float) -> float:
+        """The damage cap: the smallest gap at which the force predicted from the distance
+        ``h_predicted_m`` at ``D_now_m`` is at most ``F_max - damage_margin_N``."""
+        return D_now_m + self.h_cap_m - h_predicted_m
+
     def limit(self, D_request_m: float, D_prev_cmd_m: float, D_now_m: float, h_meas_m: float,
-              force_N: float, fallback: bool, sample_time_s: float) -> SafetyDecision:
-        """Apply the interlocks to the controller's request (module docstring, priorities)."""
+              force_N: float, fallback: bool, sample_time_s: float,
+              h_damage_est_m: float | None = None) -> SafetyDecision:
+        """Apply the interlocks to the controller's request (module docstring, priorities).
+        ``h_damage_est_m``: the distance at ``D_now_m`` that the damage cap predicts from
+        (the force controller's lag-free, leading estimate; None or NaN: the damage bound
+        on ``h_meas_m`` alone)."""
         c = self.config
         D = D_request_m
         hi, lo = self.D_upper_m(h_meas_m, D_now_m), self.D_lower_m(h_meas_m, D_now_m)
+        if h_damage_est_m is not None and math.isfinite(h_damage_est_m):
+            lo = max(lo, self.D_cap_m(h_damage_est_m, D_now_m))
         fall = damage = backoff = False
         if math.isfinite(h_meas_m):
             if D < lo:
