@@ -31,8 +31,9 @@ def read_controller_file(design) -> dict:
 #: The top-level keys of a controller file: those the controller reads (checked) and the
 #: design's record of how it was found (free form).
 DOCUMENT_KEYS = {"controller", "set_point_N", "limits", "loop", "specs", "achieved",
-                 "tissue_parameters", "feasibility", "operating_point_reading",
-                 "linearisation_checks", "design_search", "estimation"}
+                 "tissue_parameters", "tissue_extrapolation", "feasibility",
+                 "operating_point_reading", "linearisation_checks", "design_search",
+                 "estimation"}
 #: ``controller``: key -> (required, kind); kinds below.
 CONTROLLER_KEYS = {"type": (True, "type"), "form": (False, "text"),
                    "kp_m_per_N": (True, ">=0"), "ki_m_per_Ns": (True, ">=0"),

@@ -70,7 +70,9 @@ def nearest(F, loads) -> float:
 
 @pytest.fixture(scope="module")
 def own_repo(tmp_path_factory, build_cache, dvc_ready):
-    return copy_repo(tmp_path_factory.mktemp("own_data") / "lapcam")
+    # one estimated patient: the estimation stage only has to run on each data set
+    return copy_repo(tmp_path_factory.mktemp("own_data") / "lapcam",
+                     small={"estimation": {"cohort_size": 1}})
 
 
 def _warnings(output: str, module: str) -> list[str]:
