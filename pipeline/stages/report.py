@@ -535,15 +535,14 @@ def _fe_answers(comp: pd.DataFrame) -> str:
             if "tissue_extrapolated" in nf.columns else nf
         if len(nf) and len(covered) < 2:
             text += (f"With the normal force: not judged: the trend needs at least two Fig. 4(b) "
-                     f"forces inside the fitted loads, and only "
-                     f"{len(covered)} of {len(nf)} are (the others use the nearest fitted "
-                     f"row's chain, so a trend over them would show the rule, not the "
-                     f"tissue).")
+                     f"forces inside the fitted loads, and {len(covered)} of the {len(nf)} "
+                     f"are (the others use the nearest fitted row's chain, so a trend over "
+                     f"them would show the rule, not the tissue).")
         elif len(nf):
             nf = covered
             fe = nf["fe_horizontal_force_N"].tolist()
             text += (f"With the normal force ({nf['normal_force_N'].iloc[0]:g} to "
-                     f"{nf['normal_force_N'].iloc[-1]:g} N) it {describe_trend(fe, [], 'N')} "
+                     f"{nf['normal_force_N'].iloc[-1]:g} N) it {describe_trend(fe, nf['normal_force_N'].tolist(), 'N')} "
                      f"({', '.join(f'{x:.3f}' for x in fe)} N; the paper: rises).")
         items.append(f"<li>{text}</li>")
     return "<p>Does the FE reproduce the paper's statements?</p><ul>" + "".join(items) + "</ul>"
@@ -559,8 +558,9 @@ def section_fe(inputs: ReportInputs) -> str:
         if "tissue_extrapolated" in comp.columns else comp.iloc[0:0]
     ex_txt = ""
     if len(ex):
-        runs = ", ".join(f"{r.experiment} {r.normal_force_N:g} N (from the "
-                         f"{r.tissue_from_load_N:g} N row)" for r in ex.itertuples())
+        runs = ", ".join(f"{r.experiment} {r.normal_force_N:g} N at "
+                         f"{1e3 * r.speed_m_per_s:g} mm/s (the {r.tissue_from_load_N:g} N row)"
+                         for r in ex.itertuples())
         ex_txt = (f'<p class="badtxt">Runs whose tissue lies outside the fitted loads: {esc(runs)}'
                   f"; {esc(EXTRAPOLATION_RULE)}. The FE and the bed share that chain, so their "
                   f"comparison holds; what the runs say about the tissue at that force rests "

@@ -297,3 +297,22 @@ def test_page_renders_in_headless_chromium(stage_outputs, tmp_path):
     assert dom.count("<table") >= 7
     for s in SCENARIOS:
         assert f'id="scenario-{s}"' in dom
+
+
+def test_the_normal_force_trend_is_judged_only_over_covered_loads():
+    """The FE's Fig. 4(b) trend with normal force is a statement about the tissue: rows whose
+    tissue rests on the extrapolation rule (tissue_extrapolated) are left out of it, and with
+    fewer than two covered forces the report says why it does not judge it."""
+    from lapcam.pipeline.stages.report import _fe_answers
+
+    def frame(flags):
+        return pd.DataFrame({"experiment": "normal_force", "normal_force_N": [1.0, 3.0, 5.0],
+                             "speed_m_per_s": 0.05, "fe_horizontal_force_N": [0.1, 0.4, 0.3],
+                             "bed_horizontal_force_N": 0.2, "tissue_extrapolated": flags})
+
+    text = _fe_answers(frame([False, False, True]))
+    assert "With the normal force (1 to 3 N) it rises (0.100, 0.400 N" in text
+    text = _fe_answers(frame([False, True, True]))
+    assert "not judged" in text and "1 of the 3" in text and "With the normal force (" not in text
+    text = _fe_answers(frame([False, False, False]))      # all covered: 0.1, 0.4, 0.3
+    assert "With the normal force (1 to 5 N) it rises to a peak at 3 N, then falls" in text
