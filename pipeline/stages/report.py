@@ -540,9 +540,9 @@ def _fe_answers(comp: pd.DataFrame) -> str:
                      f"them would show the rule, not the tissue).")
         elif len(nf):
             nf = covered
-            fe = nf["fe_horizontal_force_N"].tolist()
-            text += (f"With the normal force ({nf['normal_force_N'].iloc[0]:g} to "
-                     f"{nf['normal_force_N'].iloc[-1]:g} N) it {describe_trend(fe, nf['normal_force_N'].tolist(), 'N')} "
+            fe, forces = nf["fe_horizontal_force_N"].tolist(), nf["normal_force_N"].tolist()
+            text += (f"With the normal force ({forces[0]:g} to {forces[-1]:g} N) it "
+                     f"{describe_trend(fe, forces, 'N')} "
                      f"({', '.join(f'{x:.3f}' for x in fe)} N; the paper: rises).")
         items.append(f"<li>{text}</li>")
     return "<p>Does the FE reproduce the paper's statements?</p><ul>" + "".join(items) + "</ul>"
