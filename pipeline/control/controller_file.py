@@ -183,10 +183,12 @@ def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
         "tissue_extrapolation": result.get("tissue_extrapolation", {}),
         "feasibility": result.get("feasibility", {}),
         "operating_point_reading": (
-            "row_<L>N: the tissue of Table I row L at the set point (the loop regulates every "
-            "patient to the set point); band_<F>N: the band's edges with their own rows, margins "
-            "only; wall_<H>mm: walls at the set point. physically_infeasible marks a spec no "
-            "controller can meet with this magnet and arm (see note)"),
+            "row_<L>N: the tissue of the parameter table's row L (the fit's loads, else Table "
+            "I) at the set point (the loop regulates every patient to the set point); "
+            "band_<F>N: the band's edges with their own load's tissue, margins only; "
+            "wall_<H>mm: walls at the set point. physically_infeasible marks a spec no "
+            "controller can meet with this magnet and arm (see note); tissue_extrapolated a "
+            "force outside the fitted loads, where the nearest row's tissue is used"),
         "linearisation_checks": checks,
         "design_search": result["search"],
     }

@@ -130,7 +130,8 @@ def operating_points(config: DesignConfig,
                      chains: dict[float, VoigtChain] | None = None) -> list[OperatingPoint]:
     """The operating points of the design (module docstring, "Operating points").
 
-    1. ``row_<L>N``: the tissue of every Table I row L at the set point on the default wall
+    1. ``row_<L>N``: the tissue of every row L of ``chains`` (the fit's loads, else Table I)
+       at the set point on the default wall
        (all specs: a patient's wall may be like any row, the loop holds it at the set point);
     2. ``band_<F>N``: the band's edges F_min and F_max, each with the tissue of its own load
        (tissue_at_load: interpolated between rows, the nearest row's outside them, flagged
