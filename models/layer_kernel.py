@@ -43,6 +43,8 @@ KERNEL_MESH_RATIO = 1.2
 KERNEL_NEAR_M = 0.030
 #: Distance from the kernel's reach to the domain's ends [m] (the FE study's end distance).
 KERNEL_END_DISTANCE_M = 0.060
+#: Smallest reach of a kernel [m]: the FE study's (its domain then spans 2 x 0.21 m).
+KERNEL_MIN_REACH_M = 0.150
 
 
 def _shape_integrals(xa: float, xb: float) -> np.ndarray:
@@ -76,28 +78,35 @@ def load_matrix(faces_m: np.ndarray, h_m: float) -> tuple[np.ndarray, np.ndarray
 
 
 @lru_cache(maxsize=64)
-def _influence(faces: tuple, thickness_m: float, nu: float, h_m: float) -> np.ndarray:
+def _influence(faces: tuple, thickness_m: float, nu: float, h_m: float) \
+        -> tuple[np.ndarray, np.ndarray]:
     from lapcam.models.fe.layer import SurfaceKernel
     f = np.array(faces)
     nodes, B = load_matrix(f, h_m)
-    reach = (nodes[-1] - nodes[0]) * h_m / 2 + h_m
+    reach = max((nodes[-1] - nodes[0]) * h_m / 2 + h_m, KERNEL_MIN_REACH_M)
     kernel = SurfaceKernel(thickness_m, h_m, min(KERNEL_NEAR_M, reach), reach,
                            KERNEL_END_DISTANCE_M, nu, max(KERNEL_H_MAX_M, h_m),
                            KERNEL_MESH_RATIO)
-    G = kernel.matrix(nodes, nodes)[1::2, 1::2]      # vertical response to vertical loads
-    return (B.T @ G @ B) / np.diff(f)[:, None]
+    G = kernel.matrix(nodes, nodes)
+    b = np.diff(f)[:, None]
+    # vertical response to vertical loads (yy) and to horizontal loads (yx)
+    return (B.T @ G[1::2, 1::2] @ B) / b, (B.T @ G[1::2, 0::2] @ B) / b
 
 
 def influence_matrix(faces_m, thickness_m: float, nu: float,
-                     h_m: float = KERNEL_H_SURFACE_M) -> np.ndarray:
-    """K (N x N) of the cells between ``faces_m`` on a layer of ``thickness_m`` (module doc)."""
+                     h_m: float = KERNEL_H_SURFACE_M, component: str = "yy") -> np.ndarray:
+    """K (N x N) of the cells between ``faces_m`` on a layer of ``thickness_m`` (module doc);
+    ``component`` "yx": the vertical (+y) response to a horizontal (+x) unit traction."""
+    if component not in ("yy", "yx"):
+        raise ParameterError(f"component must be 'yy' or 'yx', got {component!r}")
     if not (isinstance(thickness_m, (int, float)) and math.isfinite(thickness_m)
             and thickness_m > 0):
         raise ParameterError(f"layer thickness must be a finite number > 0, got {thickness_m!r}")
     faces = tuple(float(x) for x in np.asarray(faces_m, float))
     if any(b <= a for a, b in zip(faces, faces[1:])):
         raise ParameterError("cell faces must increase strictly")
-    return _influence(faces, round(float(thickness_m), 12), float(nu), float(h_m)).copy()
+    return _influence(faces, round(float(thickness_m), 12), float(nu),
+                      float(h_m))[0 if component == "yy" else 1].copy()
 
 
 # ---- independent reference: the bonded layer's Fourier compliance --------------------------

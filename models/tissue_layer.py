@@ -67,6 +67,12 @@ from lapcam.models.tissue import (
 #: log H between them): the patients' walls are 18-46 mm (Rivas et al.), the FE's 30 mm.
 THICKNESS_GRID_M = (0.012, 0.018, 0.026, 0.036, 0.050, 0.070)
 
+#: Horizontal tractions that deflect the surface vertically (through the layer's G_yx):
+#: "none"; "friction" (the Coulomb traction mu(v) p, whose creep strain is mu(v) e: exact for
+#: tissue that slides under the capsule at one speed all the time it is loaded); "full" adds the
+#: pressure's own horizontal component p s/r, its creep approximated by (s/r) e under the capsule.
+SHEAR_COUPLINGS = ("none", "friction", "full")
+
 
 @dataclass(frozen=True)
 class LayerTissueParams(TissueParams):
@@ -85,10 +91,12 @@ class LayerTissueParams(TissueParams):
     half_width_m: float = 0.060
     n_slices: int = 1
     grid_stretch: float = 2.0
+    penalty_factor: float = 10000.0
     specimen_height_m: float = 0.030
     nu: float = 0.45
     thickness_grid_m: tuple = THICKNESS_GRID_M
     kernel_h_m: float = KERNEL_H_SURFACE_M
+    shear_coupling: str = "none"
 
     def __post_init__(self):
         super().__post_init__()
@@ -104,6 +112,9 @@ class LayerTissueParams(TissueParams):
             raise ParameterError(f"LayerTissueParams.thickness_grid_m must be increasing "
                                  f"thicknesses > 0, got {self.thickness_grid_m!r}")
         object.__setattr__(self, "thickness_grid_m", grid)
+        if self.shear_coupling not in SHEAR_COUPLINGS:
+            raise ParameterError(f"LayerTissueParams.shear_coupling must be one of "
+                                 f"{SHEAR_COUPLINGS}, got {self.shear_coupling!r}")
 
     @property
     def thickness_range_m(self) -> tuple[float, float]:
@@ -150,10 +161,10 @@ def thickness_weights(H, grid_m: tuple):
     return out
 
 
-def influence_matrices(params: LayerTissueParams) -> list[np.ndarray]:
+def influence_matrices(params: LayerTissueParams, component: str = "yy") -> list[np.ndarray]:
     """K_m [m per unit creep strain] of the model's grid at every thickness of the grid."""
     faces = params.cell_faces_m()
-    return [influence_matrix(faces, H, params.nu, params.kernel_h_m)
+    return [influence_matrix(faces, H, params.nu, params.kernel_h_m, component)
             for H in params.thickness_grid_m]
 
 
@@ -217,6 +228,10 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
     L_slice = L / M
     beta_R, beta_L = _upwind_weights(s, dx, faces)
     Ks = [ca.DM(K[reach, :]) for K in influence_matrices(params)]
+    coupling = params.shear_coupling
+    if coupling != "none":
+        # w (down) from a +s traction on the tissue: minus the +y response
+        Kx = [ca.DM(-K[reach, :]) for K in influence_matrices(params, "yx")]
 
     delta, v, omega, H = (ca.SX.sym(n) for n in ("delta", "v", "omega", "H"))
     u_sym = ca.vertcat(delta, v, omega, H)
@@ -244,6 +259,13 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
         U = xs * STATE_SCALE_M
         e = ca.sum2(U) / h0                        # creep strain per cell
         w_reach = sum(f * ca.mtimes(K, e) for f, K in zip(phi, Ks))
+        if coupling != "none":
+            # traction on the tissue, +s: friction mu(v) p (the capsule drags the tissue along)
+            mu_v = friction_coefficient(v_m, mu_s, mu_d, params.friction_smoothing_speed_m_per_s)
+            e_x = mu_v * e
+            if coupling == "full":
+                e_x = e_x + ca.DM(np.where(in_reach, s / r, 0.0)) * e
+            w_reach = w_reach + sum(f * ca.mtimes(K, e_x) for f, K in zip(phi, Kx))
         gap_in = [None] * N
         p_cells = [ca.SX(0)] * N
         for q, j in enumerate(reach):

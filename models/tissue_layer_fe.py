@@ -56,9 +56,11 @@ def layer_params_for(run, **options) -> LayerTissueParams:
 
 def simulate_run(run, params: LayerTissueParams | None = None, dt_s: float = 0.002,
                  speed_m_per_s: float | None = None, duration_s: float | None = None,
-                 rtol: float = 1e-7, atol: float = 1e-9) -> dict:
+                 rtol: float = 1e-7, atol: float = 1e-9, ramp_steps: int = 5) -> dict:
     """Time series of the layer model on one FE run (module doc). ``speed_m_per_s`` = 0 and
-    ``duration_s`` give a press at rest."""
+    ``duration_s`` give a press at rest. The speed rises to v over ``ramp_steps`` output
+    steps (the FE's is a step; a step into the stiff penalty contact stalls CVODES now and
+    then, and the ramp's 10 ms are gone long before the settled window)."""
     params = layer_params_for(run) if params is None else params
     v = run.speed_m_per_s if speed_m_per_s is None else speed_m_per_s
     t_end = run.indentation_s + (run.travel_m / v if v > 0 else 0.0) \
@@ -70,7 +72,9 @@ def simulate_run(run, params: LayerTissueParams | None = None, dt_s: float = 0.0
     H = run.thickness_m
 
     def u_of_t(tt):
-        moving = v if tt >= run.indentation_s - 1e-12 else 0.0
+        k = math.floor((tt - run.indentation_s) / dt_s + 1e-9) + 1
+        moving = v * min(1.0, max(0, k) / ramp_steps) if ramp_steps > 0 else \
+            (v if k > 0 else 0.0)
         return [run.normal_force_N, moving, 0.0, H]
 
     return simulate(model, t, u_of_t, rtol=rtol, atol=atol)
@@ -101,3 +105,29 @@ def fe_row(rows, experiment, F, v, H_mm=None):
                 (H_mm is None or math.isclose(float(row["wall_thickness_mm"]), H_mm)):
             return row
     raise KeyError((experiment, F, v, H_mm))
+
+
+def indentation_rest(run, params: LayerTissueParams | None = None, duration_s: float = 20.0,
+                     dt_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The layer model pressed at rest by the run's normal force: (time [s], depth [m])."""
+    out = simulate_run(run, params, dt_s=dt_s, speed_m_per_s=0.0, duration_s=duration_s)
+    return out["time"], out["rig.delta"]
+
+
+def fe_indentation_rest(F_N: float, chain, config, duration_s: float = 20.0, kernels=None,
+                        thickness_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The FE pressed at rest (:func:`lapcam.models.fe.study.simulate_capsule` with the press
+    held for ``duration_s`` and one motion step of ``fe.travel_step_m`` after it, which is not
+    returned): (time [s], depth [m]) at the FE's indentation steps."""
+    from lapcam.models.fe.material import ContinuumChain
+    from lapcam.models.fe.study import CapsuleRun, KernelCache, simulate_capsule
+    disc = config.discretisation()
+    run = CapsuleRun("indentation", F_N, 1.0, chain, "kNs_per_m",
+                     thickness_m=config.thickness_m if thickness_m is None else thickness_m,
+                     indentation_s=duration_s, travel_m=disc.travel_step_m,
+                     radius_m=config.radius_m, length_m=config.length_m,
+                     mu_static=config.mu_static, mu_dynamic=config.mu_dynamic)
+    material = ContinuumChain.from_specimen(chain, config.specimen_height_m, config.nu)
+    series = simulate_capsule(run, material, disc, kernels or KernelCache())
+    keep = series["time_s"] <= duration_s * (1 + 1e-12)
+    return series["time_s"][keep], series["delta_m"][keep]
