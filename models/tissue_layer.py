@@ -51,6 +51,7 @@ import numpy as np
 from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 from lapcam.models.layer_kernel import KERNEL_H_SURFACE_M, influence_matrix
+from lapcam.models.parameters import SPECIMEN_AREA_M2
 from lapcam.models.tissue import (
     STATE_SCALE_M,
     UPWIND_SMOOTHING_M_PER_S,
@@ -67,11 +68,11 @@ from lapcam.models.tissue import (
 #: log H between them): the patients' walls are 18-46 mm (Rivas et al.), the FE's 30 mm.
 THICKNESS_GRID_M = (0.012, 0.018, 0.026, 0.036, 0.050, 0.070)
 
-#: Horizontal tractions that deflect the surface vertically (through the layer's G_yx):
-#: "none"; "friction" (the Coulomb traction mu(v) p, whose creep strain is mu(v) e: exact for
-#: tissue that slides under the capsule at one speed all the time it is loaded); "full" adds the
-#: pressure's own horizontal component p s/r, its creep approximated by (s/r) e under the capsule.
-SHEAR_COUPLINGS = ("none", "friction", "full")
+#: Grids: the Plant's (40 cells on [-r, r] stretched to 0.19 mm at the centre, 4 growing cells
+#: each side out to 60 mm: 48 cells, 192 states per slice, 384 with the Plant's 2 slices, as
+#: the bed's 40 + 2 x 4) and the Tissue FMU's (60 cells, as the bed's TISSUE_FMU_GRID).
+LAYER_PLANT_GRID = {"n_cells": 40, "grid_stretch": 3.0, "n_outer_cells": 4}
+LAYER_FMU_GRID = {"n_cells": 60, "grid_stretch": 3.0, "n_outer_cells": 4}
 
 
 @dataclass(frozen=True)
@@ -90,13 +91,12 @@ class LayerTissueParams(TissueParams):
     n_outer_cells: int = 4
     half_width_m: float = 0.060
     n_slices: int = 1
-    grid_stretch: float = 2.0
+    grid_stretch: float = 3.0
     penalty_factor: float = 10000.0
     specimen_height_m: float = 0.030
     nu: float = 0.45
     thickness_grid_m: tuple = THICKNESS_GRID_M
     kernel_h_m: float = KERNEL_H_SURFACE_M
-    shear_coupling: str = "none"
 
     def __post_init__(self):
         super().__post_init__()
@@ -112,9 +112,6 @@ class LayerTissueParams(TissueParams):
             raise ParameterError(f"LayerTissueParams.thickness_grid_m must be increasing "
                                  f"thicknesses > 0, got {self.thickness_grid_m!r}")
         object.__setattr__(self, "thickness_grid_m", grid)
-        if self.shear_coupling not in SHEAR_COUPLINGS:
-            raise ParameterError(f"LayerTissueParams.shear_coupling must be one of "
-                                 f"{SHEAR_COUPLINGS}, got {self.shear_coupling!r}")
 
     @property
     def thickness_range_m(self) -> tuple[float, float]:
@@ -166,6 +163,42 @@ def influence_matrices(params: LayerTissueParams, component: str = "yy") -> list
     faces = params.cell_faces_m()
     return [influence_matrix(faces, H, params.nu, params.kernel_h_m, component)
             for H in params.thickness_grid_m]
+
+
+#: Largest entry error of the low-rank thickness factors, relative to the largest entry of K.
+THICKNESS_RANK_TOLERANCE = 2e-4
+
+
+def thickness_factors(params: LayerTissueParams):
+    """K_H on the cells under the capsule (rows) as ``K0 + U (sum_m phi_m(H) C_m) V^T``.
+
+    K0 is K at the grid thickness nearest 30 mm; the differences ``K_m - K0`` are mostly a
+    uniform deflection and a few smooth shapes (the wall's thickness acts at wavelengths of
+    the order of H, longer than the contact), so a common row basis U and column basis V of
+    rank R (the leading singular vectors of the differences side by side and stacked) carry
+    them, ``C_m = U^T (K_m - K0) V``; R is the least that keeps every entry within
+    ``THICKNESS_RANK_TOLERANCE`` of the largest entry of K0. The model's cost per evaluation
+    is then one N_reach x N product plus O(R N) instead of one product per thickness.
+    Returns (K0, U, [C_m], V) (C empty for a single thickness)."""
+    _, _, _, in_reach, _, _ = _grid(params)
+    reach = np.flatnonzero(in_reach)
+    Ks = [K[reach, :] for K in influence_matrices(params)]
+    grid = params.thickness_grid_m
+    ref = int(np.argmin(np.abs(np.log(np.array(grid) / 0.030))))
+    K0 = Ks[ref]
+    D = [K - K0 for K in Ks]
+    if len(Ks) == 1:
+        return K0, np.zeros((len(reach), 0)), [], np.zeros((K0.shape[1], 0))
+    Ur = np.linalg.svd(np.hstack(D), full_matrices=False)[0]
+    Vr = np.linalg.svd(np.vstack(D), full_matrices=False)[2].T
+    scale = np.abs(K0).max()
+    for R in range(1, min(Ur.shape[1], Vr.shape[1]) + 1):
+        U, V = Ur[:, :R], Vr[:, :R]
+        C = [U.T @ Dm @ V for Dm in D]
+        if max(np.abs(U @ Cm @ V.T - Dm).max() for Cm, Dm in zip(C, D)) \
+                <= THICKNESS_RANK_TOLERANCE * scale:
+            break
+    return K0, U, C, V
 
 
 def influence_at(params: LayerTissueParams, thickness_m: float) -> np.ndarray:
@@ -227,11 +260,8 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
     ls = params.slice_positions_m()
     L_slice = L / M
     beta_R, beta_L = _upwind_weights(s, dx, faces)
-    Ks = [ca.DM(K[reach, :]) for K in influence_matrices(params)]
-    coupling = params.shear_coupling
-    if coupling != "none":
-        # w (down) from a +s traction on the tissue: minus the +y response
-        Kx = [ca.DM(-K[reach, :]) for K in influence_matrices(params, "yx")]
+    K0, U_H, C_H, V_H = thickness_factors(params)
+    K0, U_H, V_H = ca.DM(K0), ca.DM(U_H), ca.DM(V_H)
 
     delta, v, omega, H = (ca.SX.sym(n) for n in ("delta", "v", "omega", "H"))
     u_sym = ca.vertcat(delta, v, omega, H)
@@ -240,7 +270,6 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
     mu_s, mu_d = ca.SX.sym("mu_s"), ca.SX.sym("mu_d")
     mu_f, h_f = ca.SX.sym("mu_f"), ca.SX.sym("h_f")
     p_sym = ca.vertcat(E, eta, mu_s, mu_d, mu_f, h_f)
-    from lapcam.models.parameters import SPECIMEN_AREA_M2
     k = E / SPECIMEN_AREA_M2
     c = eta / SPECIMEN_AREA_M2
     k_pen = params.penalty_factor / ca.sum1(1.0 / k)
@@ -258,14 +287,10 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
         xs = ca.SX.sym(f"x{m}", N, n_el)
         U = xs * STATE_SCALE_M
         e = ca.sum2(U) / h0                        # creep strain per cell
-        w_reach = sum(f * ca.mtimes(K, e) for f, K in zip(phi, Ks))
-        if coupling != "none":
-            # traction on the tissue, +s: friction mu(v) p (the capsule drags the tissue along)
-            mu_v = friction_coefficient(v_m, mu_s, mu_d, params.friction_smoothing_speed_m_per_s)
-            e_x = mu_v * e
-            if coupling == "full":
-                e_x = e_x + ca.DM(np.where(in_reach, s / r, 0.0)) * e
-            w_reach = w_reach + sum(f * ca.mtimes(K, e_x) for f, K in zip(phi, Kx))
+        w_reach = ca.mtimes(K0, e)
+        if C_H:                                    # the thickness's low-rank part
+            C = sum(f * ca.DM(Cm) for f, Cm in zip(phi, C_H))
+            w_reach = w_reach + ca.mtimes(U_H, ca.mtimes(C, ca.mtimes(V_H.T, e)))
         gap_in = [None] * N
         p_cells = [ca.SX(0)] * N
         for q, j in enumerate(reach):

@@ -90,22 +90,29 @@ def steady_layer_contact(params, delta_m: float, speed_m_per_s: float, thickness
     slope_int = -np.diff(drop_face)
     A = z > 0
     p = np.zeros(N)
-    for _ in range(500):
+    diag = np.abs(np.diag(C))
+    seen = set()
+    for _ in range(10 * N):
         p[:] = 0.0
         idx = np.flatnonzero(A)
         if len(idx):
             p[idx] = np.linalg.solve(C[np.ix_(idx, idx)], z[idx])
-        w = C @ p
-        gap = w - z                               # >= 0 where no contact
-        neg = A & (p < 0)
-        if neg.any():                             # drop the pulling cells
-            A[neg] = False
-            continue
-        pen = ~A & under & (gap < -1e-12 * max(delta_m, 1e-9))
-        if pen.any():                             # add the penetrated cells
-            A[pen] = True
-            continue
-        break
+        gap = C @ p - z                           # >= 0 where no contact
+        # the worst violation, as a displacement: a pulling cell (C_jj |p_j|) or a
+        # penetrated one (|gap_j|); one change per iteration (bulk changes can cycle)
+        pull = np.where(A & (p < 0), diag * -p, 0.0)
+        pen = np.where(~A & under & (gap < 0), -gap, 0.0)
+        tol = 1e-12 * max(delta_m, 1e-9)
+        if max(pull.max(), pen.max()) <= tol:
+            break
+        key = A.tobytes()
+        if key in seen:
+            raise ParameterError("steady_layer_contact: the active set cycles")
+        seen.add(key)
+        if pull.max() >= pen.max():
+            A[int(np.argmax(pull))] = False
+        else:
+            A[int(np.argmax(pen))] = True
     else:
         raise ParameterError("steady_layer_contact: active set did not settle")
     return LayerSteady(delta_m, speed_m_per_s, float(L * np.dot(p, b)),
@@ -125,6 +132,12 @@ def delta_for_force(params, F_n_N: float, speed_m_per_s: float, thickness_m: flo
         cache[d] = res
         return res.F_n_N - F_n_N
 
-    d = brentq(f, 1e-7, 0.2 * params.radius_m, xtol=1e-10, rtol=1e-6)
+    lo, hi = 0.0, 1e-4                           # bracket by doubling (a deep trial contact
+    while f(hi) < 0:                             # costs many active-set changes)
+        lo, hi = hi, 2 * hi
+        if hi > 0.5 * params.radius_m:
+            raise ParameterError(f"steady_layer_contact: {F_n_N} N needs an indentation "
+                                 f"beyond r/2")
+    d = brentq(f, max(lo, 1e-9), hi, xtol=1e-10, rtol=1e-6)
     return cache.get(d) or steady_layer_contact(params, d, speed_m_per_s, thickness_m, faces)
 
