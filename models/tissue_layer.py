@@ -83,7 +83,11 @@ class LayerTissueParams(TissueParams):
     the FE study's 30 mm), ``nu`` (every element's Poisson's ratio, the FE's 0.45),
     ``thickness_grid_m`` (the wall thicknesses of the precomputed influence matrices; the input
     ``tissue.H`` must lie within them) and ``kernel_h_m`` (the FE strip's element size of the
-    kernels). The grid reaches ``half_width_m`` = S either side: beyond it the wake behind the
+    kernels). ``penalty_factor`` 1e4 (the bed's 1e3 leaves the penalty's compliance in series
+    with tissue loaded afresh at the contact's front, where the chain is stiffest: -6 % on the
+    drag at 100 mm/s; 1e4 is within 0.3 % of 1e5) and ``contact_smoothing_Pa`` 100 (the
+    Plant's: at 1 Pa and this penalty the smoothing spans 1e-11 m of gap, in effect a kink, and
+    CVODES stalls when the motion starts). The grid reaches ``half_width_m`` = S either side: beyond it the wake behind the
     capsule is forgotten (the layer spreads its creep about one thickness, so S is several).
     """
 
@@ -93,6 +97,7 @@ class LayerTissueParams(TissueParams):
     n_slices: int = 1
     grid_stretch: float = 3.0
     penalty_factor: float = 10000.0
+    contact_smoothing_Pa: float = 100.0
     specimen_height_m: float = 0.030
     nu: float = 0.45
     thickness_grid_m: tuple = THICKNESS_GRID_M

@@ -127,7 +127,8 @@ def test_static_state_is_an_equilibrium_with_the_normal_force_of_its_pressures(l
     k1 = CHAIN_5N.stiffness_N_per_m[0] / 4e-4
     p = k1 * x[:len(x) // 4] * 1e-3                  # element 1 carries the cell's pressure
     F_n = float(y[model.index("outputs", "tissue.F_n")])
-    assert F_n == pytest.approx(params.length_m * np.dot(p, params.cell_widths_m()), rel=1e-9)
+    # the model smooths the contact over 1 Pa, the static state does not
+    assert F_n == pytest.approx(params.length_m * np.dot(p, params.cell_widths_m()), rel=1e-6)
 
 
 def test_elastic_limit_against_the_fe_contact_solver(layer_30):
@@ -208,7 +209,7 @@ def test_bed_params_are_refused():
 
 def test_thickness_input_declares_the_grids_range():
     params = LayerTissueParams(chain=CHAIN_2N, thickness_grid_m=(0.012, 0.070),
-                               **LAYER_PLANT_GRID)
+                               kernel_h_m=0.0005, **LAYER_PLANT_GRID)
     H = build_tissue_layer(params).inputs[-1]
     assert (H.name, H.min, H.max, H.start) == ("tissue.H", 0.012, 0.070, 0.030)
     assert math.isclose(H.start, 0.030)
