@@ -2,7 +2,8 @@
 structure and a CVODES run, side by side in one run (a script, not a test).
 
 Both tissues as the Plant composes them (2 pan slices, contact smoothed over 100 Pa), the
-Table I 2 N row: pressed at rest at 1 mm from their static states, then sliding at 20 mm/s
+Table I 2 N row: pressed at rest from their static states at about the same force (the bed
+at 1 mm, the layer, stiffer, at 0.35 mm), then sliding at 20 mm/s
 while panning at 0.5 rad/s, 3 s, CasADi-native CVODES at rtol 1e-6.
 
 Usage: .venv/bin/python benchmarks/bench_tissue_layer.py
@@ -24,9 +25,9 @@ from lapcam.models.tissue_layer import LAYER_PLANT_GRID, LayerTissueParams, buil
 from lapcam.models.tissue_layer import static_state as layer_static
 
 
-def measure(name, model, x0, extra_inputs):
+def measure(name, model, x0, delta_m, extra_inputs):
     f = model.function()
-    u = [1e-3, 0.02, 0.5] + extra_inputs
+    u = [delta_m, 0.02, 0.5] + extra_inputs
     p = model.p0()
     n = 2000
     t0 = time.perf_counter()
@@ -38,7 +39,7 @@ def measure(name, model, x0, extra_inputs):
     out = simulate(model, np.linspace(0.0, 3.0, 301), lambda t: u, x0=x0, rtol=1e-6,
                    atol=1e-8)
     sim_s = time.perf_counter() - t0
-    print(f"{name:6s} states {model.x.numel():4d}  rhs {rhs_us:7.1f} us  jacobian nnz "
+    print(f"{name:18s} states {model.x.numel():4d}  rhs {rhs_us:7.1f} us  jacobian nnz "
           f"{J.nnz():6d}  instructions {f.n_instructions():6d}  CVODES 3 s: {sim_s:5.2f} s  "
           f"F_n {out['tissue.F_n'][-1]:.3f} N  F_x {out['tissue.F_x'][-1]:.4f} N  "
           f"T {out['tissue.T'][-1] * 1e3:.3f} mN.m")
@@ -53,8 +54,11 @@ def main() -> int:
     layer = build_tissue_layer(lay_p)
     print(f"layer build (kernels at {len(lay_p.thickness_grid_m)} thicknesses): "
           f"{time.perf_counter() - t0:.1f} s")
-    measure("bed", build_tissue(bed_p), bed_static(bed_p, 1e-3), [])
-    measure("layer", layer, layer_static(lay_p, 1e-3, 0.026), [0.026])
+    measure("bed", build_tissue(bed_p), bed_static(bed_p, 1e-3), 1e-3, [])
+    measure("layer", layer, layer_static(lay_p, 0.35e-3, 0.026), 0.35e-3, [0.026])
+    low = replace(lay_p, penalty_factor=1000.0)
+    measure("layer, penalty 1e3", build_tissue_layer(low), layer_static(low, 0.35e-3, 0.026),
+            0.35e-3, [0.026])
     return 0
 
 

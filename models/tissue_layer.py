@@ -218,7 +218,8 @@ def static_state(params: LayerTissueParams, delta_m: float, thickness_m: float =
     """States [mm] in static equilibrium at indentation ``delta_m`` on a wall ``thickness_m``
     (v = omega = 0, every dashpot relaxed): ``u_ij = p_j / k_i`` with the pressures of the
     penalty contact ``p = k_pen max(z_c - K e, 0)``, ``e = p / (h0 k_s)``, k_s = 1/sum(1/k_i)
-    (the contact smoothing left out), solved by an active-set iteration. A consistent start
+    solved by an active-set iteration without the contact smoothing, then polished by Newton
+    with it (the model's own equilibrium). A consistent start
     instead of an indentation step into undeformed tissue (a force spike on the penalty)."""
     _, _, _, in_reach, drop, _ = _grid(params)
     K = influence_at(params, thickness_m) if K is None else K
@@ -239,6 +240,18 @@ def static_state(params: LayerTissueParams, delta_m: float, thickness_m: float =
         if np.array_equal(new, A):
             break
         A = new
+    # Newton polish with the model's contact smoothing, so the state is its equilibrium
+    eps = params.contact_smoothing_Pa
+    R = np.flatnonzero(in_reach)
+    C = K[np.ix_(R, R)] / (params.specimen_height_m * ks)
+    for _ in range(50):
+        arg = kp * (z[R] - C @ p[R])
+        root = np.sqrt(arg * arg + eps * eps)
+        res = p[R] - 0.5 * (arg + root)
+        if np.max(np.abs(res)) <= 1e-12 * max(np.max(p), eps):
+            break
+        J = np.eye(len(R)) + (0.5 * (1 + arg / root) * kp)[:, None] * C
+        p[R] -= np.linalg.solve(J, res)
     one_slice = np.concatenate([p / k_i for k_i in k]) / STATE_SCALE_M
     return np.tile(one_slice, params.n_slices)
 

@@ -49,15 +49,15 @@ def layer_30():
 def test_kernel_matches_the_bonded_layers_fourier_solution(H):
     """A uniform pressure on |x| < 2 mm: the cell influence matrix (assembled from the FE's
     kernel) against the closed-form Fourier compliance of a layer bonded to a rigid base, at
-    the load's centre and 5 mm away (within 1 %: the FE's mesh and the cell mean against a
-    point value)."""
+    the load's centre and 5 mm away (within 0.5 %, measured 0.04-0.11 %: the FE's mesh and
+    the cell mean against a point value)."""
     faces = np.linspace(-0.02, 0.02, 81)
     c = 0.5 * (faces[1:] + faces[:-1])
     w = influence_matrix(faces, H, 0.45) @ (np.abs(c) < 0.002).astype(float)
     for x in (0.00025, 0.00525):
         i = int(np.argmin(np.abs(c - x)))
         ref = strip_load_centre_displacement(0.002, H, 0.45, at_m=c[i])
-        assert w[i] == pytest.approx(ref, rel=0.01), (H, x)
+        assert w[i] == pytest.approx(ref, rel=0.005), (H, x)
 
 
 def test_kernel_column_matches_a_direct_fe_solve():
@@ -123,18 +123,20 @@ def test_static_state_is_an_equilibrium_with_the_normal_force_of_its_pressures(l
     x = static_state(params, delta, 0.030)
     f = model.function()
     xdot, y = f(x, [delta, 0.0, 0.0, 0.030], model.p0())
-    assert np.max(np.abs(np.array(xdot))) < 1e-6 * np.max(np.abs(x)) * 10  # mm/s on mm states
+    # mm/s on mm states; what is left is the upwind flux's smoothing at v = 0 (v_0 = 1 nm/s
+    # times the creep's gradient, ~1e-6 mm/s) against relaxation rates of 10-40 mm/s per mm
+    assert np.max(np.abs(np.array(xdot))) < 1e-5 * np.max(np.abs(x))
     k1 = CHAIN_5N.stiffness_N_per_m[0] / 4e-4
     p = k1 * x[:len(x) // 4] * 1e-3                  # element 1 carries the cell's pressure
     F_n = float(y[model.index("outputs", "tissue.F_n")])
-    # the model smooths the contact over 1 Pa, the static state does not
-    assert F_n == pytest.approx(params.length_m * np.dot(p, params.cell_widths_m()), rel=1e-6)
+    assert F_n == pytest.approx(params.length_m * np.dot(p, params.cell_widths_m()), rel=1e-9)
 
 
 def test_elastic_limit_against_the_fe_contact_solver(layer_30):
     """Relaxed (static) contact: the model's static state against the FE's own frictionless
     rigid-cylinder contact (nodal Lagrange multipliers) on the relaxed layer (modulus
-    1 / D(inf)), at the FE's depth for 2 N: the model's normal force within 2 %."""
+    1 / D(inf)), at the FE's depth for 2 N: the model's normal force within 1 % (measured
+    -0.15 %)."""
     from lapcam.models.fe.contact import ContactState, solve_step
     from lapcam.models.fe.layer import SurfaceKernel
     from lapcam.models.fe.material import ContinuumChain
@@ -152,7 +154,7 @@ def test_elastic_limit_against_the_fe_contact_solver(layer_30):
                      mu_s=0.0, mu_d=0.0, state=ContactState(), gap_tol_m=1e-10)
     x = static_state(params, res.delta_m, 0.030)
     _, y = model.function()(x, [res.delta_m, 0.0, 0.0, 0.030], model.p0())
-    assert float(y[model.index("outputs", "tissue.F_n")]) == pytest.approx(2.0, rel=0.02)
+    assert float(y[model.index("outputs", "tissue.F_n")]) == pytest.approx(2.0, rel=0.01)
 
 
 # (3) sliding: the steady reference and the FE -------------------------------------------------
@@ -160,15 +162,15 @@ def test_elastic_limit_against_the_fe_contact_solver(layer_30):
 def test_sliding_converges_to_the_steady_reference(layer_30):
     """At fixed indentation and 50 mm/s the time-domain model (penalty contact, upwind grid)
     settles to the steady reference (rigid contact, exact chain marching on 0.125 mm cells):
-    normal force within 2 %, pressure drag within 5 %."""
+    normal force within 1 %, pressure drag within 3 % (measured -0.04 % and -1.7 %)."""
     params, model = layer_30
     delta, v = 0.7e-3, 0.05
     x0 = static_state(params, delta, 0.030)
     out = simulate(model, [0.0, 2.4, 2.5], lambda t: [delta, v, 0.0, 0.030], x0=x0,
                    rtol=1e-7, atol=1e-9)
     ref = steady_layer_contact(params, delta, v, 0.030)
-    assert out["tissue.F_n"][-1] == pytest.approx(ref.F_n_N, rel=0.02)
-    assert out["tissue.F_p"][-1] == pytest.approx(ref.F_p_N, rel=0.05)
+    assert out["tissue.F_n"][-1] == pytest.approx(ref.F_n_N, rel=0.01)
+    assert out["tissue.F_p"][-1] == pytest.approx(ref.F_p_N, rel=0.03)
     assert abs(out["tissue.F_n"][-1] - out["tissue.F_n"][-2]) < 1e-3 * ref.F_n_N
 
 
