@@ -7,7 +7,8 @@ Plant's and the Tissue FMU's grids, and its steady reference (models/tissue_laye
 solved; the settled depth and horizontal force are divided by the FE's (summary.csv of
 `lapcam fe --out DIR`). The press at rest (0.5, 1, 2, 4, 6 N for 20 s) is run with the FE
 (models/tissue_layer_fe.py) and the model: depth against time, ratio at every FE sample after
-0.1 s. Writes runs.csv and indentation.csv into --out and prints the tables.
+0.1 s. Writes runs.csv and indentation.csv into --out and prints the tables (the run behind
+docs/models.md 2.10: benchmarks/results/tissue_layer_vs_fe_{runs,indentation}.csv).
 
 Usage: .venv/bin/python benchmarks/tissue_layer_vs_fe.py --fe /tmp/fe_ref/summary.csv
        --out /tmp/layer_cmp [--grids plant fmu] [--readings kNs_per_m tau_s] [--no-rest]

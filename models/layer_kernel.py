@@ -126,7 +126,8 @@ def layer_compliance(k_per_m, thickness_m: float, nu: float, E_Pa: float = 1.0):
         Ls = (kap * np.sinh(2 * ts) - 2 * ts) / (kap * np.cosh(2 * ts) + 2 * ts * ts
                                                  + 0.5 * (1 + kap * kap))
         # large t: sinh/cosh -> 1 up to exp(-4t) and 4 t^2 exp(-2t) terms
-        Lb = 1.0 - (2 * t + 2 * t * t + 0.5 * (1 + kap * kap)) * 2 * np.exp(-2 * np.minimum(t, 350)) / kap
+        Lb = 1.0 - (2 * t + 2 * t * t + 0.5 * (1 + kap * kap)) * 2 \
+            * np.exp(-2 * np.minimum(t, 350)) / kap
         L = np.where(big, Lb, Ls)
     return 2.0 * (1.0 - nu * nu) / (E_Pa * k) * L
 

@@ -87,8 +87,9 @@ class LayerTissueParams(TissueParams):
     with tissue loaded afresh at the contact's front, where the chain is stiffest: -6 % on the
     drag at 100 mm/s; 1e4 is within 0.3 % of 1e5) and ``contact_smoothing_Pa`` 100 (the
     Plant's: at 1 Pa and this penalty the smoothing spans 1e-11 m of gap, in effect a kink, and
-    CVODES stalls when the motion starts). The grid reaches ``half_width_m`` = S either side: beyond it the wake behind the
-    capsule is forgotten (the layer spreads its creep about one thickness, so S is several).
+    CVODES stalls when the motion starts). The grid reaches ``half_width_m`` = S either side:
+    beyond it the wake behind the capsule is forgotten (the layer spreads its creep over about
+    one thickness, so S is several).
     """
 
     n_cells: int = 40

@@ -65,8 +65,8 @@ def simulate_run(run, params: LayerTissueParams | None = None, dt_s: float = 0.0
     v = run.speed_m_per_s if speed_m_per_s is None else speed_m_per_s
     t_end = run.indentation_s + (run.travel_m / v if v > 0 else 0.0) \
         if duration_s is None else duration_s
-    model = compose_rig_layer(build_rig(RigParams(radius_m=run.radius_m, load_N=run.normal_force_N)),
-                              build_tissue_layer(params))
+    rig = build_rig(RigParams(radius_m=run.radius_m, load_N=run.normal_force_N))
+    model = compose_rig_layer(rig, build_tissue_layer(params))
     n = int(round(t_end / dt_s))
     t = np.linspace(0.0, n * dt_s, n + 1)
     H = run.thickness_m

@@ -10,7 +10,6 @@ upwind scheme), and one FE capsule run at reduced size.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -185,7 +184,7 @@ def test_one_fe_run_at_reduced_size():
     cfg = FEConfig()
     run = CapsuleRun("normal_force", 2.0, 0.05, CHAIN_2N, "kNs_per_m", thickness_m=0.030,
                      indentation_s=1.0, travel_m=0.012)
-    disc = replace(cfg.discretisation(mesh_scale=2.0, step_scale=2.0))
+    disc = cfg.discretisation(mesh_scale=2.0, step_scale=2.0)
     mat = ContinuumChain.from_specimen(CHAIN_2N, cfg.specimen_height_m, cfg.nu)
     fe = steady_values(run, simulate_capsule(run, mat, disc, KernelCache()))
     params = layer_params_for(run, thickness_grid_m=H30, **LAYER_PLANT_GRID)
