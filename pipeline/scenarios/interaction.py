@@ -11,7 +11,8 @@ keys) lists runs of the balance rig of :mod:`lapcam.models.rig`: a dead weight
 indentation only (the paper's first second), then the tissue is driven underneath at
 ``speed_m_per_s`` (motion ``linear``) or the capsule turned at ``omega_rad_per_s`` (``pan``) for
 ``motion_s``; ``creep`` runs keep still. Tissue parameters per run: the row of the run's normal
-force (:func:`lapcam.models.parameters.chain_for_load`) of Table I (read with the file's
+force (:func:`lapcam.models.parameters.tissue_at_load`: interpolated between rows, the nearest
+row's outside them, flagged ``tissue_extrapolated`` in summary.csv) of Table I (read with the file's
 ``eta_reading``) or of a fit's parameters.csv, set as start values of the Tissue FMU's
 parameters ``tissue.E1..``, ``tissue.eta1..``.
 
@@ -50,9 +51,9 @@ from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.models.parameters import (
     ETA_READINGS,
     VoigtChain,
-    chain_for_load,
     read_fitted_parameters,
     table1,
+    tissue_at_load,
     warn_extrapolated,
 )
 from lapcam.models.rig import (
@@ -81,7 +82,8 @@ MOTIONS = ("linear", "pan", "creep")
 #: Columns of summary.csv, in order.
 SUMMARY_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "omega_rad_per_s",
                    "depth_mm", "pressure_drag_N", "friction_N", "viscous_N",
-                   "horizontal_force_N", "torque_Nm", "theta_F_deg", "theta_B_deg")
+                   "horizontal_force_N", "torque_Nm", "theta_F_deg", "theta_B_deg",
+                   "tissue_extrapolated", "tissue_from_load_N")
 
 
 #: Signals recorded per run (structured FMU variable names) and their SI units.
@@ -115,6 +117,8 @@ class Run:
     output_interval_s: float
     chain: VoigtChain
     eta_reading: str
+    tissue_extrapolated: bool = False    # the force is outside the parameter table's loads
+    tissue_from_load_N: float = math.nan  # the load whose chain is used (models.parameters)
 
     @property
     def stop_time_s(self) -> float:
@@ -220,10 +224,11 @@ def load_experiment(path: str | Path) -> list[Run]:
             raise DataError(f"{where}: |speed| <= 1 m/s and |omega| <= 20 rad/s (the Tissue "
                             f"FMU's input ranges), got {v}, {w}", file=path)
         try:
-            chain = chain_for_load(F, chains)
+            tissue = tissue_at_load(F, chains)
         except ParameterError as exc:
             raise DataError(f"{where}normal_force_N: {exc}", file=path) from None
-        runs.append(Run(name, motion, F, v, w, indentation, T, interval, chain, reading))
+        runs.append(Run(name, motion, F, v, w, indentation, T, interval, tissue.chain, reading,
+                        tissue.extrapolated, tissue.from_load_N))
     warn_extrapolated(log, f"{path}", [r.normal_force_N for r in runs],
                       chains)
     labels = [r.label for r in runs]
@@ -339,7 +344,9 @@ def summary_row(run: Run, series: dict) -> dict:
             "friction_N": last["tissue.F_f"], "viscous_N": last["tissue.F_s"],
             "horizontal_force_N": last["tissue.F_x"], "torque_Nm": last["tissue.T"],
             "theta_F_deg": math.degrees(last["tissue.theta_F"]),
-            "theta_B_deg": math.degrees(last["tissue.theta_B"])}
+            "theta_B_deg": math.degrees(last["tissue.theta_B"]),
+            "tissue_extrapolated": "true" if run.tissue_extrapolated else "false",
+            "tissue_from_load_N": run.tissue_from_load_N}
 
 
 def drift(run: Run, series: dict, name: str) -> float:

@@ -181,7 +181,6 @@ runs:
     ("motion: linear", "motion: slide", "motion must be one of"),
     ("motion: linear", "motion: linear\nspeed: 3", "unknown key"),
     ("normal_force_N: 2.0, ", "", r"runs\[1\].normal_force_N is missing"),
-    ("normal_force_N: 2.0", "normal_force_N: 9.0", r"runs\[1\].normal_force_N.*outside"),
     ("normal_force_N: 2.0", "normal_force_N: -1", r"runs\[1\].normal_force_N must be > 0"),
     ("motion_s: 1.0", "motion_s: 1.0, omega: 2", r"runs\[1\]. unknown key"),
     ("speed_m_per_s: 0.05", "speed_m_per_s: 2.0", "input ranges"),
@@ -194,6 +193,21 @@ def test_bad_experiment_files_name_file_and_key(tmp_path, old, new, message):
     with pytest.raises(DataError, match=message) as info:
         load_experiment(path)
     assert str(path) in str(info.value)
+
+
+def test_a_run_outside_the_tables_loads_takes_the_nearest_row(tmp_path, caplog):
+    """A run at 9 N on Table I (0.5-6 N): the 6 N row's chain (models.parameters.
+    EXTRAPOLATION_RULE), flagged on the run, and one WARNING naming the file and the force."""
+    from lapcam.models.parameters import table1
+    path = write(tmp_path, GOOD.replace("normal_force_N: 2.0", "normal_force_N: 9.0"))
+    with caplog.at_level("WARNING"):
+        runs = load_experiment(path)
+    far = [r for r in runs if r.normal_force_N == 9.0]
+    assert len(far) == 1 and far[0].tissue_extrapolated and far[0].tissue_from_load_N == 6.0
+    assert far[0].chain == table1()[6.0]
+    assert all(not r.tissue_extrapolated for r in runs if r is not far[0])
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and str(path) in warned[0] and "9 N" in warned[0]
 
 
 def test_stage_writes_summary_timeseries_and_figures(tmp_path):
