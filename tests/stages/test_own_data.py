@@ -5,9 +5,10 @@ One temporary repository (pipeline_repo.copy_repo: the stages' sizes shrunk, not
 physics) receives three data sets in turn, each replacing the previous one in data/raw/creep/
 as a user would, each followed by ``dvc repro``:
 
-1. three loads inside 1-4 N (1, 2 and 4 N), generated from a chain unlike Table I;
+1. three loads inside 1-4 N (1, 2 and 4 N): 1 and 4 N from a chain unlike Table I, 2 N the
+   bundled tests (so that the FMUs come from the build cache, see DATA_SETS);
 2. a single load (2 N);
-3. two low loads only (0.5 and 1 N).
+3. two low loads only (0.5 and 1 N), from the chain unlike Table I.
 
 For each: every stage runs and every declared output exists; the forces a stage needs outside
 the fitted loads (the band's edges, the set point, the Fig. 4 forces, the FMUs' nominal load)
@@ -27,7 +28,13 @@ import pandas as pd
 import pytest
 import yaml
 from lapcam.models.parameters import EXTRAPOLATION_RULE, VoigtChain
-from lapcam.pipeline.creep.synthetic import generate_creep_frame, write_raw_folder
+from lapcam.pipeline.config import load_section
+from lapcam.pipeline.creep.synthetic import (
+    CreepDataConfig,
+    bundled_creep_frame,
+    generate_creep_frame,
+    write_raw_folder,
+)
 from pipeline_repo import DVC, PIPELINE, changed, copy_repo, downstream_of, outs, ran, run
 
 # A tissue unlike Table I: other retardation times (0.04-4 s against Table I's 0.03-10 s),
@@ -35,8 +42,12 @@ from pipeline_repo import DVC, PIPELINE, changed, copy_repo, downstream_of, outs
 TAUS_S = (0.04, 0.3, 1.2, 4.0)
 STIFFNESS_AT_1N = (3.0e4, 9.0e3, 6.0e3, 1.2e4)
 
-# The single-load set's 2 N tests are those of the three-load set, so its fit row and FMUs are
-# the same: `dvc status` then names ingest only and the rerun skips the interaction stage.
+# The 2 N tests of the first two sets are the bundled set's own (Table I at 2 N): their fit row,
+# and so the FMUs, are those `make test` built, which its build cache holds; the other loads
+# come from the tissue above. The second set, 2 N only, then has the first set's FMUs as well:
+# `dvc status` names ingest only and the rerun skips the interaction stage. The third set's
+# FMUs take its 1 N row (2 N is outside it) and are compiled.
+BUNDLED = 2.0
 DATA_SETS = (("three_loads", (1.0, 2.0, 4.0)), ("one_load", (2.0,)), ("low_loads", (0.5, 1.0)))
 
 
@@ -52,6 +63,11 @@ def write_data_set(repo, loads, duration_s=10.0) -> None:
     shutil.rmtree(raw, ignore_errors=True)
     raw.mkdir(parents=True)
     for F in loads:
+        if F == BUNDLED:
+            config = load_section(repo / "params.yaml", "make_creep_data", CreepDataConfig)
+            frame = bundled_creep_frame(config)
+            write_raw_folder(frame[frame["load_N"] == F], raw)
+            continue
         frame = generate_creep_frame({F: own_chain(F)}, seed=int(1000 * F), n_specimens=3,
                                      n_repeats=3, duration_s=duration_s, frame_rate_Hz=150.0,
                                      resolution_mm=0.0254, reading_noise_mm=0.0127,
