@@ -435,16 +435,85 @@ def _tissue_variables(params: TissueParams):
     return inputs, pars, outputs
 
 
+def element_rates(U, P, k, c, v_plus, v_minus, dx, beta_R, beta_L, upwind_order: int):
+    """d/dt of the element deflections U (cells x elements, [m]) of one slice: the tissue
+    streaming backwards under the capsule, ``v du/ds`` (upwind of order ``upwind_order``:
+    1, or 2 = MUSCL kappa = -1 with the weights of :func:`_upwind_weights`), plus each
+    element's Voigt law under the cell pressure P [Pa], ``(p - k_i u_i) / c_i``."""
+    N, n_el = U.shape
+    Kr = ca.repmat(k.T, N, 1)
+    Cr = ca.repmat(c.T, N, 1)
+    pad = ca.vertcat(ca.SX.zeros(2, n_el), U, ca.SX.zeros(2, n_el))  # ghosts: 0 far ahead
+    if upwind_order == 1:
+        face_R = pad[2:N + 3, :]                 # v > 0: upwind cell is the one at +s
+        face_L = pad[1:N + 2, :]                 # v < 0: upwind cell is the one at -s
+    else:
+        bR, bL = ca.DM(beta_R), ca.DM(beta_L)
+        face_R = pad[2:N + 3, :] + (pad[2:N + 3, :] - pad[3:N + 4, :]) * ca.repmat(bR, 1, n_el)
+        face_L = pad[1:N + 2, :] + (pad[1:N + 2, :] - pad[0:N + 1, :]) * ca.repmat(bL, 1, n_el)
+    inv_dx = ca.repmat(ca.DM(1.0 / dx), 1, n_el)
+    return ((v_plus * (face_R[1:, :] - face_R[:-1, :])
+             + v_minus * (face_L[1:, :] - face_L[:-1, :])) * inv_dx
+            + (ca.repmat(P, 1, n_el) - U * Kr) / Cr)
+
+
+class SliceForces:
+    """The contact pressure's forces on the capsule, slice by slice, summed (docs/models.md 2.2):
+    normal force, pressure drag (Eq. 4), Coulomb friction, fluid shear (Eq. 3), horizontal
+    force and pan torque, and the mean contact edges and angles: the outputs of every tissue
+    model whose pressure acts on the cells of ``s`` (this bed, the bonded layer)."""
+
+    def __init__(self, params: TissueParams, s, dx, in_reach, slope_int, mu_s, mu_d, mu_f, h_f):
+        self.params, self.s, self.dx, self.in_reach, self.slope_int = (params, s, dx, in_reach,
+                                                                       slope_int)
+        self.mu = (mu_s, mu_d, mu_f, h_f)
+        self.L_slice = params.length_m / params.n_slices
+        self.Fn = self.Fp = self.Ff = self.Fs = self.Fx = self.T = 0
+        self.sF = self.sB = 0
+
+    def add(self, P, gap_in, v_m, l_m) -> None:
+        """One slice at axial position ``l_m`` [m] moving at ``v_m`` [m/s] across the capsule,
+        its cell pressures ``P`` [Pa] and gaps ``gap_in`` (None out of reach)."""
+        r, L_slice = self.params.radius_m, self.L_slice
+        mu_s, mu_d, mu_f, h_f = self.mu
+        Fn = L_slice * ca.dot(P, ca.DM(self.dx))
+        Fp = -L_slice * ca.dot(P, ca.DM(self.slope_int))
+        sF, sB = _contact_edges(self.s, gap_in, self.in_reach)
+        thF = ca.asin(sF / r)
+        thB = ca.asin(-sB / r)
+        Ff = friction_coefficient(v_m, mu_s, mu_d,
+                                  self.params.friction_smoothing_speed_m_per_s) * Fn
+        # Eq. 3: L int_{-theta_B}^{theta_F} mu_f v cos^2(theta)/h_f r dtheta
+        arc_int = r * (0.5 * (thF + thB) + 0.25 * (ca.sin(2 * thF) + ca.sin(2 * thB)))
+        Fs = L_slice * mu_f * v_m / h_f * arc_int
+        Fx = Fp + Ff + Fs
+        self.Fn += Fn
+        self.Fp += Fp
+        self.Ff += Ff
+        self.Fs += Fs
+        self.Fx += Fx
+        self.T += l_m * Fx
+        self.sF += sF
+        self.sB += sB
+
+    def outputs(self):
+        """The output vector in the order of ``_tissue_variables``' outputs."""
+        M, r = self.params.n_slices, self.params.radius_m
+        sF_mean, sB_mean = self.sF / M, self.sB / M
+        thF, thB = ca.asin(sF_mean / r), ca.asin(-sB_mean / r)
+        return ca.vertcat(self.Fn, self.Fp, self.Ff, self.Fs, self.Fx, self.T, sF_mean,
+                          sB_mean, thF, thB, r * (thF + thB))
+
+
 def build_tissue(params: TissueParams | None = None) -> ComponentModel:
     """The tissue bed under the capsule as an explicit ODE (docs/models.md 2.2); see the module doc."""
     params = TissueParams() if params is None else params
     n_el = params.chain.n_elements
     M = params.n_slices
-    r, L = params.radius_m, params.length_m
+    r = params.radius_m
     faces, s, dx, in_reach, drop, slope_int = _grid(params)
     N = len(s)
     ls = params.slice_positions_m()
-    L_slice = L / M
     # second-order upwind (MUSCL kappa = -1) on the non-uniform grid: the face value is the
     # upwind cell's value extrapolated linearly from the next upwind cell. Ghost cells (two at
     # each end, the end width repeated) hold u = 0: undisturbed tissue far ahead.
@@ -467,8 +536,7 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
     p_eps = params.contact_smoothing_Pa
 
     x_blocks, ode_blocks = [], []
-    Fn_tot = Fp_tot = Ff_tot = Fs_tot = Fx_tot = T_tot = 0
-    sF_sum = sB_sum = 0
+    forces = SliceForces(params, s, dx, in_reach, slope_int, mu_s, mu_d, mu_f, h_f)
     states = []
     for m in range(M):
         v_m = v + omega * ls[m]
@@ -488,20 +556,8 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
             else:
                 p_cells.append(ca.SX(0))
         P = ca.vertcat(*p_cells)                   # contact pressure per cell [Pa]
-        Kr = ca.repmat(k.T, N, 1)
-        Cr = ca.repmat(c.T, N, 1)
-        pad = ca.vertcat(ca.SX.zeros(2, n_el), U, ca.SX.zeros(2, n_el))  # ghosts: 0 far ahead
-        if params.upwind_order == 1:
-            face_R = pad[2:N + 3, :]                 # v > 0: upwind cell is the one at +s
-            face_L = pad[1:N + 2, :]                 # v < 0: upwind cell is the one at -s
-        else:
-            bR, bL = ca.DM(beta_R), ca.DM(beta_L)
-            face_R = pad[2:N + 3, :] + (pad[2:N + 3, :] - pad[3:N + 4, :]) * ca.repmat(bR, 1, n_el)
-            face_L = pad[1:N + 2, :] + (pad[1:N + 2, :] - pad[0:N + 1, :]) * ca.repmat(bL, 1, n_el)
-        inv_dx = ca.repmat(ca.DM(1.0 / dx), 1, n_el)
-        dU = ((v_plus * (face_R[1:, :] - face_R[:-1, :])
-               + v_minus * (face_L[1:, :] - face_L[:-1, :])) * inv_dx
-              + (ca.repmat(P, 1, n_el) - U * Kr) / Cr)
+        dU = element_rates(U, P, k, c, v_plus, v_minus, dx, beta_R, beta_L,
+                           params.upwind_order)
         x_blocks.append(ca.vec(xs))               # column-major: element 1 cells 1..N, then 2 ...
         ode_blocks.append(ca.vec(dU / STATE_SCALE_M))
         prefix = "tissue." if M == 1 else f"tissue.slice{m + 1}."
@@ -513,29 +569,9 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
                     f"deflection of Voigt element {i + 1} at cell {j + 1} (s = {s[j] * 1e3:.3f} mm)"
                     f"{where}, in mm", min=-1e3 * r * 4, max=1e3 * r * 4, start=0.0, nominal=1.0))
 
-        Fn = L_slice * ca.dot(P, ca.DM(dx))
-        Fp = -L_slice * ca.dot(P, ca.DM(slope_int))
-        sF, sB = _contact_edges(s, gap_in, in_reach)
-        thF = ca.asin(sF / r)
-        thB = ca.asin(-sB / r)
-        Ff = friction_coefficient(v_m, mu_s, mu_d, params.friction_smoothing_speed_m_per_s) * Fn
-        # Eq. 3: L int_{-theta_B}^{theta_F} mu_f v cos^2(theta)/h_f r dtheta
-        arc_int = r * (0.5 * (thF + thB) + 0.25 * (ca.sin(2 * thF) + ca.sin(2 * thB)))
-        Fs = L_slice * mu_f * v_m / h_f * arc_int
-        Fx = Fp + Ff + Fs
-        Fn_tot += Fn
-        Fp_tot += Fp
-        Ff_tot += Ff
-        Fs_tot += Fs
-        Fx_tot += Fx
-        T_tot += ls[m] * Fx
-        sF_sum += sF
-        sB_sum += sB
+        forces.add(P, gap_in, v_m, ls[m])
 
-    sF_mean, sB_mean = sF_sum / M, sB_sum / M
-    thF, thB = ca.asin(sF_mean / r), ca.asin(-sB_mean / r)
-    y = ca.vertcat(Fn_tot, Fp_tot, Ff_tot, Fs_tot, Fx_tot, T_tot, sF_mean, sB_mean, thF, thB,
-                   r * (thF + thB))
+    y = forces.outputs()
     x = ca.vertcat(*x_blocks)
     ode = ca.vertcat(*ode_blocks)
 

@@ -55,13 +55,13 @@ from lapcam.models.parameters import SPECIMEN_AREA_M2
 from lapcam.models.tissue import (
     STATE_SCALE_M,
     UPWIND_SMOOTHING_M_PER_S,
+    SliceForces,
     TissueParams,
-    _contact_edges,
+    element_rates,
     _grid,
     _smooth_pos,
     _tissue_variables,
     _upwind_weights,
-    friction_coefficient,
 )
 
 #: Wall thicknesses [m] at which the layer's influence matrix is computed (interpolated in
@@ -272,12 +272,11 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
                              f"{type(params).__name__}")
     n_el = params.chain.n_elements
     M = params.n_slices
-    r, L = params.radius_m, params.length_m
+    r = params.radius_m
     faces, s, dx, in_reach, drop, slope_int = _grid(params)
     N = len(s)
     reach = np.flatnonzero(in_reach)
     ls = params.slice_positions_m()
-    L_slice = L / M
     beta_R, beta_L = _upwind_weights(s, dx, faces)
     K0, U_H, C_H, V_H = thickness_factors(params)
     K0, U_H, V_H = ca.DM(K0), ca.DM(U_H), ca.DM(V_H)
@@ -297,8 +296,7 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
     h0 = params.specimen_height_m
 
     x_blocks, ode_blocks, states = [], [], []
-    Fn_tot = Fp_tot = Ff_tot = Fs_tot = Fx_tot = T_tot = 0
-    sF_sum = sB_sum = 0
+    forces = SliceForces(params, s, dx, in_reach, slope_int, mu_s, mu_d, mu_f, h_f)
     for m in range(M):
         v_m = v + omega * ls[m]
         v_abs = ca.sqrt(v_m * v_m + UPWIND_SMOOTHING_M_PER_S ** 2)
@@ -317,19 +315,8 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
             gap_in[j] = g
             p_cells[j] = _smooth_pos(k_pen * g, p_eps)
         P = ca.vertcat(*p_cells)
-        Kr = ca.repmat(k.T, N, 1)
-        Cr = ca.repmat(c.T, N, 1)
-        pad = ca.vertcat(ca.SX.zeros(2, n_el), U, ca.SX.zeros(2, n_el))
-        if params.upwind_order == 1:
-            face_R, face_L = pad[2:N + 3, :], pad[1:N + 2, :]
-        else:
-            bR, bL = ca.DM(beta_R), ca.DM(beta_L)
-            face_R = pad[2:N + 3, :] + (pad[2:N + 3, :] - pad[3:N + 4, :]) * ca.repmat(bR, 1, n_el)
-            face_L = pad[1:N + 2, :] + (pad[1:N + 2, :] - pad[0:N + 1, :]) * ca.repmat(bL, 1, n_el)
-        inv_dx = ca.repmat(ca.DM(1.0 / dx), 1, n_el)
-        dU = ((v_plus * (face_R[1:, :] - face_R[:-1, :])
-               + v_minus * (face_L[1:, :] - face_L[:-1, :])) * inv_dx
-              + (ca.repmat(P, 1, n_el) - U * Kr) / Cr)
+        dU = element_rates(U, P, k, c, v_plus, v_minus, dx, beta_R, beta_L,
+                           params.upwind_order)
         x_blocks.append(ca.vec(xs))
         ode_blocks.append(ca.vec(dU / STATE_SCALE_M))
         prefix = "tissue." if M == 1 else f"tissue.slice{m + 1}."
@@ -342,27 +329,9 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
                     f"{where} as the deflection of a specimen-height column (h0 times the "
                     f"element's creep strain), in mm", min=-1e3 * r * 4, max=1e3 * r * 4,
                     start=0.0, nominal=1.0))
-        Fn = L_slice * ca.dot(P, ca.DM(dx))
-        Fp = -L_slice * ca.dot(P, ca.DM(slope_int))
-        sF, sB = _contact_edges(s, gap_in, in_reach)
-        thF, thB = ca.asin(sF / r), ca.asin(-sB / r)
-        Ff = friction_coefficient(v_m, mu_s, mu_d, params.friction_smoothing_speed_m_per_s) * Fn
-        arc_int = r * (0.5 * (thF + thB) + 0.25 * (ca.sin(2 * thF) + ca.sin(2 * thB)))
-        Fs = L_slice * mu_f * v_m / h_f * arc_int
-        Fx = Fp + Ff + Fs
-        Fn_tot += Fn
-        Fp_tot += Fp
-        Ff_tot += Ff
-        Fs_tot += Fs
-        Fx_tot += Fx
-        T_tot += ls[m] * Fx
-        sF_sum += sF
-        sB_sum += sB
+        forces.add(P, gap_in, v_m, ls[m])
 
-    sF_mean, sB_mean = sF_sum / M, sB_sum / M
-    thF, thB = ca.asin(sF_mean / r), ca.asin(-sB_mean / r)
-    y = ca.vertcat(Fn_tot, Fp_tot, Ff_tot, Fs_tot, Fx_tot, T_tot, sF_mean, sB_mean, thF, thB,
-                   r * (thF + thB))
+    y = forces.outputs()
     inputs, pars, outputs = _tissue_variables(params)
     inputs = inputs + (_thickness_input(params),)
     return ComponentModel(

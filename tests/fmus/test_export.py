@@ -438,17 +438,21 @@ def test_archive_is_a_function_of_its_content(tmp_path, monkeypatch):
     assert ex.archive_date() == (2023, 11, 14, 22, 13, 20)
 
 
+def fitted_parameters_csv(tmp_path, rows):
+    """A fit's parameters.csv with a 4-element row per (load [N], stiffness scale):
+    E_i = 1000 i scale N/m, eta_i = 10 i^3 N.s/m."""
+    frame = pd.DataFrame([{"load_N": load, "n_elements": 4}
+                          | {f"E{i}_N_per_m": 1000.0 * i * scale for i in range(1, 5)}
+                          | {f"eta{i}_Ns_per_m": 10.0 * i ** 3 for i in range(1, 5)}
+                          for load, scale in rows])
+    csv = tmp_path / "parameters.csv"
+    frame.to_csv(csv, index=False)
+    return csv
+
+
 def test_stage_uses_fitted_parameters(tmp_path, monkeypatch, capsys):
     """`lapcam export-fmus --parameters parameters.csv`: the chain at nominal_load_N of the file."""
-    rows = []
-    for load, scale in ((1.0, 1.0), (3.0, 2.0)):
-        row = {"load_N": load, "n_elements": 4}
-        for i in range(1, 5):
-            row[f"E{i}_N_per_m"] = 1000.0 * i * scale
-            row[f"eta{i}_Ns_per_m"] = 10.0 * i ** 3
-        rows.append(row)
-    csv = tmp_path / "parameters.csv"
-    pd.DataFrame(rows).to_csv(csv, index=False)
+    csv = fitted_parameters_csv(tmp_path, ((1.0, 1.0), (3.0, 2.0)))
     params = tmp_path / "params.yaml"
     params.write_text("export_fmus:\n  nominal_load_N: 2.0\n")
     monkeypatch.setattr(ex, "COMPONENTS", ex.COMPONENTS[:1])  # CreepSpecimen only: fast
@@ -468,15 +472,7 @@ def test_stage_outside_the_fitted_loads_takes_the_nearest_row(tmp_path, monkeypa
     """A fit at 0.5 and 1 N only, nominal load 2 N: the FMUs carry the 1 N row's chain (the
     pipeline's one rule, models.parameters.EXTRAPOLATION_RULE) and the stage warns once."""
     from lapcam.models.parameters import EXTRAPOLATION_RULE
-    rows = []
-    for load, scale in ((0.5, 1.0), (1.0, 2.0)):
-        row = {"load_N": load, "n_elements": 4}
-        for i in range(1, 5):
-            row[f"E{i}_N_per_m"] = 1000.0 * i * scale
-            row[f"eta{i}_Ns_per_m"] = 10.0 * i ** 3
-        rows.append(row)
-    csv = tmp_path / "parameters.csv"
-    pd.DataFrame(rows).to_csv(csv, index=False)
+    csv = fitted_parameters_csv(tmp_path, ((0.5, 1.0), (1.0, 2.0)))
     params = tmp_path / "params.yaml"
     params.write_text("export_fmus:\n  nominal_load_N: 2.0\n")
     monkeypatch.setattr(ex, "COMPONENTS", ex.COMPONENTS[:1])  # CreepSpecimen only: fast
