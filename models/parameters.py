@@ -155,13 +155,12 @@ def tissue_at_load(load_N: float, chains: dict[float, VoigtChain]) -> TissueAtLo
     extrapolated = not loads[0] <= load_N <= loads[-1]
     if extrapolated:
         nearest = loads[0] if load_N < loads[0] else loads[-1]
-        return TissueAtLoad(float(load_N), chains[nearest], True, float(nearest))
+        return TissueAtLoad(load_N, chains[nearest], True, float(nearest))
     compliance = np.array([[1.0 / E for E in c.stiffness_N_per_m] for c in sorted_chains])
     tau = np.array([c.retardation_time_s for c in sorted_chains])
     c_i = [np.interp(load_N, loads, compliance[:, i]) for i in range(compliance.shape[1])]
     t_i = [np.interp(load_N, loads, tau[:, i]) for i in range(tau.shape[1])]
-    return TissueAtLoad(float(load_N), VoigtChain.from_tau([1.0 / c for c in c_i], t_i), False,
-                        float(load_N))
+    return TissueAtLoad(load_N, VoigtChain.from_tau([1.0 / c for c in c_i], t_i), False, load_N)
 
 
 def chain_for_load(load_N: float, chains: dict[float, VoigtChain]) -> VoigtChain:

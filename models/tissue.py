@@ -457,6 +457,32 @@ def element_rates(U, P, k, c, v_plus, v_minus, dx, beta_R, beta_L, upwind_order:
             + (ca.repmat(P, 1, n_el) - U * Kr) / Cr)
 
 
+def tissue_parameter_symbols(n_el: int):
+    """The run-time parameters of a tissue model, in the order of ``_tissue_variables``:
+    (their vector, (E, eta, mu_s, mu_d, mu_f, h_f), (k, c) the per-area stiffnesses and
+    viscosities of the chain, k_i = E_i / A0, c_i = eta_i / A0)."""
+    E = ca.SX.sym("E", n_el)
+    eta = ca.SX.sym("eta", n_el)
+    mu_s, mu_d = ca.SX.sym("mu_s"), ca.SX.sym("mu_d")
+    mu_f, h_f = ca.SX.sym("mu_f"), ca.SX.sym("h_f")
+    p_sym = ca.vertcat(E, eta, mu_s, mu_d, mu_f, h_f)
+    return p_sym, (E, eta, mu_s, mu_d, mu_f, h_f), (E / SPECIMEN_AREA_M2, eta / SPECIMEN_AREA_M2)
+
+
+def element_states(params: TissueParams, m: int, s, what: str, meaning: str) -> list:
+    """The state variables of slice ``m``'s element deflections (mm, element-major, then
+    cell), described as ``what`` of each element at each cell, then ``meaning``."""
+    M, r = params.n_slices, params.radius_m
+    prefix = "tissue." if M == 1 else f"tissue.slice{m + 1}."
+    where = "" if M == 1 else (f" of slice {m + 1} (axial position "
+                               f"{params.slice_positions_m()[m] * 1e3:.1f} mm)")
+    return [Variable(f"{prefix}u{i + 1}[{j + 1}]", "mm",
+                     f"{what} of Voigt element {i + 1} at cell {j + 1} (s = {s[j] * 1e3:.3f} mm)"
+                     f"{where}{meaning}, in mm", min=-1e3 * r * 4, max=1e3 * r * 4, start=0.0,
+                     nominal=1.0)
+            for i in range(params.chain.n_elements) for j in range(len(s))]
+
+
 class SliceForces:
     """The contact pressure's forces on the capsule, slice by slice, summed (docs/models.md 2.2):
     normal force, pressure drag (Eq. 4), Coulomb friction, fluid shear (Eq. 3), horizontal
@@ -523,14 +549,7 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
     v = ca.SX.sym("v")
     omega = ca.SX.sym("omega")
     u_sym = ca.vertcat(delta, v, omega)
-    # run-time parameters
-    E = ca.SX.sym("E", n_el)
-    eta = ca.SX.sym("eta", n_el)
-    mu_s, mu_d = ca.SX.sym("mu_s"), ca.SX.sym("mu_d")
-    mu_f, h_f = ca.SX.sym("mu_f"), ca.SX.sym("h_f")
-    p_sym = ca.vertcat(E, eta, mu_s, mu_d, mu_f, h_f)
-    k = E / SPECIMEN_AREA_M2
-    c = eta / SPECIMEN_AREA_M2
+    p_sym, (_, _, mu_s, mu_d, mu_f, h_f), (k, c) = tissue_parameter_symbols(n_el)
     k_static = 1.0 / ca.sum1(1.0 / k)
     k_pen = params.penalty_factor * k_static
     p_eps = params.contact_smoothing_Pa
@@ -560,14 +579,7 @@ def build_tissue(params: TissueParams | None = None) -> ComponentModel:
                            params.upwind_order)
         x_blocks.append(ca.vec(xs))               # column-major: element 1 cells 1..N, then 2 ...
         ode_blocks.append(ca.vec(dU / STATE_SCALE_M))
-        prefix = "tissue." if M == 1 else f"tissue.slice{m + 1}."
-        where = "" if M == 1 else f" of slice {m + 1} (axial position {ls[m] * 1e3:.1f} mm)"
-        for i in range(n_el):
-            for j in range(N):
-                states.append(Variable(
-                    f"{prefix}u{i + 1}[{j + 1}]", "mm",
-                    f"deflection of Voigt element {i + 1} at cell {j + 1} (s = {s[j] * 1e3:.3f} mm)"
-                    f"{where}, in mm", min=-1e3 * r * 4, max=1e3 * r * 4, start=0.0, nominal=1.0))
+        states += element_states(params, m, s, "deflection", "")
 
         forces.add(P, gap_in, v_m, ls[m])
 

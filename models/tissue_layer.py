@@ -51,13 +51,14 @@ import numpy as np
 from lapcam.models.base import ComponentModel, Variable, default_experiment
 from lapcam.models.errors import ParameterError
 from lapcam.models.layer_kernel import KERNEL_H_SURFACE_M, influence_matrix
-from lapcam.models.parameters import SPECIMEN_AREA_M2
 from lapcam.models.tissue import (
     STATE_SCALE_M,
     UPWIND_SMOOTHING_M_PER_S,
     SliceForces,
     TissueParams,
     element_rates,
+    element_states,
+    tissue_parameter_symbols,
     _grid,
     _smooth_pos,
     _tissue_variables,
@@ -283,13 +284,7 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
 
     delta, v, omega, H = (ca.SX.sym(n) for n in ("delta", "v", "omega", "H"))
     u_sym = ca.vertcat(delta, v, omega, H)
-    E = ca.SX.sym("E", n_el)
-    eta = ca.SX.sym("eta", n_el)
-    mu_s, mu_d = ca.SX.sym("mu_s"), ca.SX.sym("mu_d")
-    mu_f, h_f = ca.SX.sym("mu_f"), ca.SX.sym("h_f")
-    p_sym = ca.vertcat(E, eta, mu_s, mu_d, mu_f, h_f)
-    k = E / SPECIMEN_AREA_M2
-    c = eta / SPECIMEN_AREA_M2
+    p_sym, (_, _, mu_s, mu_d, mu_f, h_f), (k, c) = tissue_parameter_symbols(n_el)
     k_pen = params.penalty_factor / ca.sum1(1.0 / k)
     p_eps = params.contact_smoothing_Pa
     phi = thickness_weights(H, params.thickness_grid_m)
@@ -319,16 +314,9 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
                            params.upwind_order)
         x_blocks.append(ca.vec(xs))
         ode_blocks.append(ca.vec(dU / STATE_SCALE_M))
-        prefix = "tissue." if M == 1 else f"tissue.slice{m + 1}."
-        where = "" if M == 1 else f" of slice {m + 1} (axial position {ls[m] * 1e3:.1f} mm)"
-        for i in range(n_el):
-            for j in range(N):
-                states.append(Variable(
-                    f"{prefix}u{i + 1}[{j + 1}]", "mm",
-                    f"creep of Voigt element {i + 1} at cell {j + 1} (s = {s[j] * 1e3:.3f} mm)"
-                    f"{where} as the deflection of a specimen-height column (h0 times the "
-                    f"element's creep strain), in mm", min=-1e3 * r * 4, max=1e3 * r * 4,
-                    start=0.0, nominal=1.0))
+        states += element_states(params, m, s, "creep",
+                                 " as the deflection of a specimen-height column (h0 times the "
+                                 "element's creep strain)")
         forces.add(P, gap_in, v_m, ls[m])
 
     y = forces.outputs()

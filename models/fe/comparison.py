@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 from lapcam.models.errors import ParameterError
-from lapcam.models.fe.config import FEConfig
+from lapcam.models.fe.config import FEConfig, reading_of
 from lapcam.models.parameters import VoigtChain, chain_for_load
 
 COMPARISON_COLUMNS = ("experiment", "eta_reading", "normal_force_N", "speed_m_per_s",
@@ -71,7 +71,7 @@ def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
         if s["experiment"] not in ("linear_speed", "linear_speed_tau_s", "normal_force",
                                    "normal_force_tau_s"):
             continue
-        reading = "tau_s" if s["experiment"].endswith("_tau_s") else "kNs_per_m"
+        reading = reading_of(s["experiment"])
         F, v = float(s["normal_force_N"]), float(s["speed_m_per_s"])
         chain = chain_for_load(F, chains[reading])
         key = (reading, F, v)
@@ -112,7 +112,10 @@ def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
             "bed_theta_F_deg": math.degrees(bed["theta_F_rad"]),
             "bed_theta_B_deg": math.degrees(bed["theta_B_rad"]),
             "bed_rig_horizontal_force_N": rig_value(s["experiment"], F, v, "horizontal_force_N"),
-            "bed_rig_depth_mm": rig_value(s["experiment"], F, v, "depth_mm")})
+            "bed_rig_depth_mm": rig_value(s["experiment"], F, v, "depth_mm"),
+            # where the run's tissue came from: its summary row's flags (experiments.tissue_flags)
+            "tissue_extrapolated": s["tissue_extrapolated"],
+            "tissue_from_load_N": s["tissue_from_load_N"]})
         for geo_name, geo in (("fe", fe_geo), ("bed", bed)):
             gg, _, kw = closed_form_at(geo, chain, config, t_run, v, config.thickness_m)
             for eff in pc.choice_effects(gg, chain, **kw):

@@ -106,3 +106,7 @@ class FEConfig:
                               dt_growth=self.dt_growth,
                               dt_max_s=self.dt_max_s * step_scale)
 
+
+def reading_of(experiment: str) -> str:
+    """The eta reading of an FE experiment's name (``*_tau_s``: eta read as tau)."""
+    return "tau_s" if experiment.endswith("_tau_s") else "kNs_per_m"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import LapcamError
-from lapcam.models.fe.config import FEConfig
+from lapcam.models.fe.config import FEConfig, reading_of
 from lapcam.models.parameters import (
     VoigtChain,
     chain_for_load,
@@ -45,10 +45,6 @@ def load_chains(parameters: Path | None, config: FEConfig) -> dict[str, dict[flo
     return chains
 
 
-def reading_of(experiment: str) -> str:
-    return "tau_s" if experiment.endswith("_tau_s") else "kNs_per_m"
-
-
 def tissue_flags(experiment: str, normal_force_N: float, chains) -> dict:
     """The columns that say where a row's tissue comes from: ``tissue_extrapolated`` ("true"
     when the force is outside the loads of the row's parameter table) and
@@ -59,11 +55,11 @@ def tissue_flags(experiment: str, normal_force_N: float, chains) -> dict:
             "tissue_from_load_N": t.from_load_N}
 
 
-def needed_loads(runs, groups, config: FEConfig) -> list[float]:
+def needed_loads(runs, groups) -> list[float]:
     """Forces at which the selected groups use the project's reading's table."""
     loads = {r.normal_force_N for r in runs if r.eta_reading == "kNs_per_m"}
     if "verification" in groups:
-        loads.add(5.0)
+        loads |= {F for reading, F, _, _ in VERIFICATION_RUNS if reading == "kNs_per_m"}
     return sorted(loads)
 
 
@@ -183,6 +179,14 @@ def run_order(values, factor):
     return math.log(abs(a - b) / abs(b - c)) / math.log(factor)
 
 
+#: The refinement runs of the verification group: (reading, normal force [N], speed [m/s],
+#: levels of the finest mesh beyond the shipped one). 5 N: the Fig. 4 runs' largest contact;
+#: 1 N under tau_s: the smallest (0.02 mm deep, a line contact at the front one or two nodes
+#: wide at any mesh), refined one level beyond the shipped mesh.
+VERIFICATION_RUNS = (("kNs_per_m", 5.0, 0.050, 0), ("tau_s", 5.0, 0.050, 0),
+                     ("tau_s", 1.0, 0.050, 1))
+
+
 def verification_group(config: FEConfig, chains, kernels):
     from lapcam.models.fe.study import CapsuleRun, hertz_check
     checks, runs_out = [], []
@@ -197,11 +201,8 @@ def verification_group(config: FEConfig, chains, kernels):
     log.info("hertz: a %+.2f %%, p0 %+.2f %%", 100 * checks[0]["relative_error"],
              100 * checks[1]["relative_error"])
     k = config.refinement_factor
-    # 5 N: the Fig. 4 runs' largest contact; 1 N under tau_s: the smallest (0.02 mm deep, a
-    # line contact at the front one or two nodes wide at any mesh), refined one level beyond
-    # the shipped mesh
-    for reading, F, v, finest in (("kNs_per_m", 5.0, 0.050, 1.0), ("tau_s", 5.0, 0.050, 1.0),
-                                  ("tau_s", 1.0, 0.050, 1.0 / k)):
+    for reading, F, v, levels_beyond in VERIFICATION_RUNS:
+        finest = k ** -levels_beyond
         run_ = CapsuleRun("verification", F, v, chain_for_load(F, chains[reading]), reading,
                           thickness_m=config.thickness_m, indentation_s=config.indentation_s,
                           travel_m=config.travel_m, radius_m=config.radius_m,

@@ -206,14 +206,20 @@ def block_where(spec, where: str) -> str:
     return f"{where} {name!r}" if isinstance(name, str) and name else where
 
 
-def make_block(spec: dict, where: str, allow_python_blocks: bool = False):
-    """The block a ``blocks:`` entry describes (:func:`block_class`, then the class called
-    with the entry's other keys)."""
+def spec_class(spec: dict, where: str, allow_python_blocks: bool = False):
+    """The class of a ``blocks:`` entry (:func:`block_class`), after checking the entry's
+    shape."""
     if not isinstance(spec, dict) or "class" not in spec:
         raise DataError(f"{where}: a block needs 'class: <block type>' (one of {types_text()}) "
                         f"and its parameters")
+    return block_class(spec["class"], block_where(spec, where), allow_python_blocks)
+
+
+def make_block(spec: dict, where: str, allow_python_blocks: bool = False, cls=None):
+    """The block a ``blocks:`` entry describes: its class (:func:`spec_class`, or ``cls``
+    when resolved already) called with the entry's other keys."""
+    cls = spec_class(spec, where, allow_python_blocks) if cls is None else cls
     where = block_where(spec, where)
-    cls = block_class(spec["class"], where, allow_python_blocks)
     kwargs = {k: v for k, v in spec.items() if k != "class"}
     try:
         return cls(**kwargs)
@@ -280,11 +286,10 @@ def document_arguments(data: dict, file: str, allow_python_blocks: bool = False)
             raise DataError(f"connections[{i}] must be [source, target], got {c!r}", file=file)
         conns.append((c[0], c[1]))
     specs = data.get("blocks") or []
-    for i, b in enumerate(specs):       # every class resolved before any block is built
-        if isinstance(b, dict) and "class" in b:
-            block_class(b["class"], block_where(b, f"{file}: blocks[{i}]"), allow_python_blocks)
-    blocks = [make_block(b, f"{file}: blocks[{i}]", allow_python_blocks)
-              for i, b in enumerate(specs)]
+    wheres = [f"{file}: blocks[{i}]" for i in range(len(specs))]
+    # every class resolved before any block is built
+    classes = [spec_class(b, w, allow_python_blocks) for b, w in zip(specs, wheres)]
+    blocks = [make_block(b, w, cls=cls) for b, w, cls in zip(specs, wheres, classes)]
     run = data.get("run") or {}
     unknown = set(run) - RUN_KEYS
     if unknown:

@@ -12,8 +12,8 @@ indentation only (the paper's first second), then the tissue is driven underneat
 ``speed_m_per_s`` (motion ``linear``) or the capsule turned at ``omega_rad_per_s`` (``pan``) for
 ``motion_s``; ``creep`` runs keep still. Tissue parameters per run: the row of the run's normal
 force (:func:`lapcam.models.parameters.tissue_at_load`: interpolated between rows, the nearest
-row's outside them, flagged ``tissue_extrapolated`` in summary.csv) of Table I (read with the file's
-``eta_reading``) or of a fit's parameters.csv, set as start values of the Tissue FMU's
+row's outside them, flagged ``tissue_extrapolated`` in summary.csv) of Table I (read with the
+file's ``eta_reading``) or of a fit's parameters.csv, set as start values of the Tissue FMU's
 parameters ``tissue.E1..``, ``tissue.eta1..``.
 
 Each run is a :class:`lapcam.pipeline.cosim.System`: the Rig and Tissue FMUs connected
@@ -229,8 +229,7 @@ def load_experiment(path: str | Path) -> list[Run]:
             raise DataError(f"{where}normal_force_N: {exc}", file=path) from None
         runs.append(Run(name, motion, F, v, w, indentation, T, interval, tissue.chain, reading,
                         tissue.extrapolated, tissue.from_load_N))
-    warn_extrapolated(log, f"{path}", [r.normal_force_N for r in runs],
-                      chains)
+    warn_extrapolated(log, str(path), [r.normal_force_N for r in runs], chains)
     labels = [r.label for r in runs]
     if len(set(labels)) != len(labels):
         raise DataError(f"two runs with the same force and speed: {labels}", file=path)

@@ -197,13 +197,12 @@ def run(args: argparse.Namespace) -> int:
         chains, notes = within_model_range(read_fitted_parameters(args.parameters))
         for n in notes:
             log.warning("%s: %s", args.parameters, n)
+    rows = table1() if chains is None else chains
     outside = warn_extrapolated(log, "operating points (F_min, set point, F_max)",
-                                (config.F_min_N, config.set_point_N, config.F_max_N),
-                                table1() if chains is None else chains)
-    result = design(config, chains)
+                                (config.F_min_N, config.set_point_N, config.F_max_N), rows)
+    result = design(config, rows)
     result["tissue_parameters"] = str(args.parameters) if args.parameters else "Table I"
-    result["tissue_extrapolation"] = {"loads_N": outside,
-                                      "fitted_loads_N": sorted(chains or table1()),
+    result["tissue_extrapolation"] = {"loads_N": outside, "fitted_loads_N": sorted(rows),
                                       "rule": EXTRAPOLATION_RULE}
     doc = write_outputs(result, config, args.out)
     g = result["gains"]

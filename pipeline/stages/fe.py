@@ -35,7 +35,6 @@ from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import DataError, ParameterError
-from lapcam.models.parameters import warn_extrapolated
 from lapcam.models.fe.comparison import (
     COMPARISON_COLUMNS,
     calibration_rows,
@@ -56,6 +55,7 @@ from lapcam.models.fe.experiments import (
     tissue_flags,
     verification_group,
 )
+from lapcam.models.parameters import warn_extrapolated
 from lapcam.pipeline.files import (
     atomic_write,
     check_output_folder,
@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> int:
                         "--parameters", file=args.parameters)
     chains = load_chains(args.parameters, config)
     runs = capsule_runs(config, chains, groups)      # validates every run before computing
-    warn_extrapolated(log, "FE runs", needed_loads(runs, groups, config), chains["kNs_per_m"])
+    warn_extrapolated(log, "FE runs", needed_loads(runs, groups), chains["kNs_per_m"])
     out = Path(args.out)
     kernels = KernelCache()
     summary_new, checks_new, runs_new, h5_items = [], [], [], []
@@ -285,8 +285,6 @@ def run(args: argparse.Namespace) -> int:
     for r in summary:        # every row, kept ones too: the flags follow the current table
         r.update(tissue_flags(r["experiment"], r["normal_force_N"], chains))
     comparison, choice_rows, _ = comparison_rows(summary, config, chains, rig)
-    for r in comparison:
-        r.update(tissue_flags(r["experiment"], r["normal_force_N"], chains))
     calibration = calibration_rows(comparison, config, chains) if comparison else []
     # wall times go to the timing file (results/timings/fe.json), not into a tracked output
     walls = (read_timings(out, "fe") or {}).get("runs_s", {})

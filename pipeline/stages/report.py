@@ -210,14 +210,19 @@ def _key(doc: dict, path: str, file: Path):
     return v
 
 
-def extrapolation_text(loads, fitted_loads, rule: str, where: str) -> str:
-    """One paragraph naming the forces at which ``where`` rests on the extrapolation rule
-    (models.parameters.EXTRAPOLATION_RULE), or "" when there are none."""
-    if not loads:
-        return ""
-    return (f'<p class="badtxt">{esc(where)}: the tissue at {esc(", ".join(f"{F:g}" for F in loads))}'
-            f' N lies outside the fitted loads ({esc(", ".join(f"{F:g}" for F in fitted_loads))}'
-            f" N); {esc(rule)}. The values there are marked tissue extrapolated.</p>")
+def rests_on_rule(what: str, consequence: str, rule: str = EXTRAPOLATION_RULE) -> str:
+    """The paragraph that says which values rest on the extrapolation rule: ``what`` (the
+    forces or runs), the rule, and what follows for those values."""
+    return f'<p class="badtxt">{esc(what)}; {esc(rule)}. {esc(consequence)}</p>'
+
+
+def extrapolated(frame: pd.DataFrame) -> pd.Series:
+    """The rows of a stage table whose tissue rests on the rule (``tissue_extrapolated``)."""
+    return frame["tissue_extrapolated"].map(_as_bool).fillna(False).astype(bool)
+
+
+def _loads(values) -> str:
+    return ", ".join(f"{float(F):g}" for F in values)
 
 
 def section_verdict(inputs: ReportInputs) -> str:
@@ -323,8 +328,12 @@ def section_plant(inputs: ReportInputs) -> str:
 
 def _design_extrapolation(doc: dict) -> str:
     ex = doc.get("tissue_extrapolation") or {}
-    return extrapolation_text(ex.get("loads_N", []), ex.get("fitted_loads_N", []),
-                              ex.get("rule", ""), "Design")
+    if not ex.get("loads_N"):
+        return ""
+    return rests_on_rule(f"Design: the tissue at {_loads(ex['loads_N'])} N lies outside the "
+                         f"fitted loads ({_loads(ex.get('fitted_loads_N', []))} N)",
+                         "The values there are marked tissue extrapolated.",
+                         ex.get("rule", EXTRAPOLATION_RULE))
 
 
 def section_margins(inputs: ReportInputs) -> str:
@@ -467,10 +476,10 @@ def section_fit(inputs: ReportInputs) -> str:
     figs = [png_file(folder / "creep_fit.png", "Creep tests and fitted Voigt chains (Fig. 2a)")]
     if (folder / "residuals.png").is_file():
         figs.append(png_file(folder / "residuals.png", "Residuals of the fits"))
-    loads = sorted(float(F) for F in sel["load_N"].unique())
-    cover = (f"<p>The fit covers the loads {esc(', '.join(f'{F:g}' for F in loads))} N; a stage "
-             f"that needs the tissue at a force between them interpolates, and {esc(EXTRAPOLATION_RULE)} "
-             f"(the sections below name the values that rest on this).</p>")
+    cover = (f"<p>The fit covers the loads {esc(_loads(sorted(sel['load_N'].unique())))} N; "
+             f"a stage that needs the tissue at a force between them interpolates, and "
+             f"{esc(EXTRAPOLATION_RULE)} (the sections below name the values that rest on "
+             f"this).</p>")
     return ("<h2 id=\"fit\">Tissue fit (creep tests, Eq. 1)</h2>" + cover +
             f"<p>The table shows the {n_rep}-element fits (the fit's time is in "
             f"results/timings/fit.json, outside the tracked outputs). {esc(metrics.get('confidence_intervals', ''))}</p>"
@@ -531,8 +540,7 @@ def _fe_answers(comp: pd.DataFrame) -> str:
                      f"the bed {describe_trend(bed, v, 'mm/s')}: "
                      f"{', '.join(f'{x:.3f}' for x in bed)} N). The paper says it falls: "
                      f"{verdict}. ")
-        covered = nf[~nf["tissue_extrapolated"].map(_as_bool).fillna(False).astype(bool)] \
-            if "tissue_extrapolated" in nf.columns else nf
+        covered = nf[~extrapolated(nf)]
         if len(nf) and len(covered) < 2:
             text += (f"With the normal force: not judged: the trend needs at least two Fig. 4(b) "
                      f"forces inside the fitted loads, and {len(covered)} of the {len(nf)} "
@@ -554,17 +562,13 @@ def section_fe(inputs: ReportInputs) -> str:
     folder = Path(inputs.fe)
     comp = read_csv(folder / "comparison.csv", COMPARISON_COLUMNS, "`lapcam fe`")
     checks = read_csv(folder / "verification.csv", VERIFICATION_COLUMNS, "`lapcam fe`")
-    ex = comp[comp["tissue_extrapolated"].map(_as_bool).fillna(False).astype(bool)] \
-        if "tissue_extrapolated" in comp.columns else comp.iloc[0:0]
-    ex_txt = ""
-    if len(ex):
-        runs = ", ".join(f"{r.experiment} {r.normal_force_N:g} N at "
-                         f"{1e3 * r.speed_m_per_s:g} mm/s (the {r.tissue_from_load_N:g} N row)"
-                         for r in ex.itertuples())
-        ex_txt = (f'<p class="badtxt">Runs whose tissue lies outside the fitted loads: {esc(runs)}'
-                  f"; {esc(EXTRAPOLATION_RULE)}. The FE and the bed share that chain, so their "
-                  f"comparison holds; what the runs say about the tissue at that force rests "
-                  f"on the rule.</p>")
+    ex = comp[extrapolated(comp)]
+    ex_txt = "" if ex.empty else rests_on_rule(
+        "Runs whose tissue lies outside the fitted loads: " + ", ".join(
+            f"{r.experiment} {r.normal_force_N:g} N at {1e3 * r.speed_m_per_s:g} mm/s (the "
+            f"{r.tissue_from_load_N:g} N row)" for r in ex.itertuples()),
+        "The FE and the bed share that chain, so their comparison holds; what the runs say "
+        "about the tissue at that force rests on the rule.")
     parts = ['<h2 id="fe">Finite-element study (continuum reference, Section IV)</h2>',
              ex_txt, _fe_answers(comp),
              f"<p>Over the Fig. 4 runs the bed's horizontal force is "
@@ -577,8 +581,7 @@ def section_fe(inputs: ReportInputs) -> str:
              table(comp[["experiment", "normal_force_N", "speed_m_per_s", "fe_depth_mm",
                          "bed_depth_mm", "fe_horizontal_force_N", "bed_horizontal_force_N",
                          "cf_horizontal_force_N", "bed_over_fe_horizontal",
-                         "cf_over_fe_horizontal"]
-                        + [c for c in ("tissue_extrapolated",) if c in comp.columns]])]
+                         "cf_over_fe_horizontal", "tissue_extrapolated"]])]
     calibration = folder / "calibration.csv"
     if calibration.is_file():
         parts.append("<h3>A bed calibrated to the FE (computed, not used by the pipeline)</h3>"

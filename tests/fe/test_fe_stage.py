@@ -140,7 +140,8 @@ def test_report_states_the_answer_from_the_comparison():
     from lapcam.pipeline.stages.report import _fe_answers
     rows = [{"experiment": "linear_speed", "eta_reading": "kNs_per_m", "normal_force_N": 5.0,
              "speed_m_per_s": v, "fe_horizontal_force_N": f, "bed_horizontal_force_N": b,
-             "bed_over_fe_horizontal": b / f, "bed_over_fe_depth": 2.0}
+             "bed_over_fe_horizontal": b / f, "bed_over_fe_depth": 2.0,
+             "tissue_extrapolated": False}
             for v, f, b in ((0.01, 0.9, 0.7), (0.05, 0.8, 1.2), (0.1, 0.7, 1.5))]
     html = _fe_answers(pd.DataFrame(rows))
     assert "falls (0.900, 0.800, 0.700 N" in html and "reproduced." in html
