@@ -27,8 +27,13 @@ bonded layer's closed-form Fourier compliance (no finite elements).
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import tempfile
+import zipfile
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import ParameterError
@@ -77,8 +82,75 @@ def load_matrix(faces_m: np.ndarray, h_m: float) -> tuple[np.ndarray, np.ndarray
     return nodes, B
 
 
+#: Source files whose code the matrices are computed by: with scikit-fem's version, part of
+#: the disk cache's key.
+_KERNEL_SOURCES = ("layer_kernel.py", "fe/layer.py", "fe/mesh.py")
+
+
+def _disk_key(faces: tuple, thickness_m: float, nu: float, h_m: float) -> str:
+    import skfem
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256(f"scikit-fem {skfem.__version__}".encode())
+    for name in _KERNEL_SOURCES:
+        path = here / name
+        digest.update(path.read_bytes() if path.exists() else name.encode())
+    digest.update(np.asarray(faces, float).tobytes())
+    digest.update(np.array([thickness_m, nu, h_m], float).tobytes())
+    return digest.hexdigest()
+
+
+def _disk_cache_path(key: str) -> Path | None:
+    """Where a computed pair of matrices is kept between processes: under the FMU build
+    cache's folder (``LAPCAM_BUILD_CACHE``, which ``make`` sets), in ``layer-kernels/``; None
+    (no disk cache) when it is not set. Each thickness costs about 3 s of FE solves, and every
+    stage and test that builds the layer model needs six of them."""
+    from lapcam.fmus.build_cache import cache_dir
+    folder = cache_dir()
+    return None if folder is None else folder / "layer-kernels" / f"{key}.npz"
+
+
+def _read_cached(path: Path, n: int):
+    """The cached pair, or None when the file is missing or not a pair of n x n matrices
+    (a corrupt entry is recomputed and overwritten, never used)."""
+    try:
+        with np.load(path) as data:
+            yy, yx = data["yy"], data["yx"]
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+    if yy.shape != (n, n) or yx.shape != (n, n) or not (np.all(np.isfinite(yy))
+                                                        and np.all(np.isfinite(yx))):
+        return None
+    return yy, yx
+
+
+def _write_cached(path: Path, yy: np.ndarray, yx: np.ndarray) -> None:
+    """Atomically (a temporary file renamed into place); a cache that cannot be written is
+    skipped, not an error: the matrices are correct without it."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, yy=yy, yx=yx)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
 @lru_cache(maxsize=64)
 def _influence(faces: tuple, thickness_m: float, nu: float, h_m: float) \
+        -> tuple[np.ndarray, np.ndarray]:
+    path = _disk_cache_path(_disk_key(faces, thickness_m, nu, h_m))
+    if path is not None:
+        cached = _read_cached(path, len(faces) - 1)
+        if cached is not None:
+            return cached
+    yy, yx = _compute_influence(faces, thickness_m, nu, h_m)
+    if path is not None:
+        _write_cached(path, yy, yx)
+    return yy, yx
+
+
+def _compute_influence(faces: tuple, thickness_m: float, nu: float, h_m: float) \
         -> tuple[np.ndarray, np.ndarray]:
     from lapcam.models.fe.layer import SurfaceKernel
     f = np.array(faces)

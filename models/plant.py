@@ -46,6 +46,7 @@ from lapcam.models.errors import ParameterError
 from lapcam.models.geometry import centre_distance_m
 from lapcam.models.magnet import MagnetParams, build_magnet
 from lapcam.models.tissue import TissueParams, build_tissue
+from lapcam.models.tissue_layer import LAYER_PLANT_GRID, LayerTissueParams, build_tissue_layer
 from scipy.optimize import brentq
 
 #: Mesh of the plant's default tissue bed, kept small because the plant is exported and
@@ -66,11 +67,43 @@ PLANT_TISSUE_SLICES = 2
 PLANT_CONTACT_SMOOTHING_PA = 100.0
 
 
-def default_plant_tissue() -> TissueParams:
-    """The tissue's defaults on the plant's coarser mesh (``PLANT_TISSUE_CELLS`` cells under
-    the capsule, ``PLANT_TISSUE_SLICES`` pan slices) with ``PLANT_CONTACT_SMOOTHING_PA``."""
+#: The tissue models a plant can be built with (``tissue.model`` in params.yaml): the
+#: viscoelastic bonded layer (docs/models.md 2.10, the default: the FE study confirms it) and
+#: the Winkler bed (2.2, kept for comparison).
+TISSUE_MODELS = ("layer", "bed")
+DEFAULT_TISSUE_MODEL = "layer"
+
+
+def check_tissue_model(model, where: str = "tissue.model") -> str:
+    """``model`` if it names a tissue model, else a ParameterError naming ``where``."""
+    if model not in TISSUE_MODELS:
+        raise ParameterError(f"{where}: {model!r} is not a tissue model; expected one of "
+                             f"{', '.join(TISSUE_MODELS)}")
+    return model
+
+
+def default_plant_tissue(model: str = "bed") -> TissueParams:
+    """The tissue's defaults on the plant's mesh with ``PLANT_CONTACT_SMOOTHING_PA`` and
+    ``PLANT_TISSUE_SLICES`` pan slices: the bed's ``PLANT_TISSUE_CELLS`` uniform cells under
+    the capsule, or the layer's ``LAYER_PLANT_GRID`` (the same number of states)."""
+    check_tissue_model(model, "default_plant_tissue(model)")
+    if model == "layer":
+        return LayerTissueParams(n_slices=PLANT_TISSUE_SLICES,
+                                 contact_smoothing_Pa=PLANT_CONTACT_SMOOTHING_PA,
+                                 **LAYER_PLANT_GRID)
     return replace(TissueParams(), n_cells=PLANT_TISSUE_CELLS, n_slices=PLANT_TISSUE_SLICES,
                    contact_smoothing_Pa=PLANT_CONTACT_SMOOTHING_PA)
+
+
+def tissue_model_of(params: TissueParams) -> str:
+    """The name of the tissue model that ``params`` build."""
+    return "layer" if isinstance(params, LayerTissueParams) else "bed"
+
+
+def build_tissue_model(params: TissueParams) -> ComponentModel:
+    """The tissue model of ``params``: the layer for LayerTissueParams, else the bed."""
+    return build_tissue_layer(params) if isinstance(params, LayerTissueParams) \
+        else build_tissue(params)
 
 
 @dataclass(frozen=True)
@@ -92,6 +125,11 @@ class PlantParams:
             if not math.isclose(c, t, rel_tol=1e-12, abs_tol=0.0):
                 raise ParameterError(f"PlantParams: capsule.{what} = {c} but tissue.{what} = {t}; "
                                      f"the tissue's contact geometry must be the capsule's")
+
+
+def _feels_wall(tissue: ComponentModel) -> bool:
+    """Whether the tissue model's response depends on the wall thickness (input tissue.H)."""
+    return any(v.name == "tissue.H" for v in tissue.inputs)
 
 
 def _output(model: ComponentModel, y: ca.SX, name: str) -> ca.SX:
@@ -131,6 +169,8 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
     ut[tissue.index("inputs", "tissue.delta")] = delta
     ut[tissue.index("inputs", "tissue.v")] = v_x
     ut[tissue.index("inputs", "tissue.omega")] = omega
+    if _feels_wall(tissue):
+        ut[tissue.index("inputs", "tissue.H")] = H
     xdot_t, yt = tis_f(xt, ut, pt)
 
     h = centre_distance_m(H, D, e_s, e_r, delta)
@@ -177,6 +217,7 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
         Variable("plant.F_m", "N", "vertical magnetic pull on the capsule, positive up",
                  nominal=1.0, **declared(magnet, "magnet.F_y")),
     )
+    wall = next((v for v in tissue.inputs if v.name == "tissue.H"), None)
     inputs = (
         Variable("plant.D", "m", "stator-to-skin gap set by the robot arm", min=0.0, max=0.060,
                  start=0.010, nominal=0.01),
@@ -184,8 +225,10 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
                  nominal=0.01),
         Variable("plant.psi_s", "rad", "stator yaw angle", min=-100.0, max=100.0, start=0.0,
                  nominal=1.0),
-        Variable("plant.H", "m", "abdominal wall thickness (insufflated)", min=0.0, max=0.2,
-                 start=0.026, nominal=0.026),
+        Variable("plant.H", "m", "abdominal wall thickness (insufflated)" + (
+            ": the tissue layer's thickness (its influence matrices' range)" if wall else ""),
+            min=wall.min if wall else 0.0, max=wall.max if wall else 0.2, start=0.026,
+            nominal=0.026),
     )
     parameters = capsule.parameters + tissue.parameters + magnet.parameters + (
         Variable("plant.e_s", "m", "depth of the stator magnet's centre in its housing",
@@ -250,10 +293,10 @@ def rest_state(plant: ComponentModel, tissue: ComponentModel, magnet: ComponentM
         return float(mag_f([], um, pm)[1][i_Fy])
 
     def bed_state(delta):
-        return np.array(bed(np.zeros(tissue.x.numel()), np.r_[delta, pt])).ravel()
+        return np.array(bed(np.zeros(tissue.x.numel()), np.r_[delta, H, pt])).ravel()
 
     def residual(delta):
-        return pull(delta) - m * g - float(normal_force(bed_state(delta), delta, pt))
+        return pull(delta) - m * g - float(normal_force(bed_state(delta), delta, H, pt))
 
     r = float(tissue.inputs[i_delta].max) if math.isfinite(tissue.inputs[i_delta].max) \
         else 0.0125
@@ -285,15 +328,18 @@ def _rest_solvers(plant: ComponentModel, tissue: ComponentModel) -> tuple:
     def build():
         i_delta = tissue.index("inputs", "tissue.delta")
         i_Fn = tissue.index("outputs", "tissue.F_n")
-        d_sym = ca.SX.sym("delta")
+        d_sym, H_sym = ca.SX.sym("delta"), ca.SX.sym("H")
         pt_sym = ca.SX.sym("p_tissue", tissue.p.numel())
         ut = ca.SX.zeros(tissue.u.numel())
         ut[i_delta] = d_sym
+        if _feels_wall(tissue):
+            ut[tissue.index("inputs", "tissue.H")] = H_sym
         xdot_t, y_t = tissue.function()(tissue.x, ut, pt_sym)
         bed = ca.rootfinder("plant_rest_bed", "newton",
-                            ca.Function("bed", [tissue.x, ca.vertcat(d_sym, pt_sym)], [xdot_t]),
+                            ca.Function("bed", [tissue.x, ca.vertcat(d_sym, H_sym, pt_sym)],
+                                        [xdot_t]),
                             {"abstol": 1e-12, "max_iter": 50, "error_on_fail": False})
-        normal_force = ca.Function("F_n", [tissue.x, d_sym, pt_sym], [y_t[i_Fn]])
+        normal_force = ca.Function("F_n", [tissue.x, d_sym, H_sym, pt_sym], [y_t[i_Fn]])
         polish = ca.rootfinder("plant_rest", "newton",
                                ca.Function("rest", [plant.x, ca.vertcat(plant.u, plant.p)],
                                            [plant.ode]),
@@ -306,14 +352,15 @@ _REST_SOLVERS = SymbolicCache()
 
 
 def static_bed_force_N(plant: ComponentModel, tissue: ComponentModel, delta_m: float,
-                       p_tissue=None) -> float:
-    """Static normal force F_n [N] of the plant's (discretised) bed at indentation delta: the
-    tissue ODE solved for its steady state at v = omega = 0, the solve :func:`rest_state`
-    makes (the same shared rootfinder). ``p_tissue`` defaults to the tissue's start values."""
+                       p_tissue=None, H_m: float = 0.026) -> float:
+    """Static normal force F_n [N] of the plant's (discretised) tissue at indentation delta
+    (on a wall ``H_m`` thick, for a tissue that feels it): the tissue ODE solved for its steady
+    state at v = omega = 0, the solve :func:`rest_state` makes (the same shared rootfinder).
+    ``p_tissue`` defaults to the tissue's start values."""
     bed, normal_force, _, _ = _rest_solvers(plant, tissue)
     pt = tissue.p0() if p_tissue is None else np.asarray(p_tissue, dtype=float)
-    x = bed(np.zeros(tissue.x.numel()), np.r_[delta_m, pt])
-    return float(normal_force(x, delta_m, pt))
+    x = bed(np.zeros(tissue.x.numel()), np.r_[delta_m, H_m, pt])
+    return float(normal_force(x, delta_m, H_m, pt))
 
 
 def build_plant(params: PlantParams | None = None) -> ComponentModel:
@@ -322,11 +369,14 @@ def build_plant(params: PlantParams | None = None) -> ComponentModel:
     if not isinstance(params, PlantParams):
         raise ParameterError(f"build_plant needs PlantParams, got {type(params).__name__}")
     mp = params.magnet
+    tissue = ("viscoelastic bonded layer tissue of thickness H (docs/models.md 2.10)"
+              if tissue_model_of(params.tissue) == "layer" else
+              "viscoelastic Winkler bed tissue (Eqs. 2-4)")
     return compose_plant(
-        build_capsule(params.capsule), build_tissue(params.tissue), build_magnet(mp),
+        build_capsule(params.capsule), build_tissue_model(params.tissue), build_magnet(mp),
         e_s_m=mp.e_s_m, e_r_m=mp.e_r_m, h_min_m=mp.h_min_m, h_max_m=mp.h_max_m,
         description=("Magnetically anchored capsule camera on the abdominal wall: capsule rigid "
-                     "body (Eq. 5), viscoelastic Winkler bed tissue (Eqs. 2-4) with "
+                     f"body (Eq. 5), {tissue} with "
                      f"{params.tissue.n_cells} cells x {params.tissue.n_slices} slices, "
                      "stator-rotor magnetic coupling (docs/models.md 2.2-2.4). Inputs: stator gap D, "
                      "stator x and yaw, wall thickness H."))

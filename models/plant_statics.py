@@ -14,15 +14,16 @@ from lapcam.models.parameters import VoigtChain
 from lapcam.models.plant import (
     PlantParams,
     build_plant,
+    build_tissue_model,
     default_plant_tissue,
     rest_state,
     static_bed_force_N,
 )
-from lapcam.models.tissue import build_tissue, chain_start_values
+from lapcam.models.tissue import chain_start_values
 from scipy.optimize import brentq
 
-# (number of Voigt elements, pan slices) -> the PlantCase built for that structure
-_BUILT: dict[tuple[int, int], "PlantCase"] = {}
+# (tissue model, number of Voigt elements, pan slices) -> the PlantCase built for that structure
+_BUILT: dict[tuple[str, int, int], "PlantCase"] = {}
 
 
 @dataclass
@@ -35,9 +36,11 @@ class PlantCase:
     magnet: ComponentModel
 
     @classmethod
-    def build(cls, chain: VoigtChain | None = None, n_slices: int | None = None) -> "PlantCase":
-        """The plant on its default mesh with ``chain`` as the tissue (default: the default
-        chain) and ``n_slices`` pan slices (default: the plant's).
+    def build(cls, chain: VoigtChain | None = None, n_slices: int | None = None,
+              model: str = "bed") -> "PlantCase":
+        """The plant on its default mesh with tissue ``model`` ("bed" or "layer"), ``chain``
+        as the tissue (default: the default chain) and ``n_slices`` pan slices (default: the
+        plant's).
 
         The composed model is built once per process and structure (number of Voigt
         elements, slices); a chain is a copy with the tissue parameters' start values (hence
@@ -46,15 +49,15 @@ class PlantCase:
         building those for the 390-state plant costs more than using them. The copy's state
         start values stay the rest of the chain the model was built with; rest states come
         from :meth:`rest`."""
-        tissue = default_plant_tissue()
+        tissue = default_plant_tissue(model)
         if n_slices is not None:
             tissue = replace(tissue, n_slices=n_slices)
         if chain is not None:
             tissue = replace(tissue, chain=chain)
-        key = (tissue.chain.n_elements, tissue.n_slices)
+        key = (model, tissue.chain.n_elements, tissue.n_slices)
         if key not in _BUILT:
             params = PlantParams(tissue=tissue)
-            _BUILT[key] = cls(params, build_plant(params), build_tissue(params.tissue),
+            _BUILT[key] = cls(params, build_plant(params), build_tissue_model(params.tissue),
                               build_magnet(params.magnet))
         base = _BUILT[key]
         if chain is None or chain == base.params.tissue.chain:
@@ -102,11 +105,12 @@ class PlantCase:
             self._magnet_model = MagnetModel(self.params.magnet)
         return self._magnet_model
 
-    def bed_force_N(self, delta_m: float) -> float:
-        """Static normal force F_n [N] of the plant's own (discretised) bed at indentation delta:
-        the tissue model's ODE solved for its steady state at v = omega = 0 (Newton, the same
-        solve ``rest_state`` makes, with its shared rootfinder), its F_n output."""
-        return static_bed_force_N(self.plant, self.tissue, delta_m)
+    def bed_force_N(self, delta_m: float, H_m: float = 0.026) -> float:
+        """Static normal force F_n [N] of the plant's own (discretised) tissue at indentation
+        delta on a wall ``H_m`` thick (the bed does not feel it): the tissue model's ODE solved
+        for its steady state at v = omega = 0 (Newton, the same solve ``rest_state`` makes, with
+        its shared rootfinder), its F_n output."""
+        return static_bed_force_N(self.plant, self.tissue, delta_m, H_m=H_m)
 
     def gap_for_force_m(self, F_target_N: float, H_m: float) -> tuple[float, float, float]:
         """The rest state's gap for a contact force, exactly and with no range limit:
@@ -114,7 +118,8 @@ class PlantCase:
         ``D = h - H - e_s - e_r + delta`` (docs/models.md 2.4). D may be negative: the force then
         needs the stator closer than the skin allows."""
         tp, mp = self.params.tissue, self.params.magnet
-        delta = brentq(lambda dl: self.bed_force_N(dl) - F_target_N, 1e-9, 0.5 * tp.radius_m,
+        delta = brentq(lambda dl: self.bed_force_N(dl, H_m) - F_target_N, 1e-9,
+                       0.5 * tp.radius_m,
                        xtol=1e-13, rtol=1e-12)
         h = self.magnet_model().distance_for_pull_m(F_target_N + self.weight_N)
         return stator_gap_m(h, H_m, mp.e_s_m, mp.e_r_m, delta), h, delta
@@ -128,14 +133,14 @@ class PlantCase:
 
         def residual(dl):
             return (mm.pull_N(centre_distance_m(H_m, D_m, mp.e_s_m, mp.e_r_m, dl)) - self.weight_N
-                    - self.bed_force_N(dl))
+                    - self.bed_force_N(dl, H_m))
 
         hi = 0.5 * self.params.tissue.radius_m
         if not residual(1e-9) > 0:
             return 0.0
         if residual(hi) > 0:
             return math.inf
-        return self.bed_force_N(brentq(residual, 1e-9, hi, xtol=1e-13, rtol=1e-12))
+        return self.bed_force_N(brentq(residual, 1e-9, hi, xtol=1e-13, rtol=1e-12), H_m)
 
     def rest_force_N(self, D_m: float, H_m: float) -> float:
         """Contact force F_c [N] at rest. Without a rest state: 0 if the pull does not exceed

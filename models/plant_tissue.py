@@ -14,15 +14,16 @@ from dataclasses import replace
 
 from lapcam.models.base import ComponentModel
 from lapcam.models.parameters import VoigtChain
-from lapcam.models.plant import default_plant_tissue
-from lapcam.models.tissue import build_tissue
+from lapcam.models.plant import build_tissue_model, default_plant_tissue
 
 
-def build_plant_tissue(chain: VoigtChain | None = None) -> ComponentModel:
-    """The Plant's tissue bed (Eqs. 2-4 on the plant's mesh) as the model "PlantTissue"."""
-    params = default_plant_tissue() if chain is None else replace(default_plant_tissue(),
-                                                                  chain=chain)
-    model = build_tissue(params)
-    return replace(model, name="PlantTissue",
-                   description="Tissue bed on the composed Plant's mesh (40 cells, 2 slices, "
-                               "100 Pa contact smoothing) for co-simulation: " + model.description)
+def build_plant_tissue(chain: VoigtChain | None = None, model: str = "bed") -> ComponentModel:
+    """The Plant's tissue (``model``: "bed", Eqs. 2-4, or "layer", docs/models.md 2.10, on the
+    plant's mesh) as the model "PlantTissue"."""
+    params = default_plant_tissue(model)
+    params = params if chain is None else replace(params, chain=chain)
+    tissue = build_tissue_model(params)
+    return replace(tissue, name="PlantTissue",
+                   description=f"Tissue on the composed Plant's mesh ({params.n_cells} cells "
+                               f"under the capsule, {params.n_slices} slices, 100 Pa contact "
+                               f"smoothing) for co-simulation: " + tissue.description)
