@@ -13,6 +13,7 @@ stages:
       - models/errors.py
       - models/parameters.py
       - models/table1_creep_parameters.csv
+      - models/tissue_models.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
@@ -55,6 +56,7 @@ stages:
       - models/errors.py
       - models/parameters.py
       - models/table1_creep_parameters.csv
+      - models/tissue_models.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
@@ -85,7 +87,11 @@ stages:
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/layer.py
+      - models/fe/mesh.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/parameters.py
       - models/plant.py
@@ -93,6 +99,8 @@ stages:
       - models/specimen.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_models.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
@@ -101,6 +109,7 @@ stages:
       - pipeline/stages/export_fmus.py
     params:
       - export_fmus
+      - tissue
     outs:
       - fmus/CreepSpecimen.fmu
       - fmus/Tissue.fmu
@@ -112,8 +121,8 @@ stages:
     desc: "the paper's rig experiments (Fig. 4)"
     cmd: lapcam interaction --out results/interaction --fmus fmus
     deps:
-      - fmus/Tissue.fmu
       - experiments/interaction
+      - fmus/Tissue.fmu
       - fmus/__init__.py
       - fmus/build_cache.py
       - fmus/cosimulation.c
@@ -126,7 +135,11 @@ stages:
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/layer.py
+      - models/fe/mesh.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/parameters.py
       - models/plant.py
@@ -135,6 +148,8 @@ stages:
       - models/specimen.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
@@ -195,6 +210,7 @@ stages:
       - models/parameters.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
@@ -215,7 +231,11 @@ stages:
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/layer.py
+      - models/fe/mesh.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/magnet_statics.py
       - models/parameters.py
@@ -223,6 +243,8 @@ stages:
       - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
@@ -240,20 +262,28 @@ stages:
       - pipeline/stages/design.py
     params:
       - design
+      - tissue
     outs:
       - results/controller
   closed_loop:
     desc: "closed- vs open-loop scenarios"
     cmd: lapcam closed-loop --out results/closed_loop
     deps:
-      - fmus/Plant.fmu
       - results/controller
       - experiments/closed_loop
+      - fmus/Plant.fmu
+      - fmus/__init__.py
+      - fmus/model_description.py
+      - fmus/units.py
       - models/__init__.py
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/layer.py
+      - models/fe/mesh.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/magnet_statics.py
       - models/parameters.py
@@ -261,6 +291,8 @@ stages:
       - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_models.py
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
@@ -316,7 +348,11 @@ stages:
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/layer.py
+      - models/fe/mesh.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/magnet_statics.py
       - models/parameters.py
@@ -324,6 +360,8 @@ stages:
       - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
@@ -365,6 +403,9 @@ stages:
       - results/controller
       - results/closed_loop
       - results/estimation
+      - fmus/__init__.py
+      - fmus/model_description.py
+      - fmus/units.py
       - models/__init__.py
       - models/base.py
       - models/capsule.py
@@ -379,6 +420,7 @@ stages:
       - models/fe/mesh.py
       - models/fe/study.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/magnet_statics.py
       - models/paper_contact.py
@@ -387,6 +429,8 @@ stages:
       - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py

@@ -28,6 +28,9 @@ fit:
   max_deviation_running_mean_pct_of_final: 10.0  # |running mean of (data - fit)| [% of final]
   min_duration_s: 5.0       # shortest record [s] (Table I's slowest retardation time is ~10 s)
 
+tissue:                     # the tissue model of the loop (docs/models.md 2.2, 2.10): Plant and PlantTissue FMUs, design, estimation, sweeps
+  model: bed                # bed (Winkler bed) or layer (viscoelastic bonded layer, FE-consistent)
+
 export_fmus:
   nominal_load_N: 2.0       # tissue parameters are taken at this normal force (docs/models.md 1)
 

@@ -58,10 +58,11 @@ from lapcam.models.parameters import (
     table1,
     warn_extrapolated,
 )
-from lapcam.models.plant import build_plant
+from lapcam.models.plant import PlantParams, build_plant, default_plant_tissue
 from lapcam.models.plant_tissue import build_plant_tissue
 from lapcam.models.specimen import build_creep_specimen
 from lapcam.models.tissue import TISSUE_FMU_GRID, build_tissue
+from lapcam.models.tissue_models import check_tissue_model
 
 log = logging.getLogger(__name__)
 
@@ -383,11 +384,28 @@ def builder_arguments(fn, chain: VoigtChain) -> tuple:
                          f"parameter dataclass)")
 
 
-def build_components(chain: VoigtChain) -> dict[str, ComponentModel]:
-    """{FMU name: model} of every component, with the tissue chain put in."""
+def tissue_model_arguments(fmu_name: str, chain: VoigtChain, tissue_model: str):
+    """The builder arguments of the FMUs whose tissue is the loop's (``tissue.model``): the
+    Plant's and PlantTissue's; None for the others and for the bed (their defaults). The
+    Tissue FMU of the interaction experiments stays the bed (docs/models.md 2.10, "Where the
+    layer is used")."""
+    if tissue_model == "bed":
+        return None
+    if fmu_name == "Plant":
+        return (with_chain(PlantParams(tissue=default_plant_tissue(tissue_model)), chain),)
+    if fmu_name == "PlantTissue":
+        return (chain, tissue_model)
+    return None
+
+
+def build_components(chain: VoigtChain, tissue_model: str = "bed") -> dict[str, ComponentModel]:
+    """{FMU name: model} of every component, with the tissue chain put in and the loop's FMUs
+    on ``tissue_model``."""
+    check_tissue_model(tissue_model, "build_components(tissue_model)")
     models = {}
     for fmu_name, fn in COMPONENTS:
-        args = builder_arguments(fn, chain)
+        args = tissue_model_arguments(fmu_name, chain, tissue_model) or \
+            builder_arguments(fn, chain)
         if fmu_name in PARAMETER_OVERRIDES:
             args = (dataclasses.replace(args[0], **PARAMETER_OVERRIDES[fmu_name]),)
         model = fn(*args)

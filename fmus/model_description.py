@@ -231,6 +231,44 @@ def add_default_experiment(root: ET.Element, model: ComponentModel) -> None:
                                       {k: fmt(v) for k, v in experiment.items()}))
 
 
+#: The Annotation type that names the tissue model an FMU carries (absent: the Winkler bed).
+TISSUE_ANNOTATION = "org.lapcam.tissue"
+
+
+def add_tissue_annotation(root: ET.Element, model: ComponentModel) -> None:
+    """``<Annotations><Annotation type="org.lapcam.tissue"><Tissue model="layer"/>`` on an FMU
+    whose tissue is not the bed (``model.metadata["tissue_model"]``), so that an importer that
+    computes start states itself (the closed-loop scenarios' rest state) builds the same
+    tissue. The bed's FMUs carry none (their bytes stay those of the bed alone)."""
+    name = model.metadata.get("tissue_model", "bed")
+    if name == "bed":
+        return
+    annotations = root.find("Annotations")
+    if annotations is None:
+        annotations = ET.Element("Annotations")
+        _insert_in_order(root, annotations)
+    annotation = ET.SubElement(annotations, "Annotation", {"type": TISSUE_ANNOTATION})
+    ET.SubElement(annotation, "Tissue", {"model": name})
+
+
+def tissue_model_of_description(xml_text: str) -> str:
+    """The tissue model a modelDescription.xml's annotation names; "bed" without one."""
+    root = ET.fromstring(xml_text)
+    for annotation in root.iter("Annotation"):
+        if annotation.get("type") == TISSUE_ANNOTATION:
+            tissue = annotation.find("Tissue")
+            if tissue is not None and tissue.get("model"):
+                return tissue.get("model")
+    return "bed"
+
+
+def fmu_tissue_model(fmu_path) -> str:
+    """The tissue model of an FMU file (:func:`tissue_model_of_description`)."""
+    import zipfile
+    with zipfile.ZipFile(fmu_path) as archive:
+        return tissue_model_of_description(archive.read("modelDescription.xml").decode("utf-8"))
+
+
 def repair(xml_text: str, model: ComponentModel) -> ET.Element:
     """All repairs (a)-(d) and the time's value reference on the text of a generated
     modelDescription.xml; returns the root."""
@@ -242,6 +280,7 @@ def repair(xml_text: str, model: ComponentModel) -> ET.Element:
     add_unit_definitions(root)
     add_log_categories(root)
     add_default_experiment(root, model)
+    add_tissue_annotation(root, model)
     return root
 
 

@@ -82,6 +82,9 @@ def load_matrix(faces_m: np.ndarray, h_m: float) -> tuple[np.ndarray, np.ndarray
     return nodes, B
 
 
+#: The environment variable of the FMU build cache's folder (lapcam.fmus.build_cache), whose
+#: ``layer-kernels/`` keeps computed matrices between processes.
+BUILD_CACHE_VARIABLE = "LAPCAM_BUILD_CACHE"
 #: Source files whose code the matrices are computed by: with scikit-fem's version, part of
 #: the disk cache's key.
 _KERNEL_SOURCES = ("layer_kernel.py", "fe/layer.py", "fe/mesh.py")
@@ -104,9 +107,8 @@ def _disk_cache_path(key: str) -> Path | None:
     cache's folder (``LAPCAM_BUILD_CACHE``, which ``make`` sets), in ``layer-kernels/``; None
     (no disk cache) when it is not set. Each thickness costs about 3 s of FE solves, and every
     stage and test that builds the layer model needs six of them."""
-    from lapcam.fmus.build_cache import cache_dir
-    folder = cache_dir()
-    return None if folder is None else folder / "layer-kernels" / f"{key}.npz"
+    folder = os.environ.get(BUILD_CACHE_VARIABLE, "").strip()
+    return Path(folder) / "layer-kernels" / f"{key}.npz" if folder else None
 
 
 def _read_cached(path: Path, n: int):

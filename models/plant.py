@@ -46,6 +46,7 @@ from lapcam.models.errors import ParameterError
 from lapcam.models.geometry import centre_distance_m
 from lapcam.models.magnet import MagnetParams, build_magnet
 from lapcam.models.tissue import TissueParams, build_tissue
+from lapcam.models.tissue_models import check_tissue_model
 from lapcam.models.tissue_layer import LAYER_PLANT_GRID, LayerTissueParams, build_tissue_layer
 from scipy.optimize import brentq
 
@@ -65,21 +66,6 @@ PLANT_TISSUE_SLICES = 2
 #: when the stator moves. 100 Pa (gap 3e-8 m, 4 % of the mean contact pressure at 2 N) lets it
 #: through; it changes F_n by at most eps/2 on one edge cell (<= 0.12 %), typically far less.
 PLANT_CONTACT_SMOOTHING_PA = 100.0
-
-
-#: The tissue models a plant can be built with (``tissue.model`` in params.yaml): the
-#: viscoelastic bonded layer (docs/models.md 2.10, the default: the FE study confirms it) and
-#: the Winkler bed (2.2, kept for comparison).
-TISSUE_MODELS = ("layer", "bed")
-DEFAULT_TISSUE_MODEL = "layer"
-
-
-def check_tissue_model(model, where: str = "tissue.model") -> str:
-    """``model`` if it names a tissue model, else a ParameterError naming ``where``."""
-    if model not in TISSUE_MODELS:
-        raise ParameterError(f"{where}: {model!r} is not a tissue model; expected one of "
-                             f"{', '.join(TISSUE_MODELS)}")
-    return model
 
 
 def default_plant_tissue(model: str = "bed") -> TissueParams:
@@ -245,6 +231,7 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
         description=description or "Capsule, tissue and magnet composed (docs/models.md 2.2-2.4)",
         # the rest at the inputs' start values, held for 2 s (the README's gap step runs 2 s)
         metadata={"components": [capsule.name, tissue.name, magnet.name],
+                  "tissue_model": tissue.metadata.get("tissue_model", "bed"),
                   "default_experiment": default_experiment(2.0, 0.01)},
     )
     x_rest = rest_state(plant, tissue, magnet)

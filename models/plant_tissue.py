@@ -1,8 +1,8 @@
-"""The Plant's tissue bed as a component of its own (exported as ``PlantTissue``).
+"""The Plant's tissue as a component of its own (exported as ``PlantTissue``).
 
-``PlantTissue``: the tissue bed exactly as the composed Plant uses it (the plant's mesh,
-``lapcam.models.plant.default_plant_tissue``: 40 cells on [-r, r], 2 pan slices, 100 Pa
-contact smoothing), with the chain of the export's nominal load. Connected to the Capsule and
+``PlantTissue``: the tissue exactly as the composed Plant uses it (the plant's mesh,
+``lapcam.models.plant.default_plant_tissue``: the bed's 40 cells on [-r, r] or the layer's
+grid, 2 pan slices, 100 Pa contact smoothing), with the chain of the export's nominal load. Connected to the Capsule and
 Magnet FMUs by the master it reproduces Plant.fmu (experiments/systems/components.yaml); the
 Tissue FMU keeps the finer default mesh (60 cells, 4 slices) for the interaction experiments.
 Variable names are the tissue's (``tissue.F_n``, ``tissue.delta`` ...).
@@ -23,7 +23,8 @@ def build_plant_tissue(chain: VoigtChain | None = None, model: str = "bed") -> C
     params = default_plant_tissue(model)
     params = params if chain is None else replace(params, chain=chain)
     tissue = build_tissue_model(params)
+    kind = "bed" if model == "bed" else "layer"
     return replace(tissue, name="PlantTissue",
-                   description=f"Tissue on the composed Plant's mesh ({params.n_cells} cells "
-                               f"under the capsule, {params.n_slices} slices, 100 Pa contact "
-                               f"smoothing) for co-simulation: " + tissue.description)
+                   description=f"Tissue {kind} on the composed Plant's mesh ({params.n_cells} "
+                               f"cells, {params.n_slices} slices, 100 Pa contact smoothing) for "
+                               f"co-simulation: " + tissue.description)

@@ -26,8 +26,8 @@ log = logging.getLogger(__name__)
 
 #: Every section of params.yaml some stage reads (a stage's ``add_params_argument`` names its
 #: own; tests/test_config.py checks the two agree).
-SECTIONS = ("make_creep_data", "fit", "export_fmus", "design", "closed_loop", "sweep",
-            "estimation", "interaction", "fe")
+SECTIONS = ("make_creep_data", "fit", "tissue", "export_fmus", "design", "closed_loop",
+            "sweep", "estimation", "interaction", "fe")
 
 #: The Python types a field annotated with the key's type name accepts from YAML.
 _YAML_TYPES = {"float": ((int, float), "a number"), "int": ((int,), "a whole number"),
@@ -92,6 +92,31 @@ def _is_number(text: str) -> bool:
     return True
 
 
+@dataclasses.dataclass(frozen=True)
+class TissueConfig:
+    """params.yaml section ``tissue``: ``model``, the tissue model of the Plant and
+    PlantTissue FMUs, the design, the estimation and the sweeps ("bed" or "layer",
+    ``lapcam.models.plant.TISSUE_MODELS``; docs/models.md 2.2 and 2.10). One value for every
+    stage: a controller designed on one tissue and verified on another would prove nothing."""
+
+    model: str = "bed"
+
+    def __post_init__(self):
+        from lapcam.models.tissue_models import check_tissue_model
+        check_tissue_model(self.model, "tissue.model")
+
+
+def tissue_model(path: str | Path) -> str:
+    """``tissue.model`` of the parameter file ``path`` (checked: one line naming the file and
+    the key when it is not a tissue model)."""
+    try:
+        return load_section(path, "tissue", TissueConfig).model
+    except ParameterError as exc:
+        text = str(exc)
+        raise ParameterError(text if text.startswith(str(path)) else f"{path}: {text}") \
+            from None
+
+
 def load_section(path: str | Path, section: str, config_cls, inherited: dict | None = None):
     """Return ``config_cls(**params[section])``; defaults of the dataclass fill missing keys.
 
@@ -127,6 +152,8 @@ def load_section(path: str | Path, section: str, config_cls, inherited: dict | N
         return config_cls(**values, **{k: v for k, (_, v) in inherited.items()})
     except (TypeError, ValueError) as exc:
         raise ParameterError(f"{path}: section '{section}': {exc}") from None
+    except ParameterError as exc:
+        raise ParameterError(f"{path}: {exc}") from None
 
 
 def add_params_argument(parser, *sections: str) -> None:

@@ -136,6 +136,17 @@ def test_a_bad_params_file_is_one_line_naming_file_and_key(tmp_path, capsys, tex
     one_line_error(capsys, str(params), *needles)
 
 
+@pytest.mark.parametrize("stage", [["export-fmus"], ["design"]])
+def test_an_unknown_tissue_model_is_one_line_and_writes_nothing(tmp_path, capsys, stage):
+    params = tmp_path / "params.yaml"
+    params.write_text("tissue:\n  model: winkler\n")
+    out = tmp_path / "o"
+    assert main(stage + ["--out", str(out), "--params", str(params)]) == 2
+    one_line_error(capsys, str(params), "tissue.model", "'winkler' is not a tissue model",
+                   "layer, bed")
+    assert not out.exists()
+
+
 def test_a_missing_section_gives_its_defaults_at_warning_level(tmp_path, caplog):
     from lapcam.pipeline.config import load_section
     from lapcam.pipeline.control.design_config import DesignConfig

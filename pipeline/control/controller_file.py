@@ -31,7 +31,7 @@ def read_controller_file(design) -> dict:
 #: The top-level keys of a controller file: those the controller reads (checked) and the
 #: design's record of how it was found (free form).
 DOCUMENT_KEYS = {"controller", "set_point_N", "limits", "loop", "specs", "achieved",
-                 "tissue_parameters", "tissue_extrapolation", "feasibility",
+                 "tissue_model", "tissue_parameters", "tissue_extrapolation", "feasibility",
                  "operating_point_reading", "linearisation_checks", "design_search",
                  "estimation"}
 #: ``controller``: key -> (required, kind); kinds below.
@@ -179,6 +179,7 @@ def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
             "operating_points": [{k: _finite(v) if not isinstance(v, (dict, list)) else v
                                   for k, v in r.items()} for r in rows],
         },
+        "tissue_model": config.tissue_model,
         "tissue_parameters": result.get("tissue_parameters", "Table I"),
         "tissue_extrapolation": result.get("tissue_extrapolation", {}),
         "feasibility": result.get("feasibility", {}),

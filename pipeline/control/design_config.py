@@ -7,6 +7,7 @@ import math
 from dataclasses import asdict, dataclass
 
 from lapcam.models.errors import ParameterError
+from lapcam.models.tissue_models import check_tissue_model
 
 CONTROLLER_TYPES = ("PI", "PID")
 
@@ -54,11 +55,13 @@ class DesignConfig:
     margin_buffer_deg: float = 3.0
     margin_buffer_dB: float = 1.0
     step_duration_s: float = 3.0
+    tissue_model: str = "bed"     # the plant's tissue: params.yaml tissue.model (load_design)
 
     def __post_init__(self):
         object.__setattr__(self, "kd_ratios_s", tuple(float(v) for v in self.kd_ratios_s))
+        check_tissue_model(self.tissue_model, "tissue.model")
         for name, value in asdict(self).items():
-            if name in ("controller_type", "kd_ratios_s"):
+            if name in ("controller_type", "kd_ratios_s", "tissue_model"):
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
@@ -96,3 +99,10 @@ class DesignConfig:
     def arm_natural_frequency_rad_per_s(self) -> float:
         return 2.0 * math.pi * self.arm_natural_frequency_Hz
 
+
+def load_design(path) -> "DesignConfig":
+    """The ``design:`` section of the parameter file ``path`` with the tissue model of its
+    ``tissue:`` section (one value for every stage)."""
+    from lapcam.pipeline.config import load_section, tissue_model
+    return load_section(path, "design", DesignConfig,
+                        inherited={"tissue_model": ("tissue", tissue_model(path))})

@@ -145,7 +145,8 @@ def operating_points(config: DesignConfig,
     """
     from lapcam.models.parameters import tissue_at_load
     chains = table1() if chains is None else dict(chains)
-    cases = {load: PlantCase.build(chain) for load, chain in chains.items()}
+    model = config.tissue_model
+    cases = {load: PlantCase.build(chain, model=model) for load, chain in chains.items()}
     sp = config.set_point_N
 
     def tissue(F):
@@ -154,7 +155,7 @@ def operating_points(config: DesignConfig,
         t = tissue_at_load(F, chains)
         if t.from_load_N in cases:
             return cases[t.from_load_N], t.extrapolated, t.from_load_N
-        return PlantCase.build(t.chain), False, F
+        return PlantCase.build(t.chain, model=model), False, F
 
     points = []
     for load, case in cases.items():

@@ -24,6 +24,72 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 from scipy.sparse.linalg import splu
 
 
+#: Jacobians with more than this fraction of their entries non-zero and no narrow band (the
+#: layer tissue: every cell's pressure depends on every cell's creep) are factorized through
+#: one Hessenberg reduction per Jacobian (:class:`_HessenbergShifts`) instead of SuperLU.
+DENSE_FRACTION = 0.15
+#: ... up to this size (the reduction is dense, O(n^3) once per Jacobian, O(n^2) memory).
+DENSE_MAX_N = 3000
+
+
+class _HessenbergShifts:
+    """``sigma I - J`` for many shifts sigma from one orthogonal Hessenberg reduction
+    ``J = Q H Q^T`` (LAPACK dgehrd/dorghr through scipy.linalg.hessenberg): ``sigma I - H`` is
+    upper Hessenberg, a band matrix with one sub-diagonal, so each factorization is LAPACK's
+    banded LU with kl = 1, O(n^2) instead of a dense or fill-heavy sparse LU's O(n^3); a
+    solve is ``Q (sigma I - H)^-1 Q^T b``. The Radau solver factorizes two shifts (real and
+    complex) for every new step size of a Jacobian, many times per Jacobian, so the O(n^3)
+    reduction is paid once for all of them: the approach of Hairer and Wanner's RADAU5 for
+    full Jacobians (its Hessenberg option, DECH/SOLH). Exact up to rounding (the reduction is
+    backward stable; partial pivoting inside the band)."""
+
+    def __init__(self, J):
+        from scipy.linalg import hessenberg
+        Jd = J.toarray() if sp.issparse(J) else np.array(J, dtype=float)
+        if not np.all(np.isfinite(Jd)):
+            raise np.linalg.LinAlgError("the Newton matrix has non-finite entries")
+        H, self.Q = hessenberg(Jd, calc_q=True, check_finite=False)
+        n = self.n = len(H)
+        self.kl, self.ku = 1, max(n - 1, 1)
+        rows, cols = np.nonzero(np.tri(n, n, 1, dtype=bool).T)   # i <= j + 1
+        self._band = np.zeros((2 * self.kl + self.ku + 1, n))
+        self._band[self.kl + self.ku + rows - cols, cols] = -H[rows, cols]
+
+    def factor_shifted(self, sigma):
+        return _HessenbergFactor(self, sigma)
+
+
+class _HessenbergFactor:
+    def __init__(self, s: _HessenbergShifts, sigma):
+        self.s = s
+        self.complex = isinstance(sigma, complex)
+        ab = s._band.astype(complex) if self.complex else s._band.copy()
+        ab[s.kl + s.ku, :] += sigma
+        gbtrf, self._gbtrs = (zgbtrf, zgbtrs) if self.complex else (dgbtrf, dgbtrs)
+        self.lub, self.piv, info = gbtrf(ab, s.kl, s.ku)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"Hessenberg LU failed (gbtrf info {info}: a singular "
+                                        f"Newton matrix)")
+
+    def solve(self, b):
+        s = self.s
+        if not self.complex and np.iscomplexobj(b):     # a real LU: real and imaginary parts
+            return self.solve(b.real) + 1j * self.solve(b.imag)
+        y = _real_times(s.Q.T, b)
+        z, _ = self._gbtrs(self.lub, s.kl, s.ku, y.astype(complex) if self.complex else y,
+                           self.piv)
+        return _real_times(s.Q, z)
+
+
+def _real_times(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """M @ b for a real M and a real or complex b, without casting M to complex (a copy of M
+    per product: it doubled the solve's time)."""
+    if np.iscomplexobj(b):
+        y = M @ np.column_stack((b.real, b.imag))
+        return y[:, 0] + 1j * y[:, 1]
+    return M @ b
+
+
 class _SuperLU:
     def __init__(self, A):
         A = sp.csc_matrix(A)
@@ -79,6 +145,7 @@ class BorderedBanded:
         n = J.shape[0]
         self.J = J            # for the SuperLU fallback (converted there)
         self.native = False   # the C factorization, set up at the first factor_shifted
+        self.dense = None     # the Hessenberg reduction of a dense J, at the first shift
         self.n = n
         if sp.isspmatrix_csr(J) and J.has_canonical_format:
             # the master's J: sorted, no duplicates; its COO form is too (row-major order)
@@ -191,6 +258,12 @@ class BorderedBanded:
         in C (:mod:`lapcam.pipeline.cosim.native`, the same LAPACK routines) when the shim
         is available, else with SciPy's LAPACK wrappers (:class:`_Factor`)."""
         if not self.ok:
+            if self.dense is None:
+                nnz = self.J.nnz if sp.issparse(self.J) else np.count_nonzero(self.J)
+                self.dense = _HessenbergShifts(self.J) if (
+                    self.n <= DENSE_MAX_N and nnz > DENSE_FRACTION * self.n * self.n) else False
+            if self.dense:
+                return self.dense.factor_shifted(sigma)
             return _SuperLU(sigma * sp.eye(self.n, format="csc") - sp.csc_matrix(self.J))
         if self.native is False:
             lib = library()

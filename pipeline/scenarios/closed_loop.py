@@ -105,7 +105,7 @@ def _fmu_tissue_starts(system) -> dict:
     the rest state is computed for the tissue the FMU will simulate. Falls back to the plant's
     default tissue if no FMU declares them."""
     from lapcam.models.plant import default_plant_tissue
-    chain = default_plant_tissue().chain
+    chain = default_plant_tissue(_fmu_tissue_model(system)).chain
     out = chain_start_values(chain)
     for path in system.fmus.values():
         key = str(Path(path).resolve())
@@ -118,6 +118,18 @@ def _fmu_tissue_starts(system) -> dict:
         if len(found) == len(out):
             return dict(found)
     return out
+
+
+def _fmu_tissue_model(system) -> str:
+    """The tissue model ("bed" or "layer") of the scenario's plant FMU, from its model
+    description's annotation (:func:`lapcam.fmus.model_description.fmu_tissue_model`), so the
+    rest state is computed on the tissue the FMU simulates whatever params.yaml says."""
+    from lapcam.fmus.model_description import fmu_tissue_model
+    models = {fmu_tissue_model(path) for path in system.fmus.values()}
+    if len(models) > 1:
+        raise DataError(f"the scenario's FMUs carry different tissue models: "
+                        f"{', '.join(sorted(models))}", file=system.source)
+    return models.pop() if models else "bed"
 
 
 def _initial_rest_states(system, loop_name: str) -> dict:
@@ -133,25 +145,26 @@ def _initial_rest_states(system, loop_name: str) -> dict:
     H0 = float(system.inputs["plant.H"](0.0)) if "plant.H" in system.inputs \
         else float(sv.get("plant.H", 0.026))
     D0 = loop.arm.D0
-    key = (E, eta, D0, H0)
+    model = _fmu_tissue_model(system)
+    key = (model, E, eta, D0, H0)
     if key not in _REST_CACHE:
-        x = plant_rest_state(E, eta, D0, H0)
+        x = plant_rest_state(E, eta, D0, H0, model)
         if x is None:
             raise DataError(f"no rest state at D = {D0 * 1e3:.1f} mm, H = {H0 * 1e3:.1f} mm: "
                             f"the capsule would fall at the start", file=system.source)
-        plant = PlantCase.build().plant
+        plant = PlantCase.build(model=model).plant
         _REST_CACHE[key] = {v.name: float(xi) for v, xi in zip(plant.states, x)}
     return dict(_REST_CACHE[key])
 
 
-def plant_rest_state(E, eta, D0_m: float, H0_m: float):
+def plant_rest_state(E, eta, D0_m: float, H0_m: float, model: str = "bed"):
     """The plant's rest state (state vector) on a tissue chain (E1..4 [N/m], eta1..4 [N s/m])
     at gap D0 and wall H0, or None if the capsule falls.
 
     The tissue's E and eta are run-time parameters of the plant (symbols, as in its FMU), so
     one plant build per process serves every tissue (:meth:`PlantCase.build`): a sweep does
     not rebuild the plant per patient."""
-    rest = PlantCase.build(VoigtChain(E, eta)).rest(D0_m, H0_m)
+    rest = PlantCase.build(VoigtChain(E, eta), model=model).rest(D0_m, H0_m)
     return None if rest is None else rest[0]
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.config import add_params_argument
 from lapcam.pipeline.control.controller_file import (
     MARGIN_COLUMNS,
     MARGIN_FLAG_COLUMNS,
@@ -20,7 +20,7 @@ from lapcam.pipeline.control.controller_file import (
     controller_json,
 )
 from lapcam.pipeline.control.design import design, within_model_range
-from lapcam.pipeline.control.design_config import DesignConfig
+from lapcam.pipeline.control.design_config import DesignConfig, load_design
 from lapcam.pipeline.control.loop import (
     frequency_grid,
     loop_frequency_response,
@@ -177,7 +177,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder (created): controller.json, margins.csv, bode.png, "
                              "nyquist.png, step_response.png, linearisation_check.png")
-    add_params_argument(parser, "design")
+    add_params_argument(parser, "design", "tissue")
     parser.add_argument("--parameters", type=Path, default=None,
                         help="fitted tissue parameters (`lapcam fit`'s parameters.csv, its "
                              "4-element rows per load) for the load rows; default: Table I")
@@ -190,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
         table1,
         warn_extrapolated,
     )
-    config = load_section(args.params, "design", DesignConfig)
+    config = load_design(args.params)
     check_output_folder(args.out)   # before the gain search, not after it
     chains = None
     if args.parameters:

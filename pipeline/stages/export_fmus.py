@@ -17,7 +17,7 @@ from lapcam.fmus.export import (
     tissue_chain,
 )
 from lapcam.models.errors import FmuExportError, LapcamError
-from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.config import add_params_argument, load_section, tissue_model
 from lapcam.pipeline.files import check_output_folder
 
 log = logging.getLogger(__name__)
@@ -27,18 +27,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for the .fmu files")
     parser.add_argument("--parameters", type=Path, default=None,
                         help="parameters.csv of `lapcam fit` (default: the paper's Table I)")
-    add_params_argument(parser, "export_fmus")
+    add_params_argument(parser, "export_fmus", "tissue")
 
 
 def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "export_fmus", ExportFmusConfig)
+    model_name = tissue_model(args.params)
     check_output_folder(args.out)
     chain = tissue_chain(args.parameters, config.nominal_load_N, log)
     source = args.parameters or "Table I"
     log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,
              source, [round(e, 1) for e in chain.stiffness_N_per_m],
              [round(t, 4) for t in chain.retardation_time_s])
-    for name, model in build_components(chain).items():
+    log.info("tissue model of the Plant and PlantTissue FMUs: %s (tissue.model)", model_name)
+    for name, model in build_components(chain, model_name).items():
         started = time.perf_counter()
         try:
             path = export_fmu(model, args.out, adjoint_derivatives=name in ADJOINT_FMUS,

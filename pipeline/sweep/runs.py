@@ -44,17 +44,24 @@ def _shifted_wall(spec, wall_m: float, where: str):
     return {kind: p}
 
 
-def set_point_gap_m(patient, H_m: float, F_N: float, D_range_m=(0.0, 0.06)) -> float:
+def set_point_gap_m(patient, H_m: float, F_N: float, D_range_m=(0.0, 0.06),
+                    tissue_model: str = "bed") -> float:
     """Stator gap D [m] at which the patient's capsule rests with contact force ``F_N`` on a
-    wall ``H_m``, clipped to the arm's range: the static closed form of the bed
-    (``tissue_steady.static_normal_force_N(delta) = F``), the magnet's inverse pull
-    (``F_my(h) = F + m g``) and ``D = h - H - e_s - e_r + delta`` (docs/models.md 2.4)."""
+    wall ``H_m``, clipped to the arm's range: the static force of the tissue at indentation
+    delta (the bed's closed form ``tissue_steady.static_normal_force_N(delta) = F``; the
+    layer's own static state on that wall, :meth:`PlantCase.gap_for_force_m`), the magnet's
+    inverse pull (``F_my(h) = F + m g``) and ``D = h - H - e_s - e_r + delta``
+    (docs/models.md 2.4)."""
     from dataclasses import replace
 
     from lapcam.models.magnet_statics import MagnetModel
     from lapcam.models.plant import PlantParams, default_plant_tissue
     from lapcam.models.tissue_steady import static_normal_force_N
     from scipy.optimize import brentq
+    if tissue_model != "bed":
+        from lapcam.models.plant_statics import PlantCase
+        D, _, _ = PlantCase.build(patient.chain(), model=tissue_model).gap_for_force_m(F_N, H_m)
+        return float(min(max(D, D_range_m[0]), D_range_m[1]))
     params = PlantParams(tissue=replace(default_plant_tissue(), chain=patient.chain()))
     tp, mp, cp = params.tissue, params.magnet, params.capsule
     delta = brentq(lambda d: static_normal_force_N(tp, d) - F_N, 1e-9, 0.5 * tp.radius_m,
@@ -62,6 +69,13 @@ def set_point_gap_m(patient, H_m: float, F_N: float, D_range_m=(0.0, 0.06)) -> f
     h = MagnetModel(mp).distance_for_pull_m(F_N + cp.mass_kg * cp.g_m_per_s2)
     D = stator_gap_m(h, H_m, mp.e_s_m, mp.e_r_m, delta)
     return float(min(max(D, D_range_m[0]), D_range_m[1]))
+
+
+def _tissue_model(system: dict) -> str:
+    """The tissue model of the system's FMUs (their model descriptions' annotation)."""
+    from lapcam.fmus.model_description import fmu_tissue_model
+    models = {fmu_tissue_model(path) for path in system.get("fmus", {}).values()}
+    return models.pop() if len(models) == 1 else "bed"
 
 
 def _set_start_gap(system: dict, loop_block: str, D0_m: float) -> None:
@@ -163,7 +177,7 @@ def run_one(patient, scenario: ScenarioSpec, variant: str, controller: dict | No
         lim = controller.get("limits", {})
         D0 = set_point_gap_m(patient, H0, closed_loop.set_point_N,
                              (float(lim.get("D_min_m", 0.0)),
-                              float(lim.get("D_max_m", 0.06))))
+                              float(lim.get("D_max_m", 0.06))), _tissue_model(system))
         _set_start_gap(psys, closed_loop.loop_block, D0)
     loop = next(b for b in psys["blocks"] if b.get("name") == closed_loop.loop_block)
     row["D0_m"] = float(loop["controller"].get("D0_m", 0.010))   # ForceControlLoop's default
