@@ -474,7 +474,7 @@ def test_stage_outside_the_fitted_loads_takes_the_nearest_row(tmp_path, monkeypa
     from lapcam.models.parameters import EXTRAPOLATION_RULE
     csv = fitted_parameters_csv(tmp_path, ((0.5, 1.0), (1.0, 2.0)))
     params = tmp_path / "params.yaml"
-    params.write_text("export_fmus:\n  nominal_load_N: 2.0\n")
+    params.write_text("tissue:\n  model: bed\nexport_fmus:\n  nominal_load_N: 2.0\n")
     monkeypatch.setattr(ex, "COMPONENTS", ex.COMPONENTS[:1])  # CreepSpecimen only: fast
     from lapcam.pipeline.cli import main
     with caplog.at_level("WARNING"):
