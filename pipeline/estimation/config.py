@@ -7,6 +7,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 from lapcam.models.errors import ParameterError
+from lapcam.models.plant import DEFAULT_TISSUE_MODEL, check_tissue_model
 from lapcam.models.parameters import (
     VoigtChain,
     chain_for_load,
@@ -57,10 +58,20 @@ class EstimationConfig:
     cohort_size: int = 20           # `--cohort` without a number: this many patients ...
     cohort_seed: int = 0            # ... sampled with this seed (unless --seed)
     workers: int = 2                # processes estimating patients in parallel (1: in-process)
+    fe_truth: bool = True           # layer: the truth from the FE study's runs (else the plant)
+    fe_truth_cache: bool = True     # keep FE truth runs in LAPCAM_BUILD_CACHE/fe-truth/
+    #: the tissue model of the plant the estimator fits, the retune uses and the judge runs:
+    #: not a key of this section; the stage sets it from params.yaml's ``tissue: model``
+    tissue_model: str = DEFAULT_TISSUE_MODEL
 
     def __post_init__(self):
         for name, value in asdict(self).items():
-            if name in ("force_calibration", "cohort"):
+            if name in ("force_calibration", "cohort", "tissue_model"):
+                continue
+            if name in ("fe_truth", "fe_truth_cache"):
+                if not isinstance(value, bool):
+                    raise ParameterError(f"estimation.{name} must be true or false, got "
+                                         f"{value!r}")
                 continue
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value):
@@ -77,6 +88,7 @@ class EstimationConfig:
             v = getattr(self, name)
             if not (float(v).is_integer() and v >= least):
                 raise ParameterError(f"estimation.{name} must be an integer >= {least}, got {v}")
+        check_tissue_model(self.tissue_model, "estimation: tissue model")
         if self.force_calibration not in FORCE_CALIBRATIONS:
             raise ParameterError(f"estimation.force_calibration must be one of "
                                  f"{FORCE_CALIBRATIONS}, got {self.force_calibration!r}")
@@ -110,3 +122,20 @@ def estimator_template(config: EstimationConfig) -> VoigtChain:
     if config.template_load_N in chains:
         return chains[config.template_load_N]
     return chain_for_load(config.template_load_N, chains)
+
+
+def tissue_model_from_params(params_path) -> str:
+    """The tissue model named by the parameter file's ``tissue: model`` ("layer" when the
+    section or the key is absent), checked by :func:`check_tissue_model`."""
+    from pathlib import Path
+
+    from lapcam.pipeline.files import read_yaml
+    path = Path(params_path)
+    data = read_yaml(path, "parameter file") or {}
+    section = data.get("tissue") if isinstance(data, dict) else None
+    if section is None:
+        return DEFAULT_TISSUE_MODEL
+    if not isinstance(section, dict):
+        raise ParameterError(f"{path}: section 'tissue' must be a mapping")
+    return check_tissue_model(section.get("model", DEFAULT_TISSUE_MODEL),
+                              f"{path}: tissue.model")

@@ -6,18 +6,34 @@ potentiometers, the force from the FlexiForce sensors, fit the tissue model, ret
 
 Measurement window (the truth)
 ------------------------------
-The true plant (``models.plant``, the patient's chain and wall) starts with the capsule just
-touching the undeformed wall, at rest, and the stator held at a gap D chosen from the wall
-seen by the Hall sensor at first touch (the gap that gives ``anchoring_force_N`` on the
-template tissue). It is integrated natively (CVODES) for ``window_s``. The plant's two pan
-slices are merged into one for this: with the stator coaxial (x = psi = v = omega = 0) both
-slices carry identical states, so the vertical motion is the same (checked in the tests).
-Sensors: contact force through ``controller.ForceSensor`` (docs/models.md 2.5: noise, gain error,
-play-operator hysteresis, 100 Hz), stator-rotor distance through ``controller.HallSensor``
-(0.5 mm, 7 ms), and ``n_potentiometers`` ribbon potentiometers each reading the contact arc
+Tissue model "layer" (params.yaml ``tissue: model``, the default) with ``fe_truth``: the truth
+is the finite-element study's (:mod:`.fe_truth`): the patient's chain and wall in the FE, the
+capsule pressed by the force the held gap gives at rest and held over the window; the depth
+record of that run, with the arc of the layer's elastic contact at that depth, is what the
+sensors read (:func:`insertion.measure_window_fe`). The held gap D is chosen from the wall
+the Hall sensor sees at first touch (the gap that gives ``anchoring_force_N`` on the template
+tissue). Otherwise (the bed, or ``fe_truth: false``) the true plant (``models.plant``, the
+patient's chain and wall) starts with the capsule just touching the undeformed wall, at rest,
+with the stator held at D, and is integrated natively (CVODES) for ``window_s``; its two pan
+slices are merged into one (with the stator coaxial, x = psi = v = omega = 0, both slices
+carry identical states; checked in the tests). Sensors: contact force through
+``controller.ForceSensor`` (docs/models.md 2.5: noise, gain error, play-operator hysteresis,
+100 Hz), stator-rotor distance through ``controller.HallSensor`` (0.5 mm, 7 ms), and
+``n_potentiometers`` ribbon potentiometers each reading the contact arc
 ``r (theta_F + theta_B)`` with noise sigma; their mean is used.
 
-Estimation model (exact for a rigid cylinder on the Winkler bed while the indentation grows)
+Estimation model on the layer (exact for a rigid cylinder on the bonded viscoelastic layer
+while the contact grows, by the correspondence principle; :mod:`.layer_map`)
+-------------------------------------------------------------------------------------------
+The specimen-equivalent displacement ``u_H(delta) = F_static(delta) sum 1/E_i`` of the layer's
+static contact on wall H creeps like a specimen under the measured force; the arc is the
+elastic contact's, ``arc_H(delta)``. Both are precomputed on an indentation grid at the wall
+the Hall sensor saw at first touch (interpolated from the layer's thickness grid, well under
+the compute limit), and the CasADi model takes ``log arc`` against ``log u`` as a linear
+interpolant whose points are inputs (one function for every wall). Measured depth from the
+arc: the inverse map.
+
+Estimation model on the bed (exact for a rigid cylinder on the Winkler bed while the indentation grows)
 ------------------------------------------------------------------------------------------
 Every point of the bed that the capsule touches at time tau is pushed down by the same
 increment d delta from then on, so with the bed's relaxation modulus G the normal force is
@@ -50,14 +66,14 @@ the reading is shifted by the mean difference to the Hall-sensor force ``F_my(h)
 (t >= ``calibration_start_s``). ``none`` uses the raw reading. The wall thickness follows from
 the same readings: ``H = h - D - e_s - e_r + delta``.
 
-Retuning (``pipeline.controller_design``, its public functions): the operating point of the
-estimated plant at the estimated wall and the set point, the loop, the gain search, and
+Retuning (``pipeline.controller_design``, its public functions) on the plant of the tissue
+model (``PlantCase.build(..., model=...)``): the operating point of the estimated plant at the estimated wall and the set point, the loop, the gain search, and
 controller.json's schema. Where no gap in the arm's range gives the set point with
 ``D_margin_m`` to spare (a thick wall: the stator would have to sit below the skin), the
 retune lowers the set point to the force at ``D_min + D_margin_m`` (rounded down to
 ``set_point_step_N``), never below ``F_min + settling tolerance``: a set point the arm can hold,
-still inside [F_min, F_max]. Both controllers are judged on the *true* patient plant with the
-design stage's rules (margins, linear settling after the wall step, no overshoot above F_max,
+still inside [F_min, F_max]. Both controllers are judged on the *true* patient plant (the
+tissue model's, the patient's chain and wall) with the design stage's rules (margins, linear settling after the wall step, no overshoot above F_max,
 the operating point reachable).
 """
 
@@ -66,6 +82,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -76,11 +93,11 @@ from lapcam.models.parameters import (
     VoigtChain,
 )
 from lapcam.models.plant import default_plant_tissue
-from lapcam.models.plant_statics import PlantCase
 from lapcam.pipeline.estimation.config import EstimationConfig, estimator_template
 from lapcam.pipeline.estimation.insertion import (
     Window,
     _phi_of_area,
+    _plant_params,
     indentation_from_arc_m,
 )
 
@@ -91,14 +108,21 @@ def scaled_chain(template: VoigtChain, stiffness_scale: float, time_scale: float
                                [tau * time_scale for tau in template.retardation_time_s])
 
 
+#: Points of the layer's maps (the arc against the creep variable) the CasADi model takes.
+N_MAP = 40
+
+
 class CreepWindowModel:
     """The arc predicted from the force samples (module docstring), as CasADi functions built
-    once for a window layout: ``arc(theta, F)`` and ``residual_jacobian(theta, F, arc, w)``."""
+    once for a window layout and tissue model: ``arc(theta, F, g, V)`` and
+    ``residual_jacobian(theta, F, arc, w, g, V)``. ``kind`` "bed": the segment area creeps
+    (g, V unused); "layer": u_H creeps and ``log arc`` is the linear interpolant of V on the
+    grid g of ``log u`` [log m] (:mod:`.layer_map`, the patient's wall)."""
 
     def __init__(self, template: VoigtChain, n_samples: int, dt_s: float, radius_m: float,
-                 length_m: float):
+                 length_m: float, kind: str = "bed"):
         self.template, self.n, self.dt = template, int(n_samples), float(dt_s)
-        self.radius_m, self.length_m = radius_m, length_m
+        self.radius_m, self.length_m, self.kind = radius_m, length_m, kind
         theta = ca.SX.sym("theta", 2)
         F = ca.SX.sym("F")
         d = ca.SX.sym("d", template.n_elements)
@@ -111,24 +135,35 @@ class CreepWindowModel:
         step = ca.Function("creep_step", [d, F, theta], [d_next])
         Fs = ca.MX.sym("F", 1, self.n - 1)                # force held over interval k: F_{k+1}
         th = ca.MX.sym("theta", 2)
+        g = ca.MX.sym("g", N_MAP)
+        V = ca.MX.sym("V", N_MAP)
         states = step.mapaccum("creep_window", self.n - 1)(ca.DM.zeros(template.n_elements),
                                                             Fs, ca.repmat(th, 1, self.n - 1))
         d_eq = ca.horzcat(ca.MX(1, 1), ca.sum1(states))   # d_eq at samples 0..n-1 [m]
-        A = d_eq * SPECIMEN_AREA_M2 / length_m
-        arc = 2 * radius_m * _phi_of_area(ca.fmax(A, 0), radius_m)
-        self.arc = ca.Function("arc", [th, Fs], [arc.T, d_eq.T])
+        if kind == "layer":
+            interp = ca.interpolant("arc_map", "linear", [N_MAP], 1)
+            log_u = ca.log(ca.fmax(d_eq, 1e-12))
+            arc = ca.exp(interp.map(self.n)(log_u, g, V)) * (d_eq > 0)
+        else:
+            A = d_eq * SPECIMEN_AREA_M2 / length_m
+            arc = 2 * radius_m * _phi_of_area(ca.fmax(A, 0), radius_m)
+        self.arc = ca.Function("arc", [th, Fs, g, V], [arc.T, d_eq.T])
         meas = ca.MX.sym("arc", self.n)
         weight = ca.MX.sym("w", self.n)                   # 1 where a sample is fitted, else 0
         res = weight * (meas - arc.T)
-        self.residual_jacobian = ca.Function("rj", [th, Fs, meas, weight],
+        self.residual_jacobian = ca.Function("rj", [th, Fs, meas, weight, g, V],
                                              [res, ca.jacobian(res, th)])
 
-    def fit(self, force_N, arc_m, weight, theta0, config: EstimationConfig) -> dict:
-        """Gauss-Newton with Levenberg damping on theta = (ln s_E, ln s_t)."""
+    def fit(self, force_N, arc_m, weight, theta0, config: EstimationConfig,
+            arc_map=None) -> dict:
+        """Gauss-Newton with Levenberg damping on theta = (ln s_E, ln s_t); ``arc_map``:
+        (g, V) of the layer (zeros for the bed)."""
         F = np.asarray(force_N, dtype=float)[1:].reshape(1, -1)
+        mg, mV = arc_map if arc_map is not None else (np.zeros(N_MAP), np.zeros(N_MAP))
         theta = np.asarray(theta0, dtype=float).copy()
         lam = config.gn_initial_damping
-        r, J = (np.array(v, dtype=float) for v in self.residual_jacobian(theta, F, arc_m, weight))
+        r, J = (np.array(v, dtype=float)
+                for v in self.residual_jacobian(theta, F, arc_m, weight, mg, mV))
         cost = float(r.ravel() @ r.ravel())
         iterations = 0
         for iterations in range(1, int(config.gn_max_iterations) + 1):
@@ -138,7 +173,7 @@ class CreepWindowModel:
                 step = -np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-300), g)
                 trial = np.clip(theta + step, -config.max_abs_log_scale, config.max_abs_log_scale)
                 r2, J2 = (np.array(v, dtype=float) for v in
-                          self.residual_jacobian(trial, F, arc_m, weight))
+                          self.residual_jacobian(trial, F, arc_m, weight, mg, mV))
                 cost2 = float(r2.ravel() @ r2.ravel())
                 if np.isfinite(cost2) and cost2 <= cost:
                     theta, r, J, cost, accepted = trial, r2, J2, cost2, True
@@ -164,14 +199,37 @@ _MODELS: dict = {}
 
 
 def window_model(config: EstimationConfig) -> CreepWindowModel:
-    """The estimator's CasADi functions for this window layout (built once per process)."""
-    tp = default_plant_tissue()
+    """The estimator's CasADi functions for this window layout and tissue model (built once
+    per process)."""
+    tp = default_plant_tissue(config.tissue_model)
     key = (config.n_samples, config.sample_time_s, config.template_load_N, tp.radius_m,
-           tp.length_m)
+           tp.length_m, config.tissue_model)
     if key not in _MODELS:
         _MODELS[key] = CreepWindowModel(estimator_template(config), config.n_samples,
-                                        config.sample_time_s, tp.radius_m, tp.length_m)
+                                        config.sample_time_s, tp.radius_m, tp.length_m,
+                                        config.tissue_model)
     return _MODELS[key]
+
+
+def estimator_map(config: EstimationConfig, wall_m: float):
+    """The layer's maps (:mod:`.layer_map`) of the estimator's template at wall ``wall_m``
+    (kept per process: the map at the wall seen at first touch is built when the gap is
+    chosen, before the window, and the estimator takes it from there)."""
+    return _estimator_map(estimator_template(config), float(wall_m))
+
+
+@lru_cache(maxsize=64)
+def _estimator_map(template: VoigtChain, wall_m: float):
+    from lapcam.pipeline.estimation.layer_map import layer_map
+    tp = default_plant_tissue("layer")
+    return layer_map(template, tp.radius_m, tp.length_m, wall_m)
+
+
+def map_arrays(lmap) -> tuple[np.ndarray, np.ndarray]:
+    """(g, V) of the CasADi model: log u and log arc at the map's N_MAP points."""
+    if len(lmap.unit_m) != N_MAP:
+        raise ParameterError(f"layer map has {len(lmap.unit_m)} points, the model {N_MAP}")
+    return np.log(lmap.unit_m), np.log(lmap.arc_m)
 
 
 @dataclass
@@ -208,6 +266,7 @@ class EstimationResult:
     window: Window | None = field(default=None, repr=False)
     fitted_arc_m: np.ndarray | None = field(default=None, repr=False)
     fitted_delta_m: np.ndarray | None = field(default=None, repr=False)
+    measured_delta_m: np.ndarray | None = field(default=None, repr=False)
 
 
 def estimate_from_window(window: Window, config: EstimationConfig, name: str = "") -> \
@@ -219,8 +278,7 @@ def estimate_from_window(window: Window, config: EstimationConfig, name: str = "
     if len(window.time_s) != model.n:
         raise ParameterError(f"window has {len(window.time_s)} samples, the estimator expects "
                              f"{model.n}")
-    case = PlantCase.build(n_slices=1)
-    mp, cp = case.params.magnet, case.params.capsule
+    mp, cp = _plant_params().magnet, _plant_params().capsule
     weight_N = cp.mass_kg * cp.g_m_per_s2
     magnet = MagnetModel(mp)
     late_h = window.hall_time_s >= config.calibration_start_s
@@ -231,14 +289,25 @@ def estimate_from_window(window: Window, config: EstimationConfig, name: str = "
         offset = float(np.mean(hall_force) - np.mean(window.force_N[late_F]))
     force = window.force_N + offset
     weight = (window.time_s >= config.fit_start_s).astype(float)
-    fit = model.fit(force, window.arc_m, weight, np.zeros(2), config)
+    r = model.radius_m
+    lmap, arrays = None, None
+    if model.kind == "layer":
+        # the maps at the wall seen at first touch (the late wall needs the depth first)
+        lmap = estimator_map(config, window.wall_seen_m)
+        arrays = map_arrays(lmap)
+    fit = model.fit(force, window.arc_m, weight, np.zeros(2), config, arrays)
     theta, cov = fit["theta"], fit["cov"]
     std = np.sqrt(np.diag(cov))
     z = config.ci_z
     arc_fit, d_eq = (np.array(v, dtype=float).ravel()
-                     for v in model.arc(theta, force[1:].reshape(1, -1)))
-    r = model.radius_m
-    delta_meas = indentation_from_arc_m(window.arc_m, r)
+                     for v in model.arc(theta, force[1:].reshape(1, -1),
+                                        *(arrays or (np.zeros(N_MAP), np.zeros(N_MAP)))))
+    if lmap is None:
+        delta_meas = indentation_from_arc_m(window.arc_m, r)
+        delta_fit = indentation_from_arc_m(arc_fit, r)
+    else:
+        delta_meas = lmap.delta_of_arc(window.arc_m)
+        delta_fit = np.where(d_eq > 0, lmap.delta_of_unit(d_eq), 0.0)
     wall = float(wall_thickness_m(np.mean(window.hall_h_m[late_h]), window.D_m, mp.e_s_m,
                                   mp.e_r_m, np.mean(delta_meas[late_F])))
     s_E, s_t = float(np.exp(theta[0])), float(np.exp(theta[1]))
@@ -253,5 +322,5 @@ def estimate_from_window(window: Window, config: EstimationConfig, name: str = "
         wall_thickness_m=wall, force_offset_N=offset, residual_rms_m=fit["rms_m"],
         iterations=fit["iterations"], window_s=float(window.time_s[-1]), compute_s=compute_s,
         D_hold_m=window.D_m, window=window, fitted_arc_m=arc_fit,
-        fitted_delta_m=indentation_from_arc_m(arc_fit, r))
+        fitted_delta_m=delta_fit, measured_delta_m=delta_meas)
 
