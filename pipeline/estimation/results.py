@@ -26,7 +26,9 @@ SUMMARY_COLUMNS = [
     "est_tau2_s", "est_tau3_s", "est_tau4_s", "true_static_compliance_m_per_N",
     "est_static_compliance_m_per_N", "force_offset_N", "indentation_true_mm",
     "indentation_est_mm", "indentation_error_pct", "drag_true_N", "drag_est_N",
-    "drag_error_pct", "window_s", "hold_gap_mm", "default_set_point_N",
+    "drag_error_pct", "truth", "bed_same_model_indentation_error_pct",
+    "bed_same_model_drag_error_pct", "wall_seen_mm", "hold_force_N", "touch_force_N",
+    "fe_drag_depth_mm", "fe_horizontal_force_N", "window_s", "hold_gap_mm", "default_set_point_N",
     "retuned_set_point_N", "set_point_feasible", "default_phase_margin_deg",
     "default_gain_margin_db", "default_settling_s", "default_reachable", "retuned_phase_margin_deg",
     "retuned_gain_margin_db", "retuned_settling_s", "retuned_reachable", "default_meets_specs",
@@ -36,7 +38,7 @@ SUMMARY_COLUMNS = [
 
 #: Per-patient wall times: in the rows and the returned frame, not in summary.csv (they differ
 #: from run to run); the stage writes them to its timing file (:func:`timings_doc`).
-TIMING_COLUMNS = ["compute_s", "retune_s"]
+TIMING_COLUMNS = ["compute_s", "retune_s", "fe_truth_s", "fe_truth_cached"]
 #: The issue's limit on the estimation's compute time [s].
 COMPUTE_LIMIT_S = 0.5
 
@@ -54,7 +56,9 @@ def _why(r: dict) -> str:
     return "+".join(dict.fromkeys(why))
 
 
-def summary_row(patient: Patient, result: EstimationResult, checks: dict, verdicts: dict) -> dict:
+def summary_row(patient: Patient, result: EstimationResult, checks: dict, verdicts: dict,
+                extra: dict | None = None) -> dict:
+    """One patient's row; ``extra``: further columns (the same-model comparison, the truth)."""
     tc, ec = patient.chain(), result.chain
     d, t = verdicts["default"], verdicts["retuned"]
     row = {"patient": patient.name, "true_stiffness_scale": patient.stiffness_scale,
@@ -93,6 +97,16 @@ def summary_row(patient: Patient, result: EstimationResult, checks: dict, verdic
                 "default_fails_because": "" if d["all_met"] else _why(d),
                 "retuned_fails_because": "" if t["all_met"] else _why(t),
                 "retune_note": result.retune_note})
+    w = result.window
+    fe = w.fe_truth if w is not None else None
+    row.update({"wall_seen_mm": 1e3 * w.wall_seen_m if w is not None else math.nan,
+                "hold_force_N": w.hold_force_N if w is not None else math.nan,
+                "touch_force_N": w.touch_force_N if w is not None else math.nan,
+                "fe_drag_depth_mm": 1e3 * fe["drag_depth_m"] if fe else math.nan,
+                "fe_horizontal_force_N": fe["drag_horizontal_force_N"] if fe else math.nan,
+                "fe_truth_s": w.simulate_s if fe else math.nan,     # 0 when from the cache
+                "fe_truth_cached": bool(fe["cached"]) if fe else None})
+    row.update(extra or {})
     return row
 
 
@@ -132,6 +146,12 @@ def plot_results(frame: pd.DataFrame, example: EstimationResult, path) -> None:
             label="static indentation at 2 N")
     ax.plot(frame["true_wall_thickness_mm"], frame["drag_error_pct"], "s", ms=4,
             label="pressure drag at 20 mm/s")
+    if pd.to_numeric(frame.get("bed_same_model_indentation_error_pct"),
+                     errors="coerce").notna().any():
+        ax.plot(frame["true_wall_thickness_mm"], frame["bed_same_model_indentation_error_pct"],
+                "o", ms=4, mfc="none", color="tab:blue", label="indentation, bed on bed")
+        ax.plot(frame["true_wall_thickness_mm"], frame["bed_same_model_drag_error_pct"], "s",
+                ms=4, mfc="none", color="tab:orange", label="drag, bed on bed")
     ax.axhspan(-10, 10, color="g", alpha=0.08, label="indentation spec +-10 %")
     for y in (-15, 15):
         ax.axhline(y, color="tab:orange", lw=0.7, ls="--")
@@ -142,10 +162,12 @@ def plot_results(frame: pd.DataFrame, example: EstimationResult, path) -> None:
     ax = axes[1, 1]
     w = example.window
     r = default_plant_tissue().radius_m
-    ax.plot(w.time_s, 1e3 * indentation_from_arc_m(w.arc_m, r), ".", ms=2,
-            label="measured (potentiometers)")
+    measured = example.measured_delta_m if example.measured_delta_m is not None \
+        else indentation_from_arc_m(w.arc_m, r)
+    ax.plot(w.time_s, 1e3 * measured, ".", ms=2, label="measured (potentiometers)")
     ax.plot(w.time_s, 1e3 * example.fitted_delta_m, "-", lw=1.2, label="fitted model")
-    ax.plot(w.time_s, 1e3 * w.true_delta_m, "--", lw=1.0, label="true indentation (plant)")
+    ax.plot(w.time_s, 1e3 * w.true_delta_m, "--", lw=1.0,
+            label="true indentation (FE)" if w.fe_truth else "true indentation (plant)")
     ax.set_xlabel("time after touch [s]")
     ax.set_ylabel("indentation [mm]")
     ax.set_title(f"insertion test, patient {example.patient}", fontsize=9)
@@ -185,6 +207,9 @@ def write_cohort_metrics(frame: pd.DataFrame, path: Path) -> None:
     doc = {"n_patients": int(len(frame)),
            "indentation_error_pct_max_abs": worst("indentation_error_pct"),
            "drag_error_pct_max_abs": worst("drag_error_pct"),
+           "bed_same_model_indentation_error_pct_max_abs":
+               worst("bed_same_model_indentation_error_pct"),
+           "bed_same_model_drag_error_pct_max_abs": worst("bed_same_model_drag_error_pct"),
            "window_s": worst("window_s"),
            "default_meets_specs": count("default_meets_specs"),
            "retuned_meets_specs": count("retuned_meets_specs")}
@@ -227,14 +252,39 @@ def report_section(folder: str | Path) -> str:
     # compute times differ from run to run: they stay in the stage's timing file, out of the
     # report (a tracked output), which names the file
     n = len(frame)
+    truth = frame["truth"].dropna().astype(str).unique().tolist() if "truth" in frame else []
+    fe = truth == ["fe"]
+    against = ("against the finite-element truth (each patient's insertion creep record, "
+               "relaxed indentation and sliding drag are FE runs; the estimator fits the "
+               "bonded-layer model)" if fe else
+               "against the simulated plant (the estimator fits its own tissue model)")
     parts = ["<h2>Online tissue estimation and retuning (Section VI.A)</h2>",
-             f"<p>{n} virtual patients. Static indentation at 2 N: worst |error| "
-             f"{ind.max():.2f} % (limit 10 %); steady drag at 20 mm/s: worst {drag.max():.2f} % "
-             f"(limit 15 %); window {win.max():g} s (limit 3 s); estimation compute time: "
-             f"checked by the stage against its {COMPUTE_LIMIT_S:g} s limit, in "
-             f"results/timings/estimation.json.</p>",
-             f"<p><b>Default controller meets the specs on {int(default_ok.sum())} of {n} "
-             f"patients; the retuned one on {int(retuned_ok.sum())} of {n}.</b></p>"]
+             f"<p>{n} virtual patients, {e(against)}. Static indentation at 2 N: worst "
+             f"|error| {ind.max():.2f} % (limit 10 %); steady drag at 20 mm/s: worst "
+             f"{drag.max():.2f} % (limit 15 %); window {win.max():g} s (limit 3 s); "
+             f"estimation compute time: checked by the stage against its "
+             f"{COMPUTE_LIMIT_S:g} s limit, in results/timings/estimation.json.</p>"]
+    if fe:
+        b_ind = column("bed_same_model_indentation_error_pct").abs()
+        b_drag = column("bed_same_model_drag_error_pct").abs()
+        parts.append(f"<p>For comparison, the Winkler-bed estimator judged on the bed's own "
+                     f"simulated truth (the same model on both sides): worst |error| "
+                     f"{b_ind.max():.2f} % on indentation, {b_drag.max():.2f} % on drag.</p>")
+        cols = [c for c in ("patient", "true_wall_thickness_mm", "true_stiffness_scale",
+                            "est_stiffness_scale", "indentation_error_pct", "drag_error_pct",
+                            "bed_same_model_indentation_error_pct",
+                            "bed_same_model_drag_error_pct") if c in frame]
+
+        def cell(v):
+            return f"{v:.3g}" if isinstance(v, float) else str(v)
+        rows = "".join("<tr>" + "".join(f"<td>{e(cell(r[c]))}</td>" for c in cols) + "</tr>"
+                       for _, r in frame.iterrows())
+        parts.append("<details><summary>Per patient: errors against the FE truth and the "
+                     "bed's same-model errors [%]</summary><table><tr>"
+                     + "".join(f"<th>{e(c)}</th>" for c in cols) + "</tr>" + rows
+                     + "</table></details>")
+    parts.append(f"<p><b>Default controller meets the specs on {int(default_ok.sum())} of {n} "
+                 f"patients; the retuned one on {int(retuned_ok.sum())} of {n}.</b></p>")
     failing = frame[~default_ok]
     if len(failing):
         cols = [c for c in ("patient", "true_wall_thickness_mm", "true_stiffness_scale",

@@ -17,7 +17,7 @@ from lapcam.pipeline.config import (
     positive_int,
 )
 from lapcam.pipeline.control.controller_file import read_controller_file
-from lapcam.pipeline.estimation.config import EstimationConfig
+from lapcam.pipeline.estimation.config import EstimationConfig, tissue_model_from_params
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.patients import (
     Patient,
@@ -35,9 +35,11 @@ from lapcam.pipeline.estimation.results import (
     write_summary,
 )
 from lapcam.pipeline.estimation.retune import (
+    checks_for,
     estimate_patient,
     judge_on_truth,
-    truth_checks,
+    same_model_bed_errors,
+    uses_fe_truth,
 )
 from lapcam.pipeline.files import (
     atomic_write,
@@ -50,13 +52,19 @@ log = logging.getLogger(__name__)
 
 
 def run_patient(patient: Patient, config: EstimationConfig, design_config,
-                default_controller: dict) -> tuple[dict, EstimationResult]:
-    """Estimate, retune, and judge both controllers on the truth: (summary row, result)."""
-    result = estimate_patient(patient, config, design_config)
-    checks = truth_checks(patient.chain(), result.chain, config)
+                default_controller: dict, fe_config=None) -> tuple[dict, EstimationResult]:
+    """Estimate, retune, and judge both controllers on the truth: (summary row, result).
+
+    With the FE as the truth (the layer model), the row also carries the errors of the bed
+    estimator on the bed's own simulated truth (``bed_same_model_*``), for comparison."""
+    result = estimate_patient(patient, config, design_config, fe_config)
+    checks = checks_for(patient, result, config)
     verdicts = judge_on_truth(patient, {"default": default_controller,
                                         "retuned": result.controller}, design_config, config)
-    return summary_row(patient, result, checks, verdicts), result
+    extra = {"truth": "fe" if uses_fe_truth(config) else f"plant_{config.tissue_model}"}
+    if uses_fe_truth(config):
+        extra.update(same_model_bed_errors(patient, config, design_config))
+    return summary_row(patient, result, checks, verdicts, extra), result
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,19 +83,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controller", type=Path,
                         default=Path("results/controller/controller.json"),
                         help="the default controller (lapcam design's controller.json)")
-    add_params_argument(parser, "estimation", "design")
+    add_params_argument(parser, "estimation", "design", "fe")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _patient_outcome(patient, config, design_config, default):
+def _patient_outcome(patient, config, design_config, default, fe_config=None):
     """run_patient, with a LapcamError returned (not raised) so the pool keeps going."""
     try:
-        return run_patient(patient, config, design_config, default)
+        return run_patient(patient, config, design_config, default, fe_config)
     except LapcamError as exc:
         return exc
 
 
-def _each_patient(patients, config, design_config, default, workers):
+def _each_patient(patients, config, design_config, default, workers, fe_config=None):
     """(patient, (row, result) or LapcamError) in the patients' order; a process pool if workers > 1.
 
     Each patient is independent (its own truth simulation, estimate and retune), so the
@@ -96,11 +104,11 @@ def _each_patient(patients, config, design_config, default, workers):
     """
     if workers == 1:
         for p in patients:
-            yield p, _patient_outcome(p, config, design_config, default)
+            yield p, _patient_outcome(p, config, design_config, default, fe_config)
         return
     from lapcam.pipeline.parallel import process_pool
     with process_pool(workers) as pool:
-        futures = [pool.submit(_patient_outcome, p, config, design_config, default)
+        futures = [pool.submit(_patient_outcome, p, config, design_config, default, fe_config)
                    for p in patients]
         for p, fut in zip(patients, futures):
             yield p, fut.result()
@@ -110,8 +118,11 @@ def run(args: argparse.Namespace) -> int:
     from lapcam.pipeline.control.design_config import DesignConfig
     from tqdm import tqdm
     check_output_folder(args.out)
-    config = load_section(args.params, "estimation", EstimationConfig)
+    from lapcam.models.fe.config import FEConfig
+    config = load_section(args.params, "estimation", EstimationConfig, inherited={
+        "tissue_model": ("tissue", tissue_model_from_params(args.params))})
     design_config = load_section(args.params, "design", DesignConfig)
+    fe_config = load_section(args.params, "fe", FEConfig)
     if not args.controller.is_file():
         raise DataError("default controller not found; run `lapcam design` first",
                         file=args.controller)
@@ -133,7 +144,8 @@ def run(args: argparse.Namespace) -> int:
     rows, results = [], []
     failed = []
     workers = max(1, min(args.workers or config.workers, len(patients)))
-    for p, outcome in tqdm(_each_patient(patients, config, design_config, default, workers),
+    for p, outcome in tqdm(_each_patient(patients, config, design_config, default, workers,
+                                         fe_config),
                            total=len(patients), desc="patients", unit="patient",
                            disable=args.no_progress):
         try:
@@ -174,11 +186,18 @@ def run(args: argparse.Namespace) -> int:
     example = max(results, key=lambda r: abs(r.stiffness_scale - 1) + abs(r.time_scale - 1)) \
         if len(results) > 1 else results[0]
     atomic_write(out / "estimation.png", lambda tmp: plot_results(frame, example, tmp))
-    log.info("%d patients in %.1f s; |indentation error| max %.1f %%, |drag error| max %.1f %%, "
-             "compute max %.3f s (limit 0.5 s; %s); default meets the specs on %d, retuned on %d",
-             len(rows), time.perf_counter() - started, frame["indentation_error_pct"].abs().max(),
-             frame["drag_error_pct"].abs().max(), frame["compute_s"].max(), timing_file,
-             int(frame["default_meets_specs"].sum()), int(frame["retuned_meets_specs"].sum()))
+    log.info("%d patients in %.1f s (tissue %s, truth %s); |indentation error| max %.1f %%, "
+             "|drag error| max %.1f %%, compute max %.3f s (limit 0.5 s; %s); default meets "
+             "the specs on %d, retuned on %d", len(rows), time.perf_counter() - started,
+             config.tissue_model, "FE" if uses_fe_truth(config) else "plant",
+             frame["indentation_error_pct"].abs().max(), frame["drag_error_pct"].abs().max(),
+             frame["compute_s"].max(), timing_file, int(frame["default_meets_specs"].sum()),
+             int(frame["retuned_meets_specs"].sum()))
+    if uses_fe_truth(config):
+        log.info("bed estimator on the bed's own truth (for comparison): |indentation error| "
+                 "max %.1f %%, |drag error| max %.1f %%",
+                 frame["bed_same_model_indentation_error_pct"].abs().max(),
+                 frame["bed_same_model_drag_error_pct"].abs().max())
     if failed:
         log.error("%d patient(s) failed: %s", len(failed), ", ".join(failed))
         return 1
