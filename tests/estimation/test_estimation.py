@@ -1,5 +1,6 @@
-"""Tissue estimation at insertion and retuning. The truth is the plant simulation
-(models/plant.py), never the estimator's own creep model."""
+"""Tissue estimation at insertion and retuning on the Winkler bed (``tissue_model: bed``): the
+truth is the plant simulation (models/plant.py), never the estimator's own creep model. The
+layer estimator against the FE truth: test_fe_truth.py."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from lapcam.pipeline.cli import main
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.estimation.config import EstimationConfig
 from lapcam.pipeline.estimation.estimator import (
+    N_MAP,
     estimate_from_window,
     scaled_chain,
     window_model,
@@ -33,7 +35,7 @@ from lapcam.pipeline.estimation.insertion import (
 from lapcam.pipeline.estimation.patients import Patient
 from lapcam.pipeline.estimation.retune import truth_checks
 
-CONFIG = EstimationConfig()
+CONFIG = EstimationConfig(tissue_model="bed")
 NOISE_FREE = dict(force_noise_N=0.0, contact_length_noise_m=0.0, force_gain_error=0.0,
                   force_hysteresis_N=0.0, hall_noise_m=0.0)
 #: The default controller of `lapcam design` (results/controller/controller.json, PI gains and
@@ -70,7 +72,9 @@ def test_window_model_is_the_specimen_creep_under_the_held_force():
     t = np.arange(n) * dt
     F = 1.8 + 0.2 * (1 - np.exp(-t / 0.3)) + 0.01 * np.sin(7 * t)     # any force history
     theta = np.array([math.log(1.3), math.log(0.7)])
-    arc, d_eq = (np.array(v).ravel() for v in model.arc(theta, F[1:].reshape(1, -1)))
+    zeros = np.zeros(N_MAP)
+    arc, d_eq = (np.array(v).ravel() for v in model.arc(theta, F[1:].reshape(1, -1), zeros,
+                                                        zeros))
     chain = scaled_chain(table1()[2.0], 1.3, 0.7)
     spec = build_creep_specimen(chain)
     # the interval [t_k, t_k+1) holds F_{k+1}: simulate's ZOH holds u(t_k), so shift by one
@@ -88,7 +92,7 @@ def test_one_slice_window_plant_equals_the_two_slice_plant():
     t = np.linspace(0.0, 0.1, 11)
     runs = []
     for slices in (1, 2):
-        case = plant_case(chain, slices)
+        case = plant_case(chain, slices, "bed")
         pl = case.plant
         u = case.inputs(0.012, 0.024)
         runs.append(simulate(pl, t, lambda _t: u, x0=np.zeros(pl.x.numel()), rtol=1e-8,
@@ -167,9 +171,12 @@ def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
     patient.write_text("name: thick\nwall_thickness_m: 0.046\nseed: 6\n")
     out = tmp_path / "out"
     params = tmp_path / "params.yaml"
-    # a coarser gain grid than params.yaml's 40 x 40 keeps the test short; the design section
-    # is left at its defaults (the specs)
-    params.write_text("estimation:\n  retune_n_grid: 15\n")
+    # a coarser gain grid than params.yaml's 40 x 40 and the FE truth at reduced size keep the
+    # test short (the CLI runs the default tissue, the layer, with the FE as the truth); the
+    # design section is left at its defaults (the specs)
+    params.write_text("estimation:\n  retune_n_grid: 15\n  fe_truth_cache: false\n"
+                      "fe:\n  h_surface_m: 0.0005\n  travel_step_m: 0.0001\n"
+                      "  travel_m: 0.006\n  end_distance_m: 0.04\n")
     assert main(["estimate", "--patient", str(patient), "--out", str(out), "--controller",
                  str(controller), "--params", str(params), "--no-progress"]) == 0
     text = (out / "summary.csv").read_text()
