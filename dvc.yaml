@@ -312,11 +312,21 @@ stages:
     cmd: lapcam estimate --cohort --out results/estimation --controller results/controller/controller.json --no-progress
     deps:
       - results/controller
+      - fmus/__init__.py
+      - fmus/build_cache.py
       - models/__init__.py
       - models/base.py
       - models/capsule.py
       - models/errors.py
+      - models/fe/__init__.py
+      - models/fe/config.py
+      - models/fe/contact.py
+      - models/fe/layer.py
+      - models/fe/material.py
+      - models/fe/mesh.py
+      - models/fe/study.py
       - models/geometry.py
+      - models/layer_kernel.py
       - models/magnet.py
       - models/magnet_statics.py
       - models/parameters.py
@@ -324,6 +334,8 @@ stages:
       - models/plant_statics.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_layer_steady.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py
@@ -341,7 +353,9 @@ stages:
       - pipeline/estimation/__init__.py
       - pipeline/estimation/config.py
       - pipeline/estimation/estimator.py
+      - pipeline/estimation/fe_truth.py
       - pipeline/estimation/insertion.py
+      - pipeline/estimation/layer_map.py
       - pipeline/estimation/patients.py
       - pipeline/estimation/results.py
       - pipeline/estimation/retune.py
@@ -352,6 +366,7 @@ stages:
     params:
       - estimation
       - design
+      - fe
     outs:
       - results/estimation
   report:

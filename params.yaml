@@ -90,8 +90,10 @@ estimation:                 # lapcam estimate: tissue estimation at insertion, r
   anchoring_force_N: 2.0    # the held gap aims at this force on the template tissue
   n_hall_at_touch: 10       # Hall readings averaged at first touch to see the wall
   hall_sample_time_s: 0.007 # Hall-effect distance estimate, one per 7 ms (docs/models.md 2.5)
-  truth_rtol: 1.0e-6        # CVODES tolerances of the true plant's window
+  truth_rtol: 1.0e-6        # CVODES tolerances of a simulated plant's window (bed; fe_truth false)
   truth_atol: 1.0e-8
+  fe_truth: true            # layer tissue: the truth from FE runs (fe: section); false: the plant
+  fe_truth_cache: true      # keep FE truth runs by content in $LAPCAM_BUILD_CACHE/fe-truth/
   template_load_N: 2.0      # Table I row the estimator scales
   force_calibration: hall   # hall: FlexiForce offset from the Hall-sensor force; none: raw
   calibration_start_s: 1.0  # quasi-static part of the window (calibration, wall)
