@@ -82,7 +82,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -100,6 +99,7 @@ from lapcam.pipeline.estimation.insertion import (
     _plant_params,
     indentation_from_arc_m,
 )
+from lapcam.pipeline.estimation.layer_map import estimator_map
 
 
 def scaled_chain(template: VoigtChain, stiffness_scale: float, time_scale: float) -> VoigtChain:
@@ -209,20 +209,6 @@ def window_model(config: EstimationConfig) -> CreepWindowModel:
                                         config.sample_time_s, tp.radius_m, tp.length_m,
                                         config.tissue_model)
     return _MODELS[key]
-
-
-def estimator_map(config: EstimationConfig, wall_m: float):
-    """The layer's maps (:mod:`.layer_map`) of the estimator's template at wall ``wall_m``
-    (kept per process: the map at the wall seen at first touch is built when the gap is
-    chosen, before the window, and the estimator takes it from there)."""
-    return _estimator_map(estimator_template(config), float(wall_m))
-
-
-@lru_cache(maxsize=64)
-def _estimator_map(template: VoigtChain, wall_m: float):
-    from lapcam.pipeline.estimation.layer_map import layer_map
-    tp = default_plant_tissue("layer")
-    return layer_map(template, tp.radius_m, tp.length_m, wall_m)
 
 
 def map_arrays(lmap) -> tuple[np.ndarray, np.ndarray]:

@@ -107,7 +107,7 @@ def hold_gap(patient: Patient, config: EstimationConfig, rng, D_range_m=None) ->
     wall_seen = wall_thickness_m(seen, 0.0, mp.e_s_m, mp.e_r_m, 0.0)
     template = estimator_template(config)
     if config.tissue_model == "layer":
-        from lapcam.pipeline.estimation.estimator import estimator_map
+        from lapcam.pipeline.estimation.layer_map import estimator_map
         lmap = estimator_map(config, wall_seen)
         delta = float(lmap.delta_of_unit(config.anchoring_force_N
                                          * template.static_compliance_m_per_N))
@@ -131,7 +131,7 @@ def held_gap_force_N(patient: Patient, config: EstimationConfig, D_m: float) -> 
     true wall, :mod:`.layer_map`; u_H is the same for every chain), and at first touch
     (delta = 0, the pull alone)."""
     from lapcam.models.magnet_statics import MagnetModel
-    from lapcam.pipeline.estimation.estimator import estimator_map
+    from lapcam.pipeline.estimation.layer_map import estimator_map
     from scipy.optimize import brentq
     mp, cp = _plant_params().magnet, _plant_params().capsule
     weight = cp.mass_kg * cp.g_m_per_s2
@@ -161,7 +161,7 @@ def measure_window_fe(patient: Patient, config: EstimationConfig, D_range_m=None
     the held gap's force at rest, held over the window; the sensors read that record."""
     from lapcam.models.fe.config import FEConfig
     from lapcam.pipeline.control.sensors import ForceSensor, HallSensor
-    from lapcam.pipeline.estimation.estimator import estimator_map
+    from lapcam.pipeline.estimation.layer_map import estimator_map
     from lapcam.pipeline.estimation.fe_truth import fe_truth
     fe_config = FEConfig() if fe_config is None else fe_config
     rng = np.random.default_rng(patient.seed)

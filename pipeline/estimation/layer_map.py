@@ -176,3 +176,18 @@ def layer_map(template: VoigtChain, radius_m: float, length_m: float,
     u = np.exp(sum(f * np.log(v) for f, v in zip(phi, us)))
     a = sum(f * v for f, v in zip(phi, arcs))
     return LayerMap(float(thickness_m), np.array(DELTA_GRID_M), u, a)
+
+
+def estimator_map(config, wall_m: float) -> LayerMap:
+    """The maps of the estimator's template (``estimation.template_load_N``) at wall
+    ``wall_m``, kept per process: the map at the wall seen at first touch is built when the
+    gap is chosen, before the window, and the estimator takes it from there."""
+    from lapcam.pipeline.estimation.config import estimator_template
+    return _estimator_map(estimator_template(config), float(wall_m))
+
+
+@lru_cache(maxsize=64)
+def _estimator_map(template: VoigtChain, wall_m: float) -> LayerMap:
+    from lapcam.models.plant import default_plant_tissue
+    tp = default_plant_tissue("layer")
+    return layer_map(template, tp.radius_m, tp.length_m, wall_m)

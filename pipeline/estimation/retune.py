@@ -176,7 +176,7 @@ def layer_static_indentation_m(chain: VoigtChain, wall_m: float, config: Estimat
         -> float:
     """The layer's relaxed indentation [m] at ``check_force_N`` on wall ``wall_m`` (its static
     contact, :mod:`.layer_map`: ``u_H(delta) = F C_s``)."""
-    from lapcam.pipeline.estimation.estimator import estimator_map
+    from lapcam.pipeline.estimation.layer_map import estimator_map
     lmap = estimator_map(config, wall_m)
     return float(lmap.delta_of_unit(config.check_force_N * chain.static_compliance_m_per_N))
 

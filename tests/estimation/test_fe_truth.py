@@ -15,7 +15,8 @@ from lapcam.models.fe.config import FEConfig
 from lapcam.models.parameters import table1
 from lapcam.pipeline.estimation import fe_truth as ft
 from lapcam.pipeline.estimation.config import EstimationConfig, tissue_model_from_params
-from lapcam.pipeline.estimation.estimator import estimate_from_window, estimator_map
+from lapcam.pipeline.estimation.estimator import estimate_from_window
+from lapcam.pipeline.estimation.layer_map import estimator_map
 from lapcam.pipeline.estimation.insertion import measure_window_fe
 from lapcam.pipeline.estimation.patients import Patient
 from lapcam.pipeline.estimation.retune import layer_static_indentation_m
