@@ -344,13 +344,19 @@ stages:
     cmd: lapcam estimate --cohort --out results/estimation --controller results/controller/controller.json --no-progress
     deps:
       - results/controller
+      - fmus/__init__.py
+      - fmus/build_cache.py
       - models/__init__.py
       - models/base.py
       - models/capsule.py
       - models/errors.py
       - models/fe/__init__.py
+      - models/fe/config.py
+      - models/fe/contact.py
       - models/fe/layer.py
+      - models/fe/material.py
       - models/fe/mesh.py
+      - models/fe/study.py
       - models/geometry.py
       - models/layer_kernel.py
       - models/magnet.py
@@ -361,6 +367,7 @@ stages:
       - models/table1_creep_parameters.csv
       - models/tissue.py
       - models/tissue_layer.py
+      - models/tissue_layer_steady.py
       - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
@@ -379,7 +386,9 @@ stages:
       - pipeline/estimation/__init__.py
       - pipeline/estimation/config.py
       - pipeline/estimation/estimator.py
+      - pipeline/estimation/fe_truth.py
       - pipeline/estimation/insertion.py
+      - pipeline/estimation/layer_map.py
       - pipeline/estimation/patients.py
       - pipeline/estimation/results.py
       - pipeline/estimation/retune.py
@@ -390,6 +399,8 @@ stages:
     params:
       - estimation
       - design
+      - fe
+      - tissue
     outs:
       - results/estimation
   report:
@@ -430,6 +441,7 @@ stages:
       - models/table1_creep_parameters.csv
       - models/tissue.py
       - models/tissue_layer.py
+      - models/tissue_layer_steady.py
       - models/tissue_models.py
       - models/tissue_steady.py
       - pipeline/__init__.py
@@ -470,7 +482,9 @@ stages:
       - pipeline/estimation/__init__.py
       - pipeline/estimation/config.py
       - pipeline/estimation/estimator.py
+      - pipeline/estimation/fe_truth.py
       - pipeline/estimation/insertion.py
+      - pipeline/estimation/layer_map.py
       - pipeline/estimation/patients.py
       - pipeline/estimation/results.py
       - pipeline/estimation/retune.py
