@@ -191,10 +191,14 @@ stages:
       - models/fe/material.py
       - models/fe/mesh.py
       - models/fe/study.py
+      - models/layer_kernel.py
       - models/paper_contact.py
       - models/parameters.py
+      - models/rig.py
       - models/table1_creep_parameters.csv
       - models/tissue.py
+      - models/tissue_layer.py
+      - models/tissue_layer_fe.py
       - models/tissue_steady.py
       - pipeline/__init__.py
       - pipeline/cli.py

@@ -6,12 +6,19 @@ model: the capsule pressed in by its normal force (a dead weight, the balance ri
 indentation time, then moved at its speed over its travel; CasADi-native integration (CVODES).
 Settled values as the FE's (:func:`lapcam.models.fe.study.steady_values`): the means over the
 last 10 % of the travel. Indentation at rest: the same press held, depth against time.
+
+The FE stage (``lapcam fe``) runs the model through :func:`layer_job`, one call per FE run
+(a capsule run: :func:`layer_settled_row`; an indentation run: :func:`layer_rest_row`), in the
+stage's process or in worker processes beside the FE; the grid is named by ``fe.layer_grid``
+(:data:`GRIDS`). The kernels the model is built from are cached per process
+(models/layer_kernel.py), so one process builds each grid's kernels once.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,7 +26,16 @@ import casadi as ca
 import numpy as np
 from lapcam.models.base import ComponentModel, simulate
 from lapcam.models.rig import RigParams, build_rig
-from lapcam.models.tissue_layer import LayerTissueParams, build_tissue_layer
+from lapcam.models.errors import LapcamError
+from lapcam.models.tissue_layer import (
+    LAYER_FMU_GRID,
+    LAYER_PLANT_GRID,
+    LayerTissueParams,
+    build_tissue_layer,
+)
+
+#: The layer model's grids by name (``fe.layer_grid``): the Plant's and the Tissue FMU's.
+GRIDS = {"plant": LAYER_PLANT_GRID, "fmu": LAYER_FMU_GRID}
 
 
 def compose_rig_layer(rig: ComponentModel, tissue: ComponentModel) -> ComponentModel:
@@ -108,26 +124,73 @@ def fe_row(rows, experiment, F, v, H_mm=None):
 
 
 def indentation_rest(run, params: LayerTissueParams | None = None, duration_s: float = 20.0,
-                     dt_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
-    """The layer model pressed at rest by the run's normal force: (time [s], depth [m])."""
-    out = simulate_run(run, params, dt_s=dt_s, speed_m_per_s=0.0, duration_s=duration_s)
+                     dt_s: float = 0.01, times_s=None) -> tuple[np.ndarray, np.ndarray]:
+    """The layer model pressed at rest by the run's normal force: (time [s], depth [m]), on a
+    grid of ``dt_s`` up to ``duration_s``, or at ``times_s`` (increasing, from 0) if given."""
+    if times_s is None:
+        out = simulate_run(run, params, dt_s=dt_s, speed_m_per_s=0.0, duration_s=duration_s)
+        return out["time"], out["rig.delta"]
+    t = np.asarray(times_s, dtype=float)
+    if t[0] != 0.0 or np.any(np.diff(t) <= 0):
+        raise ValueError("indentation_rest: times_s must increase from 0")
+    params = layer_params_for(run) if params is None else params
+    rig = build_rig(RigParams(radius_m=run.radius_m, load_N=run.normal_force_N))
+    model = compose_rig_layer(rig, build_tissue_layer(params))
+    out = simulate(model, t, lambda tt: [run.normal_force_N, 0.0, 0.0, run.thickness_m],
+                   rtol=1e-7, atol=1e-9)
     return out["time"], out["rig.delta"]
+
+
+def layer_settled_row(run, grid: str) -> dict:
+    """The layer model on one FE capsule run, run as the FE was (:func:`simulate_run`):
+    its settled values (:func:`settled`) as a row keyed like the FE's summary row."""
+    t0 = time.perf_counter()
+    st = settled(run, simulate_run(run, layer_params_for(run, **GRIDS[grid])))
+    return {"experiment": run.experiment, "normal_force_N": run.normal_force_N,
+            "speed_m_per_s": run.speed_m_per_s, "wall_thickness_mm": 1e3 * run.thickness_m,
+            "grid": grid, "model_depth_mm": st["depth_mm"],
+            "model_horizontal_force_N": st["horizontal_force_N"],
+            "model_pressure_drag_N": st["pressure_drag_N"], "model_friction_N": st["friction_N"],
+            "model_normal_force_N": st["F_n_N"], "wall_s": time.perf_counter() - t0}
+
+
+def layer_rest_row(run, grid: str, times_s) -> dict:
+    """The layer model pressed at rest by one FE indentation run's force for its press
+    (``run.indentation_s``), sampled at ``times_s`` (the FE's samples): {time_s, depth_m}."""
+    t0 = time.perf_counter()
+    t, d = indentation_rest(run, layer_params_for(run, **GRIDS[grid]), times_s=times_s)
+    return {"experiment": run.experiment, "normal_force_N": run.normal_force_N, "grid": grid,
+            "time_s": t, "depth_m": d, "wall_s": time.perf_counter() - t0}
+
+
+def layer_job(run, grid: str, times_s=None) -> dict:
+    """One FE run repeated with the layer model (a process pool's task): a capsule run's
+    settled row, or with ``times_s`` an indentation run's depth at those times. A failure of
+    the integration is a :class:`LapcamError` naming the run."""
+    try:
+        if times_s is None:
+            return layer_settled_row(run, grid)
+        return layer_rest_row(run, grid, times_s)
+    except LapcamError:
+        raise
+    except Exception as exc:     # CVODES: name the run, keep the solver's last line
+        last = str(exc).strip().splitlines()[-1][:160] if str(exc).strip() else repr(exc)
+        raise LapcamError(f"layer model on fe {run.experiment}/{run.label} ({grid} grid): "
+                          f"{last}") from None
 
 
 def fe_indentation_rest(F_N: float, chain, config, duration_s: float = 20.0, kernels=None,
                         thickness_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The FE pressed at rest (:func:`lapcam.models.fe.study.simulate_capsule` with the press
-    held for ``duration_s`` and one motion step of ``fe.travel_step_m`` after it, which is not
-    returned): (time [s], depth [m]) at the FE's indentation steps."""
-    from lapcam.models.fe.material import ContinuumChain
-    from lapcam.models.fe.study import CapsuleRun, KernelCache, simulate_capsule
-    disc = config.discretisation()
-    run = CapsuleRun("indentation", F_N, 1.0, chain, "kNs_per_m",
+    """The FE pressed at rest (the FE stage's indentation run,
+    :func:`lapcam.models.fe.experiments.run_indentation`: the capsule run with the press held for
+    ``duration_s``; the one motion step after it is not returned): (time [s], depth [m]) at the
+    FE's indentation steps."""
+    from lapcam.models.fe.experiments import REST_SPEED_M_PER_S, run_indentation
+    from lapcam.models.fe.study import CapsuleRun, KernelCache
+    run = CapsuleRun("indentation", F_N, REST_SPEED_M_PER_S, chain, "kNs_per_m",
                      thickness_m=config.thickness_m if thickness_m is None else thickness_m,
-                     indentation_s=duration_s, travel_m=disc.travel_step_m,
+                     indentation_s=duration_s, travel_m=config.discretisation().travel_step_m,
                      radius_m=config.radius_m, length_m=config.length_m,
                      mu_static=config.mu_static, mu_dynamic=config.mu_dynamic)
-    material = ContinuumChain.from_specimen(chain, config.specimen_height_m, config.nu)
-    series = simulate_capsule(run, material, disc, kernels or KernelCache())
-    keep = series["time_s"] <= duration_s * (1 + 1e-12)
-    return series["time_s"][keep], series["delta_m"][keep]
+    series, _ = run_indentation(run, config, kernels or KernelCache())
+    return series["time_s"], series["delta_m"]

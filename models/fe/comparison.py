@@ -20,7 +20,16 @@ COMPARISON_COLUMNS = ("experiment", "eta_reading", "normal_force_N", "speed_m_pe
                       "cf_normal_force_at_bed_geometry_N", "cf_horizontal_at_bed_geometry_N",
                       "fe_theta_F_deg", "fe_theta_B_deg", "bed_theta_F_deg", "bed_theta_B_deg",
                       "bed_rig_horizontal_force_N", "bed_rig_depth_mm",
-                      "tissue_extrapolated", "tissue_from_load_N")
+                      "tissue_extrapolated", "tissue_from_load_N",
+                      "wall_thickness_mm", "time_s", "model_depth_mm", "model_horizontal_force_N",
+                      "model_over_fe_depth", "model_over_fe_horizontal")
+
+#: The Fig. 4 experiments (both readings): the runs the calibration and the closed form's
+#: choices are computed over.
+FIG4_EXPERIMENTS = ("linear_speed", "linear_speed_tau_s", "normal_force", "normal_force_tau_s")
+
+#: comparison.csv's capsule runs: Fig. 4 and the wall thickness (settled values).
+CAPSULE_EXPERIMENTS = FIG4_EXPERIMENTS + ("thickness",)
 
 
 def bed_steady(chain: VoigtChain, F: float, v: float, config: FEConfig, stiffness=1.0) -> dict:
@@ -52,12 +61,50 @@ def closed_form_at(row_geometry, chain, config: FEConfig, run_time_s, speed, thi
     return g, pc.forces(g, chain, choices or pc.Choices(), **kwargs), kwargs
 
 
-def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
-    """comparison.csv rows and closed_form_choices rows for the Fig. 4 runs in ``summary``.
+def _close(a, b) -> bool:
+    return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=1e-12)
 
-    The bed's numbers are its steady state for the run's own chain (the steady solver); ``rig``
-    (the interaction stage's summary rows, optional) adds the bed's time-domain rig runs, which
-    use Table I."""
+
+def _float(value) -> float:
+    return float("nan") if value in ("", None) else float(value)
+
+
+def layer_values(layer, experiment, F, v, H_mm) -> dict:
+    """The layer model's columns of a capsule run from its layer.csv row (empty if none)."""
+    for r in layer:
+        if r["experiment"] == experiment and _close(r["normal_force_N"], F) \
+                and _close(r["speed_m_per_s"], v) and _close(r["wall_thickness_mm"], H_mm):
+            return {"model_depth_mm": _float(r["model_depth_mm"]),
+                    "model_horizontal_force_N": _float(r["model_horizontal_force_N"])}
+    return {"model_depth_mm": float("nan"), "model_horizontal_force_N": float("nan")}
+
+
+def indentation_at(indentation, F, t_s) -> dict | None:
+    """FE, layer and bed depth [mm] of the indentation run at force F at time t_s, linear
+    between the FE's samples (indentation.csv); None if t_s lies beyond its samples."""
+    rows = sorted((r for r in indentation if _close(r["normal_force_N"], F)),
+                  key=lambda r: float(r["time_s"]))
+    if not rows or not float(rows[0]["time_s"]) <= t_s <= float(rows[-1]["time_s"]) * (1 + 1e-12):
+        return None
+    t = np.array([float(r["time_s"]) for r in rows])
+    return {k: float(np.interp(t_s, t, [_float(r[k]) for r in rows]))
+            for k in ("fe_depth_mm", "model_depth_mm", "bed_depth_mm")}
+
+
+def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=(), layer=(),
+                    indentation=()):
+    """comparison.csv rows and closed_form_choices rows for the runs in ``summary``.
+
+    Capsule runs (Fig. 4 under both readings, the wall thickness): FE, bed, closed form and the
+    layer model (``layer``: layer.csv's rows, the model run as the FE was) settled values.
+    Indentation runs: one row per ``fe.indentation_sample_times_s``, the FE's, the layer's and
+    the bed's depth at that time (``indentation``: indentation.csv's rows); no horizontal force.
+
+    The bed's numbers are its steady state for the run's own chain (the steady solver; it has no
+    wall thickness: the thickness rows' bed values are the same at every wall); ``rig`` (the
+    interaction stage's summary rows, optional) adds the bed's time-domain rig runs, which use
+    Table I. The closed form's choices (closed_form_choices.csv) are computed over the Fig. 4
+    runs."""
     from lapcam.models import paper_contact as pc
     rows, choice_rows, bed_cache = [], [], {}
 
@@ -68,11 +115,15 @@ def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
                 return float(r[key])
         return float("nan")
     for s in summary:
-        if s["experiment"] not in ("linear_speed", "linear_speed_tau_s", "normal_force",
-                                   "normal_force_tau_s"):
+        if s["experiment"] == "indentation":
+            rows += _indentation_rows(s, config, indentation)
+            continue
+        if s["experiment"] not in CAPSULE_EXPERIMENTS:
             continue
         reading = reading_of(s["experiment"])
         F, v = float(s["normal_force_N"]), float(s["speed_m_per_s"])
+        H = config.thickness_m if s["experiment"] in FIG4_EXPERIMENTS else \
+            1e-3 * float(s["wall_thickness_mm"])
         chain = chain_for_load(F, chains[reading])
         key = (reading, F, v)
         if key not in bed_cache:
@@ -82,16 +133,17 @@ def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
         fe_geo = {"theta_F_rad": math.radians(float(s["theta_F_deg"])),
                   "theta_B_rad": math.radians(float(s["theta_B_deg"])),
                   "depth_m": 1e-3 * float(s["depth_mm"])}
-        g, cf_fe, kw = closed_form_at(fe_geo, chain, config, t_run, v, config.thickness_m)
-        _, cf_bed, _ = closed_form_at(bed, chain, config, t_run, v, config.thickness_m)
+        g, cf_fe, kw = closed_form_at(fe_geo, chain, config, t_run, v, H)
+        _, cf_bed, _ = closed_form_at(bed, chain, config, t_run, v, H)
         fe_fx = float(s["horizontal_force_N"])
         # the closed form's own depth: the indentation at which, with the FE's contact angles,
         # its normal force equals the run's (F_y is affine in delta at fixed angles)
         d1, d2 = fe_geo["depth_m"], 1.5 * fe_geo["depth_m"]
-        f1 = closed_form_at(fe_geo, chain, config, t_run, v, config.thickness_m)[1].normal_N
-        f2 = closed_form_at(fe_geo | {"depth_m": d2}, chain, config, t_run, v,
-                            config.thickness_m)[1].normal_N
+        f1 = closed_form_at(fe_geo, chain, config, t_run, v, H)[1].normal_N
+        f2 = closed_form_at(fe_geo | {"depth_m": d2}, chain, config, t_run, v, H)[1].normal_N
         cf_depth = d1 + (F - f1) * (d2 - d1) / (f2 - f1)
+        model = layer_values(layer, s["experiment"], F, v, s["wall_thickness_mm"])
+        fe_depth = float(s["depth_mm"])
         rows.append({
             "experiment": s["experiment"], "eta_reading": reading, "normal_force_N": F,
             "speed_m_per_s": v, "fe_depth_mm": float(s["depth_mm"]),
@@ -115,13 +167,39 @@ def comparison_rows(summary: list[dict], config: FEConfig, chains, rig=()):
             "bed_rig_depth_mm": rig_value(s["experiment"], F, v, "depth_mm"),
             # where the run's tissue came from: its summary row's flags (experiments.tissue_flags)
             "tissue_extrapolated": s["tissue_extrapolated"],
-            "tissue_from_load_N": s["tissue_from_load_N"]})
+            "tissue_from_load_N": s["tissue_from_load_N"],
+            "wall_thickness_mm": float(s["wall_thickness_mm"]), "time_s": "",
+            **model, "model_over_fe_depth": model["model_depth_mm"] / fe_depth,
+            "model_over_fe_horizontal": model["model_horizontal_force_N"] / fe_fx})
+        if s["experiment"] not in FIG4_EXPERIMENTS:
+            continue
         for geo_name, geo in (("fe", fe_geo), ("bed", bed)):
             gg, _, kw = closed_form_at(geo, chain, config, t_run, v, config.thickness_m)
             for eff in pc.choice_effects(gg, chain, **kw):
                 choice_rows.append({"experiment": s["experiment"], "normal_force_N": F,
                                     "speed_m_per_s": v, "geometry": geo_name} | eff)
     return rows, choice_rows, bed_cache
+
+
+def _indentation_rows(s, config: FEConfig, indentation) -> list[dict]:
+    """comparison.csv's rows of one indentation run: the depths at the sample times (a time
+    beyond the run's press, from an earlier run of the group, is left out)."""
+    out = []
+    F = float(s["normal_force_N"])
+    for t in config.indentation_sample_times_s:
+        at = indentation_at(indentation, F, t)
+        if at is None:
+            continue
+        out.append({"experiment": s["experiment"], "eta_reading": reading_of(s["experiment"]),
+                    "normal_force_N": F, "speed_m_per_s": 0.0,
+                    "fe_depth_mm": at["fe_depth_mm"], "bed_depth_mm": at["bed_depth_mm"],
+                    "bed_over_fe_depth": at["bed_depth_mm"] / at["fe_depth_mm"],
+                    "tissue_extrapolated": s["tissue_extrapolated"],
+                    "tissue_from_load_N": s["tissue_from_load_N"],
+                    "wall_thickness_mm": float(s["wall_thickness_mm"]), "time_s": t,
+                    "model_depth_mm": at["model_depth_mm"],
+                    "model_over_fe_depth": at["model_depth_mm"] / at["fe_depth_mm"]})
+    return out
 
 
 class BedCurve:
@@ -159,12 +237,14 @@ class BedCurve:
 
 def calibration_rows(comparison: list[dict], config: FEConfig, chains) -> list[dict]:
     """A stiffness factor s on the bed's k_i and c_i (an effective area A0 / s) fitted to the
-    FE per reading: least squares of log(bed/FE) over the Fig. 4 runs, on the horizontal force
+    FE per reading: least squares of log(bed/FE) over the Fig. 4 runs (comparison.csv's other
+    rows are left out), on the horizontal force
     and, separately, on the depth. The bed model itself is not changed."""
     from scipy.optimize import minimize_scalar
     out = []
     for reading in ("kNs_per_m", "tau_s"):
-        sel = [c for c in comparison if c["eta_reading"] == reading]
+        sel = [c for c in comparison if c["eta_reading"] == reading
+               and c["experiment"] in FIG4_EXPERIMENTS]
         if not sel:
             continue
         curves = {}

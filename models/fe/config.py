@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from lapcam.models.errors import ParameterError
 
-GROUPS = ("creep", "linear_speed", "normal_force", "thickness", "verification")
+GROUPS = ("creep", "linear_speed", "normal_force", "thickness", "indentation", "verification")
 
 
 SPEEDS = (0.010, 0.020, 0.050, 0.100)
@@ -20,7 +20,11 @@ FORCES = (1.0, 2.0, 3.0, 4.0, 5.0)
 
 EXPERIMENT_GROUP = {"linear_speed": "linear_speed", "linear_speed_tau_s": "linear_speed",
                     "normal_force": "normal_force", "normal_force_tau_s": "normal_force",
-                    "creep": "creep", "thickness": "thickness"}
+                    "creep": "creep", "thickness": "thickness", "indentation": "indentation"}
+
+
+#: The layer model's grids (models/tissue_layer.py), by the name ``fe.layer_grid`` gives.
+LAYER_GRIDS = ("plant", "fmu")
 
 
 CHECK_GROUP = {"hertz": "verification", "mesh_refinement": "verification",
@@ -63,9 +67,15 @@ class FEConfig:
     fig4b_forces_N: tuple = FORCES
     thickness_force_N: float = 2.0
     thickness_speed_m_per_s: float = 0.050
+    indentation_forces_N: tuple = (0.5, 1.0, 2.0, 4.0, 6.0)
+    indentation_duration_s: float = 20.0
+    indentation_sample_times_s: tuple = (1.0, 5.0, 20.0)
+    layer_grid: str = "plant"
+    layer_workers: int = 1
 
     def __post_init__(self):
-        lists = ("thickness_study_m", "fig4a_speeds_m_per_s", "fig4b_forces_N")
+        lists = ("thickness_study_m", "fig4a_speeds_m_per_s", "fig4b_forces_N",
+                 "indentation_forces_N", "indentation_sample_times_s")
         for key in lists:
             value = getattr(self, key)
             if not isinstance(value, (list, tuple)) or not value:
@@ -75,10 +85,14 @@ class FEConfig:
                 if isinstance(x, bool) or not isinstance(x, (int, float)) \
                         or not math.isfinite(x) or x <= 0:
                     what = ("a motion run's speed must be > 0 m/s (the capsule moves in +x)"
-                            if "speed" in key else "each value must be a finite number > 0")
+                            if "speed" in key else
+                            "a pressing force must be a finite number > 0 N"
+                            if key == "indentation_forces_N" else
+                            "each value must be a finite number > 0")
                     raise ParameterError(f"fe.{key}[{i}]: {what}, got {x!r}")
         positive = [f.name for f in dataclasses.fields(self)
-                    if f.name not in lists + ("nu", "mu_static", "mu_dynamic")]
+                    if f.name not in lists + ("nu", "mu_static", "mu_dynamic", "layer_grid",
+                                              "layer_workers")]
         for key in positive:
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
@@ -92,6 +106,19 @@ class FEConfig:
         if self.refinement_factor <= 1:
             raise ParameterError(f"fe.refinement_factor must be > 1, got "
                                  f"{self.refinement_factor!r}")
+        latest = max(self.indentation_sample_times_s)
+        if self.indentation_duration_s < latest * (1 - 1e-12):
+            raise ParameterError(f"fe.indentation_duration_s ({self.indentation_duration_s!r} s) "
+                                 f"is shorter than the latest of fe.indentation_sample_times_s "
+                                 f"({latest!r} s); the press must last until every sample time")
+        if self.layer_grid not in LAYER_GRIDS:
+            raise ParameterError(f"fe.layer_grid must be one of {list(LAYER_GRIDS)}, got "
+                                 f"{self.layer_grid!r}")
+        if isinstance(self.layer_workers, bool) or not isinstance(self.layer_workers, int) \
+                or self.layer_workers < 0:
+            raise ParameterError(f"fe.layer_workers must be an integer >= 0 (0: the layer "
+                                 f"model's runs in the stage's process), got "
+                                 f"{self.layer_workers!r}")
         self.discretisation()          # its own checks (mesh sizes, steps)
 
     def discretisation(self, mesh_scale: float = 1.0, step_scale: float = 1.0,

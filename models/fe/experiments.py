@@ -91,6 +91,70 @@ def capsule_runs(config: FEConfig, chains, groups) -> list:
     return runs
 
 
+#: The speed and travel of an indentation run's one motion step after the press (the capsule
+#: run's machinery needs a motion; that step is not part of the run's record).
+REST_SPEED_M_PER_S = 1.0
+
+
+def indentation_runs(config: FEConfig, chains) -> list:
+    """The indentation group: the capsule pressed at rest by each of ``fe.indentation_forces_N``
+    for ``fe.indentation_duration_s`` (project's reading of eta), as capsule runs whose press
+    lasts the whole duration; :func:`run_indentation` drops the one motion step after it."""
+    from lapcam.models.fe.study import CapsuleRun
+    disc = config.discretisation()
+    return [CapsuleRun("indentation", F, REST_SPEED_M_PER_S,
+                       chain_for_load(F, chains["kNs_per_m"]), "kNs_per_m",
+                       thickness_m=config.thickness_m, indentation_s=config.indentation_duration_s,
+                       travel_m=disc.travel_step_m, radius_m=config.radius_m,
+                       length_m=config.length_m, mu_static=config.mu_static,
+                       mu_dynamic=config.mu_dynamic)
+            for F in config.indentation_forces_N]
+
+
+def indentation_sample_times(run_, disc) -> np.ndarray:
+    """The FE's samples of an indentation run [s]: 0 and the ends of its press's steps."""
+    from lapcam.models.fe.study import indentation_times
+    return np.concatenate([[0.0], indentation_times(run_.indentation_s, disc)])
+
+
+def run_indentation(run_, config: FEConfig, kernels, disc=None) -> tuple[dict, float]:
+    """One indentation run: (its series up to the end of the press, wall time [s])."""
+    from lapcam.models.fe.material import ContinuumChain
+    from lapcam.models.fe.study import simulate_capsule
+    disc = disc or config.discretisation()
+    material = ContinuumChain.from_specimen(run_.chain, config.specimen_height_m, config.nu)
+    t0 = time.perf_counter()
+    try:
+        series = simulate_capsule(run_, material, disc, kernels)
+    except LapcamError:
+        raise
+    except Exception as exc:  # name the run
+        raise LapcamError(f"fe {run_.experiment}/{run_.label}: {exc}") from exc
+    keep = series["time_s"] <= run_.indentation_s * (1 + 1e-12)
+    return {k: v[keep] for k, v in series.items()}, time.perf_counter() - t0
+
+
+def indentation_summary_row(run_, series) -> dict:
+    """summary.csv's row of an indentation run: the depth at the end of the press (at rest:
+    no horizontal force; the contact angles of the last step)."""
+    return {"experiment": run_.experiment, "normal_force_N": run_.normal_force_N,
+            "speed_m_per_s": 0.0, "omega_rad_per_s": 0.0,
+            "depth_mm": 1e3 * float(series["delta_m"][-1]), "pressure_drag_N": 0.0,
+            "friction_N": 0.0, "viscous_N": 0.0, "horizontal_force_N": 0.0, "torque_Nm": 0.0,
+            "theta_F_deg": math.degrees(float(series["theta_F_rad"][-1])),
+            "theta_B_deg": math.degrees(float(series["theta_B_rad"][-1])),
+            "wall_thickness_mm": 1e3 * run_.thickness_m}
+
+
+def indentation_run_row(run_, series, wall) -> dict:
+    pen = series["penetration_m"][1:] / np.maximum(series["delta_m"][1:], 1e-12)
+    return {"experiment": run_.experiment, "run": run_.label, "eta_reading": run_.eta_reading,
+            "settle_time_s": float("nan"), "settled": "",
+            "drift_horizontal_force": float("nan"),
+            "max_penetration_over_depth": float(np.max(pen)),
+            "steps": len(series["time_s"]) - 1, "wall_s": wall}
+
+
 def run_capsules(runs, config: FEConfig, kernels, disc=None, progress=True):
     from lapcam.models.fe.material import ContinuumChain
     from lapcam.models.fe.study import simulate_capsule, steady_values

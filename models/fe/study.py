@@ -98,6 +98,8 @@ class CapsuleRun:
     def label(self) -> str:
         def g(x):
             return f"{x:g}".replace(".", "p").replace("-", "m")
+        if self.experiment == "indentation":          # pressed at rest (experiments.py)
+            return f"F{g(self.normal_force_N)}N_rest{g(self.indentation_s)}s"
         base = f"F{g(self.normal_force_N)}N_v{g(self.speed_m_per_s * 1e3)}mm_per_s"
         if self.experiment == "thickness":
             base += f"_H{g(self.thickness_m * 1e3)}mm"

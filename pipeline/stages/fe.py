@@ -6,22 +6,33 @@ paper's closed form (docs/models.md 2.8).
 
 Run groups (``--only``; default all): ``creep`` (the specimen creep test at every load row),
 ``linear_speed`` (Fig. 4a: 5 N at 10-100 mm/s), ``normal_force`` (Fig. 4b: 1-5 N at 50 mm/s),
-``thickness`` (2 N at 50 mm/s on the study's wall thicknesses), ``verification`` (Hertz, mesh,
-time-step and domain-length checks). Fig. 4 runs are made under both readings of eta
+``thickness`` (2 N at 50 mm/s on the study's wall thicknesses), ``indentation`` (the capsule
+pressed at rest by each of ``fe.indentation_forces_N`` for ``fe.indentation_duration_s``, project's
+reading), ``verification`` (Hertz, mesh, time-step and domain-length checks). Fig. 4 runs are made under both readings of eta
 (experiments ``linear_speed``/``normal_force`` with the project's reading: the fitted file if
 given, else Table I; ``*_tau_s``: Table I with eta read as tau). A group's rows replace that
 group's rows in the output files; the other groups' rows are kept.
+
+Every capsule and indentation run is repeated with the reduced layer model
+(models/tissue_layer.py on the grid ``fe.layer_grid``, run as the FE was:
+models/tissue_layer_fe.py), in ``fe.layer_workers`` processes beside the FE (0: in the stage's
+process after it); the bed's depth at rest is its quasi-static creep (models/rig.py).
 
 Outputs in ``--out`` (all through atomic_write):
     summary.csv          the bed's summary columns plus wall_thickness_mm, one row per run
                          (settled values; creep: the specimen's compression at the test's end)
     runs.csv             per run: settle time, settled flag, drift, penetration, wall time
     verification.csv     check, quantity, fe, reference, relative_error
-    comparison.csv       per Fig. 4 run and reading: FE, bed and closed-form depth and forces
+    comparison.csv       per capsule run (Fig. 4 under both readings, wall thickness) and per
+                         indentation run and sample time (``time_s``): FE, bed, closed-form
+                         and layer-model depth and forces, the ratios to the FE
+    layer.csv            the layer model's settled values per capsule run (the columns
+                         comparison.csv takes from it)
+    indentation.csv      per indentation run, every FE sample: FE, layer and bed depth
     calibration.csv      the bed's stiffness factor fitted to the FE, per reading
     closed_form_choices.csv  each alternative reading of Eqs. 2-4 against the decided one
     timeseries.h5        /<experiment>/<run>/time_s and the recorded signals (unit attributes)
-    fig4a.png, fig4b.png, thickness.png, creep.png
+    fig4a.png, fig4b.png, thickness.png, creep.png, indentation.png
 """
 
 from __future__ import annotations
@@ -31,10 +42,11 @@ import csv
 import logging
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError, ParameterError
+from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.models.fe.comparison import (
     COMPARISON_COLUMNS,
     calibration_rows,
@@ -47,9 +59,14 @@ from lapcam.models.fe.experiments import (
     VERIFICATION_COLUMNS,
     capsule_runs,
     creep_group,
+    indentation_run_row,
+    indentation_runs,
+    indentation_sample_times,
+    indentation_summary_row,
     load_chains,
     needed_loads,
     run_capsules,
+    run_indentation,
     run_row,
     summary_row,
     tissue_flags,
@@ -66,6 +83,14 @@ from lapcam.pipeline.files import (
 )
 
 log = logging.getLogger(__name__)
+
+LAYER_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "wall_thickness_mm", "grid",
+                 "model_depth_mm", "model_horizontal_force_N", "model_pressure_drag_N",
+                 "model_friction_N", "model_normal_force_N")
+
+INDENTATION_COLUMNS = ("experiment", "normal_force_N", "time_s", "fe_depth_mm",
+                       "model_depth_mm", "model_over_fe_depth", "bed_depth_mm",
+                       "tissue_extrapolated", "tissue_from_load_N")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -227,6 +252,123 @@ def plot_creep(path: Path, h5path: Path) -> None:
     _savefig(fig, path)
 
 
+def plot_indentation(path: Path, rows: list[dict], grid: str) -> None:
+    """Depth against time at rest, one colour per force: FE solid, layer model dashed, bed
+    dotted (left, log time); the layer model over the FE (right)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (ax, axr) = plt.subplots(1, 2, figsize=(11.0, 4.0))
+    forces = sorted({float(r["normal_force_N"]) for r in rows})
+    for F in forces:
+        sel = sorted((r for r in rows if float(r["normal_force_N"]) == F),
+                     key=lambda r: float(r["time_s"]))
+        t = np.array([float(r["time_s"]) for r in sel])
+
+        def col(key):
+            return np.array([float(r[key]) if r[key] not in ("", None) else np.nan
+                             for r in sel])
+        line, = ax.plot(t, col("fe_depth_mm"), lw=1.3, label=f"{F:g} N")
+        ax.plot(t, col("model_depth_mm"), "--", lw=1.0, color=line.get_color())
+        ax.plot(t, col("bed_depth_mm"), ":", lw=1.0, color=line.get_color())
+        axr.plot(t, col("model_over_fe_depth"), lw=1.1, color=line.get_color(), label=f"{F:g} N")
+    ax.set_xscale("log")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("depth [mm]")
+    ax.set_title("Pressed at rest: FE (solid), layer model (dashed), bed (dotted)", fontsize=9)
+    axr.set_xscale("log")
+    axr.set_xlabel("time [s]")
+    axr.set_ylabel("layer model depth / FE depth [1]")
+    axr.set_title(f"layer model ({grid} grid) over the FE, every FE sample", fontsize=9)
+    for a in (ax, axr):
+        a.grid(alpha=0.3, which="both")
+        if a.get_legend_handles_labels()[0]:
+            a.legend(fontsize=7)
+    fig.tight_layout()
+    _savefig(fig, path)
+
+
+class LayerRuns:
+    """The layer model on the FE's runs (models/tissue_layer_fe.layer_job), in ``workers``
+    processes started at once so that they run beside the FE, or (0) in this process when the
+    results are asked for. Runs that differ only in their experiment's name (the wall-thickness
+    run on the Fig. 4 wall and its Fig. 4(b) twin) are computed once. One worker process runs
+    its jobs in order, so it builds the grid's kernels once."""
+
+    def __init__(self, jobs, grid: str, workers: int):
+        from lapcam.models.tissue_layer_fe import layer_job
+        self.jobs, self.grid, self.pool, self.futures = list(jobs), grid, None, []
+        self.unique, self.index = [], []
+        seen = {}
+        for run_, times in self.jobs:
+            key = (replace(run_, experiment=""), None if times is None else tuple(times))
+            if key not in seen:
+                seen[key] = len(self.unique)
+                self.unique.append((run_, times))
+            self.index.append(seen[key])
+        if workers > 0 and self.unique:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+            self.pool = ProcessPoolExecutor(max_workers=workers,
+                                            mp_context=multiprocessing.get_context("spawn"))
+            self.futures = [self.pool.submit(layer_job, run_, grid, times)
+                            for run_, times in self.unique]
+
+    def results(self) -> list[dict]:
+        """One result per job, in the jobs' order (a twin's copy carries its own experiment)."""
+        from lapcam.models.tissue_layer_fe import layer_job
+        t0 = time.perf_counter()
+        done = []
+        try:
+            for k, (run_, times) in enumerate(self.unique):
+                res = self.futures[k].result() if self.pool else layer_job(run_, self.grid,
+                                                                             times)
+                done.append(res)
+                log.info("layer model (%s grid) %s/%s: %s; %.1f s", self.grid, run_.experiment,
+                         run_.label, (f"depth {res['model_depth_mm']:.4f} mm, F_x "
+                                      f"{res['model_horizontal_force_N']:.4f} N")
+                         if times is None else f"depth at {res['time_s'][-1]:g} s "
+                                               f"{1e3 * res['depth_m'][-1]:.4f} mm",
+                         res["wall_s"])
+        finally:
+            self.close()
+        if self.pool is not None:
+            log.info("layer model: waited %.1f s for the worker after the FE",
+                     time.perf_counter() - t0)
+        out = []
+        for (run_, _), i in zip(self.jobs, self.index):
+            twin = self.unique[i][0] is not run_
+            out.append(dict(done[i], experiment=run_.experiment, wall_s=0.0) if twin
+                       else done[i])
+        return out
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def indentation_rows(run_, series, model, chains) -> list[dict]:
+    """indentation.csv's rows of one run: every FE sample after t = 0 with the layer model at
+    the same instants and the bed's quasi-static creep (rigid contact, no inertia)."""
+    from lapcam.models.rig import quasi_static_creep
+    from lapcam.models.tissue import TissueParams
+    t = series["time_s"]
+    if not np.array_equal(model["time_s"], t):
+        raise LapcamError(f"fe indentation/{run_.label}: the layer model's samples are not the "
+                          f"FE's")
+    bed = quasi_static_creep(TissueParams(chain=run_.chain, radius_m=run_.radius_m,
+                                          length_m=run_.length_m), run_.normal_force_N, t)
+    flags = tissue_flags(run_.experiment, run_.normal_force_N, chains)
+    rows = []
+    for k in range(1, len(t)):
+        fe_mm, model_mm = 1e3 * float(series["delta_m"][k]), 1e3 * float(model["depth_m"][k])
+        rows.append({"experiment": run_.experiment, "normal_force_N": run_.normal_force_N,
+                     "time_s": float(t[k]), "fe_depth_mm": fe_mm, "model_depth_mm": model_mm,
+                     "model_over_fe_depth": model_mm / fe_mm, "bed_depth_mm": 1e3 * float(bed[k]),
+                     **flags})
+    return rows
+
+
 def run(args: argparse.Namespace) -> int:
     from lapcam.pipeline.config import load_section
     logging.getLogger("skfem").setLevel(logging.WARNING)     # one line per assembly otherwise
@@ -240,9 +382,21 @@ def run(args: argparse.Namespace) -> int:
                         "--parameters", file=args.parameters)
     chains = load_chains(args.parameters, config)
     runs = capsule_runs(config, chains, groups)      # validates every run before computing
-    warn_extrapolated(log, "FE runs", needed_loads(runs, groups), chains["kNs_per_m"])
+    rests = indentation_runs(config, chains) if "indentation" in groups else []
+    warn_extrapolated(log, "FE runs", needed_loads(runs + rests, groups), chains["kNs_per_m"])
     out = Path(args.out)
     kernels = KernelCache()
+    disc = config.discretisation()
+    layer = LayerRuns([(r, None) for r in runs]
+                      + [(r, indentation_sample_times(r, disc)) for r in rests],
+                      config.layer_grid, config.layer_workers)
+    try:
+        return _run(args, config, groups, chains, runs, rests, out, kernels, layer, started)
+    finally:
+        layer.close()
+
+
+def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started) -> int:
     summary_new, checks_new, runs_new, h5_items = [], [], [], []
     if "creep" in groups:
         s, c, series = creep_group(config, chains)
@@ -266,10 +420,32 @@ def run(args: argparse.Namespace) -> int:
                           "thickness_m": run_.thickness_m, "eta_reading": run_.eta_reading,
                           "E_N_per_m": np.array(run_.chain.stiffness_N_per_m),
                           "eta_Ns_per_m": np.array(run_.chain.viscosity_Ns_per_m)}))
+    fe_rests = []
+    for run_ in rests:
+        series, wall = run_indentation(run_, config, kernels)
+        fe_rests.append((run_, series))
+        summary_new.append(indentation_summary_row(run_, series))
+        runs_new.append(indentation_run_row(run_, series, wall))
+        h5_items.append((run_.experiment, run_.label, series,
+                         {"normal_force_N": run_.normal_force_N, "speed_m_per_s": 0.0,
+                          "indentation_s": run_.indentation_s, "travel_m": 0.0,
+                          "thickness_m": run_.thickness_m, "eta_reading": run_.eta_reading,
+                          "E_N_per_m": np.array(run_.chain.stiffness_N_per_m),
+                          "eta_Ns_per_m": np.array(run_.chain.viscosity_Ns_per_m)}))
+        log.info("%s/%s: depth %.4f mm at %g s; %.1f s wall", run_.experiment, run_.label,
+                 1e3 * series["delta_m"][-1], series["time_s"][-1], wall)
     if "verification" in groups:
         c, r = verification_group(config, chains, kernels)
         checks_new += c
         runs_new += r
+    # the layer model's runs (beside the FE in worker processes: ready, or waited for here)
+    t_layer = time.perf_counter()
+    layer_results = layer.results()
+    layer_wait_s = time.perf_counter() - t_layer
+    layer_new = [r for r in layer_results if "time_s" not in r]
+    indentation_new = []
+    for (run_, series), model in zip(fe_rests, layer_results[len(layer_new):]):
+        indentation_new += indentation_rows(run_, series, model, chains)
     # merge with the other groups' rows and write
     summary = merge(read_rows(out / "summary.csv"), summary_new,
                     lambda r: EXPERIMENT_GROUP.get(r["experiment"], "?"), groups)
@@ -284,18 +460,30 @@ def run(args: argparse.Namespace) -> int:
                     args.interaction)
     for r in summary:        # every row, kept ones too: the flags follow the current table
         r.update(tissue_flags(r["experiment"], r["normal_force_N"], chains))
-    comparison, choice_rows, _ = comparison_rows(summary, config, chains, rig)
+    layer_rows = merge(read_rows(out / "layer.csv"), layer_new,
+                       lambda r: EXPERIMENT_GROUP.get(r["experiment"], "?"), groups)
+    rest_rows = indentation_new if "indentation" in groups else \
+        read_rows(out / "indentation.csv")
+    for r in rest_rows:      # kept rows too: the flags follow the current table
+        r.update(tissue_flags(r["experiment"], r["normal_force_N"], chains))
+    comparison, choice_rows, _ = comparison_rows(summary, config, chains, rig, layer_rows,
+                                                 rest_rows)
     calibration = calibration_rows(comparison, config, chains) if comparison else []
     # wall times go to the timing file (results/timings/fe.json), not into a tracked output
     walls = (read_timings(out, "fe") or {}).get("runs_s", {})
     for r in runs_new:
         walls[f"{r['experiment']}/{r['run']}"] = float(r.pop("wall_s"))
+    for (run_, _), res in zip(layer.jobs, layer_results):
+        walls[f"layer/{run_.experiment}/{run_.label}"] = float(res["wall_s"])
     for r in runs_rows:
         r.pop("wall_s", None)
     write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
     write_csv_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
     write_csv_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
     write_csv_rows(out / "comparison.csv", comparison, COMPARISON_COLUMNS)
+    write_csv_rows(out / "layer.csv", layer_rows, LAYER_COLUMNS)
+    if rest_rows:
+        write_csv_rows(out / "indentation.csv", rest_rows, INDENTATION_COLUMNS)
     if calibration:
         write_csv_rows(out / "calibration.csv", calibration, tuple(calibration[0]))
     if choice_rows:
@@ -314,10 +502,15 @@ def run(args: argparse.Namespace) -> int:
     plot_fig4(out / "thickness.png", h5, ("thickness",), [],
               "Wall thickness: 2 N at 50 mm/s", lambda a: f"H = {1e3 * a['thickness_m']:g} mm")
     plot_creep(out / "creep.png", h5)
+    if rest_rows:
+        plot_indentation(out / "indentation.png", rest_rows, config.layer_grid)
     write_timings(out, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
+                              "layer_wait_s": layer_wait_s,
                               "stage_s": time.perf_counter() - started})
-    print(f"lapcam fe: groups {', '.join(groups)}: {len(runs)} capsule runs; kernels "
-          f"{kernels.build_s:.1f} s; wrote {out / 'summary.csv'}, verification.csv, "
-          f"comparison.csv, timeseries.h5 and figures in {time.perf_counter() - started:.1f} s")
+    print(f"lapcam fe: groups {', '.join(groups)}: {len(runs)} capsule runs, {len(rests)} "
+          f"indentation runs, each repeated with the layer model ({config.layer_grid} grid); "
+          f"kernels {kernels.build_s:.1f} s; waited {layer_wait_s:.1f} s for the layer model; "
+          f"wrote {out / 'summary.csv'}, verification.csv, comparison.csv, layer.csv, "
+          f"timeseries.h5 and figures in {time.perf_counter() - started:.1f} s")
     return 0
 
