@@ -204,6 +204,7 @@ stages:
       - pipeline/cli.py
       - pipeline/config.py
       - pipeline/files.py
+      - pipeline/parallel.py
       - pipeline/stages/__init__.py
       - pipeline/stages/fe.py
     params:

@@ -40,8 +40,10 @@ from lapcam.models.tissue_layer_fe import (
 from lapcam.models.tissue_layer_steady import delta_for_force
 
 GRIDS = {"plant": LAYER_PLANT_GRID, "fmu": LAYER_FMU_GRID}
-REST_FORCES = (0.5, 1.0, 2.0, 4.0, 6.0)
-REST_S = 20.0
+# the FE stage's indentation group (params.yaml fe.indentation_*; `lapcam fe --only
+# indentation` writes the same comparison on fe.layer_grid into indentation.csv)
+REST_FORCES = FEConfig().indentation_forces_N
+REST_S = FEConfig().indentation_duration_s
 
 
 def compare_runs(fe_summary: Path, grids, readings, config: FEConfig):

@@ -26,7 +26,8 @@ import casadi as ca
 import numpy as np
 from lapcam.models.base import ComponentModel, simulate
 from lapcam.models.rig import RigParams, build_rig
-from lapcam.models.errors import LapcamError
+from lapcam.models.errors import LapcamError, ParameterError
+from lapcam.models.parameters import VoigtChain
 from lapcam.models.tissue_layer import (
     LAYER_FMU_GRID,
     LAYER_PLANT_GRID,
@@ -63,9 +64,46 @@ def compose_rig_layer(rig: ComponentModel, tissue: ComponentModel) -> ComponentM
         description="Rig and layer composed", metadata={"tissue": tissue.metadata})
 
 
+#: The tissue models' parameter ranges (models/tissue.py: spring 1-1e9 N/m, dashpot
+#: 1e-3-1e9 N s/m); a chain element beyond them cannot be a model parameter.
+MODEL_STIFFNESS_MAX_N_PER_M = 1e9
+MODEL_VISCOSITY_MAX_NS_PER_M = 1e9
+
+#: An element beyond those ranges is left out of the layer model's chain if its compliance
+#: 1/E_i is at most this fraction of the chain's 1/E_1 + ... + 1/E_n (so the creep compliance
+#: changes by at most that fraction at any time); otherwise it is an error.
+NEGLIGIBLE_COMPLIANCE = 1e-6
+
+
+def model_chain(chain: VoigtChain) -> tuple[VoigtChain, list[int]]:
+    """The chain as the layer model can take it, and the (1-based) elements left out.
+
+    A fitted 4-element row can end with an element that the fit drove to a spring of 1e11 N/m
+    or more (the 0.5 N row of the bundled data's fit: 4.4e11 N/m, tau = 200 s, the fit's bound):
+    it adds nothing to the creep (1e-8 of the chain's compliance there), and the model's
+    parameter ranges refuse it. Such an element is left out (module constants); an element
+    that matters is not."""
+    E, eta = chain.stiffness_N_per_m, chain.viscosity_Ns_per_m
+    total = sum(1.0 / e for e in E)
+    out = [i for i, (e, v) in enumerate(zip(E, eta), start=1)
+           if e > MODEL_STIFFNESS_MAX_N_PER_M or v > MODEL_VISCOSITY_MAX_NS_PER_M]
+    if not out:
+        return chain, []
+    big = [i for i in out if 1.0 / E[i - 1] > NEGLIGIBLE_COMPLIANCE * total]
+    if big or len(out) == len(E):
+        i = (big or out)[0]
+        raise ParameterError(f"chain element {i} (E {E[i - 1]:.4g} N/m, eta {eta[i - 1]:.4g} "
+                             f"N s/m) is outside the tissue model's parameter range (<= "
+                             f"{MODEL_STIFFNESS_MAX_N_PER_M:g}) and not negligible")
+    keep = [i for i in range(1, len(E) + 1) if i not in out]
+    return VoigtChain(tuple(E[i - 1] for i in keep), tuple(eta[i - 1] for i in keep)), out
+
+
 def layer_params_for(run, **options) -> LayerTissueParams:
-    """The layer model of an FE run: its chain, capsule and friction, one slice."""
-    base = LayerTissueParams(chain=run.chain, radius_m=run.radius_m, length_m=run.length_m,
+    """The layer model of an FE run: its chain (:func:`model_chain`), capsule and friction, one
+    slice."""
+    chain, _ = model_chain(run.chain)
+    base = LayerTissueParams(chain=chain, radius_m=run.radius_m, length_m=run.length_m,
                              mu_static=run.mu_static, mu_dynamic=run.mu_dynamic, n_slices=1)
     return replace(base, **options)
 
@@ -168,15 +206,15 @@ def layer_job(run, grid: str, times_s=None) -> dict:
     settled row, or with ``times_s`` an indentation run's depth at those times. A failure of
     the integration is a :class:`LapcamError` naming the run."""
     try:
-        if times_s is None:
-            return layer_settled_row(run, grid)
-        return layer_rest_row(run, grid, times_s)
-    except LapcamError:
-        raise
-    except Exception as exc:     # CVODES: name the run, keep the solver's last line
-        last = str(exc).strip().splitlines()[-1][:160] if str(exc).strip() else repr(exc)
+        _, left_out = model_chain(run.chain)
+        row = layer_settled_row(run, grid) if times_s is None else \
+            layer_rest_row(run, grid, times_s)
+    except Exception as exc:     # CVODES or a parameter: name the run, keep the last line
+        last = str(exc).strip().splitlines()[-1][:200] if str(exc).strip() else repr(exc)
         raise LapcamError(f"layer model on fe {run.experiment}/{run.label} ({grid} grid): "
                           f"{last}") from None
+    row["chain_elements_left_out"] = " ".join(str(i) for i in left_out)
+    return row
 
 
 def fe_indentation_rest(F_N: float, chain, config, duration_s: float = 20.0, kernels=None,

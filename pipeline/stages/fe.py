@@ -41,7 +41,9 @@ import argparse
 import csv
 import logging
 import math
+import sys
 import time
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 
@@ -86,7 +88,7 @@ log = logging.getLogger(__name__)
 
 LAYER_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "wall_thickness_mm", "grid",
                  "model_depth_mm", "model_horizontal_force_N", "model_pressure_drag_N",
-                 "model_friction_N", "model_normal_force_N")
+                 "model_friction_N", "model_normal_force_N", "chain_elements_left_out")
 
 INDENTATION_COLUMNS = ("experiment", "normal_force_N", "time_s", "fe_depth_mm",
                        "model_depth_mm", "model_over_fe_depth", "bed_depth_mm",
@@ -306,11 +308,10 @@ class LayerRuns:
                 seen[key] = len(self.unique)
                 self.unique.append((run_, times))
             self.index.append(seen[key])
+        self._stack = ExitStack()
         if workers > 0 and self.unique:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-            self.pool = ProcessPoolExecutor(max_workers=workers,
-                                            mp_context=multiprocessing.get_context("spawn"))
+            from lapcam.pipeline.parallel import process_pool      # single-threaded workers
+            self.pool = self._stack.enter_context(process_pool(workers))
             self.futures = [self.pool.submit(layer_job, run_, grid, times)
                             for run_, times in self.unique]
 
@@ -324,14 +325,21 @@ class LayerRuns:
                 res = self.futures[k].result() if self.pool else layer_job(run_, self.grid,
                                                                              times)
                 done.append(res)
+                if res["chain_elements_left_out"]:
+                    log.warning("layer model on %s/%s: chain element(s) %s left out (outside "
+                                "the tissue model's parameter range, negligible compliance; "
+                                "models/tissue_layer_fe.model_chain)", run_.experiment,
+                                run_.label, res["chain_elements_left_out"])
                 log.info("layer model (%s grid) %s/%s: %s; %.1f s", self.grid, run_.experiment,
                          run_.label, (f"depth {res['model_depth_mm']:.4f} mm, F_x "
                                       f"{res['model_horizontal_force_N']:.4f} N")
                          if times is None else f"depth at {res['time_s'][-1]:g} s "
                                                f"{1e3 * res['depth_m'][-1]:.4f} mm",
                          res["wall_s"])
-        finally:
-            self.close()
+        except BaseException:
+            self.abort()
+            raise
+        self.close()
         if self.pool is not None:
             log.info("layer model: waited %.1f s for the worker after the FE",
                      time.perf_counter() - t0)
@@ -343,8 +351,13 @@ class LayerRuns:
         return out
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        """Wait for the workers and end them (their jobs are done once results() returned)."""
+        self._stack.close()
+
+    def abort(self) -> None:
+        """On an error (or an interrupt): stop the workers at once, pending jobs cancelled."""
+        stack, self._stack = self._stack, ExitStack()
+        stack.__exit__(*sys.exc_info())
 
 
 def indentation_rows(run_, series, model, chains) -> list[dict]:
@@ -392,6 +405,9 @@ def run(args: argparse.Namespace) -> int:
                       config.layer_grid, config.layer_workers)
     try:
         return _run(args, config, groups, chains, runs, rests, out, kernels, layer, started)
+    except BaseException:
+        layer.abort()
+        raise
     finally:
         layer.close()
 

@@ -45,7 +45,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError
-from lapcam.models.fe.comparison import COMPARISON_COLUMNS, describe_trend, trend
+from lapcam.models.fe.comparison import (
+    COMPARISON_COLUMNS,
+    FIG4_EXPERIMENTS,
+    describe_trend,
+    trend,
+)
 from lapcam.models.fe.experiments import VERIFICATION_COLUMNS
 from lapcam.models.parameters import EXTRAPOLATION_RULE
 from lapcam.pipeline.estimation.results import (
@@ -556,32 +561,87 @@ def _fe_answers(comp: pd.DataFrame) -> str:
     return "<p>Does the FE reproduce the paper's statements?</p><ul>" + "".join(items) + "</ul>"
 
 
+def _ratio_range(values) -> str:
+    values = pd.to_numeric(values, errors="coerce").dropna()
+    return "none" if values.empty else f"{values.min():.3f}-{values.max():.3f}"
+
+
+def _fe_layer_table(comp: pd.DataFrame) -> str:
+    """Every FE run of comparison.csv with the bed's and the layer model's depth and horizontal
+    force and their ratios to the FE, and the layer model's ratio ranges per reading."""
+    cols = ["experiment", "normal_force_N", "speed_m_per_s", "wall_thickness_mm", "time_s",
+            "fe_depth_mm", "bed_depth_mm", "model_depth_mm", "bed_over_fe_depth",
+            "model_over_fe_depth", "fe_horizontal_force_N", "bed_horizontal_force_N",
+            "model_horizontal_force_N", "bed_over_fe_horizontal", "model_over_fe_horizontal",
+            "tissue_extrapolated"]
+    frame = comp[cols].rename(columns={"model_depth_mm": "layer_depth_mm",
+                                       "model_over_fe_depth": "layer_over_fe_depth",
+                                       "model_horizontal_force_N": "layer_horizontal_force_N",
+                                       "model_over_fe_horizontal": "layer_over_fe_horizontal"})
+    ranges = []
+    for reading, name in (("kNs_per_m", "the project's reading (eta in kN s/m)"),
+                          ("tau_s", "eta read as tau (reported, not required)")):
+        sel = comp[comp["eta_reading"] == reading]
+        if sel.empty:
+            continue
+        ranges.append(f"<li>{esc(name)}: depth {_ratio_range(sel['model_over_fe_depth'])}, "
+                      f"horizontal force {_ratio_range(sel['model_over_fe_horizontal'])} "
+                      f"({len(sel)} row{'' if len(sel) == 1 else 's'})</li>")
+    return ("<h3>The FE against the bed and the layer model</h3>"
+            "<p>The layer model (models/tissue_layer.py, the bonded viscoelastic layer) run as "
+            "the FE was: pressed by its normal force for the press time, then moved at the "
+            "run's speed; settled values as the FE's. Indentation rows: pressed at rest, the "
+            "depth at <code>time_s</code> (no horizontal force). The bed has no wall "
+            "thickness. Layer model over the FE:</p><ul>" + "".join(ranges) + "</ul>"
+            + table(frame, digits=4))
+
+
+def _fe_indentation(folder: Path) -> str:
+    """The indentation figure and a link to its CSV (embedded, so the page stays whole)."""
+    csv_path, png = folder / "indentation.csv", folder / "indentation.png"
+    parts = []
+    if png.is_file():
+        parts.append(png_file(png, "Pressed at rest: depth against time, FE, layer model and "
+                                   "bed (indentation.png)", width="900px"))
+    if csv_path.is_file():
+        data = base64.b64encode(csv_path.read_bytes()).decode("ascii")
+        parts.append(f'<p>Every FE sample: <a download="indentation.csv" '
+                     f'href="data:text/csv;base64,{data}">indentation.csv</a> '
+                     f"({esc(csv_path)}).</p>")
+    return "" if not parts else "<h3>Pressed at rest</h3>" + "".join(parts)
+
+
 def section_fe(inputs: ReportInputs) -> str:
-    """The open finite-element study (``results/fe``): the answer, the bed against the FE, the
-    calibrated bed, the verification and the Fig. 4 figures."""
+    """The open finite-element study (``results/fe``): the answer, the bed and the layer model
+    against the FE, the calibrated bed, the verification, the Fig. 4 and indentation figures."""
     folder = Path(inputs.fe)
     comp = read_csv(folder / "comparison.csv", COMPARISON_COLUMNS, "`lapcam fe`")
     checks = read_csv(folder / "verification.csv", VERIFICATION_COLUMNS, "`lapcam fe`")
-    ex = comp[extrapolated(comp)]
+    fig4 = comp[comp["experiment"].isin(FIG4_EXPERIMENTS)]
+    ex = comp[extrapolated(comp)].drop_duplicates(["experiment", "normal_force_N",
+                                                   "speed_m_per_s", "wall_thickness_mm"])
     ex_txt = "" if ex.empty else rests_on_rule(
         "Runs whose tissue lies outside the fitted loads: " + ", ".join(
-            f"{r.experiment} {r.normal_force_N:g} N at {1e3 * r.speed_m_per_s:g} mm/s (the "
-            f"{r.tissue_from_load_N:g} N row)" for r in ex.itertuples()),
-        "The FE and the bed share that chain, so their comparison holds; what the runs say "
-        "about the tissue at that force rests on the rule.")
+            f"{r.experiment} {r.normal_force_N:g} N"
+            + (" at rest" if r.experiment == "indentation" else
+               f" at {1e3 * r.speed_m_per_s:g} mm/s")
+            + f" (the {r.tissue_from_load_N:g} N row)" for r in ex.itertuples()),
+        "The FE, the bed and the layer model share that chain, so their comparison holds; what "
+        "the runs say about the tissue at that force rests on the rule.")
     parts = ['<h2 id="fe">Finite-element study (continuum reference, Section IV)</h2>',
-             ex_txt, _fe_answers(comp),
+             ex_txt, _fe_answers(fig4),
              f"<p>Over the Fig. 4 runs the bed's horizontal force is "
-             f"{comp['bed_over_fe_horizontal'].min():.2f}-{comp['bed_over_fe_horizontal'].max():.2f}"
-             f" times the FE's and its depth {comp['bed_over_fe_depth'].min():.2f}-"
-             f"{comp['bed_over_fe_depth'].max():.2f} times; the paper's closed form (Eqs. 2-4 as "
-             f"printed) gives {comp['cf_over_fe_horizontal'].min():.3f}-"
-             f"{comp['cf_over_fe_horizontal'].max():.3f} of the FE's horizontal force at the "
+             f"{fig4['bed_over_fe_horizontal'].min():.2f}-{fig4['bed_over_fe_horizontal'].max():.2f}"
+             f" times the FE's and its depth {fig4['bed_over_fe_depth'].min():.2f}-"
+             f"{fig4['bed_over_fe_depth'].max():.2f} times; the paper's closed form (Eqs. 2-4 as "
+             f"printed) gives {fig4['cf_over_fe_horizontal'].min():.3f}-"
+             f"{fig4['cf_over_fe_horizontal'].max():.3f} of the FE's horizontal force at the "
              f"FE's geometry.</p>",
-             table(comp[["experiment", "normal_force_N", "speed_m_per_s", "fe_depth_mm",
+             table(fig4[["experiment", "normal_force_N", "speed_m_per_s", "fe_depth_mm",
                          "bed_depth_mm", "fe_horizontal_force_N", "bed_horizontal_force_N",
                          "cf_horizontal_force_N", "bed_over_fe_horizontal",
-                         "cf_over_fe_horizontal", "tissue_extrapolated"]])]
+                         "cf_over_fe_horizontal", "tissue_extrapolated"]]),
+             _fe_layer_table(comp), _fe_indentation(folder)]
     calibration = folder / "calibration.csv"
     if calibration.is_file():
         parts.append("<h3>A bed calibrated to the FE (computed, not used by the pipeline)</h3>"

@@ -132,6 +132,24 @@ def test_indentation_depth_against_the_correspondence_principle(reduced_run):
     assert (rest["bed_over_fe_depth"] > 2).all()
 
 
+def test_report_shows_the_layer_table_and_the_indentation(reduced_run):
+    """The report's FE section: every FE run with the bed's and the layer model's ratios, the
+    layer's ratio range of the project's reading as computed here from comparison.csv, and the
+    indentation figure and CSV embedded."""
+    from types import SimpleNamespace
+
+    from lapcam.pipeline.stages.report import section_fe
+    out, _ = reduced_run
+    comp = pd.read_csv(out / "comparison.csv")
+    ours = comp[comp["eta_reading"] == "kNs_per_m"]["model_over_fe_depth"]
+    html = section_fe(SimpleNamespace(fe=out))
+    assert "The FE against the bed and the layer model" in html
+    assert f"depth {ours.min():.3f}-{ours.max():.3f}" in html
+    assert html.count("<td>indentation</td>") == 2 and html.count("<td>thickness</td>") == 1
+    assert 'download="indentation.csv" href="data:text/csv;base64,' in html
+    assert "indentation.png" in html
+
+
 @pytest.mark.parametrize("fe, key, words", [
     (dict(indentation_forces_N="[1.0, 0.0]"), "fe.indentation_forces_N[1]", "> 0 N"),
     (dict(indentation_forces_N="[-2.0]"), "fe.indentation_forces_N[0]", "> 0 N"),
