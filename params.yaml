@@ -148,5 +148,5 @@ fe:                         # lapcam fe: the open finite-element study (docs/mod
   indentation_forces_N: [0.5, 1.0, 2.0, 4.0, 6.0]  # indentation group: pressed at rest by each force ...
   indentation_duration_s: 20.0  # ... for this long (the FE's press steps as for every run)
   indentation_sample_times_s: [1.0, 5.0, 20.0]  # comparison.csv's indentation rows (<= the duration)
-  layer_grid: plant         # the layer model's grid for the comparison: plant (40 cells) or fmu (60)
+  layer_grid: plant         # the layer model's grid for the comparison: plant (40 cells), fmu (60) or none (not run)
   layer_workers: 1          # processes running the layer model beside the FE (0: after it, in the stage's)

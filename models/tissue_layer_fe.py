@@ -179,17 +179,36 @@ def indentation_rest(run, params: LayerTissueParams | None = None, duration_s: f
     return out["time"], out["rig.delta"]
 
 
+#: The speed ramps of a capsule run's layer model [output steps of 2 ms]: the first, and the
+#: one a run is repeated with if CVODES fails where the motion starts (the error test fails
+#: repeatedly at t = 1 s with steps of 5e-9 s; whether it does depends on rounding: the 5 N,
+#: 10 mm/s run under eta read as tau on the Plant's grid fails with single-threaded BLAS and
+#: not with two threads; its 40 ms ramp gives 0.7491 mm and 0.8603 N, a 1 ms output step with
+#: its 5 ms ramp the same within 1e-6). 40 ms is gone long before the settled window (the last
+#: 10 % of a travel of at least 0.4 s).
+RAMP_STEPS = (5, 20)
+
+
 def layer_settled_row(run, grid: str) -> dict:
-    """The layer model on one FE capsule run, run as the FE was (:func:`simulate_run`):
-    its settled values (:func:`settled`) as a row keyed like the FE's summary row."""
+    """The layer model on one FE capsule run, run as the FE was (:func:`simulate_run`; on a
+    CVODES failure again with the longer ramp of :data:`RAMP_STEPS`): its settled values
+    (:func:`settled`) as a row keyed like the FE's summary row, with the ramp used."""
     t0 = time.perf_counter()
-    st = settled(run, simulate_run(run, layer_params_for(run, **GRIDS[grid])))
+    params = layer_params_for(run, **GRIDS[grid])
+    dt_s, ramp = 0.002, RAMP_STEPS[0]
+    try:
+        series = simulate_run(run, params, dt_s=dt_s, ramp_steps=ramp)
+    except RuntimeError:          # CVODES stalled where the motion starts: the longer ramp
+        ramp = RAMP_STEPS[1]
+        series = simulate_run(run, params, dt_s=dt_s, ramp_steps=ramp)
+    st = settled(run, series)
     return {"experiment": run.experiment, "normal_force_N": run.normal_force_N,
             "speed_m_per_s": run.speed_m_per_s, "wall_thickness_mm": 1e3 * run.thickness_m,
             "grid": grid, "model_depth_mm": st["depth_mm"],
             "model_horizontal_force_N": st["horizontal_force_N"],
             "model_pressure_drag_N": st["pressure_drag_N"], "model_friction_N": st["friction_N"],
-            "model_normal_force_N": st["F_n_N"], "wall_s": time.perf_counter() - t0}
+            "model_normal_force_N": st["F_n_N"], "speed_ramp_s": ramp * dt_s,
+            "wall_s": time.perf_counter() - t0}
 
 
 def layer_rest_row(run, grid: str, times_s) -> dict:

@@ -23,8 +23,9 @@ EXPERIMENT_GROUP = {"linear_speed": "linear_speed", "linear_speed_tau_s": "linea
                     "creep": "creep", "thickness": "thickness", "indentation": "indentation"}
 
 
-#: The layer model's grids (models/tissue_layer.py), by the name ``fe.layer_grid`` gives.
-LAYER_GRIDS = ("plant", "fmu")
+#: The layer model's grids (models/tissue_layer.py), by the name ``fe.layer_grid`` gives;
+#: ``none``: the layer model is not run (comparison.csv's model columns stay empty).
+LAYER_GRIDS = ("plant", "fmu", "none")
 
 
 CHECK_GROUP = {"hertz": "verification", "mesh_refinement": "verification",

@@ -43,7 +43,7 @@ import logging
 import math
 import sys
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -88,7 +88,8 @@ log = logging.getLogger(__name__)
 
 LAYER_COLUMNS = ("experiment", "normal_force_N", "speed_m_per_s", "wall_thickness_mm", "grid",
                  "model_depth_mm", "model_horizontal_force_N", "model_pressure_drag_N",
-                 "model_friction_N", "model_normal_force_N", "chain_elements_left_out")
+                 "model_friction_N", "model_normal_force_N", "speed_ramp_s",
+                 "chain_elements_left_out")
 
 INDENTATION_COLUMNS = ("experiment", "normal_force_N", "time_s", "fe_depth_mm",
                        "model_depth_mm", "model_over_fe_depth", "bed_depth_mm",
@@ -333,6 +334,8 @@ class LayerRuns:
                 log.info("layer model (%s grid) %s/%s: %s; %.1f s", self.grid, run_.experiment,
                          run_.label, (f"depth {res['model_depth_mm']:.4f} mm, F_x "
                                       f"{res['model_horizontal_force_N']:.4f} N")
+                         + (f" (speed ramp {1e3 * res['speed_ramp_s']:g} ms after a CVODES "
+                            f"failure)" if res["speed_ramp_s"] > 0.011 else "")
                          if times is None else f"depth at {res['time_s'][-1]:g} s "
                                                f"{1e3 * res['depth_m'][-1]:.4f} mm",
                          res["wall_s"])
@@ -362,10 +365,13 @@ class LayerRuns:
 
 def indentation_rows(run_, series, model, chains) -> list[dict]:
     """indentation.csv's rows of one run: every FE sample after t = 0 with the layer model at
-    the same instants and the bed's quasi-static creep (rigid contact, no inertia)."""
+    the same instants (``model`` None: not run, empty) and the bed's quasi-static creep (rigid
+    contact, no inertia)."""
     from lapcam.models.rig import quasi_static_creep
     from lapcam.models.tissue import TissueParams
     t = series["time_s"]
+    if model is None:                                  # fe.layer_grid: none
+        model = {"time_s": t, "depth_m": np.full(len(t), np.nan)}
     if not np.array_equal(model["time_s"], t):
         raise LapcamError(f"fe indentation/{run_.label}: the layer model's samples are not the "
                           f"FE's")
@@ -380,6 +386,39 @@ def indentation_rows(run_, series, model, chains) -> list[dict]:
                      "model_over_fe_depth": model_mm / fe_mm, "bed_depth_mm": 1e3 * float(bed[k]),
                      **flags})
     return rows
+
+
+@contextmanager
+def single_threaded_blas():
+    """OpenBLAS (numpy's and scipy's scipy-openblas, already loaded) on one thread while the
+    stage runs, its thread count restored afterwards. The FE's per-step algebra is small dense
+    products and solves (a contact of 40-90 nodes): on the 2-core machine, with the layer
+    model's worker on the other core, two BLAS threads made the 4 N and 6 N indentation runs
+    28-37 s each against 2.2-3.3 s at 0.5-2 N; one thread: a 2 s press at 4 N in 0.22 s against
+    1.73 s (cProfile, the same machine). The libraries are found in the process's memory map
+    (Linux); elsewhere this does nothing."""
+    import ctypes
+    setters = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = sorted({line.split()[-1] for line in fh if "openblas" in line.lower()
+                            and line.split()[-1].endswith(".so")})
+    except OSError:
+        paths = []
+    for path in paths:
+        lib = ctypes.CDLL(path)
+        for base in ("scipy_openblas_%s_num_threads64_", "scipy_openblas_%s_num_threads",
+                     "openblas_%s_num_threads"):
+            get, put = getattr(lib, base % "get", None), getattr(lib, base % "set", None)
+            if get is not None and put is not None:
+                setters.append((put, int(get())))
+                put(1)
+                break
+    try:
+        yield
+    finally:
+        for put, n in setters:
+            put(n)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -400,11 +439,14 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     kernels = KernelCache()
     disc = config.discretisation()
-    layer = LayerRuns([(r, None) for r in runs]
+    layer = LayerRuns([] if config.layer_grid == "none" else
+                      [(r, None) for r in runs]
                       + [(r, indentation_sample_times(r, disc)) for r in rests],
                       config.layer_grid, config.layer_workers)
     try:
-        return _run(args, config, groups, chains, runs, rests, out, kernels, layer, started)
+        with single_threaded_blas():
+            return _run(args, config, groups, chains, runs, rests, out, kernels, layer,
+                        started)
     except BaseException:
         layer.abort()
         raise
@@ -459,8 +501,9 @@ def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started
     layer_results = layer.results()
     layer_wait_s = time.perf_counter() - t_layer
     layer_new = [r for r in layer_results if "time_s" not in r]
+    models = layer_results[len(layer_new):] or [None] * len(fe_rests)     # none: not run
     indentation_new = []
-    for (run_, series), model in zip(fe_rests, layer_results[len(layer_new):]):
+    for (run_, series), model in zip(fe_rests, models):
         indentation_new += indentation_rows(run_, series, model, chains)
     # merge with the other groups' rows and write
     summary = merge(read_rows(out / "summary.csv"), summary_new,

@@ -175,3 +175,25 @@ def test_indentation_sample_times_are_checked_against_the_duration():
     assert math.isclose(FEConfig(indentation_duration_s=30.0,
                                  indentation_sample_times_s=(1.0, 30.0)).indentation_duration_s,
                         30.0)
+
+
+def test_a_negligible_element_beyond_the_model_range_is_left_out():
+    """A fitted element the fit drove to 4.4e11 N/m (the bundled data's 0.5 N row) is left out
+    of the layer model's chain: the creep under 1 N changes by less than 1e-6 of itself over
+    0-40 s; a chain whose elements are all beyond the range is refused naming the element."""
+    from lapcam.models.errors import ParameterError
+    from lapcam.models.parameters import VoigtChain
+    from lapcam.models.tissue_layer_fe import model_chain
+    fitted = VoigtChain((19100.5, 6619.5, 40053.6, 4.3738e11),
+                        (506.33, 593.49, 106229.97, 8.7476e13))
+    chain, left_out = model_chain(fitted)
+    assert left_out == [4] and chain.stiffness_N_per_m == fitted.stiffness_N_per_m[:3]
+    t = np.linspace(0.0, 40.0, 401)
+    full = sum((1 - np.exp(-t * E / eta)) / E for E, eta in
+               zip(fitted.stiffness_N_per_m, fitted.viscosity_Ns_per_m))
+    kept = sum((1 - np.exp(-t * E / eta)) / E for E, eta in
+               zip(chain.stiffness_N_per_m, chain.viscosity_Ns_per_m))
+    assert np.max(np.abs(kept[1:] / full[1:] - 1)) < 1e-6
+    assert model_chain(chain) == (chain, [])
+    with pytest.raises(ParameterError, match="chain element 1"):
+        model_chain(VoigtChain((5e9, 2e9), (1e10, 1e10)))

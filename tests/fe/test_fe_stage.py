@@ -27,7 +27,8 @@ def run_cli(tmp_path, *extra, params=None):
     return main(argv), out
 
 
-SMALL = dict(h_surface_m=0.001, travel_step_m=0.0001, creep_duration_s=5.0)
+# the layer model is not run here (tests/fe/test_fe_layer.py runs it)
+SMALL = dict(h_surface_m=0.001, travel_step_m=0.0001, creep_duration_s=5.0, layer_grid="none")
 
 
 def fitted_file(tmp_path: Path, loads) -> Path:
