@@ -31,7 +31,9 @@ SMALL = {
     "estimation": {"cohort_size": 2, "retune_n_grid": 6},
     "fe": {"fig4a_speeds_m_per_s": [0.010, 0.100], "fig4b_forces_N": [1.0, 5.0],
            "thickness_study_m": [0.030], "creep_duration_s": 5.0, "h_surface_m": 0.001,
-           "travel_step_m": 0.0001, "hertz_h_surface_m": 0.0004},
+           "travel_step_m": 0.0001, "hertz_h_surface_m": 0.0004,
+           # the reduced model beside every FE run is tests/fe/test_fe_layer.py's
+           "layer_grid": "none"},
 }
 # ... and fewer experiment files: the interaction stage runs the first run of Fig. 4(b), the
 # closed loop the thickness scenario (closed and open).
