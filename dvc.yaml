@@ -516,6 +516,7 @@ metrics:
 plots:
   - results/fe/fig4a.png
   - results/fe/fig4b.png
+  - results/fe/indentation.png
   - results/fit/creep_fit.png
   - results/interaction/linear_speed.png
   - results/interaction/normal_force.png
