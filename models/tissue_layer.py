@@ -215,6 +215,39 @@ def influence_at(params: LayerTissueParams, thickness_m: float) -> np.ndarray:
     return sum(f * K for f, K in zip(phi, Ks))
 
 
+def relaxed_contact(params: LayerTissueParams, delta_m: float, K: np.ndarray, active=None,
+                    settled_or_raise: bool = False):
+    """(p [Pa] per cell, active set, gap [m] per cell) of the relaxed penalty contact at
+    indentation ``delta_m`` on the influence matrix K (every dashpot relaxed, no contact
+    smoothing): ``p = k_pen max(z_c - K e, 0)`` with ``e = p / (h0 k_s)``, k_s = 1/sum(1/k_i),
+    by an active-set iteration started from ``active`` (default: every cell the capsule
+    reaches at that depth). ``settled_or_raise``: a ParameterError when the set has not
+    settled after 200 iterations (else the last iterate)."""
+    _, _, _, in_reach, drop, _ = _grid(params)
+    ks = 1.0 / np.sum(1.0 / np.array(params.k_Pa_per_m))
+    kp = params.penalty_stiffness_Pa_per_m
+    z = np.where(in_reach, delta_m - drop, -1.0)
+    A = (z > 0) if active is None else np.asarray(active) & (z > 0)
+    if not A.any():
+        A = z > 0
+    p = np.zeros(len(z))
+    for _ in range(200):
+        p[:] = 0.0
+        idx = np.flatnonzero(A)
+        if len(idx):
+            M = K[np.ix_(idx, idx)] / (params.specimen_height_m * ks) + np.eye(len(idx)) / kp
+            p[idx] = np.linalg.solve(M, z[idx])
+        gap = z - K @ p / (params.specimen_height_m * ks)
+        new = (A & (p > 0)) | (~A & (gap > 0) & in_reach)
+        if np.array_equal(new, A):
+            return p, A, gap
+        A = new
+    if settled_or_raise:
+        raise ParameterError(f"layer contact: the active set did not settle at delta = "
+                             f"{delta_m:.3g} m")
+    return p, A, gap
+
+
 def static_state(params: LayerTissueParams, delta_m: float, thickness_m: float = 0.030,
                  K: np.ndarray | None = None) -> np.ndarray:
     """States [mm] in static equilibrium at indentation ``delta_m`` on a wall ``thickness_m``
@@ -229,19 +262,7 @@ def static_state(params: LayerTissueParams, delta_m: float, thickness_m: float =
     ks = 1.0 / np.sum(1.0 / k)
     kp = params.penalty_stiffness_Pa_per_m
     z = np.where(in_reach, delta_m - drop, -1.0)
-    A = z > 0
-    p = np.zeros(len(z))
-    for _ in range(200):
-        p[:] = 0.0
-        idx = np.flatnonzero(A)
-        if len(idx):
-            M = K[np.ix_(idx, idx)] / (params.specimen_height_m * ks) + np.eye(len(idx)) / kp
-            p[idx] = np.linalg.solve(M, z[idx])
-        gap = z - K @ p / (params.specimen_height_m * ks)
-        new = (A & (p > 0)) | (~A & (gap > 0) & in_reach)
-        if np.array_equal(new, A):
-            break
-        A = new
+    p, _, _ = relaxed_contact(params, delta_m, K)
     # Newton polish with the model's contact smoothing, so the state is its equilibrium
     eps = params.contact_smoothing_Pa
     R = np.flatnonzero(in_reach)

@@ -117,11 +117,11 @@ def indentation_sample_times(run_, disc) -> np.ndarray:
     return np.concatenate([[0.0], indentation_times(run_.indentation_s, disc)])
 
 
-def run_indentation(run_, config: FEConfig, kernels, disc=None) -> tuple[dict, float]:
-    """One indentation run: (its series up to the end of the press, wall time [s])."""
+def simulate_run(run_, config: FEConfig, kernels, disc) -> tuple[dict, float]:
+    """One capsule run of the FE (its chain as the continuum): (series, wall time [s]); an
+    unexpected failure is a LapcamError naming the run."""
     from lapcam.models.fe.material import ContinuumChain
     from lapcam.models.fe.study import simulate_capsule
-    disc = disc or config.discretisation()
     material = ContinuumChain.from_specimen(run_.chain, config.specimen_height_m, config.nu)
     t0 = time.perf_counter()
     try:
@@ -130,8 +130,14 @@ def run_indentation(run_, config: FEConfig, kernels, disc=None) -> tuple[dict, f
         raise
     except Exception as exc:  # name the run
         raise LapcamError(f"fe {run_.experiment}/{run_.label}: {exc}") from exc
+    return series, time.perf_counter() - t0
+
+
+def run_indentation(run_, config: FEConfig, kernels, disc=None) -> tuple[dict, float]:
+    """One indentation run: (its series up to the end of the press, wall time [s])."""
+    series, wall = simulate_run(run_, config, kernels, disc or config.discretisation())
     keep = series["time_s"] <= run_.indentation_s * (1 + 1e-12)
-    return {k: v[keep] for k, v in series.items()}, time.perf_counter() - t0
+    return {k: v[keep] for k, v in series.items()}, wall
 
 
 def indentation_summary_row(run_, series) -> dict:
@@ -156,20 +162,11 @@ def indentation_run_row(run_, series, wall) -> dict:
 
 
 def run_capsules(runs, config: FEConfig, kernels, disc=None, progress=True):
-    from lapcam.models.fe.material import ContinuumChain
-    from lapcam.models.fe.study import simulate_capsule, steady_values
+    from lapcam.models.fe.study import steady_values
     disc = disc or config.discretisation()
     results = []
     for run_ in runs:
-        material = ContinuumChain.from_specimen(run_.chain, config.specimen_height_m, config.nu)
-        t0 = time.perf_counter()
-        try:
-            series = simulate_capsule(run_, material, disc, kernels)
-        except LapcamError:
-            raise
-        except Exception as exc:  # name the run
-            raise LapcamError(f"fe {run_.experiment}/{run_.label}: {exc}") from exc
-        wall = time.perf_counter() - t0
+        series, wall = simulate_run(run_, config, kernels, disc)
         steady = steady_values(run_, series, config.settle_tolerance)
         if progress:
             log.info("%s/%s: F_x %.4f N, depth %.4f mm, settled at %.3f s; %.1f s wall",

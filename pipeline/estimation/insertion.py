@@ -160,7 +160,6 @@ def measure_window_fe(patient: Patient, config: EstimationConfig, D_range_m=None
     """The insertion test with the FE as the truth (:mod:`.fe_truth`): the capsule pressed by
     the held gap's force at rest, held over the window; the sensors read that record."""
     from lapcam.models.fe.config import FEConfig
-    from lapcam.pipeline.control.sensors import ForceSensor, HallSensor
     from lapcam.pipeline.estimation.layer_map import estimator_map
     from lapcam.pipeline.estimation.fe_truth import fe_truth
     fe_config = FEConfig() if fe_config is None else fe_config
@@ -182,26 +181,34 @@ def measure_window_fe(patient: Patient, config: EstimationConfig, D_range_m=None
     arc_true = estimator_map(config, patient.wall_thickness_m).arc_of_delta(delta_true)
     h_true = centre_distance_m(patient.wall_thickness_m, D, mp.e_s_m, mp.e_r_m,
                                np.interp(t_hall, truth["time_s"], truth["delta_m"]))
-    sensor = ForceSensor(sample_time_s=dt, noise_sigma_N=patient.force_noise_N,
-                         gain_error=patient.force_gain_error,
-                         hysteresis_N=patient.force_hysteresis_N, seed=patient.seed + 1)
-    F_meas = np.array([sensor.step(t, {"plant.F_c": F})["force_sensor.F_c"]
-                       for t, F in zip(t_force, F_true)])
-    hall = HallSensor(sample_time_s=hall_dt, noise_sigma_m=patient.hall_noise_m,
-                      seed=patient.seed + 2)
-    h_meas = np.array([hall.step(t, {"plant.h": h})["hall.h"] for t, h in zip(t_hall, h_true)])
-    noise = patient.contact_length_noise_m * rng.standard_normal(
-        (config.n_potentiometers, len(t_force)))
-    arc_meas = np.mean(arc_true[None, :] + noise, axis=0)
+    F_meas, h_meas, arc_meas = read_sensors(patient, config, rng, t_force, F_true, t_hall,
+                                            h_true, arc_true)
     return Window(t_force, F_meas, arc_meas, t_hall, h_meas, D, F_true, arc_true, delta_true,
                   sim_s, wall_seen_m=wall_seen, hold_force_N=F_hold, touch_force_N=F_touch,
                   fe_truth=truth)
 
 
+def read_sensors(patient: Patient, config: EstimationConfig, rng, t_force, F_true, t_hall,
+                 h_true, arc_true):
+    """The sensors' readings of a true window: the FlexiForce force, the Hall distance and the
+    mean of the potentiometers' arcs (their noise drawn from ``rng`` after the gap's)."""
+    from lapcam.pipeline.control.sensors import ForceSensor, HallSensor
+    sensor = ForceSensor(sample_time_s=config.sample_time_s, noise_sigma_N=patient.force_noise_N,
+                         gain_error=patient.force_gain_error,
+                         hysteresis_N=patient.force_hysteresis_N, seed=patient.seed + 1)
+    F_meas = np.array([sensor.step(t, {"plant.F_c": F})["force_sensor.F_c"]
+                       for t, F in zip(t_force, F_true)])
+    hall = HallSensor(sample_time_s=config.hall_sample_time_s,
+                      noise_sigma_m=patient.hall_noise_m, seed=patient.seed + 2)
+    h_meas = np.array([hall.step(t, {"plant.h": h})["hall.h"] for t, h in zip(t_hall, h_true)])
+    noise = patient.contact_length_noise_m * rng.standard_normal(
+        (config.n_potentiometers, len(t_force)))
+    return F_meas, h_meas, np.mean(arc_true[None, :] + noise, axis=0)
+
+
 def measure_window(patient: Patient, config: EstimationConfig, D_range_m=None) -> Window:
     """Simulate the insertion test on the patient's true plant and read the sensors
     (``D_range_m``: the arm's range of D [m], see :func:`hold_gap_m`)."""
-    from lapcam.pipeline.control.sensors import ForceSensor, HallSensor
     rng = np.random.default_rng(patient.seed)
     case = plant_case(patient.chain(), n_slices=1, model=config.tissue_model)
     pl = case.plant
@@ -220,18 +227,8 @@ def measure_window(patient: Patient, config: EstimationConfig, D_range_m=None) -
     fi = np.array([idx[round(t, 12)] for t in t_force])
     hi = np.array([idx[round(t, 12)] for t in t_hall])
     F_true, arc_true = out["plant.F_c"][fi], out["plant.contact_length"][fi]
-    sensor = ForceSensor(sample_time_s=dt, noise_sigma_N=patient.force_noise_N,
-                         gain_error=patient.force_gain_error,
-                         hysteresis_N=patient.force_hysteresis_N, seed=patient.seed + 1)
-    F_meas = np.array([sensor.step(t, {"plant.F_c": F})["force_sensor.F_c"]
-                       for t, F in zip(t_force, F_true)])
-    hall = HallSensor(sample_time_s=hall_dt, noise_sigma_m=patient.hall_noise_m,
-                      seed=patient.seed + 2)
-    h_meas = np.array([hall.step(t, {"plant.h": h})["hall.h"]
-                       for t, h in zip(t_hall, out["plant.h"][hi])])
-    noise = patient.contact_length_noise_m * rng.standard_normal(
-        (config.n_potentiometers, len(t_force)))
-    arc_meas = np.mean(arc_true[None, :] + noise, axis=0)
+    F_meas, h_meas, arc_meas = read_sensors(patient, config, rng, t_force, F_true, t_hall,
+                                            out["plant.h"][hi], arc_true)
     return Window(t_force, F_meas, arc_meas, t_hall, h_meas, D, F_true, arc_true,
                   out["plant.delta"][fi], sim_s, wall_seen_m=wall_seen)
 

@@ -83,32 +83,14 @@ def estimator_layer_params(template: VoigtChain, radius_m: float, length_m: floa
 def static_contact(params, delta_m: float, K: np.ndarray, active=None):
     """(normal force [N], arc [m], active set) of the layer's relaxed static contact at
     ``delta_m`` (influence K): the penalty contact ``p = k_pen max(z_c - K e, 0)``, ``e = p /
-    (h0 k_s)``, by the active-set iteration of :func:`tissue_layer.static_state` (without its
-    Newton polish with the contact smoothing, a few Pa on a contact of 10^4 Pa), started from
-    ``active`` (the previous indentation's set)."""
+    (h0 k_s)``, by the active-set iteration of :func:`tissue_layer.relaxed_contact` (without
+    static_state's Newton polish with the contact smoothing, a few Pa on a contact of
+    10^4 Pa), started from ``active`` (the previous indentation's set)."""
     from lapcam.models.tissue import _grid
-    _, s, dx, in_reach, drop, _ = _grid(params)
-    k = np.array(params.k_Pa_per_m)
-    C = K / (params.specimen_height_m / np.sum(1.0 / k))
-    kp = params.penalty_stiffness_Pa_per_m
-    z = np.where(in_reach, delta_m - drop, -1.0)
-    A = (z > 0) if active is None else np.asarray(active) & (z > 0)
-    if not A.any():
-        A = z > 0
-    p = np.zeros(len(z))
-    for _ in range(200):
-        p[:] = 0.0
-        idx = np.flatnonzero(A)
-        if len(idx):
-            p[idx] = np.linalg.solve(C[np.ix_(idx, idx)] + np.eye(len(idx)) / kp, z[idx])
-        gap = C @ p - z                        # > 0 out of contact
-        new = (A & (p > 0)) | (~A & (gap < 0) & in_reach)
-        if np.array_equal(new, A):
-            break
-        A = new
-    else:
-        raise ParameterError(f"layer map: the active set did not settle at "
-                             f"delta = {delta_m:.3g} m")
+    from lapcam.models.tissue_layer import relaxed_contact
+    _, s, dx, in_reach, _, _ = _grid(params)
+    p, A, gap = relaxed_contact(params, delta_m, K, active, settled_or_raise=True)
+    gap = -gap                                 # > 0 out of contact
     gap = np.where(in_reach, gap, np.inf)
     gap[A] = -1.0                              # in contact (its gap is -p / k_pen)
     return float(params.length_m * np.dot(p, dx)), contact_arc_m(s, gap, params.radius_m), A
