@@ -32,6 +32,9 @@ SMALL = {
     "fe": {"fig4a_speeds_m_per_s": [0.010, 0.100], "fig4b_forces_N": [1.0, 5.0],
            "thickness_study_m": [0.030], "creep_duration_s": 5.0, "h_surface_m": 0.001,
            "travel_step_m": 0.0001, "hertz_h_surface_m": 0.0004,
+           # one short press for the indentation group (the shipped: 5 forces for 20 s)
+           "indentation_forces_N": [2.0], "indentation_duration_s": 1.0,
+           "indentation_sample_times_s": [1.0],
            # the reduced model beside every FE run is tests/fe/test_fe_layer.py's
            "layer_grid": "none"},
 }
