@@ -128,18 +128,52 @@ def read_timings(out_dir: str | Path, stage: str) -> dict | None:
         return None
 
 
+def _refuse_duplicate_keys(node, path: Path, where: str = "", seen_nodes=None) -> None:
+    """A key given twice in one mapping of the YAML node tree ``node`` is a :class:`DataError`
+    naming the file, both lines and the key's place. YAML itself keeps the last value in
+    silence, even for a whole second section of params.yaml. Keys a merge (``<<: *base``)
+    brings in may be overridden: that is what a merge is for."""
+    seen_nodes = set() if seen_nodes is None else seen_nodes
+    if node is None or id(node) in seen_nodes:   # an alias of a node already checked
+        return
+    seen_nodes.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first_line = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else None
+            place = f"{where}.{key}" if where else str(key)
+            if key is not None:
+                mark = key_node.start_mark
+                line = f"line {mark.line + 1}, column {mark.column + 1}"
+                if key in first_line:
+                    raise DataError(f"{line}: key {place!r} is given twice (first at "
+                                    f"{first_line[key]}); YAML would keep the second in silence:"
+                                    f" remove one", file=str(path))
+                first_line[key] = line
+            _refuse_duplicate_keys(value_node, path, place, seen_nodes)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _refuse_duplicate_keys(item, path, f"{where}[{index}]", seen_nodes)
+
+
 def read_yaml(path: str | Path, what: str):
     """The YAML document of ``path`` (a ``what``: "cohort file", "patient file", ...).
 
-    A missing file, a folder, a file that is not text and a YAML syntax error are
-    :class:`DataError` naming the file (and the line and column of a syntax error)."""
+    A missing file, a folder, a file that is not text, a YAML syntax error and a key given
+    twice in one mapping are :class:`DataError` naming the file (and the line and column of a
+    syntax error, both lines of a duplicate key)."""
     path = Path(path)
     if path.is_dir():
         raise DataError(f"is a folder; expected a {what} (YAML)", file=str(path))
     if not path.is_file():
         raise DataError(f"{what} not found", file=str(path))
     try:
-        return yaml.safe_load(path.read_text())
+        text = path.read_text()
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        _refuse_duplicate_keys(root, path)
+        return yaml.safe_load(text)
     except UnicodeDecodeError as exc:
         raise DataError(f"not a text file ({exc.reason} at byte {exc.start})",
                         file=str(path)) from None

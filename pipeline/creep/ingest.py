@@ -34,9 +34,25 @@ Blank lines at the end of a file are ignored (a blank line inside is an empty-ce
 A test's stored load is the median of its ``load_N`` values; its ``source_file`` is the file
 name and ``source_first_row`` the line of its first sample.
 
-A displacement that looks like the wrong unit by orders of magnitude (max |displacement| of a
-file below ``METRES_BELOW_MM`` or above ``MICROMETRES_ABOVE_MM``) is a warning
-(:class:`DisplacementUnitWarning`) with the evidence, not an error.
+Records that cannot be a creep test as written are errors too, with the evidence:
+
+- a clock jump: an interval between two samples more than ``CLOCK_JUMP_FACTOR`` times the
+  median of the intervals around it (a logger's clock set forward, two records joined; a
+  gradually slower sampling, as in logarithmic logging, is not a jump);
+- a test that does not start near zero displacement: its first displacement more than
+  ``START_DISPLACEMENT_FRACTION`` of its largest (an absolute position, not the displacement
+  from the load step; Eq. (1) starts at 0).
+
+Values that look like the wrong unit by orders of magnitude are warnings with the evidence
+(:class:`UnitWarning`), not errors, since a real test may lie outside the typical range:
+
+- displacement (:class:`DisplacementUnitWarning`): max |displacement| of a file below
+  ``METRES_BELOW_MM`` (metres?) or above ``MICROMETRES_ABOVE_MM`` (micrometres?);
+- time (:class:`TimeUnitWarning`): a test longer than ``MILLISECONDS_LONGER_THAN_S`` sampled
+  less often than every ``MILLISECONDS_INTERVAL_S`` (a record in ms under ``time_s``: a 20 s
+  test at 150 frames/s reads as 5.6 h at one sample every 6.7 s);
+- load (:class:`LoadUnitWarning`): a load above ``MILLINEWTONS_ABOVE_N`` (mN under ``load_N``)
+  or below ``KILONEWTONS_BELOW_N`` (kN).
 """
 
 from __future__ import annotations
@@ -85,14 +101,52 @@ MICROMETRES_ABOVE_MM = 50.0
 TYPICAL_RANGE = "typical 0.05-10 mm"
 
 
+#: Time plausibility: creep tests of abdominal tissue under a capsule's load last seconds to
+#: minutes (Section II: 20 s at 150 frames/s); one longer than an hour and sampled less often
+#: than once a second is most likely a record in milliseconds.
+MILLISECONDS_LONGER_THAN_S = 3600.0
+
+
+MILLISECONDS_INTERVAL_S = 1.0
+
+
+#: Load plausibility: the capsule presses the wall with 0.5-6 N (damage limit 5 N, Section II);
+#: 50 N on a 20 mm specimen is beyond any tissue test of this kind, 10 mN below its load cell.
+MILLINEWTONS_ABOVE_N = 50.0
+
+
+KILONEWTONS_BELOW_N = 0.01
+
+
+#: An interval this many times the median of the (up to 10) intervals around it is a clock jump.
+CLOCK_JUMP_FACTOR = 50.0
+
+
+#: A test whose first displacement is more than this fraction of its largest does not start
+#: at the load step's zero (the bundled tests start within 17 %: one 0.025 mm count at 0.5 N).
+START_DISPLACEMENT_FRACTION = 0.5
+
+
 _ROW_NOTE = "(row = line number in the file, header = line 1)"
 
 
 _EXPECTED = ", ".join(RAW_COLUMNS)
 
 
-class DisplacementUnitWarning(UserWarning):
+class UnitWarning(UserWarning):
+    """A column whose values suggest another unit than the format's (module docstring)."""
+
+
+class DisplacementUnitWarning(UnitWarning):
     """Displacements whose magnitude suggests metres or micrometres where mm are expected."""
+
+
+class TimeUnitWarning(UnitWarning):
+    """Times whose span and sampling suggest milliseconds where seconds are expected."""
+
+
+class LoadUnitWarning(UnitWarning):
+    """Loads whose magnitude suggests mN or kN where N are expected."""
 
 
 @dataclass(frozen=True)
@@ -341,6 +395,9 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
                             f"(first time within {TIME_START_TOLERANCE_INTERVALS:g} sample "
                             f"intervals = {tolerance:.3g} s of 0) {_ROW_NOTE}",
                             file=path, row=_line(a), column="time_s")
+        _check_clock(path, name, t, a)
+        _check_start_displacement(path, name, disp_mm[a:b], a)
+        _check_time_units(path, name, t)
         F = load[a:b]
         bad = np.flatnonzero(np.abs(F - F[0]) > LOAD_TOLERANCE_REL * F[0])
         if bad.size:
@@ -354,7 +411,61 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
                                displacement_m=disp_mm[a:b] * 1e-3, source_file=path.name,
                                source_first_row=_line(a)))
     _check_units(path, disp_mm)
+    _check_load_units(path, load)
     return tests
+
+
+def _check_clock(path: Path, name: str, t: np.ndarray, first: int) -> None:
+    """A jump of the clock inside a test (module docstring): a DataError with the evidence."""
+    dt = np.diff(t)
+    if dt.size < 3:
+        return
+    for k in np.flatnonzero(dt > CLOCK_JUMP_FACTOR * np.min(dt)):   # few candidates, if any
+        around = np.concatenate([dt[max(0, k - 5):k], dt[k + 1:k + 6]])
+        typical = float(np.median(around))
+        if dt[k] > CLOCK_JUMP_FACTOR * typical:
+            raise DataError(
+                f"time jumps from {t[k]:g} s to {t[k + 1]:g} s ({dt[k]:.4g} s between two "
+                f"samples, {dt[k] / typical:.0f} times the {typical:.4g} s between the samples "
+                f"around them) in the {name}: a clock jump or two records joined? expected one "
+                f"continuous record per test (more than {CLOCK_JUMP_FACTOR:g} times the "
+                f"intervals around is a jump) {_ROW_NOTE}",
+                file=path, row=_line(first + k + 1), column="time_s")
+
+
+def _check_start_displacement(path: Path, name: str, disp_mm: np.ndarray, first: int) -> None:
+    """A test must start near zero displacement (module docstring)."""
+    peak = float(np.max(np.abs(disp_mm)))
+    if peak > 0 and abs(disp_mm[0]) > START_DISPLACEMENT_FRACTION * peak:
+        raise DataError(
+            f"the {name} starts at displacement {disp_mm[0]:g} mm, {abs(disp_mm[0]) / peak:.0%} "
+            f"of its largest {peak:g} mm; expected the displacement from the load step (0 at "
+            f"t = 0, at most {START_DISPLACEMENT_FRACTION:.0%} of the largest): an absolute "
+            f"position? subtract the test's first value {_ROW_NOTE}",
+            file=path, row=_line(first), column="displacement_mm")
+
+
+def _check_time_units(path: Path, name: str, t: np.ndarray) -> None:
+    span = float(t[-1] - t[0])
+    interval = float(np.median(np.diff(t)))
+    if span > MILLISECONDS_LONGER_THAN_S and interval > MILLISECONDS_INTERVAL_S:
+        warnings.warn(
+            f"{path}: the {name} lasts {span:.4g} s ({span / 3600:.2g} h) with a sample every "
+            f"{interval:.4g} s: looks like milliseconds; expected time in s (divide by 1000); "
+            f"creep tests of this kind last seconds to minutes", TimeUnitWarning, stacklevel=4)
+
+
+def _check_load_units(path: Path, load: np.ndarray) -> None:
+    peak, low = float(np.max(load)), float(np.min(load))
+    if peak > MILLINEWTONS_ABOVE_N:
+        message = (f"load {peak:g} in file {path}: looks like mN; expected N, typical 0.5-6 N "
+                   f"(divide by 1000)")
+    elif low < KILONEWTONS_BELOW_N:
+        message = (f"load {low:g} in file {path}: looks like kN; expected N, typical 0.5-6 N "
+                   f"(multiply by 1000)")
+    else:
+        return
+    warnings.warn(message, LoadUnitWarning, stacklevel=3)
 
 
 def _check_units(path: Path, disp_mm: np.ndarray) -> None:

@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 
 from lapcam.pipeline.creep.ingest import (
-    DisplacementUnitWarning,
+    UnitWarning,
     choose_raw_folder,
     ingest,
 )
@@ -31,12 +31,12 @@ def run(args: argparse.Namespace) -> int:
     args.raw = choose_raw_folder(args.raw, getattr(args, "bundled", None))
     # Unit warnings become log lines (one per file), also when a later file stops the ingest.
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", DisplacementUnitWarning)
+        warnings.simplefilter("always", UnitWarning)
         try:
             summary = ingest(args.raw, args.out)
         finally:
             for w in caught:
-                if issubclass(w.category, DisplacementUnitWarning):
+                if issubclass(w.category, UnitWarning):
                     log.warning("%s", w.message)
                 else:
                     warnings.showwarning(w.message, w.category, w.filename, w.lineno)

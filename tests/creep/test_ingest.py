@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 from lapcam.models.errors import DataError
 from lapcam.models.parameters import table1
-from lapcam.pipeline.creep.ingest import DisplacementUnitWarning, ingest
+from lapcam.pipeline.creep.ingest import (
+    DisplacementUnitWarning,
+    LoadUnitWarning,
+    TimeUnitWarning,
+    UnitWarning,
+    ingest,
+)
 from lapcam.pipeline.creep.store import CreepTest, read_store, write_store
 from lapcam.pipeline.creep.synthetic import generate_creep_frame, write_raw_folder
 from lapcam.pipeline.stages import ingest as ingest_stage
@@ -106,6 +112,24 @@ def case_time_not_increasing(d):
 def case_time_not_starting_at_zero(d):
     write(d / "a.csv", [HEADER] + test_rows(repeat=1) + test_rows(repeat=2, t0=1.0))
     return "a.csv", 18, "time_s", "within 2 sample intervals = 0.0133 s of 0"
+
+
+def case_clock_jump(d):
+    """The clock of repeat 2 set forward by an hour from its 8th sample (line 25) on."""
+    lines = two_tests()
+    for line in range(25, 34):
+        t = float(lines[line - 1].split(",")[0]) + 3600.0
+        lines = replace_cell(lines, line, "time_s", f"{t:.6f}")
+    write(d / "a.csv", lines)
+    return "a.csv", 25, "time_s", "time jumps from 0.04 s to 3600.05 s"
+
+
+def case_displacement_not_zeroed(d):
+    """Repeat 2 written as the indenter's absolute position (12 mm + the creep)."""
+    rows = [r.split(",") for r in test_rows(repeat=2)]
+    rows = [",".join([r[0], f"{float(r[1]) + 12.0:.6f}", *r[2:]]) for r in rows]
+    write(d / "a.csv", [HEADER] + test_rows(repeat=1) + rows)
+    return "a.csv", 18, "displacement_mm", "starts at displacement 12 mm, 93% of its largest"
 
 
 def case_load_not_constant(d):
@@ -279,7 +303,8 @@ CASES = [case_unclosed_quote, case_spreadsheet_separator_line, case_field_too_la
          case_wrong_field_count, case_time_not_increasing, case_time_not_starting_at_zero,
          case_load_not_constant, case_load_not_positive, case_repeat_not_whole,
          case_specimen_with_slash, case_duplicate_in_same_file, case_duplicate_in_other_file,
-         case_zero_bytes, case_header_only, case_semicolons]
+         case_zero_bytes, case_header_only, case_semicolons, case_clock_jump,
+         case_displacement_not_zeroed]
 
 
 @pytest.mark.parametrize("make_case", CASES, ids=[c.__name__[5:] for c in CASES])
@@ -334,6 +359,41 @@ def test_displacement_in_wrong_unit_is_a_warning_with_evidence(tmp_path, scale, 
     assert f"max |displacement| {scale * (1 - np.exp(-15 / 150 / 0.05)):.3g}" in messages[0]
     assert "expected mm" in messages[0]
     assert len(read_store(tmp_path / "creep.h5")) == 2  # a warning, not an error
+
+
+def test_time_in_milliseconds_is_a_warning_with_evidence(tmp_path):
+    """A 20 s test at 150 frames/s written in ms under time_s reads as 5.6 h every 6.7 s."""
+    t_ms = np.arange(3001) / 150.0 * 1e3
+    d = 1.0 - np.exp(-t_ms / 1e3 / 5.0)
+    write(tmp_path / "ms.csv", [HEADER] + [f"{ti:.6f},{di:.6f},2,S1,1"
+                                            for ti, di in zip(t_ms, d)])
+    with pytest.warns(TimeUnitWarning) as record:
+        ingest(tmp_path, tmp_path / "creep.h5")
+    message = str(next(w.message for w in record if w.category is TimeUnitWarning))
+    assert "ms.csv" in message and "lasts 2e+04 s (5.6 h) with a sample every 6.667 s" in message
+    assert "looks like milliseconds; expected time in s (divide by 1000)" in message
+
+
+@pytest.mark.parametrize("load, looks_like", [("2000", "mN"), ("0.002", "kN")])
+def test_load_in_wrong_unit_is_a_warning_with_evidence(tmp_path, load, looks_like):
+    write(tmp_path / "a.csv", [HEADER] + test_rows(load=float(load)))
+    with pytest.warns(LoadUnitWarning) as record:
+        ingest(tmp_path, tmp_path / "creep.h5")
+    message = str(next(w.message for w in record if w.category is LoadUnitWarning))
+    assert f"load {load} in file" in message and f"looks like {looks_like}; expected N" in message
+
+
+def test_logarithmic_sampling_and_plausible_units_are_no_jump_and_no_warning(tmp_path):
+    """Samples ever further apart (a logarithmic logger: 20 per decade from 10 ms to 1000 s),
+    1 N, creep of a few mm: a record of 1000 s is no clock jump and no unit warning; nor is
+    the bundled data set (tests/creep/test_fit.py ingests it)."""
+    t = np.concatenate([[0.0], np.logspace(-2, 3, 101)])
+    d = 3.0 * (1.0 - np.exp(-t / 5.0))
+    write(tmp_path / "log.csv", [HEADER] + [f"{ti:.6f},{di:.6f},1,S1,1" for ti, di in zip(t, d)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnitWarning)
+        ingest(tmp_path, tmp_path / "creep.h5")
+    assert len(read_store(tmp_path / "creep.h5")) == 1
 
 
 def test_plausible_millimetres_give_no_warning(tmp_path):
