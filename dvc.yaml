@@ -49,7 +49,7 @@ stages:
           persist: true
   fit:
     desc: "Voigt chains (Eq. 1) per load"
-    cmd: lapcam fit --data data/processed/creep.h5 --out results/fit
+    cmd: lapcam fit --data data/processed/creep.h5 --out results/fit --timings results/timings
     deps:
       - data/processed/creep.h5
       - models/__init__.py
@@ -190,7 +190,7 @@ stages:
       - results/interaction
   fe:
     desc: "open finite-element study (Section IV): continuum reference against the bed and Eqs. 2-4"
-    cmd: lapcam fe --out results/fe --parameters results/fit/parameters.csv --interaction results/interaction/summary.csv
+    cmd: lapcam fe --out results/fe --timings results/timings --parameters results/fit/parameters.csv --interaction results/interaction/summary.csv
     deps:
       - results/fit
       - results/interaction
@@ -272,7 +272,7 @@ stages:
       - results/controller
   closed_loop:
     desc: "closed- vs open-loop scenarios"
-    cmd: lapcam closed-loop --out results/closed_loop
+    cmd: lapcam closed-loop --out results/closed_loop --timings results/timings
     deps:
       - results/controller
       - experiments/closed_loop
@@ -346,7 +346,7 @@ stages:
       - results/closed_loop
   estimation:
     desc: "virtual patients: tissue estimated at insertion, controller retuned and judged"
-    cmd: lapcam estimate --cohort --out results/estimation --controller results/controller/controller.json --no-progress
+    cmd: lapcam estimate --cohort --out results/estimation --timings results/timings --controller results/controller/controller.json --no-progress
     deps:
       - results/controller
       - fmus/__init__.py

@@ -24,8 +24,8 @@ FIG4 = ("linear_speed", "linear_speed_tau_s", "normal_force", "normal_force_tau_
 
 def bench(only=None, parameters=None, params=Path("params.yaml")) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_fe_") as tmp:
-        out = Path(tmp) / "fe"           # its timing file lands in tmp/timings/fe.json
-        argv = ["fe", "--out", str(out), "--params", str(params)]
+        out, timings = Path(tmp) / "fe", Path(tmp) / "timings"
+        argv = ["fe", "--out", str(out), "--timings", str(timings), "--params", str(params)]
         if only:
             argv += ["--only", *only]
         if parameters:
@@ -37,7 +37,7 @@ def bench(only=None, parameters=None, params=Path("params.yaml")) -> int:
             return status
         with open(out / "runs.csv", newline="") as fh:
             rows = list(csv.DictReader(fh))
-        walls = read_timings(out, "fe")["runs_s"]
+        walls = read_timings(timings, "fe")["runs_s"]
     print(f"{'experiment':24s} {'run':44s} {'steps':>6s} {'wall [s]':>9s}")
     for r in rows:
         print(f"{r['experiment']:24s} {r['run']:44s} {r['steps']:>6s} "

@@ -4,9 +4,10 @@ Each stage module provides ``add_arguments(parser)`` and ``run(args)``; ``run`` 
 status. Errors derived from :class:`LapcamError`, and operating-system errors on the files
 the user named (a folder where a file is expected and the reverse, no permission), are
 printed as one line with exit status 2. Ctrl-C ends any stage with one line and exit status
-130: files are written atomically (no temporary file is left, a previous output stays
-whole), and what a stage documents as kept on interruption (the closed-loop summary of the
-finished runs, the sweep's result files) stays.
+130, SIGTERM (what a scheduler, a CI runner or a supervisor sends) the same way with exit
+status 143: files are written atomically (no temporary file is left, a previous output stays
+whole), worker processes are stopped, and what a stage documents as kept on interruption
+(the closed-loop summary of the finished runs, the sweep's result files) stays.
 """
 
 from __future__ import annotations
@@ -14,10 +15,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
+import threading
 import time
 
 from lapcam.models.errors import LapcamError
+from lapcam.pipeline.files import NO_SPACE_ADVICE, no_space
 
 # (subcommand, module, one-line help). The order is the order of the pipeline.
 STAGES = [
@@ -47,6 +51,16 @@ STAGES = [
      "virtual-patient cohort sweep of the closed loop on dask.distributed"),
     ("report", "lapcam.pipeline.stages.report", "the tuning report: one self-contained HTML page"),
 ]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread where Ctrl-C raises KeyboardInterrupt: every
+    ``finally`` and every ``except BaseException`` clean-up written for Ctrl-C (atomic writes,
+    FMU work folders, worker pools) runs for it too."""
+
+
+def _raise_terminated(_signum, _frame):
+    raise Terminated()
 
 
 class _Parser(argparse.ArgumentParser):
@@ -88,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     started = time.perf_counter()
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     try:
         status = int(args._run(args) or 0)
     except LapcamError as exc:
@@ -96,11 +112,16 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"lapcam {args.command}: error: {_os_error(exc)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"lapcam {args.command}: interrupted (Ctrl-C) after "
+    except KeyboardInterrupt as exc:
+        how, status = ("terminated (SIGTERM)", 143) if isinstance(exc, Terminated) else (
+            "interrupted (Ctrl-C)", 130)
+        print(f"lapcam {args.command}: {how} after "
               f"{time.perf_counter() - started:.1f} s; no file is half-written, previous "
               f"outputs are whole", file=sys.stderr, flush=True)
-        return 130
+        return status
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
     # The stage time, on every run: `make run` (dvc repro) shows one line per stage.
     print(f"lapcam {args.command}: finished in {time.perf_counter() - started:.1f} s "
           f"(exit status {status})", flush=True)
@@ -115,6 +136,8 @@ def _os_error(exc: OSError) -> str:
             NotADirectoryError: "; a folder was expected there (a file of that name exists)",
             FileExistsError: "; a folder was expected there (a file of that name exists)",
             PermissionError: "; check the permissions"}.get(type(exc), "")
+    if no_space(exc):
+        hint = f"; {NO_SPACE_ADVICE}"
     return f"{paths + ': ' if paths else ''}{exc.strerror or exc}{hint}"
 
 

@@ -3,9 +3,12 @@ and reading the project's YAML input files with one error for every reader."""
 
 from __future__ import annotations
 
+import contextvars
+import errno
 import os
 import re
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -45,26 +48,84 @@ def child_path(folder: str | Path, name: str, suffix: str, what: str) -> Path:
     return path
 
 
+#: The files :func:`all_or_nothing` holds back: (temporary file, final path) pairs.
+_held_back: contextvars.ContextVar[list | None] = contextvars.ContextVar(
+    "lapcam_held_back_outputs", default=None)
+
+
 def atomic_write(path: str | Path, write) -> None:
     """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``.
 
     The rename is atomic on one file system; on any error the temporary file is removed and
-    ``path`` keeps its previous content. The folder is created if needed.
+    ``path`` keeps its previous content. The folder is created if needed. Inside
+    :func:`all_or_nothing` the rename waits for the end of the block. An operating-system
+    error (a full disk, no permission) names ``path``, not the temporary file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp" + path.suffix,
-                               dir=path.parent)
-    os.close(fd)
     try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp" + path.suffix,
+                                   dir=path.parent)
+    except OSError as exc:     # a full disk, a read-only folder: the output is what failed
+        raise _naming(exc, path) from exc
+    try:
+        os.close(fd)
         write(tmp)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
+        held_back = _held_back.get()
+        if held_back is None:
+            os.replace(tmp, path)
+        else:
+            held_back.append((tmp, path))
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            raise _naming(exc, path) from exc
         raise
+
+
+def no_space(exc: OSError) -> bool:
+    """Whether ``exc`` is a full file system or an exhausted quota."""
+    return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+#: What to do about :func:`no_space`.
+NO_SPACE_ADVICE = "free space there and run again (no file is half-written, previous outputs are whole)"
+
+
+def _naming(exc: OSError, path: Path) -> OSError:
+    """``exc`` (same class and errno) naming ``path``."""
+    try:
+        return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
+    except TypeError:
+        return OSError(exc.errno, exc.strerror or str(exc), str(path))
+
+
+@contextmanager
+def all_or_nothing():
+    """A stage's outputs as one unit: inside the block, :func:`atomic_write` writes each file
+    to its temporary file only; leaving the block without an error renames them all in place,
+    an error (a full disk half-way, an interrupt) removes them all. The output folder then
+    holds the new files or the previous ones, never new files beside old ones. Code inside
+    must not read back a file it wrote there (it is not in place yet). Nested blocks join the
+    outer one."""
+    if _held_back.get() is not None:
+        yield
+        return
+    held_back: list = []
+    token = _held_back.set(held_back)
+    try:
+        yield
+    except BaseException:
+        for tmp, _ in held_back:
+            Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        _held_back.reset(token)
+    for tmp, path in held_back:          # renames need no space: they do not fail half-way
+        os.replace(tmp, path)
 
 
 def write_metrics_json(path: str | Path, rows: list[dict], keys: list[str],
@@ -103,27 +164,50 @@ def save_png(fig, path, **kwargs) -> None:
     fig.savefig(path, format="png", metadata=PNG_METADATA, **kwargs)
 
 
-def timings_path(out_dir: str | Path, stage: str) -> Path:
-    """Where a stage's wall and CPU times go: ``timings/<stage>.json`` beside its results
-    folder (``results/timings/fit.json`` for ``results/fit``). No dvc.yaml stage declares that
-    folder, so timings never change an output's hash."""
-    return Path(out_dir).parent / "timings" / f"{stage}.json"
+TIMINGS_OPTION = "--timings"
 
 
-def write_timings(out_dir: str | Path, stage: str, doc: dict) -> Path:
-    """Write ``doc`` (seconds) to :func:`timings_path` atomically; returns the path."""
+def add_timings_argument(parser, stage: str) -> None:
+    """``--timings FOLDER``: where the stage writes its wall and CPU times
+    (``FOLDER/<stage>.json``). Without it the times are only logged: a command writes only
+    inside the folders it is given. The DVC pipeline passes ``results/timings``, which no
+    stage declares, so timings never change an output's hash."""
+    parser.add_argument(TIMINGS_OPTION, type=Path, default=None, metavar="FOLDER",
+                        help=f"write the stage's timings to FOLDER/{stage}.json (default: "
+                             "only logged)")
+
+
+def timings_path(folder: str | Path, stage: str) -> Path:
+    """``folder/<stage>.json``, the stage's timing file under ``--timings folder``."""
+    return Path(folder) / f"{stage}.json"
+
+
+def check_timings_folder(folder: str | Path | None) -> Path | None:
+    """``folder`` if it is None, a folder or absent; a file there is a
+    :class:`ParameterError` before the stage's work, not an OSError after its outputs."""
+    return None if folder is None else check_output_folder(folder, TIMINGS_OPTION)
+
+
+def write_timings(folder: str | Path | None, stage: str, doc: dict) -> Path | None:
+    """Write ``doc`` (seconds) to :func:`timings_path` atomically and return the path; with
+    no folder (no ``--timings``), write nothing and return None."""
     import json
-    path = timings_path(out_dir, stage)
+    if folder is None:
+        return None
+    path = timings_path(folder, stage)
     atomic_write(path, lambda tmp: Path(tmp).write_text(
         json.dumps(doc, indent=2, sort_keys=True, default=float) + "\n"))
     return path
 
 
-def read_timings(out_dir: str | Path, stage: str) -> dict | None:
-    """The stage's timing file (:func:`write_timings`), or None when it is absent or unreadable."""
+def read_timings(folder: str | Path | None, stage: str) -> dict | None:
+    """The stage's timing file (:func:`write_timings`), or None when there is no folder or
+    the file is absent or unreadable."""
     import json
+    if folder is None:
+        return None
     try:
-        return json.loads(timings_path(out_dir, stage).read_text())
+        return json.loads(timings_path(folder, stage).read_text())
     except (OSError, ValueError):
         return None
 

@@ -52,6 +52,9 @@ def process_pool(workers: int):
                 process.terminate()
         for process in processes:
             process.join(timeout=10)
+            if process.is_alive():   # stuck in native code that ignores SIGTERM
+                process.kill()
+                process.join(timeout=10)
         raise
     finally:
         for k, v in saved.items():

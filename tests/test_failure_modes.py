@@ -4,17 +4,22 @@ what, where and what would be right, exit status 2, nothing written, previous ou
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from lapcam.models.errors import DataError, ParameterError
-from lapcam.pipeline.cli import main
+from lapcam.pipeline import files as files_module
+from lapcam.pipeline.cli import _os_error, main
+from lapcam.pipeline.creep.store import CreepTest, write_store
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTROLLER = ROOT / "results" / "controller" / "controller.json"
@@ -316,9 +321,14 @@ def test_a_folder_where_a_file_is_expected_is_one_line(tmp_path, capsys):
     one_line_error(capsys, str(tmp_path), "is a folder")
 
 
-def test_ctrl_c_is_one_line_exit_130_and_leaves_no_temporary_files(tmp_path, plant_fmu):
-    """SIGINT to a running `lapcam cosim`: exit status 130, one line, no FMU work folder and
-    no temporary file left, the previous output intact."""
+@pytest.mark.parametrize("signum, status, word", [(signal.SIGINT, 130, "interrupted (Ctrl-C)"),
+                                                 (signal.SIGTERM, 143, "terminated (SIGTERM)")],
+                         ids=["SIGINT", "SIGTERM"])
+def test_ctrl_c_is_one_line_exit_130_and_leaves_no_temporary_files(tmp_path, plant_fmu, signum,
+                                                                    status, word):
+    """SIGINT (Ctrl-C) or SIGTERM (a scheduler's stop) to a running `lapcam cosim`: exit
+    status 130 or 143, one line, no FMU work folder and no temporary file left, the previous
+    output intact."""
     system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n"
                           "  plant.D: {ramp: {slope_per_s: 0.0001, initial: 0.010}}\n"
                           "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
@@ -342,14 +352,14 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_no_temporary_files(tmp_path, pla
             assert time.monotonic() < deadline, "the run did not start within 120 s"
             time.sleep(0.1)
         time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signum)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, err
+    assert proc.returncode == status, err
     lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and "lapcam cosim: interrupted" in lines[0], err
+    assert len(lines) == 1 and f"lapcam cosim: {word}" in lines[0], err
     assert list(scratch.iterdir()) == []
     assert tree_hashes(out) == before
 
@@ -412,3 +422,106 @@ def test_a_system_file_of_the_wrong_shape_is_an_error_naming_the_key(tmp_path, t
     with pytest.raises(DataError, match=str(path)) as exc:
         System.from_yaml(path)
     assert needle in str(exc.value)
+
+
+# ---- 9. a full disk half-way through a stage's outputs ---------------------------------------
+# One line naming the file that could not be written, exit status 2, and the output folder
+# exactly as it was (never new files beside old ones). The full disk is injected where every
+# output file is created (the temporary file of pipeline/files.atomic_write): the n-th creation
+# fails with ENOSPC, for every n up to the number of files the stage writes. Each failing run
+# would write other bytes than the previous run (other data, another stop time), so a file
+# replaced on the way would change its hash.
+
+class DiskFullAt:
+    """Stands in for the ``tempfile`` module of pipeline/files.py: ``mkstemp`` fails with
+    ENOSPC (as ``open`` does on a full file system, naming the file) at its ``n``-th call;
+    with ``n = 0`` it only counts."""
+
+    def __init__(self, n: int):
+        self.n, self.calls = n, 0
+
+    def mkstemp(self, **kwargs):
+        self.calls += 1
+        if self.calls == self.n:
+            name = os.path.join(kwargs["dir"], kwargs["prefix"] + "x1y2z3" + kwargs["suffix"])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), name)
+        return tempfile.mkstemp(**kwargs)
+
+
+def run_with_disk_full_at(monkeypatch, n: int, argv: list[str]) -> tuple[int, DiskFullAt]:
+    fake = DiskFullAt(n)
+    with monkeypatch.context() as patch:
+        patch.setattr(files_module, "tempfile", fake)
+        status = main(argv)
+    return status, fake
+
+
+def check_every_position(monkeypatch, capsys, out, first_argv, failing_argv, stage):
+    """Run ``first_argv`` (the previous outputs, counting the files written), then
+    ``failing_argv`` with the disk full at each file in turn."""
+    status, counter = run_with_disk_full_at(monkeypatch, 0, first_argv)
+    assert status == 0
+    assert counter.calls >= 1
+    before = tree_hashes(out)
+    capsys.readouterr()
+    for n in range(1, counter.calls + 1):
+        status, fake = run_with_disk_full_at(monkeypatch, n, failing_argv)
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert status == 2, (n, err)
+        assert len(lines) == 1 and lines[0].startswith(f"lapcam {stage}: error: "), (n, err)
+        assert "No space left on device" in lines[0] and str(out) in lines[0], (n, err)
+        assert "x1y2z3" not in lines[0], "names the output, not its temporary file"
+        assert tree_hashes(out) == before, f"disk full at file {n}: the folder changed"
+        assert not [p for p in out.rglob("*") if ".tmp" in p.name], n
+    return counter.calls
+
+
+def creep_tests(scale: float) -> list[CreepTest]:
+    """Two 6 s tests at 2 N: a two-element creep curve, ``scale`` mm at the end."""
+    t = np.arange(301) / 50.0
+    d_mm = scale * (0.5 * (1 - np.exp(-t / 0.1)) + 0.5 * (1 - np.exp(-t / 2.0)))
+    return [CreepTest(load_N=2.0, specimen="S1", repeat=r, time_s=t,
+                      displacement_m=d_mm * (1 + 0.01 * r) * 1e-3) for r in (1, 2)]
+
+
+def test_disk_full_during_the_fit_leaves_the_previous_outputs(tmp_path, monkeypatch, capsys):
+    params = tmp_path / "params.yaml"
+    params.write_text("fit:\n  max_elements: 2\n")
+    first, second, out = tmp_path / "first.h5", tmp_path / "second.h5", tmp_path / "fit"
+    write_store(first, creep_tests(1.0))
+    write_store(second, creep_tests(1.5))
+    argv = ["fit", "--out", str(out), "--params", str(params), "--data"]
+    n = check_every_position(monkeypatch, capsys, out, argv + [str(first)],
+                             argv + [str(second)], "fit")
+    assert n == 4      # parameters.csv, metrics.json and the two figures
+
+
+def test_disk_full_during_ingest_leaves_the_previous_store(tmp_path, monkeypatch, capsys):
+    header = "time_s,displacement_mm,load_N,specimen,repeat"
+    for name, scale in (("first", 1.0), ("second", 1.5)):
+        raw = tmp_path / name
+        raw.mkdir()
+        rows = [f"{t:.4f},{scale * (1 - np.exp(-t)):.6f},2,S1,1" for t in np.arange(50) / 10]
+        (raw / "a.csv").write_text("\n".join([header, *rows]) + "\n")
+    out = tmp_path / "store"
+    argv = ["ingest", "--out", str(out / "creep.h5"), "--raw"]
+    check_every_position(monkeypatch, capsys, out, argv + [str(tmp_path / "first")],
+                         argv + [str(tmp_path / "second")], "ingest")
+
+
+def test_disk_full_during_cosim_leaves_the_previous_outputs(tmp_path, monkeypatch, capsys,
+                                                            plant_fmu):
+    system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n  plant.D: 0.010\n"
+                          "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
+    out = tmp_path / "out"
+    argv = ["cosim", str(system), "--out", str(out), "--no-progress", "--stop-time"]
+    n = check_every_position(monkeypatch, capsys, out, argv + ["0.05"], argv + ["0.1"], "cosim")
+    assert n == 2      # cosim.h5 and signals.png
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT], ids=["ENOSPC", "EDQUOT"])
+def test_the_message_says_what_to_do(code):
+    line = _os_error(OSError(code, os.strerror(code), "results/fit/metrics.json"))
+    assert line.startswith("results/fit/metrics.json: ")
+    assert "free space there and run again" in line and "previous outputs are whole" in line

@@ -14,7 +14,9 @@ from lapcam.pipeline.config import add_params_argument, positive_int
 from lapcam.pipeline.cosim.block_types import ALLOW_OPTION
 from lapcam.pipeline.files import (
     atomic_write,
+    add_timings_argument,
     check_output_folder,
+    check_timings_folder,
     save_png,
     write_metrics_json,
     write_timings,
@@ -81,6 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         choices=["closed", "open"], help="which runs (default: both)")
     parser.add_argument("--workers", type=positive_int, default=None,
                         help="parallel processes (default: params.yaml closed_loop.workers)")
+    add_timings_argument(parser, "closed_loop")
     parser.add_argument(ALLOW_OPTION, action="store_true",
                         help="let scenario files name blocks by a Python import path "
                              "(module:Class), importing and running that code; without it only "
@@ -209,6 +212,7 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
 
 def run_stage(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
+    check_timings_folder(args.timings)
     config = ClosedLoopConfig.from_params(args.params)
     workers = config.workers if args.workers is None else int(args.workers)
     if workers < 1:
@@ -230,7 +234,7 @@ def run_stage(args: argparse.Namespace) -> int:
     timings: dict = {}
     rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings,
                              kept=kept, allow_python_blocks=args.allow_python_blocks)
-    write_timings(args.out, "closed_loop", timings)
+    write_timings(args.timings, "closed_loop", timings)
     for path in files:
         runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes
                 if (args.out / f"{path.stem}_{m}.h5").is_file()}

@@ -17,7 +17,7 @@ from lapcam.pipeline.config import fraction, positive_float
 from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim import run as run_system
 from lapcam.pipeline.cosim.block_types import ALLOW_OPTION, types_text
-from lapcam.pipeline.files import check_output_folder
+from lapcam.pipeline.files import all_or_nothing, check_output_folder
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,8 +65,9 @@ def run(args: argparse.Namespace) -> int:
     result = run_system(system, stop, output_interval_s=interval, rtol=rtol,
                         record=args.record, record_fmu_outputs=True,
                         progress=not args.no_progress)
-    h5 = result.to_hdf5(args.out / "cosim.h5")
-    png = result.plot(args.out / "signals.png")
+    with all_or_nothing():           # both new files or both previous ones
+        h5 = result.to_hdf5(args.out / "cosim.h5")
+        png = result.plot(args.out / "signals.png")
     s = result.stats
     print(f"{h5}: {len(result.signals)} signals, {len(result.time_s)} samples; {png}; "
           f"{stop:g} s simulated in {s['wall_time_s']:.2f} s ({s['states']} states, "

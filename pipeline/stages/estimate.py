@@ -43,8 +43,11 @@ from lapcam.pipeline.estimation.retune import (
     uses_fe_truth,
 )
 from lapcam.pipeline.files import (
+    add_timings_argument,
+    all_or_nothing,
     atomic_write,
     check_output_folder,
+    check_timings_folder,
     child_path,
     write_timings,
 )
@@ -84,6 +87,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controller", type=Path,
                         default=Path("results/controller/controller.json"),
                         help="the default controller (lapcam design's controller.json)")
+    add_timings_argument(parser, "estimation")
     add_params_argument(parser, "estimation", "design", "fe", "tissue")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -119,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     from lapcam.pipeline.control.design_config import load_design
     from tqdm import tqdm
     check_output_folder(args.out)
+    check_timings_folder(args.timings)
     from lapcam.models.fe.config import FEConfig
     config = load_section(args.params, "estimation", EstimationConfig, inherited={
         "tissue_model": ("tissue", tissue_model(args.params))})
@@ -172,27 +177,33 @@ def run(args: argparse.Namespace) -> int:
                  row["indentation_error_pct"], row["drag_error_pct"], row["compute_s"],
                  row["default_meets_specs"], row["retuned_meets_specs"])
     out = Path(args.out)
-    if args.patient is None and args.patients is None:   # the sampled patients, as files
-        for p in patients:
-            save_patient(p, child_path(out / "patients", p.name, ".yaml", "patient name"))
-    frame = write_summary(rows, out / "summary.csv")
-    write_cohort_metrics(frame, out / "metrics.json")
-    timing_file = write_timings(out, "estimation", timings_doc(frame, time.perf_counter() - started))
+    # every output new or every one previous (a full disk half-way leaves no mix); when every
+    # patient failed, the summary and metrics that say why are written, nothing else
+    with all_or_nothing():
+        if args.patient is None and args.patients is None:   # the sampled patients, as files
+            for p in patients:
+                save_patient(p, child_path(out / "patients", p.name, ".yaml", "patient name"))
+        frame = write_summary(rows, out / "summary.csv")
+        write_cohort_metrics(frame, out / "metrics.json")
+        if results:
+            for r in results:
+                atomic_write(child_path(out / "controllers", r.patient, ".json", "patient name"),
+                             lambda tmp, r=r: Path(tmp).write_text(
+                                 json.dumps(r.controller, indent=2, default=_json) + "\n"))
+            example = max(results, key=lambda r: abs(r.stiffness_scale - 1)
+                          + abs(r.time_scale - 1)) if len(results) > 1 else results[0]
+            atomic_write(out / "estimation.png",
+                         lambda tmp: plot_results(frame, example, tmp))
+    timing_file = write_timings(args.timings, "estimation",
+                                timings_doc(frame, time.perf_counter() - started))
     if not results:
         raise FitError(f"every patient failed ({', '.join(failed)}); see summary.csv")
-    for r in results:
-        atomic_write(child_path(out / "controllers", r.patient, ".json", "patient name"),
-                     lambda tmp, r=r: Path(tmp).write_text(json.dumps(r.controller, indent=2,
-                                                                      default=_json) + "\n"))
-    example = max(results, key=lambda r: abs(r.stiffness_scale - 1) + abs(r.time_scale - 1)) \
-        if len(results) > 1 else results[0]
-    atomic_write(out / "estimation.png", lambda tmp: plot_results(frame, example, tmp))
     log.info("%d patients in %.1f s (tissue %s, truth %s); |indentation error| max %.1f %%, "
              "|drag error| max %.1f %%, compute max %.3f s (limit 0.5 s; %s); default meets "
              "the specs on %d, retuned on %d", len(rows), time.perf_counter() - started,
              config.tissue_model, "FE" if uses_fe_truth(config) else "plant",
              frame["indentation_error_pct"].abs().max(), frame["drag_error_pct"].abs().max(),
-             frame["compute_s"].max(), timing_file, int(frame["default_meets_specs"].sum()),
+             frame["compute_s"].max(), timing_file or "timings not written: no --timings", int(frame["default_meets_specs"].sum()),
              int(frame["retuned_meets_specs"].sum()))
     if uses_fe_truth(config):
         log.info("bed estimator on the bed's own truth (for comparison): |indentation error| "

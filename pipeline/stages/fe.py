@@ -77,7 +77,9 @@ from lapcam.models.fe.experiments import (
 from lapcam.models.parameters import warn_extrapolated
 from lapcam.pipeline.files import (
     atomic_write,
+    add_timings_argument,
     check_output_folder,
+    check_timings_folder,
     read_timings,
     save_png,
     write_csv_rows,
@@ -98,6 +100,7 @@ INDENTATION_COLUMNS = ("experiment", "normal_force_N", "time_s", "fe_depth_mm",
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="results folder")
+    add_timings_argument(parser, "fe")
     parser.add_argument("--parameters", type=Path, default=None,
                         help="a fit's parameters.csv for the project's reading of eta "
                              "(default: Table I)")
@@ -428,6 +431,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     config = load_section(args.params, "fe", FEConfig)
     check_output_folder(args.out)
+    check_timings_folder(args.timings)
     groups = parse_groups(args.only)
     if args.parameters is not None and not Path(args.parameters).exists():
         raise DataError("parameter file not found; run `lapcam fit` first or leave out "
@@ -528,8 +532,9 @@ def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started
     comparison, choice_rows, _ = comparison_rows(summary, config, chains, rig, layer_rows,
                                                  rest_rows)
     calibration = calibration_rows(comparison, config, chains) if comparison else []
-    # wall times go to the timing file (results/timings/fe.json), not into a tracked output
-    walls = (read_timings(out, "fe") or {}).get("runs_s", {})
+    # wall times go to the timing file (--timings; results/timings/fe.json in the pipeline),
+    # not into a tracked output
+    walls = (read_timings(args.timings, "fe") or {}).get("runs_s", {})
     for r in runs_new:
         walls[f"{r['experiment']}/{r['run']}"] = float(r.pop("wall_s"))
     for (run_, _), res in zip(layer.jobs, layer_results):
@@ -563,7 +568,7 @@ def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started
     plot_creep(out / "creep.png", h5)
     if rest_rows:
         plot_indentation(out / "indentation.png", rest_rows, config.layer_grid)
-    write_timings(out, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
+    write_timings(args.timings, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
                               "layer_wait_s": layer_wait_s,
                               "stage_s": time.perf_counter() - started})
     print(f"lapcam fe: groups {', '.join(groups)}: {len(runs)} capsule runs, {len(rests)} "

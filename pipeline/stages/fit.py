@@ -20,7 +20,16 @@ from lapcam.pipeline.creep.fit import (
     parameters_frame,
     quality_problems,
 )
-from lapcam.pipeline.files import atomic_write, save_png, write_timings
+from lapcam.pipeline.files import (
+    NO_SPACE_ADVICE,
+    add_timings_argument,
+    all_or_nothing,
+    atomic_write,
+    check_timings_folder,
+    no_space,
+    save_png,
+    write_timings,
+)
 
 log = logging.getLogger(__name__)
 
@@ -114,13 +123,15 @@ def write_outputs(result: FitResult, out_dir: str | Path, poor_fit_kept: list[st
                 "metrics.json": json.dumps(metrics, indent=2) + "\n", **figures}
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        for name, content in contents.items():
-            atomic_write(out_dir / name, lambda tmp, c=content: (
-                Path(tmp).write_bytes(c) if isinstance(c, bytes) else
-                Path(tmp).write_text(c, newline="")))
+        with all_or_nothing():       # a disk full at the third file leaves the four old ones
+            for name, content in contents.items():
+                atomic_write(out_dir / name, lambda tmp, c=content: (
+                    Path(tmp).write_bytes(c) if isinstance(c, bytes) else
+                    Path(tmp).write_text(c, newline="")))
     except OSError as exc:
-        raise DataError(f"cannot write the fit's outputs ({exc.strerror or exc}); expected a "
-                        "writable folder", file=exc.filename or out_dir) from None
+        advice = NO_SPACE_ADVICE if no_space(exc) else "expected a writable folder"
+        raise DataError(f"cannot write the fit's outputs ({exc.strerror or exc}); {advice}",
+                        file=exc.filename or out_dir) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -134,6 +145,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "above fit.max_deviation_pct_of_final, a record shorter than "
                              "fit.min_duration_s, no creep above the noise) with a warning "
                              "instead of stopping")
+    add_timings_argument(parser, "fit")
     add_params_argument(parser, "fit")
 
 
@@ -142,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise DataError("exists and is not a folder; expected the fit's output folder (or a "
                         "path that does not exist yet)", file=args.out)
+    check_timings_folder(args.timings)
     log.info("fitting 1..%d-element Voigt chains (Eq. 1) to %s", config.max_elements, args.data)
     result = fit_store(args.data, config)
     problems = quality_problems(result, config)
@@ -156,8 +169,8 @@ def run(args: argparse.Namespace) -> int:
         fit = lf.fits[n]
         for note in fit.notes:
             log.info("load %g N, %d elements: %s", load, n, note)
-    timings = write_timings(args.out, "fit", {"fit_time_s": result.fit_time_s})
-    log.info("fitted %d loads in %.2f s (%s); wrote %s", len(result.loads), result.fit_time_s,
-             timings, args.out)
+    timings = write_timings(args.timings, "fit", {"fit_time_s": result.fit_time_s})
+    log.info("fitted %d loads in %.2f s%s; wrote %s", len(result.loads), result.fit_time_s,
+             f" ({timings})" if timings else "", args.out)
     return 0
 

@@ -373,3 +373,27 @@ def test_stage_runs_from_the_command_line(bundled_tests, tmp_path):
     assert sorted(set(frame["load_N"])) == [1.0, 4.0] and sorted(set(frame["n_elements"])) == [1, 2]
     assert frame["E3_N_per_m"].isna().all()
     assert set(json.loads((out / "metrics.json").read_text())["loads"]) == {"1", "4"}
+
+
+def test_the_stage_writes_only_where_it_is_told(bundled_tests, tmp_path, capsys):
+    """The fit writes inside --out and, only when given, --timings: a file named `timings`
+    beside --out is left alone; a --timings that is a file is one line before any fitting."""
+    store = tmp_path / "creep.h5"
+    write_store(store, [t for t in bundled_tests if t.load_N == 1.0])
+    params = tmp_path / "params.yaml"
+    params.write_text("fit:\n  max_elements: 2\n")
+    (tmp_path / "timings").write_text("a file of the user's\n")
+    out = tmp_path / "fit"
+    argv = ["fit", "--data", str(store), "--out", str(out), "--params", str(params)]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert cli.main(argv) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before + ["fit"])
+    assert (tmp_path / "timings").read_text() == "a file of the user's\n"
+    capsys.readouterr()
+    assert cli.main(argv[:3] + ["--out", str(tmp_path / "fit2"), "--params", str(params),
+                                "--timings", str(tmp_path / "timings")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"lapcam fit: error: --timings {tmp_path / 'timings'}: is a file; expected an output folder"
+    assert not (tmp_path / "fit2").exists()
+    assert cli.main(argv + ["--timings", str(tmp_path / "t")]) == 0
+    assert json.loads((tmp_path / "t" / "fit.json").read_text())["fit_time_s"] > 0

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +126,70 @@ def test_parallel_stage_writes_one_summary_equal_to_the_serial_runs(tmp_path):
     tr = load_trace(par / "a_thin_open.h5")
     assert tr.time_s[0] == 0.0 and np.max(tr["plant.F_c"]) == pytest.approx(
         opened["a_thin"]["max_Fc_N"], rel=1e-12)
+
+
+def _processes_in_session(session: int) -> list[str]:
+    """The processes (pid and command name) of session ``session``, from /proc."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:          # ended while we looked
+            continue
+        name, rest = text[text.index("(") + 1:text.rindex(")")], text[text.rindex(")") + 2:]
+        if int(rest.split()[3]) == session:
+            found.append(f"{stat.parent.name} {name}")
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc to list "
+                    "the processes of the command's session")
+def test_sigterm_to_closed_loop_with_two_workers_leaves_no_process_and_no_temporary_file(
+        tmp_path):
+    """SIGTERM (what a scheduler, a CI runner or a supervisor sends) to `lapcam closed-loop
+    --workers 2` while both workers run: exit status 143 and one line, like Ctrl-C; no worker,
+    no resource tracker left in the command's session, no FMU work folder, no temporary file
+    in --out."""
+    if not (ROOT / "fmus" / "Plant.fmu").exists():
+        pytest.skip("fmus/Plant.fmu not built (make fmus)")
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    for name, H in (("a_thin", 0.022), ("b_thick", 0.030)):
+        path = _tiny_scenario(scenarios / f"{name}.yaml", H)
+        path.write_text(path.read_text().replace("stop_time_s: 0.3", "stop_time_s: 600"))
+    out, scratch = tmp_path / "out", tmp_path / "tmp"
+    scratch.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lapcam.pipeline.cli", "closed-loop", "--scenarios",
+         str(scenarios), "--out", str(out), "--workers", "2", "--modes", "closed",
+         "--params", str(ROOT / "params.yaml")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+        env=dict(os.environ, TMPDIR=str(scratch)), start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(scratch.glob("lapcam-cosim-*"))) < 2:   # both workers run their FMU
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the two runs did not start within 120 s"
+            time.sleep(0.1)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)                      # to the command only
+        _, err = proc.communicate(timeout=60)
+        deadline = time.monotonic() + 20
+        while _processes_in_session(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = _processes_in_session(proc.pid)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if _processes_in_session(proc.pid):       # do not leave them to the next test
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 143, err
+    lines = [line for line in err.splitlines() if line.strip() and not line.startswith("INFO")]
+    assert len(lines) == 1 and "lapcam closed-loop: terminated (SIGTERM)" in lines[0], err
+    assert left == [], left
+    assert list(scratch.iterdir()) == []
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp") or ".tmp" in p.suffixes]
+    assert not (tmp_path / "timings").exists()      # no --timings: nothing beside --out
 
 
 def test_config_validation():
