@@ -525,3 +525,79 @@ def test_the_message_says_what_to_do(code):
     line = _os_error(OSError(code, os.strerror(code), "results/fit/metrics.json"))
     assert line.startswith("results/fit/metrics.json: ")
     assert "free space there and run again" in line and "previous outputs are whole" in line
+
+
+# ---- 10. runs that would take hours: estimated and refused before the work --------------------
+
+def test_a_fit_grid_a_million_times_the_defaults_is_refused_with_its_estimate(tmp_path):
+    """fit.n_tau_starts = 1000: sum_n C(1000, n), n = 1..4, sets to screen (the closed form,
+    counted here apart from the code) against the defaults' sum_n C(10, n) = 385: one line,
+    exit status 2, no output. A subprocess with a time limit: without the check the fit would
+    start screening 4e10 sets."""
+    import math
+    params = tmp_path / "params.yaml"
+    params.write_text("fit:\n  n_tau_starts: 1000\n")
+    store = tmp_path / "creep.h5"
+    write_store(store, creep_tests(1.0))
+    proc = subprocess.run([sys.executable, "-m", "lapcam.pipeline.cli", "fit", "--data",
+                           str(store), "--out", str(tmp_path / "fit"), "--params", str(params)],
+                          capture_output=True, text=True, timeout=120)
+    sets = sum(math.comb(1000, n) for n in range(1, 5))
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert f"fit.n_tau_starts = 1000, fit.max_elements = 4: {sets:.3g} sets" in lines[0]
+    assert f"{sets / 385:.3g} times the 385 of the built-in defaults" in lines[0]
+    assert "years" in lines[0] and "--allow-long-run" in lines[0]
+    assert not (tmp_path / "fit").exists()
+
+
+def test_a_huge_cohort_is_refused_before_sampling(tmp_path, capsys):
+    main(["estimate", "--cohort", "100000", "--out", str(tmp_path / "e"), "--controller",
+          str(CONTROLLER)])
+    err = one_line_error(capsys, "--cohort 100000: 1e+05 patients", "5e+03 times the 20",
+                         "--allow-long-run")
+    assert "days" in err
+    assert not (tmp_path / "e").exists()
+    cohort = tmp_path / "cohort.yaml"
+    cohort.write_text("cohort: {n_patients: 1000000, seed: 0}\n"
+                      "scenarios: [{name: s, file: nowhere.yaml}]\n")
+    from lapcam.pipeline.sweep.cohort import load_cohort
+    with pytest.raises(ParameterError, match=r"cohort.n_patients = 1000000: 1e\+06 patients.*"
+                                             r"5e\+03 times the 200"):
+        load_cohort(cohort)
+
+
+def test_a_recording_that_would_not_fit_in_memory_is_refused_before_the_run(tmp_path, capsys,
+                                                                          plant_fmu):
+    """12 signals and the time every 1 us over 1000 s: (1e9 + 2) samples x 13 x 8 bytes =
+    96.9 GiB, against the 4 GiB limit; the same check with a limit of a few kB refuses a
+    0.1 s run, and a limit above its need lets it run."""
+    system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n  plant.D: 0.010\n"
+                          "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
+    out = tmp_path / "out"
+    assert main(["cosim", str(system), "--out", str(out), "--stop-time", "1000",
+                 "--output-interval", "1e-6", "--no-progress"]) == 2
+    one_line_error(capsys, "recording 12 signals every 1e-06 s over 1000 s",
+                   f"{(1e9 + 2) * 13 * 8 / 2**30:.3g} GiB", "--output-interval", "--allow-long-run")
+    assert not out.exists()
+    from lapcam.pipeline.cosim import System, run
+    need = (0.1 / 0.001 + 2) * 13 * 8
+    with pytest.raises(ParameterError, match="more than the"):
+        run(System.from_yaml(system), 0.1, output_interval_s=0.001, progress=False,
+            record_fmu_outputs=True, max_record_bytes=need / 2)
+    result = run(System.from_yaml(system), 0.1, output_interval_s=0.001, progress=False,
+                 record_fmu_outputs=True, max_record_bytes=need * 2)
+    assert len(result.time_s) == 101 and len(result.signals) == 12
+
+
+def test_work_above_ten_times_the_defaults_is_a_warning_and_above_a_thousand_an_error(caplog):
+    from lapcam.pipeline.cost import check_work
+    assert check_work("x = 5", "units", 5, 1, "quick", False) == 5
+    assert not caplog.records
+    assert check_work("x = 50", "units", 50, 1, "quick", False, seconds_per_unit=90) == 50
+    assert "x = 50: 50 units, about 1.25 h, 50 times the 1 of the built-in defaults (quick): " \
+           "a long run" in caplog.text
+    with pytest.raises(ParameterError, match="x = 5000: .* more than 1000 times their work"):
+        check_work("x = 5000", "units", 5000, 1, "quick", False)
+    assert check_work("x = 5000", "units", 5000, 1, "quick", True) == 5000

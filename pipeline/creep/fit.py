@@ -73,6 +73,11 @@ log = logging.getLogger(__name__)
 MAX_ELEMENTS = 4
 
 
+#: The fit's time per screened set of retardation times, for the 7 loads of the bundled data
+#: (docs/benchmarks.md: 8.2 s at n_tau_starts 10, 85.9 s at 30, 2-core machine under load).
+SCREEN_S_PER_SET = 2.5e-3
+
+
 @dataclass(frozen=True)
 class FitConfig:
     """The ``fit:`` section of params.yaml.
@@ -100,6 +105,12 @@ class FitConfig:
     min_tests_per_load: int = 2
     max_deviation_running_mean_pct_of_final: float = 10.0
     min_duration_s: float = 5.0
+
+    def screened_sets(self) -> int:
+        """How many sets of retardation times the fit screens per load: every combination of
+        n of the n_tau_starts grid times, for n = 1..max_elements (the fit's cost grows with
+        it: :data:`SCREEN_S_PER_SET`)."""
+        return sum(math.comb(self.n_tau_starts, n) for n in range(1, self.max_elements + 1))
 
     def __post_init__(self):
         if not (isinstance(self.max_elements, int) and 1 <= self.max_elements <= MAX_ELEMENTS):

@@ -11,12 +11,14 @@ every output of every FMU.
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from lapcam.pipeline.config import fraction, positive_float
 from lapcam.pipeline.cosim import System
 from lapcam.pipeline.cosim import run as run_system
 from lapcam.pipeline.cosim.block_types import ALLOW_OPTION, types_text
+from lapcam.pipeline.cost import RECORD_LIMIT_BYTES, add_allow_long_argument
 from lapcam.pipeline.files import all_or_nothing, check_output_folder
 
 
@@ -35,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the signals to record (default: the file's record list, else "
                              "the connected signals and every FMU output)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_allow_long_argument(parser, f"start a run whose recording takes more than "
+                                    f"{RECORD_LIMIT_BYTES / 2**30:g} GiB of memory (refused "
+                                    "otherwise, with the estimate)")
     parser.add_argument(ALLOW_OPTION, action="store_true",
                         help="let the file name blocks by a Python import path (module:Class), "
                              "importing and running that code; without it only the registered "
@@ -64,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     rtol = args.rtol if args.rtol is not None else settings.get("rtol", 1e-6)
     result = run_system(system, stop, output_interval_s=interval, rtol=rtol,
                         record=args.record, record_fmu_outputs=True,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress,
+                        max_record_bytes=math.inf if args.allow_long_run else RECORD_LIMIT_BYTES)
     with all_or_nothing():           # both new files or both previous ones
         h5 = result.to_hdf5(args.out / "cosim.h5")
         png = result.plot(args.out / "signals.png")

@@ -18,6 +18,7 @@ from lapcam.pipeline.config import (
     tissue_model,
 )
 from lapcam.pipeline.control.controller_file import read_controller_file
+from lapcam.pipeline.cost import add_allow_long_argument, check_work
 from lapcam.pipeline.estimation.config import EstimationConfig
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.patients import (
@@ -54,6 +55,10 @@ from lapcam.pipeline.files import (
 
 log = logging.getLogger(__name__)
 
+#: The stage's wall time per patient of a sampled cohort on the 2-core reference machine
+#: (docs/benchmarks.md: 319-422 s for the 20 of the pipeline, FE truth), for the cost estimate.
+PATIENT_S = 20.0
+
 
 def run_patient(patient: Patient, config: EstimationConfig, design_config,
                 default_controller: dict, fe_config=None) -> tuple[dict, EstimationResult]:
@@ -88,6 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default=Path("results/controller/controller.json"),
                         help="the default controller (lapcam design's controller.json)")
     add_timings_argument(parser, "estimation")
+    add_allow_long_argument(parser)
     add_params_argument(parser, "estimation", "design", "fe", "tissue")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -138,7 +144,11 @@ def run(args: argparse.Namespace) -> int:
     elif args.patients is not None:
         patients = load_patients(args.patients)
     else:
-        patients = sample_cohort(args.cohort or config.cohort_size,
+        n_patients = args.cohort or config.cohort_size
+        check_work(f"--cohort {n_patients}", "patients to sample and estimate", n_patients,
+                   EstimationConfig().cohort_size, "whose stage takes 5-7 min",
+                   args.allow_long_run, seconds_per_unit=PATIENT_S)
+        patients = sample_cohort(n_patients,
                                  config.cohort_seed if args.seed is None else args.seed,
                                  config.cohort_config())
     names = [p.name for p in patients]

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 from lapcam.models.errors import DataError, FitError
 from lapcam.pipeline.config import add_params_argument, load_section
+from lapcam.pipeline.cost import add_allow_long_argument, check_work
 from lapcam.pipeline.creep.fit import (
+    SCREEN_S_PER_SET,
     FitConfig,
     FitResult,
     fit_store,
@@ -146,6 +148,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "fit.min_duration_s, no creep above the noise) with a warning "
                              "instead of stopping")
     add_timings_argument(parser, "fit")
+    add_allow_long_argument(parser)
     add_params_argument(parser, "fit")
 
 
@@ -155,6 +158,11 @@ def run(args: argparse.Namespace) -> int:
         raise DataError("exists and is not a folder; expected the fit's output folder (or a "
                         "path that does not exist yet)", file=args.out)
     check_timings_folder(args.timings)
+    check_work(f"{args.params}: fit.n_tau_starts = {config.n_tau_starts}, fit.max_elements = "
+               f"{config.max_elements}", "sets of retardation times to screen per load",
+               config.screened_sets(), FitConfig().screened_sets(),
+               "whose fit of the 7 bundled loads takes 2.5-8 s", args.allow_long_run,
+               seconds_per_unit=SCREEN_S_PER_SET)
     log.info("fitting 1..%d-element Voigt chains (Eq. 1) to %s", config.max_elements, args.data)
     result = fit_store(args.data, config)
     problems = quality_problems(result, config)

@@ -11,6 +11,7 @@ from lapcam.models.errors import LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument, load_section, positive_int
 from lapcam.pipeline.files import check_output_folder
 from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
+from lapcam.pipeline.cost import add_allow_long_argument
 from lapcam.pipeline.sweep.cohort import load_cohort
 from lapcam.pipeline.sweep.config import FIGURE, SweepConfig
 from lapcam.pipeline.sweep.execute import run_sweep
@@ -30,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="local cluster size (default: params.yaml sweep.workers)")
     add_params_argument(parser, "sweep", "closed_loop", "design", "estimation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_allow_long_argument(parser)
 
 
 def run_stage(args: argparse.Namespace) -> int:
@@ -38,7 +40,7 @@ def run_stage(args: argparse.Namespace) -> int:
     closed_loop = ClosedLoopConfig.from_params(args.params)
     if args.workers is not None and args.workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {args.workers}")
-    cohort = load_cohort(args.cohort)
+    cohort = load_cohort(args.cohort, allow_long_run=args.allow_long_run)
     estimation_config = design_config = None
     if "retuned" in cohort.controllers:
         from lapcam.pipeline.control.design_config import DesignConfig

@@ -140,8 +140,16 @@ def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
     return ScenarioSpec(name=name, source=str(path), system=shipped, start=start, wall=wall)
 
 
-def load_cohort(path: str | Path) -> Cohort:
-    """Read and check a cohort file (module docstring); sample or load its patients."""
+#: The patients of the shipped cohort file (experiments/cohort.yaml): the unit of a sweep's
+#: cost estimate.
+SHIPPED_COHORT_PATIENTS = 200
+
+
+def load_cohort(path: str | Path, allow_long_run: bool = False) -> Cohort:
+    """Read and check a cohort file (module docstring); sample or load its patients. A cohort
+    of more than a thousand times the shipped file's patients is refused before sampling
+    unless ``allow_long_run`` (:func:`lapcam.pipeline.cost.check_work`)."""
+    from lapcam.pipeline.cost import check_work
     from lapcam.pipeline.estimation import patients as patients_mod
     path = Path(path)
     data = _read_yaml(path, "cohort file")
@@ -167,6 +175,9 @@ def load_cohort(path: str | Path) -> Cohort:
                             file=file)
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise DataError(f"cohort.seed must be a whole number >= 0, got {seed!r}", file=file)
+        check_work(f"{file}: cohort.n_patients = {n}", "patients to sample and run", n,
+                   SHIPPED_COHORT_PATIENTS, "the shipped experiments/cohort.yaml's",
+                   allow_long_run)
         overrides = spec.get("config") or {}
         if not isinstance(overrides, dict):
             raise DataError("cohort.config must be a mapping of CohortConfig fields", file=file)
