@@ -601,3 +601,38 @@ def test_work_above_ten_times_the_defaults_is_a_warning_and_above_a_thousand_an_
     with pytest.raises(ParameterError, match="x = 5000: .* more than 1000 times their work"):
         check_work("x = 5000", "units", 5000, 1, "quick", False)
     assert check_work("x = 5000", "units", 5000, 1, "quick", True) == 5000
+
+
+# ---- 11. numbers that are not numbers ---------------------------------------------------------
+
+@pytest.mark.parametrize("spec, needle", [
+    (".nan", "inputs.plant.D: the value must be a finite number, got nan"),
+    ("{step: {time_s: .nan, before: 0.01, after: 0.02}}",
+     "inputs.plant.D: step.time_s must be a finite number, got nan"),
+    ("{step: {time_s: 0.1, before: 0.01, after: .inf}}", "step.after must be a finite number"),
+    ("{ramp: {slope_per_s: .inf}}", "ramp.slope_per_s must be a finite number, got inf"),
+    ("{ramp: {slope_per_s: 0.001, stop_s: .nan}}", "ramp.stop_s must be a number of seconds"),
+    ("{table: {time_s: [0, 1], value: [0.01, .nan]}}",
+     "table.value[1] = nan: expected finite numbers"),
+    ("{table: {time_s: [0, .inf], value: [0.01, 0.02]}}", "table.time_s[1] = inf"),
+], ids=["constant", "step_time", "step_after", "ramp_slope", "ramp_stop", "table_value",
+        "table_time"])
+def test_a_non_finite_number_in_an_input_is_an_error_naming_it(tmp_path, plant_fmu, spec,
+                                                               needle):
+    """A step at t = NaN never comes (every comparison with NaN is false) and a NaN input
+    reaches the FMU: both ran in silence; now one line naming the file and the parameter."""
+    from lapcam.pipeline.cosim import System
+    system = plant_system(tmp_path, plant_fmu, f"inputs:\n  plant.H: 0.026\n  plant.D: {spec}\n"
+                          "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
+    with pytest.raises(DataError) as exc:
+        System.from_yaml(system)
+    assert str(system) in str(exc.value) and needle in str(exc.value)
+
+
+def test_a_ramp_without_a_stop_is_still_allowed(tmp_path, plant_fmu):
+    from lapcam.pipeline.cosim import System
+    system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n"
+                          "  plant.D: {ramp: {slope_per_s: 0.001, initial: 0.01, stop_s: .inf}}\n"
+                          "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
+    ramp = System.from_yaml(system).inputs["plant.D"]
+    assert ramp(0.0) == 0.01 and ramp(1000.0) == pytest.approx(1.01, rel=1e-12)

@@ -91,6 +91,22 @@ class DesignConfig:
                                  f"{self.computation_delay_samples}")
         if not (float(self.n_grid).is_integer() and self.n_grid >= 2):
             raise ParameterError(f"design.n_grid must be an integer >= 2, got {self.n_grid}")
+        if not 0 < self.phase_margin_spec_deg < 180:
+            raise ParameterError(f"design.phase_margin_spec_deg must be in (0, 180) deg, got "
+                                 f"{self.phase_margin_spec_deg} (a margin of 0 or less would "
+                                 f"accept an unstable loop)")
+        if not self.gain_margin_spec_dB > 0:
+            raise ParameterError(f"design.gain_margin_spec_dB must be > 0 dB, got "
+                                 f"{self.gain_margin_spec_dB} (0 dB or less would accept an "
+                                 f"unstable loop)")
+        for name in ("margin_buffer_deg", "margin_buffer_dB"):
+            if getattr(self, name) < 0:
+                raise ParameterError(f"design.{name} must be >= 0, got {getattr(self, name)}")
+        for low, high in (("kp_min_m_per_N", "kp_max_m_per_N"),
+                          ("ki_min_m_per_Ns", "ki_max_m_per_Ns")):
+            if not getattr(self, low) < getattr(self, high):
+                raise ParameterError(f"design: the gain grid needs {low} < {high}, got "
+                                     f"{getattr(self, low)} and {getattr(self, high)} (swapped?)")
         if any(v < 0 or not math.isfinite(v) for v in self.kd_ratios_s):
             raise ParameterError(f"design.kd_ratios_s must be finite and >= 0, got "
                                  f"{self.kd_ratios_s}")

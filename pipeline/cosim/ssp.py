@@ -102,12 +102,15 @@ def read_document(path: str | Path) -> dict:
     if root.tag != _q(SSD, "SystemStructureDescription"):
         raise DataError(f"root element {root.tag!r}, expected ssd:SystemStructureDescription "
                         f"(SSP 1.0 namespace {SSD})", file=str(path))
-    return _SsdReader(root, ssd.parent, str(path)).document()
+    return _SsdReader(root, ssd.parent, str(path),
+                      in_archive=path.suffix.lower() == ".ssp").document()
 
 
 class _SsdReader:
-    def __init__(self, root: ET.Element, base: Path, file: str):
-        self.root, self.base, self.file = root, base, file
+    def __init__(self, root: ET.Element, base: Path, file: str, in_archive: bool = False):
+        # in_archive: every file the .ssd names must lie inside the archive (an archive is
+        # shared as one thing: it does not reach into the folders of the machine it is read on)
+        self.root, self.base, self.file, self.in_archive = root, base, file, in_archive
         self.system = root.find(_q(SSD, "System"))
         if self.system is None:
             raise DataError("no ssd:System element", file=file)
@@ -169,11 +172,26 @@ class _SsdReader:
                 return data
         return {}
 
+    def source_path(self, source: str, what: str) -> Path:
+        """The file an element's ``source`` names, relative to the .ssd; in an archive it must
+        lie inside the archive (not an absolute path, no ``..`` out of it)."""
+        path = (self.base / source).resolve()
+        if self.in_archive and not path.is_relative_to(self.base.resolve()):
+            raise self.error(f"{what}: source {source!r} lies outside the archive; an SSP "
+                             f"archive's files are inside it (resources/...)")
+        return path
+
     def components(self) -> dict[str, Path]:
         out = {}
         elements = self.system.find(_q(SSD, "Elements"))
         for element in (elements if elements is not None else []):
             name = element.get("name")
+            if not name:
+                raise self.error("a component without a name; every ssd:Component needs a "
+                                 "unique name")
+            if name in out:
+                raise self.error(f"component name {name!r} is given twice; component names "
+                                 f"must be unique (the second would replace the first)")
             if element.tag != _q(SSD, "Component"):
                 raise self.error(f"element {name!r}: {element.tag.split('}')[-1]} is not "
                                  f"supported (only ssd:Component FMUs, no nested systems)")
@@ -181,7 +199,7 @@ class _SsdReader:
             if kind != _FMU_TYPE:
                 raise self.error(f"component {name!r}: type {kind!r}, expected {_FMU_TYPE}")
             source = element.get("source", "")
-            fmu = (self.base / source).resolve()
+            fmu = self.source_path(source, f"component {name!r}")
             if not source or not fmu.is_file():
                 raise self.error(f"component {name!r}: FMU {source!r} not found")
             out[name] = fmu
@@ -208,7 +226,8 @@ class _SsdReader:
     def parameter_values(self, binding: ET.Element, inst: str):
         inline = binding.find(f"{_q(SSD, 'ParameterValues')}/{_q(SSV, 'ParameterSet')}")
         if inline is None and binding.get("source"):
-            source = (self.base / binding.get("source")).resolve()
+            source = self.source_path(binding.get("source"), f"component {inst!r}: "
+                                                             f"parameter file")
             try:
                 inline = ET.parse(source).getroot()
             except (OSError, ET.ParseError) as exc:

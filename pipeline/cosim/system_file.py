@@ -128,10 +128,19 @@ class TimeFunction:
         return f"TimeFunction({self.text})"
 
 
+def _finite(value, where: str, name: str) -> float:
+    """``value`` as a float; NaN or infinity (YAML's .nan, .inf), which a comparison with
+    time would silently resolve (a step at NaN never comes), is a :class:`DataError`."""
+    number = float(value)
+    if not math.isfinite(number):
+        raise DataError(f"{where}: {name} must be a finite number, got {value!r}")
+    return number
+
+
 def time_function(spec, where: str):
     """A function of time from a YAML value: number, {step}, {ramp}, {table}."""
     if isinstance(spec, (int, float)) and not isinstance(spec, bool):
-        value = float(spec)
+        value = _finite(spec, where, "the value")
         return TimeFunction(lambda t: value, (), str(spec), piecewise_constant=True)
     if isinstance(spec, dict) and len(spec) == 1:
         (kind, p), = spec.items()
@@ -141,19 +150,28 @@ def time_function(spec, where: str):
         check_time_function_keys(kind, p, where)
         try:
             if kind == "step":
-                t_s, before, after = float(p["time_s"]), float(p["before"]), float(p["after"])
+                t_s, before, after = (_finite(p[k], where, f"step.{k}")
+                                      for k in ("time_s", "before", "after"))
                 return TimeFunction(lambda t: before if t < t_s else after, (t_s,), str(spec),
                                     piecewise_constant=True)
             if kind == "ramp":
-                start, slope = float(p.get("start_s", 0.0)), float(p["slope_per_s"])
-                initial = float(p.get("initial", 0.0))
+                start = _finite(p.get("start_s", 0.0), where, "ramp.start_s")
+                slope = _finite(p["slope_per_s"], where, "ramp.slope_per_s")
+                initial = _finite(p.get("initial", 0.0), where, "ramp.initial")
                 stop = float(p.get("stop_s", math.inf))
+                if math.isnan(stop) or stop == -math.inf:
+                    raise DataError(f"{where}: ramp.stop_s must be a number of seconds (or "
+                                    f".inf: no stop), got {p['stop_s']!r}")
                 return TimeFunction(
                     lambda t: initial + slope * (min(max(t, start), stop) - start),
                     (start,) + ((stop,) if math.isfinite(stop) else ()), str(spec))
             if kind == "table":
                 ts = np.asarray(p["time_s"], dtype=float)
                 vs = np.asarray(p["value"], dtype=float)
+                if not (np.all(np.isfinite(ts)) and np.all(np.isfinite(vs))):
+                    bad = next(f"{k}[{i}] = {float(x)!r}" for k, a in (("time_s", ts), ("value", vs))
+                               for i, x in enumerate(np.ravel(a)) if not math.isfinite(x))
+                    raise DataError(f"{where}: table.{bad}: expected finite numbers")
                 if ts.ndim != 1 or ts.shape != vs.shape or len(ts) < 1 or np.any(np.diff(ts) <= 0):
                     raise ValueError("time_s and value must be equally long lists, time_s "
                                      "increasing")

@@ -231,6 +231,16 @@ def test_config_rejects_bad_values(tmp_path):
         DesignConfig(controller_type="LQR")
     with pytest.raises(ParameterError, match="F_min_N"):
         DesignConfig(F_min_N=3.0)
+    # specs that would accept an unstable loop; a grid given upside down
+    for kwargs, match in (({"phase_margin_spec_deg": -10.0}, r"phase_margin_spec_deg must be "
+                           r"in \(0, 180\) deg, got -10.0 \(a margin of 0 or less"),
+                          ({"gain_margin_spec_dB": 0.0}, "gain_margin_spec_dB must be > 0 dB"),
+                          ({"margin_buffer_deg": -1.0}, "margin_buffer_deg must be >= 0"),
+                          ({"kp_min_m_per_N": 0.1}, r"kp_min_m_per_N < kp_max_m_per_N, got 0.1 "
+                           r"and 0.05 \(swapped\?\)"),
+                          ({"ki_min_m_per_Ns": 0.5}, "ki_min_m_per_Ns < ki_max_m_per_Ns")):
+        with pytest.raises(ParameterError, match=match):
+            DesignConfig(**kwargs)
     p = tmp_path / "params.yaml"
     p.write_text("design:\n  set_point: 2.0\n")
     with pytest.raises(ParameterError, match="unknown key"):

@@ -164,3 +164,37 @@ def test_cosim_on_a_broken_ssp_exits_2_and_writes_nothing(tmp_path, capsys):
     assert error.strip().count("\n") == 0
     assert "broken.ssp" in error and "SystemStructure.ssd" in error
     assert not out.exists()
+
+
+def test_two_components_of_one_name_are_an_error(pipeline_fmus, tmp_path):
+    """Read into a mapping, the second `magnet` would replace the first in silence."""
+    shutil.copy(pipeline_fmus["Magnet"], tmp_path / "Magnet.fmu")
+    path = write_ssd(tmp_path, """
+  <ssd:System name="s"><ssd:Elements>
+    <ssd:Component name="magnet" source="Magnet.fmu"/>
+    <ssd:Component name="magnet" source="Magnet.fmu"/>
+  </ssd:Elements></ssd:System>""")
+    with pytest.raises(DataError, match="component name 'magnet' is given twice") as info:
+        read_document(path)
+    assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("source", ["ABSOLUTE", "../outside/Magnet.fmu"], ids=["absolute", "dotdot"])
+def test_an_archive_reads_no_file_outside_it(pipeline_fmus, tmp_path, source):
+    """An .ssp is shared as one file: a component whose source is a path of the machine it is
+    read on (absolute, or out of the archive by ..) is refused, though the file exists there."""
+    host = tmp_path / "outside" / "Magnet.fmu"
+    host.parent.mkdir()
+    shutil.copy(pipeline_fmus["Magnet"], host)
+    source = str(host) if source == "ABSOLUTE" else source
+    ssd = write_ssd(tmp_path / "outside", f"""
+  <ssd:System name="s"><ssd:Elements>
+    <ssd:Component name="magnet" source="{source}"/>
+  </ssd:Elements></ssd:System>""")
+    archive = tmp_path / "a.ssp"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.write(ssd, "SystemStructure.ssd")
+    with pytest.raises(DataError, match="lies outside the archive") as info:
+        read_document(archive)
+    assert str(archive) in str(info.value) and "'magnet'" in str(info.value)
+    assert read_document(ssd)["fmus"] == {"magnet": str(host)}   # a bare .ssd may point there
