@@ -131,6 +131,8 @@ def load_section(path: str | Path, section: str, config_cls, inherited: dict | N
     data = read_params(path)
     if section not in data:
         log.warning("%s has no '%s:' section: its built-in defaults are used", path, section)
+    elif data[section] is None:     # `fit:` with nothing under it (its keys lost in an edit?)
+        log.warning("%s: section '%s:' is empty: its built-in defaults are used", path, section)
     values = data.get(section) or {}
     if not isinstance(values, dict):
         raise ParameterError(f"{path}: section '{section}' must be a mapping")

@@ -242,6 +242,18 @@ def _refuse_duplicate_keys(node, path: Path, where: str = "", seen_nodes=None) -
             _refuse_duplicate_keys(item, path, f"{where}[{index}]", seen_nodes)
 
 
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, with numbers as YAML 1.2 writes them: ``5e-3`` and ``1e6`` are
+    floats (YAML 1.1, which PyYAML follows, wants a dot, ``5.0e-3``, and reads them as text);
+    a quoted ``'5e-3'`` stays text."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
+
+
 def read_yaml(path: str | Path, what: str):
     """The YAML document of ``path`` (a ``what``: "cohort file", "patient file", ...).
 
@@ -255,9 +267,9 @@ def read_yaml(path: str | Path, what: str):
         raise DataError(f"{what} not found", file=str(path))
     try:
         text = path.read_text()
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
+        root = yaml.compose(text, Loader=_Loader)
         _refuse_duplicate_keys(root, path)
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_Loader)
     except UnicodeDecodeError as exc:
         raise DataError(f"not a text file ({exc.reason} at byte {exc.start})",
                         file=str(path)) from None

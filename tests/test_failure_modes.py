@@ -125,6 +125,20 @@ def test_params_looked_up_in_another_working_folder_is_an_error(tmp_path, capsys
                    "--params FILE")
 
 
+def test_a_number_in_exponent_notation_is_a_number_and_quoted_it_is_text(tmp_path):
+    """PyYAML follows YAML 1.1, which reads 5e-3 (no dot) as the text '5e-3'; lapcam reads it
+    as YAML 1.2 does, a number, so the advice "remove the quotes" is never given for a value
+    without quotes."""
+    from lapcam.pipeline.scenarios.closed_loop import ClosedLoopConfig
+    params = tmp_path / "params.yaml"
+    params.write_text("closed_loop:\n  fall_force_N: 5e-2\n  settling_tolerance_N: 1E-1\n")
+    config = ClosedLoopConfig.from_params(params)
+    assert (config.fall_force_N, config.settling_tolerance_N) == (0.05, 0.1)
+    params.write_text("closed_loop:\n  fall_force_N: '5e-1'\n")
+    with pytest.raises(ParameterError, match=r"got the text '5e-1' \(remove the quotes\)"):
+        ClosedLoopConfig.from_params(params)
+
+
 @pytest.mark.parametrize("text, needles", [
     ("closed_lop:\n  workers: 1\n", ["unknown section 'closed_lop'",
                                       "close matches: closed_loop"]),
@@ -162,6 +176,13 @@ def test_a_missing_section_gives_its_defaults_at_warning_level(tmp_path, caplog)
     assert config == DesignConfig()
     assert any(r.levelname == "WARNING" and "no 'design:' section" in r.getMessage()
                for r in caplog.records)
+    caplog.clear()
+    params.write_text("fit:\ndesign:\n  n_grid: 12\n")    # `fit:` left empty by an edit
+    from lapcam.pipeline.creep.fit import FitConfig
+    with caplog.at_level("WARNING"):
+        assert load_section(params, "fit", FitConfig) == FitConfig()
+    assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING"] == [
+        f"{params}: section 'fit:' is empty: its built-in defaults are used"]
 
 
 def test_every_stage_reads_only_known_sections():
