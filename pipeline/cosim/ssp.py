@@ -52,6 +52,13 @@ PARAMETER_SET = "initial"
 _FMU_TYPE = "application/x-fmu-sharedlibrary"
 _KINDS = {"input": "input", "output": "output", "parameter": "parameter"}
 
+#: The children of ssd:System that lapcam reads, and those that only say how it looks (SSP
+#: 1.0 section 5.3: geometry and graphics, without effect on a simulation).
+_SYSTEM_READ = {f"{{{SSD}}}{t}" for t in ("Connectors", "Elements", "Connections",
+                                           "Annotations")}
+_SYSTEM_LOOKS = {f"{{{SSD}}}{t}" for t in ("ElementGeometry", "SystemGeometry",
+                                            "GraphicalElements")}
+
 for _prefix, _uri in (("ssd", SSD), ("ssc", SSC), ("ssv", SSV)):
     ET.register_namespace(_prefix, _uri)
 
@@ -111,9 +118,22 @@ class _SsdReader:
         # in_archive: every file the .ssd names must lie inside the archive (an archive is
         # shared as one thing: it does not reach into the folders of the machine it is read on)
         self.root, self.base, self.file, self.in_archive = root, base, file, in_archive
+        if root.get("version") != "1.0":
+            raise DataError(f"SSD version {root.get('version')!r}; lapcam reads SSP 1.0 "
+                            f"(version=\"1.0\" in the SSP 1.0 namespace)", file=file)
         self.system = root.find(_q(SSD, "System"))
         if self.system is None:
             raise DataError("no ssd:System element", file=file)
+        for child in self.system:
+            tag = child.tag if isinstance(child.tag, str) else ""
+            if tag in _SYSTEM_READ or tag in _SYSTEM_LOOKS:
+                continue
+            local = tag.split("}")[-1]
+            raise DataError(f"system element {local!r} ({tag.split('}')[0].lstrip('{')}) is "
+                            f"not read: lapcam reads the system's "
+                            f"{', '.join(sorted(t.split('}')[-1] for t in _SYSTEM_READ))}; "
+                            f"anything else would be ignored in silence (remove it, or run the "
+                            f"file in a tool that reads it)", file=file)
 
     def error(self, message: str) -> DataError:
         return DataError(message, file=self.file)

@@ -146,6 +146,14 @@ def test_hand_written_ssd_maps_to_a_system(pipeline_fmus, tmp_path):
     ("<ssd:System name='s'><ssd:Elements><ssd:Component name='c' source='missing.fmu'/>"
      "</ssd:Elements></ssd:System>", "FMU 'missing.fmu' not found"),
     ("<ssd:System name='s'/>", "the system has no FMU components"),
+    # elements the reader does not use would be ignored in silence
+    ("<ssd:System name='s'><ssd:SignalDictionaries/></ssd:System>",
+     "system element 'SignalDictionaries' .* is not read: lapcam reads the system's Annotations, "
+     "Connections, Connectors, Elements"),
+    ("<ssd:System name='s'><ssd:ParameterBindings/></ssd:System>",
+     "system element 'ParameterBindings'"),
+    ("<ssd:System name='s'><x:Extra xmlns:x='urn:other'/></ssd:System>",
+     "system element 'Extra' \\(urn:other\\) is not read"),
 ])
 def test_bad_ssd_is_one_line_naming_the_file(tmp_path, body, message):
     path = write_ssd(tmp_path, body)
@@ -198,3 +206,17 @@ def test_an_archive_reads_no_file_outside_it(pipeline_fmus, tmp_path, source):
         read_document(archive)
     assert str(archive) in str(info.value) and "'magnet'" in str(info.value)
     assert read_document(ssd)["fmus"] == {"magnet": str(host)}   # a bare .ssd may point there
+
+
+def test_an_ssd_of_another_version_is_refused_and_geometry_is_no_error(pipeline_fmus, tmp_path):
+    shutil.copy(pipeline_fmus["Magnet"], tmp_path / "Magnet.fmu")
+    body = """
+  <ssd:System name="s">
+    <ssd:Elements><ssd:Component name="magnet" source="Magnet.fmu"/></ssd:Elements>
+    <ssd:SystemGeometry x1="0" y1="0" x2="1" y2="1"/>
+  </ssd:System>"""
+    path = write_ssd(tmp_path, body)
+    assert read_document(path)["fmus"] == {"magnet": str(tmp_path / "Magnet.fmu")}
+    path.write_text(path.read_text().replace('version="1.0" name="hand"', 'version="2.0" name="hand"'))
+    with pytest.raises(DataError, match="SSD version '2.0'; lapcam reads SSP 1.0"):
+        read_document(path)
