@@ -107,6 +107,16 @@ def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float,
     rows = frame[frame["n_elements"] == n_elements]
     if rows.empty:
         raise DataError(f"no row with n_elements == {n_elements}", file=path)
+    # a load with other chains but not this one would be interpolated from its neighbours
+    # in silence: its own data would be replaced
+    lacking = sorted(set(frame["load_N"]) - set(rows["load_N"]))
+    if lacking:
+        load = lacking[0]
+        has = sorted(int(n) for n in frame.loc[frame["load_N"] == load, "n_elements"])
+        raise DataError(f"load {load:g} N has rows with n_elements {has} but none with "
+                        f"{n_elements}; expected the {n_elements}-element chain of every load "
+                        f"in the file (fit with fit.max_elements: {n_elements}, or remove the "
+                        f"load's rows)", file=path)
     return {float(r["load_N"]): VoigtChain(tuple(r[f"E{i}_N_per_m"] for i in range(1, n_elements + 1)),
                                            tuple(r[f"eta{i}_Ns_per_m"] for i in range(1, n_elements + 1)))
             for _, r in rows.iterrows()}

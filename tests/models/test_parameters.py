@@ -95,3 +95,25 @@ def test_one_warning_names_the_forces_and_the_rule(caplog):
     with caplog.at_level(logging.WARNING, logger="lapcam.test"):
         assert warn_extrapolated(log, "operating points", [1.0, 2.0], ROWS) == []
     assert not caplog.records
+
+
+def test_a_load_without_the_needed_chain_is_refused_not_interpolated(tmp_path):
+    """A parameters.csv whose 2 N load has the 1-3 element chains but no 4-element one: the
+    2 N chain would be interpolated between 1 and 4 N in silence, replacing its own data."""
+    import pandas as pd
+    from lapcam.models.errors import DataError
+    from lapcam.models.parameters import read_fitted_parameters
+    rows = []
+    for load in (1.0, 2.0, 4.0):
+        for n in range(1, 5 if load != 2.0 else 4):
+            row = {"load_N": load, "n_elements": n}
+            for i in range(1, 5):
+                row[f"E{i}_N_per_m"] = 1000.0 * i if i <= n else float("nan")
+                row[f"eta{i}_Ns_per_m"] = 100.0 * i if i <= n else float("nan")
+            rows.append(row)
+    path = tmp_path / "parameters.csv"
+    pd.DataFrame(rows).to_csv(path, index=False)
+    with pytest.raises(DataError, match=r"load 2 N has rows with n_elements \[1, 2, 3\] but none "
+                                        r"with 4; expected the 4-element chain of every load"):
+        read_fitted_parameters(path)
+    assert sorted(read_fitted_parameters(path, n_elements=3)) == [1.0, 2.0, 4.0]
