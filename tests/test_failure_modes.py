@@ -657,3 +657,30 @@ def test_a_ramp_without_a_stop_is_still_allowed(tmp_path, plant_fmu):
                           "  plant.x_s: 0.0\n  plant.psi_s: 0.0\n")
     ramp = System.from_yaml(system).inputs["plant.D"]
     assert ramp(0.0) == 0.01 and ramp(1000.0) == pytest.approx(1.01, rel=1e-12)
+
+
+def test_initial_states_from_an_fmu_of_another_model_is_an_error(tmp_path, pipeline_fmus):
+    """components.yaml (Capsule + PlantTissue + Magnet) started from Tissue.fmu, whose mesh is
+    not the Plant's: the capsule's states get no start and most of its tissue states are not
+    the system's. From Plant.fmu (the same components composed) every state matches."""
+    from lapcam.pipeline.cosim import System
+    from lapcam.pipeline.cosim.master import Master
+    text = (ROOT / "experiments" / "systems" / "components.yaml").read_text()
+    text = text.replace("../../fmus/Plant.fmu", str(pipeline_fmus["Tissue"]))
+    text = text.replace("../../fmus/", str(ROOT / "fmus") + "/")
+    path = tmp_path / "components.yaml"
+    path.write_text(text)
+    from fmpy import read_model_description
+    def states(name):   # the model descriptions' state names, read here with fmpy
+        md = read_model_description(str(pipeline_fmus[name]))
+        return {d.variable.derivative.name for d in md.derivatives}
+    ours = states("Capsule") | states("PlantTissue") | states("Magnet")
+    theirs = states("Tissue")
+    with pytest.raises(ParameterError) as exc:
+        Master(System.from_yaml(path))
+    message = str(exc.value)
+    assert str(path) in message and f"initial_states_from {pipeline_fmus['Tissue']}" in message
+    assert f"{len(ours - theirs)} of the system's {len(ours)} states have no start there " \
+           "(capsule.x_mm" in message
+    assert f"{len(theirs - ours)} of its {len(theirs)} states are not the system's" in message
+    Master(System.from_yaml(ROOT / "experiments" / "systems" / "components.yaml")).close()

@@ -192,7 +192,10 @@ class SignalGraph:
                     "connection or block takes it)")
 
     def _check_start_values(self) -> None:
-        """Every start value names a settable FMU variable and lies in its declared range."""
+        """Every start value names a settable FMU variable and lies in its declared range;
+        states from ``initial_states_from`` are exactly the states of the system's FMUs."""
+        if self.system.initial_states_from is not None:
+            self._check_initial_states(*self.system.initial_states_from)
         for name, value in self.system.start_values.items():
             var = self.fmu_variable(name)
             if var is None:
@@ -200,6 +203,27 @@ class SignalGraph:
                     "FMU variable", name, [n for f in self.fmus.values() for n in f.variables
                                            if n != "time"]))
             self.fmus[var[0]].check_start_value(var[1], value)
+
+    def _check_initial_states(self, source: str, names: tuple[str, ...]) -> None:
+        """An FMU of another model as ``initial_states_from`` matches only some states (or
+        none): the others would keep their own starts in silence, or its extra names fail as
+        unknown start values without saying where they came from."""
+        states = [s.name for f in self.fmus.values() for s in f.states]
+        ours = set(states)
+        given = set(names)
+        missing = [n for n in states if n not in given]
+        foreign = [n for n in names if n not in ours]
+        if missing or foreign:
+            def some(items):
+                return ", ".join(items[:3]) + (", ..." if len(items) > 3 else "")
+            parts = ([f"{len(missing)} of the system's {len(states)} states have no start there "
+                      f"({some(missing)})"] if missing else []) + (
+                     [f"{len(foreign)} of its {len(names)} states are not the system's "
+                      f"({some(foreign)})"] if foreign else [])
+            raise ParameterError(f"initial_states_from {source}: {'; '.join(parts)}: an FMU "
+                                 f"of another model? expected one whose states are the "
+                                 f"system's (the composed FMU of the same components, as "
+                                 f"Plant.fmu for experiments/systems/components.yaml)")
 
     def _check_units(self, name: str, target, source: str, target_name: str) -> None:
         """The signal ``name`` of a connection source carries the unit of the FMU input it

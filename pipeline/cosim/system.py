@@ -51,7 +51,9 @@ class System:
     function of time [s] (an FMU input, or a new external signal used as a source).
     ``run_settings``: defaults for :func:`run` read from a file (stop_time_s,
     output_interval_s, rtol); ``record``: the signals :func:`run` records when it is not
-    given a list (None: its default).
+    given a list (None: its default); ``initial_states_from``: (FMU path, its state names)
+    when the state start values come from another FMU, checked to cover every state of the
+    system's FMUs.
     """
 
     fmus: dict[str, str | Path]
@@ -62,6 +64,7 @@ class System:
     run_settings: dict = field(default_factory=dict)
     source: str | None = None
     record: list[str] | None = None
+    initial_states_from: tuple[str, tuple[str, ...]] | None = None
 
     @classmethod
     def from_yaml(cls, path: str | Path, allow_python_blocks: bool = False) -> "System":

@@ -284,11 +284,13 @@ def document_arguments(data: dict, file: str, allow_python_blocks: bool = False)
     if not isinstance(fmus, dict) or not fmus:
         raise DataError("'fmus' must map instance names to .fmu files", file=file)
     start = {}
+    initial_states = None
     if data.get("initial_states_from"):
         if not Path(data["initial_states_from"]).is_file():
             raise DataError(f"initial_states_from: FMU {data['initial_states_from']} not found",
                             file=file)
         start.update(state_starts(data["initial_states_from"]))
+        initial_states = (str(data["initial_states_from"]), tuple(start))
     sv = data.get("start_values") or {}
     if not isinstance(sv, dict):
         raise DataError("'start_values' must map FMU variables to numbers", file=file)
@@ -316,7 +318,7 @@ def document_arguments(data: dict, file: str, allow_python_blocks: bool = False)
     check_run_settings(run, file)
     return dict(fmus=fmus, start_values=start, connections=conns, blocks=blocks,
                 inputs=inputs, run_settings=dict(run), source=file,
-                record=record_list(data, file))
+                record=record_list(data, file), initial_states_from=initial_states)
 
 
 def record_list(data: dict, file: str) -> list[str] | None:
