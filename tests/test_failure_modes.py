@@ -684,3 +684,36 @@ def test_initial_states_from_an_fmu_of_another_model_is_an_error(tmp_path, pipel
            "(capsule.x_mm" in message
     assert f"{len(theirs - ours)} of its {len(theirs)} states are not the system's" in message
     Master(System.from_yaml(ROOT / "experiments" / "systems" / "components.yaml")).close()
+
+
+def test_an_fmu_whose_binary_has_other_states_than_its_description_is_one_line(
+        tmp_path, pipeline_fmus):
+    """Capsule.fmu with one ContinuousStateDerivative taken out of its modelDescription.xml:
+    its binary has 6 states, the description 5. Passed arrays of 5, the binary would write a
+    sixth past them (a heap corruption, exit 134). Asked for its number of states first, it
+    is one line, exit status 2, and no unzipped FMU left. A subprocess: a crash must not take
+    the test process with it."""
+    import re
+    import zipfile
+    broken = tmp_path / "Capsule.fmu"
+    with zipfile.ZipFile(pipeline_fmus["Capsule"]) as src, zipfile.ZipFile(broken, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename == "modelDescription.xml":
+                text = data.decode()
+                last = list(re.finditer(r"\s*<ContinuousStateDerivative [^>]*/>", text))[-1]
+                data = (text[:last.start()] + text[last.end():]).encode()
+            dst.writestr(item, data)
+    system = tmp_path / "system.yaml"
+    system.write_text(f"fmus: {{capsule: {broken}}}\nrun: {{stop_time_s: 0.01}}\n")
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "lapcam.pipeline.cli", "cosim", str(system),
+                           "--out", str(tmp_path / "out"), "--no-progress"], capture_output=True,
+                          text=True, timeout=120, env=dict(os.environ, TMPDIR=str(scratch)))
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert "its binary has 6 continuous states, its modelDescription.xml declares 5" in lines[0]
+    assert list(scratch.iterdir()) == []
+    assert not (tmp_path / "out").exists()

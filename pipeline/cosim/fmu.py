@@ -9,7 +9,7 @@ from the compiled kernel, :mod:`lapcam.pipeline.cosim.native`) with preallocated
 from __future__ import annotations
 
 import ctypes
-from ctypes import POINTER, c_double, c_uint32
+from ctypes import POINTER, byref, c_double, c_size_t, c_uint32
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +172,7 @@ class FmuInstance:
         except Exception as exc:
             raise CosimError(f"FMU instance {self.name!r}: initialization failed ({exc}); "
                              f"{'; '.join(self.messages[-3:])}") from exc
+        self._check_state_count()
         x0 = np.zeros(self.nx)
         if self.nx:
             self.check(self.model._functions["fmi3GetContinuousStates"](
@@ -179,6 +180,19 @@ class FmuInstance:
         for i, value in x_overrides.items():
             x0[i] = value
         return x0
+
+    def _check_state_count(self) -> None:
+        """The binary's number of continuous states is the model description's: every state
+        call passes arrays of the description's length, and a binary with more states writes
+        past them (a heap corruption that aborts the process, not an error it can report)."""
+        size = c_size_t()
+        self.check(self.model._functions["fmi3GetNumberOfContinuousStates"](
+            self.c, byref(size)), "fmi3GetNumberOfContinuousStates")
+        if size.value != self.nx:
+            raise CosimError(f"FMU instance {self.name!r} ({self.path}): its binary has "
+                             f"{size.value} continuous states, its modelDescription.xml "
+                             f"declares {self.nx} (ContinuousStateDerivative elements): the "
+                             f"two do not belong together; rebuild or re-export the FMU")
 
     def free(self) -> None:
         if getattr(self, "instantiated", False):
