@@ -92,7 +92,8 @@ def no_space(exc: OSError) -> bool:
 
 
 #: What to do about :func:`no_space`.
-NO_SPACE_ADVICE = "free space there and run again (no file is half-written, previous outputs are whole)"
+NO_SPACE_ADVICE = ("free space there and run again (no file is half-written, previous outputs "
+                   "are whole)")
 
 
 def _naming(exc: OSError, path: Path) -> OSError:

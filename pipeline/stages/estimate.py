@@ -213,8 +213,8 @@ def run(args: argparse.Namespace) -> int:
              "the specs on %d, retuned on %d", len(rows), time.perf_counter() - started,
              config.tissue_model, "FE" if uses_fe_truth(config) else "plant",
              frame["indentation_error_pct"].abs().max(), frame["drag_error_pct"].abs().max(),
-             frame["compute_s"].max(), timing_file or "timings not written: no --timings", int(frame["default_meets_specs"].sum()),
-             int(frame["retuned_meets_specs"].sum()))
+             frame["compute_s"].max(), timing_file or "timings not written: no --timings",
+             int(frame["default_meets_specs"].sum()), int(frame["retuned_meets_specs"].sum()))
     if uses_fe_truth(config):
         log.info("bed estimator on the bed's own truth (for comparison): |indentation error| "
                  "max %.1f %%, |drag error| max %.1f %%",
