@@ -469,7 +469,18 @@ def _check_load_units(path: Path, load: np.ndarray) -> None:
 
 
 def _check_units(path: Path, disp_mm: np.ndarray) -> None:
-    peak = float(np.max(np.abs(disp_mm)))
+    """The file's displacement unit, judged on the bulk of its values (the 90th percentile of
+    |displacement|, a sample of the file: a creep curve's is near its final value), so that one
+    absurd value is named as itself, with its row, and not taken for a file in micrometres."""
+    magnitude = np.abs(disp_mm)
+    peak = float(np.max(magnitude))
+    bulk = float(np.percentile(magnitude, 90, method="lower"))
+    if peak > MICROMETRES_ABOVE_MM and bulk <= MICROMETRES_ABOVE_MM:
+        i = int(np.argmax(magnitude))
+        raise DataError(f"displacement {disp_mm[i]:g} mm, while 90% of the file's values are "
+                        f"at most {bulk:.3g} mm; expected a creep displacement ({TYPICAL_RANGE}"
+                        f", at most {MICROMETRES_ABOVE_MM:g} mm): a typo or a logger glitch? "
+                        f"{_ROW_NOTE}", file=path, row=_line(i), column="displacement_mm")
     if peak == 0.0:
         message = (f"every displacement_mm value in file {path} is 0: no creep recorded? "
                    f"expected mm, {TYPICAL_RANGE}")

@@ -132,6 +132,12 @@ def case_displacement_not_zeroed(d):
     return "a.csv", 18, "displacement_mm", "starts at displacement 12 mm, 93% of its largest"
 
 
+def case_absurd_displacement_outlier(d):
+    """One cell typed 1000 times too large: named with its row, not taken for micrometres."""
+    write(d / "a.csv", replace_cell(two_tests(), 12, "displacement_mm", "860"))
+    return "a.csv", 12, "displacement_mm", "displacement 860 mm, while 90% of the file's values"
+
+
 def case_load_not_constant(d):
     write(d / "a.csv", replace_cell(two_tests(), 9, "load_N", "2.05"))
     return "a.csv", 9, "load_N", "expected a constant load within 1% (0.02 N)"
@@ -304,7 +310,7 @@ CASES = [case_unclosed_quote, case_spreadsheet_separator_line, case_field_too_la
          case_load_not_constant, case_load_not_positive, case_repeat_not_whole,
          case_specimen_with_slash, case_duplicate_in_same_file, case_duplicate_in_other_file,
          case_zero_bytes, case_header_only, case_semicolons, case_clock_jump,
-         case_displacement_not_zeroed]
+         case_displacement_not_zeroed, case_absurd_displacement_outlier]
 
 
 @pytest.mark.parametrize("make_case", CASES, ids=[c.__name__[5:] for c in CASES])
