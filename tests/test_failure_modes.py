@@ -717,3 +717,41 @@ def test_an_fmu_whose_binary_has_other_states_than_its_description_is_one_line(
     assert "its binary has 6 continuous states, its modelDescription.xml declares 5" in lines[0]
     assert list(scratch.iterdir()) == []
     assert not (tmp_path / "out").exists()
+
+
+def test_all_or_nothing_holds_back_nested_writes_and_keeps_every_inode(tmp_path, monkeypatch):
+    """The pattern of the design's outputs: plain files and one plot written to two files by
+    nested atomic writes (bode.png around nyquist.png), as one unit. With the disk full at
+    each creation in turn, every previous file keeps its bytes and its inode (a file replaced
+    by the same bytes would keep its hash, not its inode). The design itself costs minutes to
+    run, so its stage is not run here."""
+    from lapcam.pipeline.files import all_or_nothing, atomic_write
+    out = tmp_path / "controller"
+
+    def write_all(text):
+        with all_or_nothing():
+            atomic_write(out / "margins.csv", lambda tmp: Path(tmp).write_text(text))
+            atomic_write(out / "bode.png", lambda bode: atomic_write(
+                out / "nyquist.png", lambda nyq: (Path(bode).write_text(text + " bode"),
+                                                  Path(nyq).write_text(text + " nyquist"))))
+            atomic_write(out / "step_response.png", lambda tmp: Path(tmp).write_text(text))
+
+    def inodes():
+        return {p.name: (p.stat().st_ino, p.read_text()) for p in sorted(out.iterdir())}
+
+    counter = DiskFullAt(0)
+    monkeypatch.setattr(files_module, "tempfile", counter)
+    write_all("first")
+    before = inodes()
+    assert counter.calls == len(before) == 4 and before["nyquist.png"][1] == "first nyquist"
+    for n in range(1, 5):
+        monkeypatch.setattr(files_module, "tempfile", DiskFullAt(n))
+        with pytest.raises(OSError, match="No space left on device") as exc:
+            write_all("second")
+        assert Path(exc.value.filename).parent == out, n
+        assert inodes() == before, f"disk full at file {n}: the folder changed"
+    monkeypatch.setattr(files_module, "tempfile", tempfile)
+    write_all("second")
+    assert {k: v[1] for k, v in inodes().items()} == {
+        "bode.png": "second bode", "margins.csv": "second", "nyquist.png": "second nyquist",
+        "step_response.png": "second"}

@@ -7,7 +7,6 @@ import argparse
 import json
 import logging
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ from lapcam.pipeline.control.loop import (
 )
 from lapcam.pipeline.control.operating_points import dc_gain_check, step_check
 from lapcam.pipeline.files import (
+    all_or_nothing,
     atomic_write,
     check_output_folder,
     save_png,
@@ -151,25 +151,22 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
     frame = pd.DataFrame([{k: r.get(k, "") for k in cols} for r in result["rows"]], columns=cols)
     for c in ("all_met", "physically_infeasible", "tissue_extrapolated"):
         frame[c] = frame[c].map(lambda b: "true" if b else "false")
-    atomic_write(out_dir / "margins.csv",
-                 lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
-    # The same table for `dvc metrics show/diff` (DVC reads JSON, not CSV).
-    write_metrics_json(out_dir / "margins.json", result["rows"], ["operating_point"],
-                       [c for c in MARGIN_COLUMNS if c != "operating_point"] + ["all_met"])
-    atomic_write(out_dir / "controller.json",
-                 lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2, default=_finite)
-                                                   + "\n"))
-    tmp_b, tmp_n = out_dir / ".bode.png.tmp", out_dir / ".nyquist.png.tmp"
-    try:
-        plot_bode_nyquist(result, config, tmp_b, tmp_n)
-        os.replace(tmp_b, out_dir / "bode.png")
-        os.replace(tmp_n, out_dir / "nyquist.png")
-    finally:
-        tmp_b.unlink(missing_ok=True)
-        tmp_n.unlink(missing_ok=True)
-    atomic_write(out_dir / "step_response.png", lambda tmp: plot_steps(result, config, tmp))
-    atomic_write(out_dir / "linearisation_check.png",
-                  lambda tmp: plot_linearisation(step, tmp))
+    with all_or_nothing():      # every output new or every one previous (a full disk)
+        atomic_write(out_dir / "margins.csv",
+                     lambda tmp: frame.to_csv(tmp, index=False, float_format="%.6g"))
+        # The same table for `dvc metrics show/diff` (DVC reads JSON, not CSV).
+        write_metrics_json(out_dir / "margins.json", result["rows"], ["operating_point"],
+                           [c for c in MARGIN_COLUMNS if c != "operating_point"] + ["all_met"])
+        atomic_write(out_dir / "controller.json",
+                     lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2, default=_finite)
+                                                       + "\n"))
+        # one plot, two files: each its own atomic write, the two nested
+        atomic_write(out_dir / "bode.png", lambda bode: atomic_write(
+            out_dir / "nyquist.png",
+            lambda nyquist: plot_bode_nyquist(result, config, bode, nyquist)))
+        atomic_write(out_dir / "step_response.png", lambda tmp: plot_steps(result, config, tmp))
+        atomic_write(out_dir / "linearisation_check.png",
+                     lambda tmp: plot_linearisation(step, tmp))
     return doc
 
 
