@@ -60,6 +60,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/creep/__init__.py
       - pipeline/creep/fit.py
       - pipeline/creep/store.py
@@ -154,6 +155,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/control/__init__.py
       - pipeline/control/arguments.py
       - pipeline/control/arm.py
@@ -301,6 +303,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/control/__init__.py
       - pipeline/control/arguments.py
       - pipeline/control/arm.py
@@ -378,6 +381,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/control/__init__.py
       - pipeline/control/arguments.py
       - pipeline/control/controller_file.py
@@ -452,6 +456,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/control/__init__.py
       - pipeline/control/arguments.py
       - pipeline/control/arm.py
