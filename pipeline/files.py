@@ -96,6 +96,12 @@ NO_SPACE_ADVICE = ("free space there and run again (no file is half-written, pre
                    "are whole)")
 
 
+def write_advice(exc: OSError, otherwise: str) -> str:
+    """What to do about a failed write: :data:`NO_SPACE_ADVICE` for a full disk, else
+    ``otherwise``."""
+    return NO_SPACE_ADVICE if no_space(exc) else otherwise
+
+
 def _naming(exc: OSError, path: Path) -> OSError:
     """``exc`` (same class and errno) naming ``path``."""
     try:

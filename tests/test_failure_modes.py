@@ -527,8 +527,9 @@ def test_disk_full_during_ingest_leaves_the_previous_store(tmp_path, monkeypatch
         (raw / "a.csv").write_text("\n".join([header, *rows]) + "\n")
     out = tmp_path / "store"
     argv = ["ingest", "--out", str(out / "creep.h5"), "--raw"]
-    check_every_position(monkeypatch, capsys, out, argv + [str(tmp_path / "first")],
-                         argv + [str(tmp_path / "second")], "ingest")
+    n = check_every_position(monkeypatch, capsys, out, argv + [str(tmp_path / "first")],
+                             argv + [str(tmp_path / "second")], "ingest")
+    assert n == 1      # creep.h5
 
 
 def test_disk_full_during_cosim_leaves_the_previous_outputs(tmp_path, monkeypatch, capsys,

@@ -47,7 +47,9 @@ Values that look like the wrong unit by orders of magnitude are warnings with th
 (:class:`UnitWarning`), not errors, since a real test may lie outside the typical range:
 
 - displacement (:class:`DisplacementUnitWarning`): max |displacement| of a file below
-  ``METRES_BELOW_MM`` (metres?) or above ``MICROMETRES_ABOVE_MM`` (micrometres?);
+  ``METRES_BELOW_MM`` (metres?), or its 90th percentile above ``MICROMETRES_ABOVE_MM``
+  (micrometres?); a single value above it in a file whose bulk is plausible is an error
+  naming its row (a typo, not a unit);
 - time (:class:`TimeUnitWarning`): a test longer than ``MILLISECONDS_LONGER_THAN_S`` sampled
   less often than every ``MILLISECONDS_INTERVAL_S`` (a record in ms under ``time_s``: a 20 s
   test at 150 frames/s reads as 5.6 h at one sample every 6.7 s);

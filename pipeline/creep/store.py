@@ -22,7 +22,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 from lapcam.models.errors import DataError
-from lapcam.pipeline.files import NO_SPACE_ADVICE, atomic_write, no_space
+from lapcam.pipeline.files import atomic_write, write_advice
 
 FORMAT = "lapcam-creep/1"
 
@@ -74,8 +74,8 @@ def write_store(path: str | Path, tests: list[CreepTest]) -> None:
     try:
         atomic_write(path, write)
     except OSError as exc:
-        advice = NO_SPACE_ADVICE if no_space(exc) else (
-            "expected a writable file path (its previous content, if any, is kept)")
+        advice = write_advice(exc, "expected a writable file path (its previous content, if "
+                                   "any, is kept)")
         raise DataError(f"cannot write the creep store ({exc.strerror or exc}); {advice}",
                         file=path) from None
 

@@ -55,9 +55,10 @@ from lapcam.pipeline.files import (
 
 log = logging.getLogger(__name__)
 
-#: The stage's wall time per patient of a sampled cohort on the 2-core reference machine
-#: (docs/benchmarks.md: 319-422 s for the 20 of the pipeline, FE truth), for the cost estimate.
-PATIENT_S = 20.0
+#: The stage's wall time per patient of a sampled cohort on the 2-core reference machine, by
+#: tissue model, for the cost estimate (docs/benchmarks.md: the pipeline's 20 patients in
+#: 80.3 s on the bed with the plant as truth, 319-422 s on the layer with FE truth).
+PATIENT_S = {"bed": 4.0, "layer": 21.0}
 
 
 def run_patient(patient: Patient, config: EstimationConfig, design_config,
@@ -146,8 +147,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         n_patients = args.cohort or config.cohort_size
         check_work(f"--cohort {n_patients}", "patients to sample and estimate", n_patients,
-                   EstimationConfig().cohort_size, "whose stage takes 5-7 min",
-                   args.allow_long_run, seconds_per_unit=PATIENT_S)
+                   EstimationConfig().cohort_size, f"tissue {config.tissue_model}",
+                   args.allow_long_run, seconds_per_unit=PATIENT_S[config.tissue_model])
         patients = sample_cohort(n_patients,
                                  config.cohort_seed if args.seed is None else args.seed,
                                  config.cohort_config())

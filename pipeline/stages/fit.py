@@ -23,13 +23,12 @@ from lapcam.pipeline.creep.fit import (
     quality_problems,
 )
 from lapcam.pipeline.files import (
-    NO_SPACE_ADVICE,
     add_timings_argument,
     all_or_nothing,
     atomic_write,
     check_timings_folder,
-    no_space,
     save_png,
+    write_advice,
     write_timings,
 )
 
@@ -131,7 +130,7 @@ def write_outputs(result: FitResult, out_dir: str | Path, poor_fit_kept: list[st
                     Path(tmp).write_bytes(c) if isinstance(c, bytes) else
                     Path(tmp).write_text(c, newline="")))
     except OSError as exc:
-        advice = NO_SPACE_ADVICE if no_space(exc) else "expected a writable folder"
+        advice = write_advice(exc, "expected a writable folder")
         raise DataError(f"cannot write the fit's outputs ({exc.strerror or exc}); {advice}",
                         file=exc.filename or out_dir) from None
 
