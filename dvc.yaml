@@ -80,6 +80,7 @@ stages:
       - fmus/build_cache.py
       - fmus/cosimulation.c
       - fmus/cosimulation.py
+      - fmus/dense_jacobian.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py
@@ -128,6 +129,7 @@ stages:
       - fmus/build_cache.py
       - fmus/cosimulation.c
       - fmus/cosimulation.py
+      - fmus/dense_jacobian.py
       - fmus/export.py
       - fmus/model_description.py
       - fmus/units.py

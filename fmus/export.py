@@ -43,7 +43,7 @@ from importlib import resources
 from pathlib import Path
 
 import casadi as ca
-from lapcam.fmus import build_cache
+from lapcam.fmus import build_cache, dense_jacobian
 from lapcam.fmus import cosimulation as cs
 from lapcam.fmus import model_description as md
 from lapcam.fmus.wrapper import adjoint_unoptimised, patch_wrapper, strip_adjoint
@@ -192,8 +192,9 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
     ``adjoint_derivatives=False`` leaves CasADi's adjoint derivative code out (see
     :func:`lapcam.fmus.wrapper.strip_adjoint`: it dominates the compile time of large models);
     ``True`` keeps it, compiled without optimisation
-    (:func:`lapcam.fmus.wrapper.adjoint_unoptimised`); forward directional derivatives are
-    always included.
+    (:func:`lapcam.fmus.wrapper.adjoint_unoptimised`), except in a model whose Jacobian is
+    dense and comes from one cached matrix (:mod:`lapcam.fmus.dense_jacobian`); forward
+    directional derivatives are always included.
 
     Raises :class:`FmuExportError` when generation, compilation or FMPy's validation of the
     result fails; nothing is written to ``out_dir`` then.
@@ -217,6 +218,11 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
             raise FmuExportError(f"{name}: CasADi generated {sorted(files)}, expected "
                                  f"{sorted(expected)}")
         root = md.repair((build / "modelDescription.xml").read_text(), model)
+        # a dense Jacobian: directional derivatives from one cached matrix (dense_jacobian),
+        # which answer an importer's forward calls faster than the adjoint code answers its
+        # adjoint ones, so that code is left out
+        jacobian = dense_jacobian.jacobian_functions(model)
+        adjoint_derivatives = adjoint_derivatives and jacobian is None
         root.find("ModelExchange").set("providesAdjointDerivatives",
                                        "true" if adjoint_derivatives else "false")
         without_cs = cs.cosimulation_unavailable() if cosimulation else "not requested"
@@ -240,15 +246,21 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
                                                 root)
             build_xml = build / "buildDescription.xml"
             build_xml.write_text(cs.add_libraries(build_xml.read_text()))
+        sources = [model_c, wrap]
+        if jacobian is not None:
+            wrapper_text = dense_jacobian.patch_wrapper(wrapper_text, name, jacobian)
+            sources.append(dense_jacobian.write_source(jacobian, name, build))
+            build_xml = build / "buildDescription.xml"
+            build_xml.write_text(dense_jacobian.add_source(build_xml.read_text(), name))
         model_c.write_text(model_text)
         wrap.write_text(wrapper_text)
         # the code compiled with optimisation: all but the unoptimised adjoint section
-        optimised = len(model_text.encode()) + len(wrapper_text.encode()) - unoptimised
+        optimised = sum(s.stat().st_size for s in sources) - unoptimised
         (build / "modelDescription.xml").write_text(md.to_text(root))
         library = build / f"{name}{suffix}"
-        command = _compile_command([model_c, wrap], fmi_headers_dir(), library, build, optimised,
+        command = _compile_command(sources, fmi_headers_dir(), library, build, optimised,
                                    tuple(cs.link_flags()) if without_cs is None else ())
-        key = build_cache.build_key(command, [build / "modelDescription.xml", model_c, wrap])
+        key = build_cache.build_key(command, [build / "modelDescription.xml", *sources])
         if not build_cache.fetch(key, library):
             _compile_and_validate(command, library, build)
             build_cache.store(key, library)
@@ -256,7 +268,8 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         staged = Path(tmp) / f"{name}.fmu"
         entries = {"modelDescription.xml": build / "modelDescription.xml",
                    f"binaries/{platform_tuple}/{name}{suffix}": library}
-        for local in (f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml"):
+        for local in (f"{name}.c", f"{name}.h", f"{name}_wrap.c", "buildDescription.xml",
+                      *([dense_jacobian.source_name(name)] if jacobian is not None else [])):
             entries[f"sources/{local}"] = build / local
         write_archive(staged, entries)
         fd, partial = tempfile.mkstemp(prefix=f".{name}.", suffix=".fmu.part", dir=out_dir)

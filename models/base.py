@@ -58,7 +58,12 @@ def default_experiment(stop_time_s: float, step_size_s: float,
 
 @dataclass(frozen=True)
 class ComponentModel:
-    """``dx/dt = ode(x, u, p)``, ``y = outputs(x, u, p)``; every SX is a dense column."""
+    """``dx/dt = ode(x, u, p)``, ``y = outputs(x, u, p)``; every SX is a dense column.
+
+    ``metadata["bottleneck"]`` (optional): the equations written with intermediate symbols
+    ``w`` that carry a dense coupling (``ode``, ``y`` in x, u, p and w), ``w = dw_de e`` with
+    ``e`` = ``e_of`` (x, u, p) and ``w_of_e`` the same in e; ``ode``/``y`` above are these with w
+    put in. Used for the Jacobian's factored form (:mod:`lapcam.fmus.dense_jacobian`)."""
 
     name: str
     x: ca.SX

@@ -157,7 +157,21 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
     ut[tissue.index("inputs", "tissue.omega")] = omega
     if _feels_wall(tissue):
         ut[tissue.index("inputs", "tissue.H")] = H
-    xdot_t, yt = tis_f(xt, ut, pt)
+    bottleneck = tissue.metadata.get("bottleneck")
+    if bottleneck is None:
+        xdot_t, yt = tis_f(xt, ut, pt)
+    else:   # kept apart here too, put in at the end (see build_tissue_layer)
+        w = ca.SX.sym("plant_w", bottleneck["w"].numel())
+        xdot_t, yt = ca.Function("tissue_w", [tissue.x, tissue.u, tissue.p, bottleneck["w"]],
+                                 [bottleneck["ode"], bottleneck["y"]])(xt, ut, pt, w)
+        e = ca.SX.sym("plant_e", bottleneck["e"].numel())
+        e_of_x = ca.Function("tissue_e_of", [tissue.x, tissue.u, tissue.p],
+                             [bottleneck["e_of"]])(xt, ut, pt)
+        w_of_e = ca.Function("tissue_w_of_e", [tissue.u, tissue.p, bottleneck["e"]],
+                             [bottleneck["w_of_e"]])(ut, pt, e)
+        dw_de = ca.Function("tissue_dw_de", [tissue.u, tissue.p],
+                            [bottleneck["dw_de"]])(ut, pt)
+        w_of_x = ca.substitute(w_of_e, e, e_of_x)
 
     h = centre_distance_m(H, D, e_s, e_r, delta)
     um = ca.SX.zeros(magnet.u.numel())
@@ -222,17 +236,23 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
         Variable("plant.e_r", "m", "depth of the rotor magnet's centre below the capsule top",
                  min=0.0, max=0.1, start=e_r_m, nominal=e_r_m),
     )
+    ode = ca.vertcat(xdot_c, xdot_t)
+    extra = {}
+    if bottleneck is not None:
+        extra = {"bottleneck": {"w": w, "ode": ode, "y": y, "e": e, "e_of": e_of_x,
+                                "w_of_e": w_of_e, "dw_de": dw_de}}
+        ode, y = ca.substitute([ode, y], [w], [w_of_x])
     plant = ComponentModel(
         name="Plant",
         x=ca.vertcat(xc, xt), u=ca.vertcat(D, x_s, psi_s, H),
-        p=ca.vertcat(pc, pt, pm, e_s, e_r), ode=ca.vertcat(xdot_c, xdot_t), y=y,
+        p=ca.vertcat(pc, pt, pm, e_s, e_r), ode=ode, y=y,
         states=capsule.states + tissue.states, inputs=inputs, parameters=parameters,
         outputs=outputs,
         description=description or "Capsule, tissue and magnet composed (docs/models.md 2.2-2.4)",
         # the rest at the inputs' start values, held for 2 s (the README's gap step runs 2 s)
         metadata={"components": [capsule.name, tissue.name, magnet.name],
                   "tissue_model": tissue.metadata.get("tissue_model", "bed"),
-                  "default_experiment": default_experiment(2.0, 0.01)},
+                  "default_experiment": default_experiment(2.0, 0.01), **extra},
     )
     x_rest = rest_state(plant, tissue, magnet)
     if x_rest is None:

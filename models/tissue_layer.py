@@ -312,6 +312,8 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
     h0 = params.specimen_height_m
 
     x_blocks, ode_blocks, states = [], [], []
+    w_syms, w_exprs = [], []     # the surface deflections under the capsule, per slice
+    e_syms, e_exprs = [], []     # the creep strains of the cells, per slice
     forces = SliceForces(params, s, dx, in_reach, slope_int, mu_s, mu_d, mu_f, h_f)
     for m in range(M):
         v_m = v + omega * ls[m]
@@ -319,15 +321,20 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
         v_plus, v_minus = 0.5 * (v_m + v_abs), 0.5 * (v_m - v_abs)
         xs = ca.SX.sym(f"x{m}", N, n_el)
         U = xs * STATE_SCALE_M
-        e = ca.sum2(U) / h0                        # creep strain per cell
+        e = ca.SX.sym(f"e{m}", N)                 # creep strain per cell ...
+        e_syms.append(e)
+        e_exprs.append(ca.sum2(U) / h0)            # ... the elements' deflections summed
         w_reach = ca.mtimes(K0, e)
         if C_H:                                    # the thickness's low-rank part
             C = sum(f * ca.DM(Cm) for f, Cm in zip(phi, C_H))
             w_reach = w_reach + ca.mtimes(U_H, ca.mtimes(C, ca.mtimes(V_H.T, e)))
+        w_m = ca.SX.sym(f"w{m}", len(reach))
+        w_syms.append(w_m)
+        w_exprs.append(w_reach)
         gap_in = [None] * N
         p_cells = [ca.SX(0)] * N
         for q, j in enumerate(reach):
-            g = delta - drop[j] - w_reach[q]
+            g = delta - drop[j] - w_m[q]
             gap_in[j] = g
             p_cells[j] = _smooth_pos(k_pen * g, p_eps)
         P = ca.vertcat(*p_cells)
@@ -340,11 +347,26 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
                                  "element's creep strain)")
         forces.add(P, gap_in, v_m, ls[m])
 
-    y = forces.outputs()
+    # The equations are written with the deflections w as symbols, then w = K_H e put in:
+    # the model's equations are the same, and the form with w kept apart (``bottleneck``)
+    # gives its Jacobian as a sparse part plus a product through w
+    # (:mod:`lapcam.fmus.dense_jacobian`): every cell's rows depend on every cell's creep
+    # only through the 40 deflections of its slice, and those on the states only through
+    # the cells' creep strains e (w linear in e).
+    # dw/de, the layer's influence at the wall thickness, formed once for the Jacobian only
+    # (the right-hand side keeps the cheaper products above): the same for every slice
+    A_H = K0 if not C_H else K0 + ca.mtimes(
+        U_H, ca.mtimes(sum(f * ca.DM(Cm) for f, Cm in zip(phi, C_H)), V_H.T))
+    dw_de = ca.diagcat(*([A_H] * M))
+    w_sym, w_of_e = ca.vertcat(*w_syms), ca.vertcat(*w_exprs)
+    e_sym, e_of_x = ca.vertcat(*e_syms), ca.vertcat(*e_exprs)
+    ode_w, y_w = ca.vertcat(*ode_blocks), forces.outputs()
+    w_of_x = ca.substitute(w_of_e, e_sym, e_of_x)
+    ode, y = ca.substitute([ode_w, y_w], [w_sym], [w_of_x])
     inputs, pars, outputs = _tissue_variables(params)
     inputs = inputs + (_thickness_input(params),)
     return ComponentModel(
-        name="Tissue", x=ca.vertcat(*x_blocks), u=u_sym, p=p_sym, ode=ca.vertcat(*ode_blocks),
+        name="Tissue", x=ca.vertcat(*x_blocks), u=u_sym, p=p_sym, ode=ode,
         y=y, states=tuple(states), inputs=inputs, parameters=pars, outputs=outputs,
         description="Viscoelastic bonded layer of abdominal-wall tissue (thickness H) under a "
                     "sliding and panning capsule: the bed's creep states, the layer's surface "
@@ -353,5 +375,7 @@ def build_tissue_layer(params: LayerTissueParams | None = None) -> ComponentMode
                   "default_experiment": default_experiment(1.0, 0.01),
                   "slice_positions_m": ls, "state_scale_m": STATE_SCALE_M,
                   "state_layout": "slice-major, then element-major, then cell",
-                  "tissue_model": "layer"},
+                  "tissue_model": "layer",
+                  "bottleneck": {"w": w_sym, "ode": ode_w, "y": y_w, "e": e_sym,
+                                 "e_of": e_of_x, "w_of_e": w_of_e, "dw_de": dw_de}},
     )

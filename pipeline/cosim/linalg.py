@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 import scipy.sparse as sp
-from lapcam.pipeline.cosim.native import NativeBand, library
+from lapcam.pipeline.cosim.native import NATIVE_MAX_BORDER, NativeBand, library
 from scipy.linalg import lu_factor, lu_solve
 from scipy.linalg.lapack import dgbtrf, dgbtrs, zgbtrf, zgbtrs
 from scipy.sparse.csgraph import reverse_cuthill_mckee
@@ -30,6 +30,16 @@ from scipy.sparse.linalg import splu
 DENSE_FRACTION = 0.15
 #: ... up to this size (the reduction is dense, O(n^3) once per Jacobian, O(n^2) memory).
 DENSE_MAX_N = 3000
+#: Borders above this size (of dense rows) solve for X = A_II^-1 A_IB on its used columns
+#: only; the small borders of the bed keep the full products (and their results).
+WIDE_BORDER = 64
+#: A border of dense rows (:meth:`BorderedBanded._row_border`) up to this fraction of the
+#: unknowns: its Schur complement, dense, costs ~ (fraction n)^3 / 3 per factorization, a
+#: third of a dense LU's at 0.5 (the layer Plant's: 134 of 390).
+MAX_ROW_BORDER_FRACTION = 0.5
+#: ... with the rows and columns that have more than this many entries among the other rows
+#: (the tissue's rows have 1-6: a cell, its element chain and its upwind neighbours).
+ROW_BORDER_DEGREE = 8
 
 
 class _HessenbergShifts:
@@ -207,7 +217,13 @@ class BorderedBanded:
         threshold = max(24, n // 10)
         border = np.nonzero((row_nnz > threshold) | (col_nnz > threshold))[0]
         if len(border) > max_border:
-            return None
+            # Dense rows whose columns are not dense elsewhere (the layer tissue: the rows of
+            # the cells in contact depend on every cell's creep, the other rows only on their
+            # neighbours'): the dense rows and the columns dense in the remaining rows make
+            # a larger border, solved through its Schur complement like the small one
+            border = BorderedBanded._row_border(P, row_nnz, threshold)
+            if border is None or len(border) > MAX_ROW_BORDER_FRACTION * n:
+                return None
         interior = np.setdiff1d(np.arange(n), border)
         S = P[interior][:, interior]
         S = sp.csr_matrix(S + S.T)
@@ -246,6 +262,22 @@ class BorderedBanded:
         bpos[border] = np.arange(len(border))
         return I, border, pos, bpos, kl, ku, ok
 
+    @staticmethod
+    def _row_border(P: sp.csr_matrix, row_nnz: np.ndarray, threshold: int):
+        """The rows with more than ``threshold`` entries, then the rows and columns with more
+        than ``ROW_BORDER_DEGREE`` entries among the others (the capsule's states: each
+        joins cells all along the tissue, which would make the interior's band as wide as
+        the tissue); None when there is no dense row."""
+        dense = row_nnz > threshold
+        if not dense.any():
+            return None
+        keep = sp.diags((~dense).astype(np.int8), dtype=np.int8)
+        rest = sp.csr_matrix(keep @ P @ keep)
+        rest_rows = np.diff(rest.indptr)
+        rest_cols = np.diff(sp.csc_matrix(rest).indptr)
+        return np.nonzero(dense | (rest_rows > ROW_BORDER_DEGREE)
+                          | (rest_cols > ROW_BORDER_DEGREE))[0]
+
     def factor(self, A):
         if not self.ok:
             return _SuperLU(A)
@@ -267,8 +299,8 @@ class BorderedBanded:
             return _SuperLU(sigma * sp.eye(self.n, format="csc") - sp.csc_matrix(self.J))
         if self.native is False:
             lib = library()
-            self.native = NativeBand(lib, self) if lib is not None and len(self.B) <= 64 \
-                else None
+            self.native = NativeBand(lib, self) if lib is not None and \
+                len(self.B) <= NATIVE_MAX_BORDER else None
         if self.native is not None:
             return self.native.factor_shifted(sigma)
         return _Factor(self, None, sigma)
@@ -319,7 +351,17 @@ class _Factor:
         if info != 0:
             raise np.linalg.LinAlgError(f"banded LU failed (gbtrf info {info}: a singular "
                                         f"Newton matrix)")
-        if nB:
+        self.cols = None
+        if nB > WIDE_BORDER:
+            # a border of dense rows: the interior couples to few of its columns (the
+            # capsule's, the contact's edges), the others' columns of X are zero
+            cols = np.flatnonzero(np.any(A_IB != 0, axis=0))
+            X, info = self._gbtrs(self.lub, kl, ku, np.ascontiguousarray(A_IB[:, cols]),
+                                  self.piv)
+            self.cols, self.X = cols, X
+            A_BB[:, cols] -= self.A_BI @ X
+            self.S = lu_factor(A_BB, check_finite=False)
+        elif nB:
             X, info = self._gbtrs(self.lub, kl, ku, A_IB, self.piv)
             self.X = X
             self.S = lu_factor(A_BB - self.A_BI @ X, check_finite=False)
@@ -333,7 +375,7 @@ class _Factor:
         if len(s.B):
             xb = lu_solve(self.S, b[s.B] - self.A_BI @ y, check_finite=False)
             x[s.B] = xb
-            x[s.I] = y - self.X @ xb
+            x[s.I] = y - self.X @ (xb if self.cols is None else xb[self.cols])
         else:
             x[s.I] = y
         return x

@@ -222,16 +222,21 @@ int lc_factor_##SUF(const Band *b, Fac *f, T sigma) {                           
     int info = band_lu_##SUF(nI, kl, ku, ab, f->piv);                                          \
     if (info) return info;                                                                     \
     if (!nB) return 0;                                                                         \
+    /* the border's columns that the interior rows use: X is zero in the others */            \
+    char used[nB];                                                                             \
+    memset(used, 0, (size_t)nB);                                                               \
+    for (int q = 0; q < b->nIB; q++) used[b->IB_c[q]] = 1;                                     \
     memset(X, 0, sizeof(T) * (size_t)nI * nB);                                                \
     for (int q = 0; q < b->nIB; q++) X[b->IB_r[q] + (size_t)nI * b->IB_c[q]] = -b->IB_v[q];   \
-    for (int j = 0; j < nB; j++) band_solve_##SUF(nI, kl, ku, ab, f->piv, X + (size_t)nI * j); \
+    for (int j = 0; j < nB; j++)                                                               \
+        if (used[j]) band_solve_##SUF(nI, kl, ku, ab, f->piv, X + (size_t)nI * j);            \
     memset(BI, 0, sizeof(T) * (size_t)nB * nI);                                               \
     for (int q = 0; q < b->nBI; q++) BI[(size_t)nI * b->BI_r[q] + b->BI_c[q]] = -b->BI_v[q];  \
     memset(S, 0, sizeof(T) * (size_t)nB * nB);                                                \
     for (int q = 0; q < b->nBB; q++) S[b->BB_r[q] + (size_t)nB * b->BB_c[q]] = -b->BB_v[q];   \
     for (int i = 0; i < nB; i++) S[i + (size_t)nB * i] += sigma;                              \
     for (int j = 0; j < nB; j++)                                                               \
-        for (int i = 0; i < nB; i++) {                                                         \
+        for (int i = 0; i < nB && used[j]; i++) {                                              \
             T acc = 0;                                                                         \
             const T *bi = BI + (size_t)nI * i, *xj = X + (size_t)nI * j;                       \
             for (int m = 0; m < nI; m++) acc += bi[m] * xj[m];                                 \
@@ -246,7 +251,10 @@ void lc_solve_##SUF(const Band *b, const Fac *f, const T *rhs, T *x) {          
     for (int i = 0; i < nI; i++) y[i] = rhs[b->pI[i]];                                         \
     band_solve_##SUF(nI, b->kl, b->ku, (const T*)f->ab, f->piv, y);                            \
     if (nB) {                                                                                  \
-        T xb[64];                                                                              \
+        T xb[nB];                                                                              \
+        char used[nB];                                                                         \
+        memset(used, 0, (size_t)nB);                                                           \
+        for (int q = 0; q < b->nIB; q++) used[b->IB_c[q]] = 1;                                 \
         for (int i = 0; i < nB; i++) {                                                         \
             T acc = rhs[b->pB[i]];                                                             \
             const T *bi = BI + (size_t)nI * i;                                                 \
@@ -257,7 +265,7 @@ void lc_solve_##SUF(const Band *b, const Fac *f, const T *rhs, T *x) {          
         for (int i = 0; i < nB; i++) x[b->pB[i]] = xb[i];                                      \
         for (int m = 0; m < nI; m++) {                                                         \
             T acc = y[m];                                                                      \
-            for (int j = 0; j < nB; j++) acc -= X[m + (size_t)nI * j] * xb[j];                 \
+            for (int j = 0; j < nB; j++) if (used[j]) acc -= X[m + (size_t)nI * j] * xb[j];    \
             x[b->pI[m]] = acc;                                                                 \
         }                                                                                      \
     } else {                                                                                   \
@@ -407,6 +415,10 @@ int lc_attempt(const Fmus *F, const Ops *O, const Band *b, const Fac *LR, const 
     return 0;
 }
 """
+
+#: The largest border the C factorization takes (:class:`NativeBand`; the layer Plant's
+#: border of dense rows is about 130).
+NATIVE_MAX_BORDER = 256
 
 _INT = POINTER(c_int)
 _DBL = POINTER(c_double)
@@ -589,8 +601,8 @@ class NativeBand:
         self.lib, self.s = lib, s
         self.I = np.ascontiguousarray(s.I, dtype=np.int32)
         self.B = np.ascontiguousarray(s.B, dtype=np.int32)
-        if len(self.B) > 64:
-            raise ValueError("border above 64")
+        if len(self.B) > NATIVE_MAX_BORDER:
+            raise ValueError(f"border above {NATIVE_MAX_BORDER}")
         parts = []
         self._keep = [self.I, self.B]
         for r, c, v in (s._band, s._IB, s._BI, s._BB):

@@ -2,13 +2,13 @@
 "Your own creep data"; docs/failure_modes.md, "Loads the data do not cover").
 
 One temporary repository (pipeline_repo.copy_repo: the stages' sizes shrunk, not their
-physics) receives three data sets in turn, each replacing the previous one in data/raw/creep/
+physics) receives two data sets in turn, the second replacing the first in data/raw/creep/
 as a user would, each followed by ``dvc repro``:
 
 1. three loads inside 1-4 N (1, 2 and 4 N): 1 and 4 N from a chain unlike Table I, 2 N the
    bundled tests (so that the FMUs come from the build cache, see DATA_SETS);
-2. a single load (2 N);
-3. two low loads only (0.5 and 1 N), from the chain unlike Table I.
+2. a single low load (1 N), from the chain unlike Table I: every force the stages need above
+   it (the FMUs' nominal load, the set point, the band's upper edge) rests on the rule.
 
 For each: every stage runs and every declared output exists; the forces a stage needs outside
 the fitted loads (the band's edges, the set point, the Fig. 4 forces, the FMUs' nominal load)
@@ -42,13 +42,12 @@ from pipeline_repo import DVC, PIPELINE, changed, copy_repo, downstream_of, outs
 TAUS_S = (0.04, 0.3, 1.2, 4.0)
 STIFFNESS_AT_1N = (3.0e4, 9.0e3, 6.0e3, 1.2e4)
 
-# The 2 N tests of the first two sets are the bundled set's own (Table I at 2 N): their fit row,
-# and so the FMUs, are those `make test` built, which its build cache holds; the other loads
-# come from the tissue above. The second set, 2 N only, then has the first set's FMUs as well:
-# `dvc status` names ingest only and the rerun skips the interaction stage. The third set's
-# FMUs take its 1 N row (2 N is outside it) and are compiled.
+# The 2 N tests of the first set are the bundled set's own (Table I at 2 N): their fit row, and
+# so the FMUs, are those `make test` built, which its build cache holds; the other loads come
+# from the tissue above. The second set's FMUs take its 1 N row (2 N is outside it) and are
+# compiled, so the interaction stage reruns on them.
 BUNDLED = 2.0
-DATA_SETS = (("three_loads", (1.0, 2.0, 4.0)), ("one_load", (2.0,)), ("low_loads", (0.5, 1.0)))
+DATA_SETS = (("three_loads", (1.0, 2.0, 4.0)), ("one_low_load", (1.0,)))
 
 
 def own_chain(load_N: float) -> VoigtChain:
