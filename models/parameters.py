@@ -93,33 +93,82 @@ def table1(eta_reading: str = "kNs_per_m") -> dict[float, VoigtChain]:
     return chains
 
 
+#: How a parameters.csv row is named in messages: the file's line number.
+ROW_NOTE = "(row = line number in the file, header = line 1)"
+
+
+def _positive_cell(frame: pd.DataFrame, index, column: str, path: Path, expected: str) -> float:
+    """The cell as a finite number > 0, else a :class:`DataError` naming file, line, column.
+    The number is pandas' own parse of the cell (the values every stage has always used)."""
+    value = frame.at[index, column]
+    try:
+        number = math.nan if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if not (math.isfinite(number) and number > 0):
+        shown = ("an empty cell (or NaN)" if pd.isna(value) else
+                 f"{number:g}" if math.isfinite(number) or isinstance(value, float) else
+                 repr(value))
+        raise DataError(f"got {shown}; expected {expected} {ROW_NOTE}", file=path,
+                        row=int(index) + 2, column=column)
+    return number
+
+
 def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float, VoigtChain]:
-    """The ``n_elements`` rows of a fit stage's ``parameters.csv`` as {load_N: VoigtChain}."""
+    """The ``n_elements`` rows of a fit stage's ``parameters.csv`` as {load_N: VoigtChain}.
+
+    Every cell a chain is built from is checked where it is read (a finite number > 0;
+    ``n_elements`` a whole number), and a load with two rows of the same chain length is
+    refused: each message names the file, its line and the column."""
     path = Path(path)
     if not path.exists():
         raise DataError("fitted parameter file not found; run `lapcam fit` first", file=path)
-    frame = pd.read_csv(path)
-    needed = ["load_N", "n_elements"] + [f"E{i}_N_per_m" for i in range(1, n_elements + 1)] \
-        + [f"eta{i}_Ns_per_m" for i in range(1, n_elements + 1)]
+    try:
+        frame = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise DataError(f"not a readable CSV table ({str(exc).strip()}); expected `lapcam "
+                        f"fit`'s parameters.csv", file=path) from None
+    stiffness = [f"E{i}_N_per_m" for i in range(1, n_elements + 1)]
+    viscosity = [f"eta{i}_Ns_per_m" for i in range(1, n_elements + 1)]
+    needed = ["load_N", "n_elements"] + stiffness + viscosity
     missing = [c for c in needed if c not in frame.columns]
     if missing:
         raise DataError(f"missing column(s) {missing}", file=path)
-    rows = frame[frame["n_elements"] == n_elements]
-    if rows.empty:
+    loads, lengths = {}, {}
+    for index in frame.index:
+        loads[index] = _positive_cell(frame, index, "load_N", path, "a normal force > 0 in N")
+        length = _positive_cell(frame, index, "n_elements", path,
+                                "a whole number of chain elements >= 1")
+        if not length.is_integer():
+            raise DataError(f"got {length:g}; expected a whole number of "
+                            f"chain elements >= 1 {ROW_NOTE}", file=path, row=int(index) + 2,
+                            column="n_elements")
+        lengths[index] = int(length)
+    rows = [i for i in frame.index if lengths[i] == n_elements]
+    if not rows:
         raise DataError(f"no row with n_elements == {n_elements}", file=path)
     # a load with other chains but not this one would be interpolated from its neighbours
     # in silence: its own data would be replaced
-    lacking = sorted(set(frame["load_N"]) - set(rows["load_N"]))
+    lacking = sorted(set(loads.values()) - {loads[i] for i in rows})
     if lacking:
         load = lacking[0]
-        has = sorted(int(n) for n in frame.loc[frame["load_N"] == load, "n_elements"])
+        has = sorted(lengths[i] for i in frame.index if loads[i] == load)
         raise DataError(f"load {load:g} N has rows with n_elements {has} but none with "
                         f"{n_elements}; expected the {n_elements}-element chain of every load "
                         f"in the file (fit with fit.max_elements: {n_elements}, or remove the "
                         f"load's rows)", file=path)
-    return {float(r["load_N"]): VoigtChain(tuple(r[f"E{i}_N_per_m"] for i in range(1, n_elements + 1)),
-                                           tuple(r[f"eta{i}_Ns_per_m"] for i in range(1, n_elements + 1)))
-            for _, r in rows.iterrows()}
+    chains, line_of = {}, {}
+    for i in rows:
+        load = loads[i]
+        if load in chains:      # the last would win in silence
+            raise DataError(f"load {load:g} N has a second {n_elements}-element row (the first "
+                            f"is line {line_of[load]}); expected one row per load and chain "
+                            f"length {ROW_NOTE}", file=path, row=int(i) + 2, column="load_N")
+        E = tuple(_positive_cell(frame, i, c, path, "a stiffness > 0 in N/m") for c in stiffness)
+        eta = tuple(_positive_cell(frame, i, c, path, "a damping > 0 in N s/m")
+                    for c in viscosity)
+        chains[load], line_of[load] = VoigtChain(E, eta), int(i) + 2
+    return chains
 
 
 #: The one rule for a normal force outside the loads of the parameter table (docs/models.md 1,

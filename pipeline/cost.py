@@ -59,21 +59,43 @@ def _duration(seconds: float) -> str:
 
 
 def check_work(setting: str, unit: str, work: float, default_work: float, default_run: str,
-               allow: bool, seconds_per_unit: float | None = None) -> float:
+               allow: bool, seconds_per_unit: float | None = None,
+               advice: str = "lower it") -> float:
     """Refuse (:class:`ParameterError`) a run of ``work`` ``unit`` when it is more than
     :data:`WORK_LIMIT` times ``default_work`` (the count under the built-in defaults, whose run
     ``default_run`` describes) and ``allow`` is false; log a warning above
     :data:`WARN_FACTOR`. ``setting`` names the parameters and their values;
-    ``seconds_per_unit``, where measured, turns the count into a duration. Returns the
-    factor."""
+    ``seconds_per_unit``, where measured, turns the count into a duration; ``advice`` says
+    which way the setting goes back. Returns the factor."""
     factor = float(work) / float(default_work)
     duration = "" if seconds_per_unit is None else \
         f", about {_duration(float(work) * seconds_per_unit)}"
     estimate = (f"{setting}: {float(work):.3g} {unit}{duration}, {factor:.3g} times the "
                 f"{float(default_work):.3g} of the built-in defaults ({default_run})")
     if factor > WORK_LIMIT and not allow:
-        raise ParameterError(f"{estimate}: more than {WORK_LIMIT:g} times their work; lower "
-                             f"it, or give {ALLOW_LONG_OPTION} to start it anyway")
+        raise ParameterError(f"{estimate}: more than {WORK_LIMIT:g} times their work; {advice}, "
+                             f"or give {ALLOW_LONG_OPTION} to start it anyway")
     if factor > WARN_FACTOR:
         log.warning("%s: a long run", estimate)
     return factor
+
+
+#: The sample time of the built-in controllers [s]: the co-simulation's unit of event work.
+DEFAULT_SAMPLE_TIME_S = 0.01
+
+
+def check_sample_instants(blocks, stop_s: float, allow: bool, where: str | None = None) -> float:
+    """Refuse (:func:`check_work`) a co-simulation whose blocks sample more than
+    :data:`WORK_LIMIT` times as often as one block at :data:`DEFAULT_SAMPLE_TIME_S`: every
+    sample instant is a time event where the integrator stops and restarts, so the instants'
+    count (``stop_s`` over the shortest sample time; coincident instants are one event) is the
+    run's work; ``where`` names the system's file. Returns the factor."""
+    if not blocks:
+        return 0.0
+    fastest = min(blocks, key=lambda b: b.sample_time_s)
+    prefix = f"{where}: " if where else ""
+    return check_work(f"{prefix}block {fastest.name!r}: sample_time_s = "
+                      f"{fastest.sample_time_s:g} s over {stop_s:g} s", "sample instants",
+                      stop_s / fastest.sample_time_s, stop_s / DEFAULT_SAMPLE_TIME_S,
+                      f"a block sampling every {DEFAULT_SAMPLE_TIME_S:g} s", allow,
+                      advice="give a longer sample_time_s")

@@ -756,3 +756,217 @@ def test_all_or_nothing_holds_back_nested_writes_and_keeps_every_inode(tmp_path,
     assert {k: v[1] for k, v in inodes().items()} == {
         "bode.png": "second bode", "margins.csv": "second", "nyquist.png": "second nyquist",
         "step_response.png": "second"}
+
+
+# ---- 12. a parameters.csv edited by hand: every cell checked where it is read --------------
+
+def table1_parameters_csv(path: Path) -> Path:
+    """Table I as a fit's parameters.csv (4-element rows; data line k + 2 holds load k)."""
+    from lapcam.models.parameters import table1
+    header = ["load_N", "n_elements"] + [f"E{i}_N_per_m" for i in range(1, 5)] \
+        + [f"eta{i}_Ns_per_m" for i in range(1, 5)]
+    lines = [",".join(header)]
+    for load, chain in sorted(table1().items()):
+        lines.append(",".join([f"{load:g}", "4"] + [repr(float(v)) for v in
+                                                     chain.stiffness_N_per_m
+                                                     + chain.viscosity_Ns_per_m]))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def edit_cell(path: Path, line: int, column: str, value: str) -> None:
+    rows = [r.split(",") for r in path.read_text().splitlines()]
+    rows[line - 1][rows[0].index(column)] = value
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+
+
+@pytest.mark.parametrize("column, value, needle", [
+    ("E2_N_per_m", "nan", "got an empty cell (or NaN); expected a stiffness > 0 in N/m"),
+    ("E2_N_per_m", "", "got an empty cell (or NaN); expected a stiffness > 0 in N/m"),
+    ("E2_N_per_m", "-5", "got -5; expected a stiffness > 0 in N/m"),
+    ("eta3_Ns_per_m", "12 kNs/m", "got '12 kNs/m'; expected a damping > 0 in N s/m"),
+    ("eta1_Ns_per_m", "inf", "got inf; expected a damping > 0 in N s/m"),
+    ("load_N", "nan", "got an empty cell (or NaN); expected a normal force > 0 in N"),
+    ("load_N", "0", "got 0; expected a normal force > 0 in N"),
+    ("n_elements", "3.5", "got 3.5; expected a whole number of chain elements >= 1"),
+], ids=["nan", "empty", "negative", "text", "inf", "nan_load", "zero_load", "half_element"])
+def test_a_bad_cell_in_parameters_csv_names_file_line_and_column(tmp_path, column, value,
+                                                                 needle):
+    """Before: "VoigtChain.stiffness_N_per_m[1] must be finite and > 0" with no file, row or
+    column, or (a NaN load, a fractional n_elements) nothing at all."""
+    from lapcam.models.parameters import read_fitted_parameters
+    path = table1_parameters_csv(tmp_path / "parameters.csv")
+    edit_cell(path, 4, column, value)
+    with pytest.raises(DataError) as exc:
+        read_fitted_parameters(path)
+    assert str(exc.value).startswith(f"{path}, row 4, column '{column}': {needle}"), exc.value
+
+
+def test_a_load_with_two_rows_of_the_same_chain_is_refused(tmp_path, capsys):
+    """Two 4-element rows of one load: the last won in silence. Now one line naming both
+    lines, from `lapcam export-fmus` before anything is built (no output folder)."""
+    path = table1_parameters_csv(tmp_path / "parameters.csv")
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines + [lines[3]]) + "\n")
+    out = tmp_path / "fmus"
+    assert main(["export-fmus", "--out", str(out), "--parameters", str(path)]) == 2
+    one_line_error(capsys, f"{path}, row {len(lines) + 1}, column 'load_N'",
+                   "has a second 4-element row (the first is line 4)")
+    assert not out.exists()
+
+
+def test_the_table_read_back_is_table_one(tmp_path):
+    """The checked reader returns every value it was given (Table I, written with repr)."""
+    from lapcam.models.parameters import read_fitted_parameters, table1
+    chains = read_fitted_parameters(table1_parameters_csv(tmp_path / "parameters.csv"))
+    assert chains == {float(k): v for k, v in table1().items()}
+
+
+# ---- 13. block sample times in a system file ------------------------------------------------
+
+@pytest.mark.parametrize("value, shown", [('"10 ms"', "'10 ms'"), ("null", "None"),
+                                          ("-0.01", "-0.01"), (".nan", "nan"),
+                                          ("true", "True")],
+                         ids=["text", "null", "negative", "nan", "bool"])
+def test_a_bad_block_sample_time_names_file_block_and_key(tmp_path, plant_fmu, value, shown):
+    """Before: a Python traceback (ValueError from float('10 ms')), or a message naming the
+    block class's argument list and NoneType, or (true) a sample time of 1 s."""
+    from lapcam.pipeline.cosim import System
+    system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n  plant.x_s: 0.0\n"
+                          "  plant.psi_s: 0.0\nconnections:\n  - [holder.D, plant.D]\n"
+                          "blocks:\n  - class: SampleHold\n    name: sensor\n"
+                          f"    sample_time_s: {value}\n    signals: [plant.F_c]\n")
+    with pytest.raises(DataError) as exc:
+        System.from_yaml(system)
+    assert str(exc.value).startswith(f"{system}: blocks[0] 'sensor': sample_time_s must be a "
+                                     f"number of seconds > 0"), exc.value
+    assert str(exc.value).endswith(f"got {shown}")
+
+
+def test_a_sample_time_a_million_times_too_fine_is_refused_before_the_run(tmp_path):
+    """A controller sampling every 1 ns over 0.05 s: 5e7 time events, 1e7 times a 10 ms
+    block's 5, refused with the estimate before the FMUs are initialised (before the check it
+    ran in silence for hours)."""
+    system = tmp_path / "plant_fast.yaml"
+    text = (ROOT / "experiments" / "systems" / "plant.yaml").read_text()
+    assert "    sample_time_s: 0.01\n" in text
+    system.write_text(text.replace("    sample_time_s: 0.01\n", "    sample_time_s: 1.0e-9\n")
+                      .replace("../../fmus/", f"{ROOT / 'fmus'}/"))
+    out = tmp_path / "out"
+    line = refused_in_a_subprocess(["cosim", str(system), "--out", str(out), "--stop-time",
+                                    "0.05", "--no-progress"])
+    for needle in (f"{system}: block 'controller': sample_time_s = 1e-09 s over 0.05 s",
+                   "5e+07 sample instants", "1e+07 times the 5", "give a longer sample_time_s",
+                   "--allow-long-run"):
+        assert needle in line, (needle, line)
+    assert not out.exists()
+
+
+def refused_in_a_subprocess(argv: list[str], timeout_s: float = 120) -> str:
+    """``lapcam argv`` in a subprocess with a time limit (without its cost check the run
+    would go on for hours): exit status 2 and one line on stderr, returned."""
+    proc = subprocess.run([sys.executable, "-m", "lapcam.pipeline.cli", *argv],
+                          capture_output=True, text=True, timeout=timeout_s, cwd=ROOT)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+# ---- 14. design grid and FE mesh: estimated and refused before the work ---------------------
+
+def test_a_design_grid_of_2000_points_per_axis_is_refused_with_its_estimate(tmp_path):
+    """n_grid 2000: 2000^2 = 4e6 gain sets against the defaults' 40^2 = 1600 (2500 times),
+    refused before any plant is built; n_grid 100 (6.25 times) is not refused by the check
+    (the design then runs: not here, it takes a minute)."""
+    params = tmp_path / "params.yaml"
+    params.write_text("tissue: {model: bed}\ndesign:\n  n_grid: 2000\n")
+    out = tmp_path / "controller"
+    line = refused_in_a_subprocess(["design", "--out", str(out), "--params", str(params)])
+    for needle in ("design.n_grid = 2000: 4e+06 gain sets", "2.5e+03 times the 1.6e+03",
+                   "--allow-long-run"):
+        assert needle in line, (needle, line)
+    assert not out.exists()
+    from lapcam.pipeline.control.design_config import DesignConfig, grid_points
+    assert grid_points(DesignConfig(n_grid=100)) == 10000
+    assert grid_points(DesignConfig(n_grid=10, controller_type="PID",
+                                    kd_ratios_s=(0.0, 0.01, 0.02))) == 300
+
+
+def test_a_retune_grid_of_2000_points_per_axis_is_refused(tmp_path, capsys):
+    """estimation.retune_n_grid 2000: 4e6 gain sets per patient's retune against the
+    defaults' 20^2 = 400 (1e4 times), refused before any patient is sampled."""
+    params = tmp_path / "params.yaml"
+    params.write_text("tissue: {model: bed}\nestimation:\n  retune_n_grid: 2000\n")
+    out = tmp_path / "e"
+    assert main(["estimate", "--cohort", "2", "--out", str(out), "--controller",
+                 str(CONTROLLER), "--params", str(params)]) == 2
+    err = capsys.readouterr().err
+    assert "estimation.retune_n_grid = 2000: 4e+06 gain sets" in err, err
+    assert "1e+04 times the 400" in err and "--allow-long-run" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("h, needle", [
+    (2e-5, "times the"),           # 12.5 times finer: 156 times the work, a warning
+    (4e-6, "more than 1000 times their work"),
+    (1e-6, "more than 1000 times their work"),
+], ids=["warned", "work", "work_and_memory"])
+def test_a_fine_fe_mesh_is_estimated_before_any_kernel(tmp_path, caplog, h, needle):
+    """The capsule runs' work grows as the strip's nodes squared times the steps: the 0.25 mm
+    default over h is the nodes' factor, so (0.25 mm / h)^2 the work's, within 2 % (the
+    strip's node counts are rounded up to whole nodes). At 1 um the strip matrix alone
+    would take hundreds of GiB."""
+    import re
+    from lapcam.pipeline.stages import fe as fe_stage
+    params = tmp_path / "params.yaml"
+    params.write_text(f"fe:\n  h_surface_m: {h!r}\n  h_max_m: 0.004\n")
+    args = fe_stage_args(tmp_path, params)
+    config, runs = fe_stage_runs(params)
+    expected = (0.00025 / h) ** 2
+
+    def stated_factor(text):
+        return float(re.search(r"capsule runs, ([0-9.e+]+) times the", text).group(1))
+
+    if expected < 1000:
+        fe_stage.check_study_cost(args, config, runs)
+        assert stated_factor(caplog.text) == pytest.approx(expected, rel=0.02), caplog.text
+        return
+    with pytest.raises(ParameterError, match=needle) as exc:
+        fe_stage.check_study_cost(args, config, runs)
+    message = str(exc.value)
+    assert f"fe.h_surface_m = {h:g} m" in message and "--allow-long-run" in message
+    assert stated_factor(message) == pytest.approx(expected, rel=0.02), message
+    args.allow_long_run = True
+    fe_stage.check_study_cost(args, config, runs)       # allowed: no error
+
+
+def test_an_fe_strip_matrix_beyond_memory_is_refused_though_its_work_is_not(tmp_path, caplog):
+    """h = 10 um: about 625 times the work (a warning), but a strip of nodes every 5 um over the
+    start's contact reach and 1 mm (11.625 mm: 2326 nodes) and the 40 mm travel, a contact
+    reach and 1 mm (51.625 mm: 10 326 nodes), 12 652 in all, whose dense (2 n)^2 float64
+    matrix takes 8 x 25 304^2 B = 4.77 GiB, above the 4 GiB limit."""
+    from lapcam.pipeline.stages import fe as fe_stage
+    params = tmp_path / "params.yaml"
+    params.write_text("fe:\n  h_surface_m: 1.0e-5\n")
+    args = fe_stage_args(tmp_path, params)
+    config, runs = fe_stage_runs(params)
+    with pytest.raises(ParameterError, match=r"strip matrix takes 4\.77 GiB of memory, more "
+                                             r"than the 4 GiB limit; give a larger "
+                                             r"fe.h_surface_m, or --allow-long-run"):
+        fe_stage.check_study_cost(args, config, runs)
+    assert "a long run" in caplog.text
+
+
+def fe_stage_args(tmp_path, params):
+    import argparse
+    return argparse.Namespace(params=params, allow_long_run=False, out=tmp_path / "fe")
+
+
+def fe_stage_runs(params):
+    from lapcam.models.fe.config import GROUPS, FEConfig
+    from lapcam.models.fe.experiments import capsule_runs
+    from lapcam.models.parameters import table1
+    from lapcam.pipeline.config import load_section
+    config = load_section(params, "fe", FEConfig)
+    chains = {"kNs_per_m": table1(), "tau_s": table1()}
+    return config, capsule_runs(config, chains, GROUPS)

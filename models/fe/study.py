@@ -119,6 +119,19 @@ def indentation_times(duration_s: float, disc: Discretisation) -> np.ndarray:
     return np.cumsum(dts)
 
 
+def indentation_step_count(duration_s: float, disc: Discretisation) -> int:
+    """The number of :func:`indentation_times` steps (to within a few), counted without making
+    them: the geometric steps until dt reaches dt_max, then steps of dt_max."""
+    first, growth, cap = disc.dt_first_s, disc.dt_growth, disc.dt_max_s
+    if first >= cap or growth == 1.0:
+        return math.ceil(duration_s / min(first, cap))
+    k = math.ceil(math.log(cap / first) / math.log(growth))     # steps before dt is capped
+    ramp = first * (growth ** k - 1.0) / (growth - 1.0)         # the time they cover
+    if ramp >= duration_s:
+        return math.ceil(math.log(1.0 + duration_s * (growth - 1.0) / first) / math.log(growth))
+    return k + math.ceil((duration_s - ramp) / cap)
+
+
 # ---- the specimen creep test (uniaxial stress, 3-D) ------------------------------------------
 
 def specimen_creep(chain: VoigtChain, load_N: float, height_m: float, nu: float,
@@ -268,6 +281,27 @@ RECORDED_UNITS = {"time_s": "s", "x_m": "m", "delta_m": "m", "F_n_N": "N",
 MAX_EXTENT = 0.85
 
 
+def strip_nodes(run: CapsuleRun, spacing_m: float) -> tuple[int, int]:
+    """(nodes before the capsule's start, all nodes) of a run's surface strip, nodes every
+    ``spacing_m`` (h/2): the start's contact half-extent ahead, the travel and the front's
+    half-extent behind, 1 mm more at each end."""
+    wmax = MAX_EXTENT * run.radius_m
+    n_before = 2 * int(math.ceil((wmax + 0.001) / (2 * spacing_m)))
+    return n_before, n_before + int(math.ceil((run.travel_m + wmax + 0.001) / spacing_m)) + 1
+
+
+def run_cost(run: CapsuleRun, disc: Discretisation) -> tuple[float, float]:
+    """(work, bytes of the strip's dense influence matrix) of a capsule run, counted before it
+    starts. The work is the strip's nodes squared times the steps: a run's time grows as the
+    square of its nodes (measured on a 4 mm slide: 14 and 3.9 times longer as h_surface_m
+    halved from 0.25 to 0.125 mm and on to 0.0625 mm, the kernel's build 4 and 1.8 times),
+    and linearly with its steps; the matrix is (2 nodes)^2 float64 values."""
+    _, n_nodes = strip_nodes(run, disc.h_surface_m / 2.0)
+    n_steps = indentation_step_count(run.indentation_s, disc) \
+        + math.ceil(run.travel_m / disc.travel_step_m - 1e-9)
+    return float(n_nodes) ** 2 * n_steps, 8.0 * (2.0 * n_nodes) ** 2
+
+
 def simulate_capsule(run: CapsuleRun, material: ContinuumChain, disc: Discretisation,
                      kernels: KernelCache, keep_forces: bool = False) -> dict:
     """Time series of one capsule run (every step), as {name: array} (RECORDED_UNITS).
@@ -281,8 +315,7 @@ def simulate_capsule(run: CapsuleRun, material: ContinuumChain, disc: Discretisa
     reach = run.travel_m + 2 * wmax + 0.002
     kernel = kernels.get(run.thickness_m, disc, material.nu, reach, 2 * wmax + 0.002)
     s = kernel.spacing_m
-    n_before = 2 * int(math.ceil((wmax + 0.001) / (2 * s)))
-    n_nodes = n_before + int(math.ceil((run.travel_m + wmax + 0.001) / s)) + 1
+    n_before, n_nodes = strip_nodes(run, s)
     nodes = np.arange(n_nodes)
     x_ref = (nodes - n_before) * s          # the capsule starts above x = 0 (a corner node)
     G_full = kernel.matrix_at(x_ref, x_ref, nodes % 2)    # unit modulus, the whole strip

@@ -116,6 +116,13 @@ class DesignConfig:
         return 2.0 * math.pi * self.arm_natural_frequency_Hz
 
 
+def grid_points(config: "DesignConfig") -> int:
+    """Gain sets the design's search evaluates at every operating point: n_grid^2 (Kp x Ki),
+    times the derivative ratios of a PID."""
+    ratios = len(config.kd_ratios_s) if config.controller_type == "PID" else 1
+    return int(config.n_grid) ** 2 * ratios
+
+
 def load_design(path) -> "DesignConfig":
     """The ``design:`` section of the parameter file ``path`` with the tissue model of its
     ``tissue:`` section (one value for every stage)."""

@@ -15,7 +15,11 @@ from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import ParameterError, unknown_name
-from lapcam.pipeline.cost import RECORD_LIMIT_BYTES, check_record_size
+from lapcam.pipeline.cost import (
+    RECORD_LIMIT_BYTES,
+    check_record_size,
+    check_sample_instants,
+)
 from lapcam.pipeline.cosim.evaluation import Evaluator
 from lapcam.pipeline.cosim.events import BlockSchedule
 from lapcam.pipeline.cosim.fmu import FmuInstance
@@ -116,7 +120,8 @@ class Master:
 
     def simulate(self, stop: float, dt_out: float, record, progress: bool,
                  record_fmu_outputs: bool = False,
-                 max_record_bytes: float = RECORD_LIMIT_BYTES) -> CosimResult:
+                 max_record_bytes: float = RECORD_LIMIT_BYTES,
+                 allow_long_run: bool = False) -> CosimResult:
         """Integrate from t = 0 to ``stop`` [s], recording every ``dt_out`` [s] the signals
         ``record`` (None: the system's ``record``, else :meth:`SignalGraph.default_record`
         and, with ``record_fmu_outputs``, every FMU output); see :func:`run`."""
@@ -130,6 +135,7 @@ class Master:
                 record = record + fmu_output_names(self.graph)
         record = checked_record(self.graph, record, where)
         check_record_size(len(record), stop, dt_out, max_record_bytes)
+        check_sample_instants(self.system.blocks, stop, allow_long_run, self.system.source)
         x, recorder, schedule = self._prepare(record, stop, dt_out)
         units = {name: self.graph.unit(name) for name in record}
         restarts = self._loop(x, stop, recorder, schedule, progress)
@@ -186,7 +192,8 @@ class Master:
 def run(system: System, stop_time_s: float, *, output_interval_s: float = 0.01,
         rtol: float = 1e-6, record: list[str] | None = None,
         progress: bool = True, record_fmu_outputs: bool = False,
-        max_record_bytes: float = RECORD_LIMIT_BYTES) -> CosimResult:
+        max_record_bytes: float = RECORD_LIMIT_BYTES,
+        allow_long_run: bool = False) -> CosimResult:
     """Simulate ``system`` from t = 0 to ``stop_time_s`` [s] (:mod:`lapcam.pipeline.cosim`).
 
     ``output_interval_s`` [s] is the recording grid (block sample instants are not added to
@@ -194,7 +201,9 @@ def run(system: System, stop_time_s: float, *, output_interval_s: float = 0.01,
     state's nominal value; ``record`` the signals to keep (default: the system's ``record``
     list, else every connected signal, every external input and every block output, and with
     ``record_fmu_outputs`` every FMU output too, as ``lapcam cosim`` records);
-    ``max_record_bytes`` the memory the recording may take (refused before the run above it).
+    ``max_record_bytes`` the memory the recording may take (refused before the run above it);
+    ``allow_long_run`` starts a run whose blocks sample more than a thousand times as often as
+    a 10 ms controller (:func:`lapcam.pipeline.cost.check_sample_instants`; refused otherwise).
     """
     if not (isinstance(stop_time_s, (int, float)) and math.isfinite(stop_time_s)
             and stop_time_s > 0):
@@ -207,6 +216,6 @@ def run(system: System, stop_time_s: float, *, output_interval_s: float = 0.01,
     master = Master(system, rtol=rtol)
     try:
         return master.simulate(float(stop_time_s), float(output_interval_s), record, progress,
-                               record_fmu_outputs, max_record_bytes)
+                               record_fmu_outputs, max_record_bytes, allow_long_run)
     finally:
         master.close()

@@ -233,15 +233,27 @@ def spec_class(spec: dict, where: str, allow_python_blocks: bool = False):
     return block_class(spec["class"], block_where(spec, where), allow_python_blocks)
 
 
+def check_sample_time(value, where: str) -> float:
+    """A block's ``sample_time_s`` from a file: a finite number of seconds > 0 (YAML writes
+    it unquoted, ``0.01`` or ``1.0e-3``; units are in the key's name, not the value)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or value <= 0:
+        raise DataError(f"{where}: sample_time_s must be a number of seconds > 0, unquoted "
+                        f"(e.g. 'sample_time_s: 0.01' for 10 ms), got {value!r}")
+    return float(value)
+
+
 def make_block(spec: dict, where: str, allow_python_blocks: bool = False, cls=None):
     """The block a ``blocks:`` entry describes: its class (:func:`spec_class`, or ``cls``
     when resolved already) called with the entry's other keys."""
     cls = spec_class(spec, where, allow_python_blocks) if cls is None else cls
     where = block_where(spec, where)
     kwargs = {k: v for k, v in spec.items() if k != "class"}
+    if "sample_time_s" in kwargs:       # every block type's, checked before the block sees it
+        check_sample_time(kwargs["sample_time_s"], where)
     try:
         return cls(**kwargs)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:    # a missing key, a value of the wrong kind
         raise DataError(f"{where}: {spec['class']}({', '.join(kwargs)}): {exc}") from None
     except LapcamError as exc:      # a bad parameter, or a file the block reads
         raise DataError(f"{where}: {exc}") from None

@@ -38,8 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the connected signals and every FMU output)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_allow_long_argument(parser, f"start a run whose recording takes more than "
-                                    f"{RECORD_LIMIT_BYTES / 2**30:g} GiB of memory (refused "
-                                    "otherwise, with the estimate)")
+                                    f"{RECORD_LIMIT_BYTES / 2**30:g} GiB of memory, or whose "
+                                    "blocks sample more than 1000 times as often as a 10 ms "
+                                    "controller (refused otherwise, with the estimate)")
     parser.add_argument(ALLOW_OPTION, action="store_true",
                         help="let the file name blocks by a Python import path (module:Class), "
                              "importing and running that code; without it only the registered "
@@ -70,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     result = run_system(system, stop, output_interval_s=interval, rtol=rtol,
                         record=args.record, record_fmu_outputs=True,
                         progress=not args.no_progress,
-                        max_record_bytes=math.inf if args.allow_long_run else RECORD_LIMIT_BYTES)
+                        max_record_bytes=math.inf if args.allow_long_run else RECORD_LIMIT_BYTES,
+                        allow_long_run=args.allow_long_run)
     with all_or_nothing():           # both new files or both previous ones
         h5 = result.to_hdf5(args.out / "cosim.h5")
         png = result.plot(args.out / "signals.png")

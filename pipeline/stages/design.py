@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from lapcam.pipeline.config import add_params_argument
+from lapcam.pipeline.cost import add_allow_long_argument, check_work
 from lapcam.pipeline.control.controller_file import (
     MARGIN_COLUMNS,
     MARGIN_FLAG_COLUMNS,
@@ -19,7 +20,7 @@ from lapcam.pipeline.control.controller_file import (
     controller_json,
 )
 from lapcam.pipeline.control.design import design, within_model_range
-from lapcam.pipeline.control.design_config import DesignConfig, load_design
+from lapcam.pipeline.control.design_config import DesignConfig, grid_points, load_design
 from lapcam.pipeline.control.loop import (
     frequency_grid,
     loop_frequency_response,
@@ -36,6 +37,10 @@ from lapcam.pipeline.files import (
 )
 
 log = logging.getLogger(__name__)
+
+#: Seconds per gain set of the search (docs/benchmarks.md, the design rows of 2026-12-17:
+#: 29.2 s at n_grid 40, 24.6 s at n_grid 12, i.e. 4.6 s for 1456 more gain sets).
+DESIGN_S_PER_GRID_POINT = 3.2e-3
 
 
 def plot_bode_nyquist(result: dict, config: DesignConfig, bode_path, nyquist_path):
@@ -178,6 +183,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--parameters", type=Path, default=None,
                         help="fitted tissue parameters (`lapcam fit`'s parameters.csv, its "
                              "4-element rows per load) for the load rows; default: Table I")
+    add_allow_long_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -189,6 +195,13 @@ def run(args: argparse.Namespace) -> int:
     )
     config = load_design(args.params)
     check_output_folder(args.out)   # before the gain search, not after it
+    ratios = (f", {len(config.kd_ratios_s)} design.kd_ratios_s"
+              if config.controller_type == "PID" else "")
+    check_work(f"{args.params}: design.n_grid = {config.n_grid}{ratios}",
+               "gain sets to judge at every operating point", grid_points(config),
+               grid_points(DesignConfig()), "whose design takes 20-60 s",
+               getattr(args, "allow_long_run", False),
+               seconds_per_unit=DESIGN_S_PER_GRID_POINT)
     chains = None
     if args.parameters:
         chains, notes = within_model_range(read_fitted_parameters(args.parameters))

@@ -140,6 +140,10 @@ def run(args: argparse.Namespace) -> int:
         raise DataError("default controller not found; run `lapcam design` first",
                         file=args.controller)
     default = read_controller_file(args.controller)      # its schema: file and key named
+    check_work(f"{args.params}: estimation.retune_n_grid = {config.retune_n_grid}",
+               "gain sets to judge in each patient's retune", config.retune_n_grid ** 2,
+               EstimationConfig().retune_n_grid ** 2, "whose retune is part of a patient's "
+               "10-15 s", args.allow_long_run)
     if args.patient is not None:
         patients = [load_patient(args.patient)]
     elif args.patients is not None:

@@ -75,6 +75,12 @@ from lapcam.models.fe.experiments import (
     verification_group,
 )
 from lapcam.models.parameters import warn_extrapolated
+from lapcam.pipeline.cost import (
+    ALLOW_LONG_OPTION,
+    RECORD_LIMIT_BYTES,
+    add_allow_long_argument,
+    check_work,
+)
 from lapcam.pipeline.files import (
     atomic_write,
     add_timings_argument,
@@ -111,6 +117,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the bed's interaction summary (figures and report; optional)")
     parser.add_argument("--params", type=Path, default=Path("params.yaml"),
                         help="parameter file; its `fe:` section")
+    add_allow_long_argument(parser, "start a study whose mesh and steps make more than 1000 "
+                                    "times the default's work, or whose strip matrices take "
+                                    "more than 4 GiB (refused otherwise, with the estimate)")
+
+
+def check_study_cost(args, config: FEConfig, runs) -> None:
+    """Refuse, before any kernel is built, a study whose discretisation makes the capsule runs
+    more than a thousand times the defaults' work (strip nodes^2 x steps, :func:`run_cost`) or
+    whose largest strip matrix would not fit in memory (:data:`RECORD_LIMIT_BYTES`), unless
+    ``--allow-long-run``."""
+    from lapcam.models.fe.study import run_cost
+    if not runs:
+        return
+    allow = getattr(args, "allow_long_run", False)
+    disc, default = config.discretisation(), FEConfig().discretisation()
+    costs = [run_cost(r, disc) for r in runs]
+    check_work(f"{args.params}: fe.h_surface_m = {disc.h_surface_m:g} m, fe.travel_step_m = "
+               f"{disc.travel_step_m:g} m, fe.dt_first_s = {disc.dt_first_s:g} s, "
+               f"fe.dt_max_s = {disc.dt_max_s:g} s", "strip nodes^2 x steps in the capsule runs",
+               sum(w for w, _ in costs), sum(run_cost(r, default)[0] for r in runs),
+               "whose study takes 3-6 min", allow,
+               advice="coarsen the mesh or the steps")
+    need = max(b for _, b in costs)
+    if need > RECORD_LIMIT_BYTES and not allow:
+        raise ParameterError(f"{args.params}: fe.h_surface_m = {disc.h_surface_m:g} m: a capsule "
+                             f"run's surface strip matrix takes {need / 2**30:.3g} GiB of memory, "
+                             f"more than the {RECORD_LIMIT_BYTES / 2**30:g} GiB limit; give a "
+                             f"larger fe.h_surface_m, or {ALLOW_LONG_OPTION} to start it anyway")
 
 
 def parse_groups(only) -> tuple[str, ...]:
@@ -439,6 +473,7 @@ def run(args: argparse.Namespace) -> int:
     chains = load_chains(args.parameters, config)
     runs = capsule_runs(config, chains, groups)      # validates every run before computing
     rests = indentation_runs(config, chains) if "indentation" in groups else []
+    check_study_cost(args, config, runs)
     warn_extrapolated(log, "FE runs", needed_loads(runs + rests, groups), chains["kNs_per_m"])
     out = Path(args.out)
     kernels = KernelCache()
