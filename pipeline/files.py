@@ -74,16 +74,53 @@ def atomic_write(path: str | Path, write) -> None:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual permissions
-        held_back = _held_back.get()
-        if held_back is None:
-            os.replace(tmp, path)
-        else:
-            held_back.append((tmp, path))
+        _place(tmp, path)
     except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
         if isinstance(exc, OSError) and exc.filename in (None, tmp):
             raise _naming(exc, path) from exc
         raise
+
+
+def atomic_symlink(path: str | Path, target: str | Path) -> None:
+    """``path`` as a symbolic link to ``target``, made beside it and renamed onto it as
+    :func:`atomic_write` does (held back inside :func:`all_or_nothing` like a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise _naming(exc, path) from exc
+    try:
+        os.close(fd)
+        os.unlink(tmp)          # mkstemp reserved the name; the link takes it
+        os.symlink(target, tmp)
+        _place(tmp, path)
+    except BaseException as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            raise _naming(exc, path) from exc
+        raise
+
+
+def _place(tmp: str, path: Path) -> None:
+    """Rename ``tmp`` onto ``path`` now, or at the end of the :func:`all_or_nothing` block."""
+    held_back = _held_back.get()
+    if held_back is None:
+        os.replace(tmp, path)
+    else:
+        held_back.append((tmp, path))
+
+
+def pending(path: str | Path) -> Path:
+    """Where ``path``'s newest content is: inside :func:`all_or_nothing`, the temporary file
+    of its last held-back write (the file is not in place before the block ends), else
+    ``path``. For a stage that reads back an output it wrote (a figure from its HDF5 file)."""
+    path = Path(path)
+    for tmp, final in reversed(_held_back.get() or []):
+        if os.path.abspath(final) == os.path.abspath(path):
+            return Path(tmp)
+    return path
 
 
 def no_space(exc: OSError) -> bool:
@@ -116,8 +153,8 @@ def all_or_nothing():
     to its temporary file only; leaving the block without an error renames them all in place,
     an error (a full disk half-way, an interrupt) removes them all. The output folder then
     holds the new files or the previous ones, never new files beside old ones. Code inside
-    must not read back a file it wrote there (it is not in place yet). Nested blocks join the
-    outer one."""
+    must not read back a file it wrote there by its path (it is not in place yet; :func:`pending`
+    names its temporary file). Nested blocks join the outer one."""
     if _held_back.get() is not None:
         yield
         return
