@@ -184,7 +184,7 @@ def write_archive(path: Path, entries: dict[str, Path]) -> None:
 
 
 def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: bool = False,
-               cosimulation: bool = True) -> Path:
+               cosimulation: bool = True, place=None) -> Path:
     """Write ``out_dir/<model.name>.fmu``, an FMI 3.0 model-exchange FMU; returns its path.
     With ``cosimulation`` it is also a co-simulation FMU (:mod:`lapcam.fmus.cosimulation`)
     unless :func:`~lapcam.fmus.cosimulation.cosimulation_unavailable` says why not (logged).
@@ -195,6 +195,10 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
     (:func:`lapcam.fmus.wrapper.adjoint_unoptimised`), except in a model whose Jacobian is
     dense and comes from one cached matrix (:mod:`lapcam.fmus.dense_jacobian`); forward
     directional derivatives are always included.
+
+    ``place(archive, target)`` puts the finished archive (a file in a temporary folder) at
+    ``target``; the default copies it beside ``target`` and renames it there. The pipeline
+    passes its own atomic writer, so that several FMUs land as one unit.
 
     Raises :class:`FmuExportError` when generation, compilation or FMPy's validation of the
     result fails; nothing is written to ``out_dir`` then.
@@ -272,15 +276,22 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
                       *([dense_jacobian.source_name(name)] if jacobian is not None else [])):
             entries[f"sources/{local}"] = build / local
         write_archive(staged, entries)
-        fd, partial = tempfile.mkstemp(prefix=f".{name}.", suffix=".fmu.part", dir=out_dir)
-        os.close(fd)
-        try:
-            shutil.copyfile(staged, partial)
-            os.replace(partial, target)
-        except BaseException:
-            Path(partial).unlink(missing_ok=True)
-            raise
+        (place or _copy_into_place)(staged, target)
     return target
+
+
+def _copy_into_place(archive: Path, target: Path) -> None:
+    """Copy ``archive`` to a partial file beside ``target``, then rename it onto ``target``
+    (a reader never sees half an FMU)."""
+    fd, partial = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=".fmu.part",
+                                   dir=target.parent)
+    os.close(fd)
+    try:
+        shutil.copyfile(archive, partial)
+        os.replace(partial, target)
+    except BaseException:
+        Path(partial).unlink(missing_ok=True)
+        raise
 
 
 def _compile_and_validate(command: list[str], library: Path, build: Path) -> None:
