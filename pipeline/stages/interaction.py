@@ -1,4 +1,10 @@
 """Stage `lapcam interaction`: the paper's rig experiments (Fig. 4) on the Tissue FMU, checked against the steady bed.
+
+The outputs (summary.csv, steady_check.csv, timeseries.h5, a figure per experiment and, when
+``--fmus`` has no Rig.fmu, fmus/Rig.fmu with a link to Tissue.fmu) are one unit
+(:func:`~lapcam.pipeline.files.all_or_nothing`). The runs need Rig.fmu before the unit is
+written, so it is exported into a temporary folder first and copied into ``--out`` with the
+rest.
 """
 
 from __future__ import annotations
@@ -6,7 +12,10 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import shutil
+import tempfile
 import time
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +24,8 @@ from lapcam.models.rig import build_rig, quasi_static_creep, static_depth_m
 from lapcam.models.tissue import TissueParams
 from lapcam.pipeline.config import add_params_argument, fraction, positive_int
 from lapcam.pipeline.files import (
+    all_or_nothing,
+    atomic_symlink,
     atomic_write,
     check_output_folder,
     save_png,
@@ -108,19 +119,33 @@ def tissue_fmu(fmus_dir: Path) -> Path:
     return tissue
 
 
-def ensure_rig_fmu(fmus_dir: Path, out_dir: Path) -> Path:
-    """The folder holding Rig.fmu: ``fmus_dir`` if it has one, else it is exported into
-    ``out_dir/fmus`` (2 states, a second or two) and Tissue.fmu is linked from ``fmus_dir``."""
+@contextmanager
+def rig_fmus(fmus_dir: Path):
+    """The folder holding Rig.fmu and Tissue.fmu for the runs: ``fmus_dir`` if it has a
+    Rig.fmu, else a temporary folder (removed afterwards) where Rig.fmu is exported (2 states, a
+    second or two) beside a link to ``fmus_dir``'s Tissue.fmu. Yields (folder, exported or
+    None)."""
     if (fmus_dir / "Rig.fmu").exists():
-        return fmus_dir
+        yield fmus_dir, None
+        return
     tissue = tissue_fmu(fmus_dir)   # checked before anything is exported or written
     from lapcam.fmus.export import export_fmu
+    with tempfile.TemporaryDirectory(prefix="lapcam-rig-fmu-") as tmp:
+        log.info("Rig.fmu not in %s: exporting it", fmus_dir)
+        rig = export_fmu(build_rig(), tmp)
+        (Path(tmp) / "Tissue.fmu").symlink_to(tissue.resolve())
+        yield Path(tmp), rig
+
+
+def keep_rig_fmu(rig: Path, fmus_dir: Path, out_dir: Path) -> Path:
+    """``rig`` (the exported Rig.fmu) into ``out_dir/fmus`` beside a relative link to
+    ``fmus_dir``'s Tissue.fmu (no host path in the output), through the atomic writers: part
+    of the stage's unit. Returns the folder."""
     local = out_dir / "fmus"
-    log.info("Rig.fmu not in %s: exporting it into %s", fmus_dir, local)
-    export_fmu(build_rig(), local)
-    link = local / "Tissue.fmu"
-    link.unlink(missing_ok=True)
-    link.symlink_to(os.path.relpath(tissue.resolve(), local.resolve()))  # relative: no host path
+    atomic_write(local / "Rig.fmu", lambda tmp: shutil.copyfile(rig, tmp))
+    tissue = tissue_fmu(fmus_dir)
+    local.mkdir(parents=True, exist_ok=True)
+    atomic_symlink(local / "Tissue.fmu", os.path.relpath(tissue.resolve(), local.resolve()))
     return local
 
 
@@ -157,26 +182,31 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "master":
         tissue_fmu(Path(args.fmus))
     out.mkdir(parents=True, exist_ok=True)
-    fmus_dir = ensure_rig_fmu(Path(args.fmus), out) if args.backend == "master" else None
     results, summary, checks = [], [], []
     started = time.perf_counter()
     native_rtol = min(rtol, config.native_rtol)
-    all_series = simulate_all(runs, args.backend, fmus_dir, rtol, native_rtol, workers)
-    for run_, series in zip(runs, all_series):
-        row = summary_row(run_, series)
-        results.append((run_, series))
-        summary.append(row)
-        checks += check_rows(run_, row, series)
-    write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
-    write_csv_rows(out / "steady_check.csv", checks,
-              ("experiment", "run", "quantity", "simulated", "reference", "relative_deviation",
-               "relative_drift_last_10pct"))
-    write_timeseries(out / "timeseries.h5", results, args.backend)
     by_experiment: dict[str, list] = {}
-    for run_, series in results:
-        by_experiment.setdefault(run_.experiment, []).append((run_, series))
-    for name, items in by_experiment.items():
-        plot_experiment(out / f"{name}.png", items)
+    fmus = rig_fmus(Path(args.fmus)) if args.backend == "master" else nullcontext((None, None))
+    with fmus as (fmus_dir, rig):
+        all_series = simulate_all(runs, args.backend, fmus_dir, rtol, native_rtol, workers)
+        for run_, series in zip(runs, all_series):
+            row = summary_row(run_, series)
+            results.append((run_, series))
+            summary.append(row)
+            checks += check_rows(run_, row, series)
+        for run_, series in results:
+            by_experiment.setdefault(run_.experiment, []).append((run_, series))
+        # every file of this run new, or every one as it was (a full disk half-way)
+        with all_or_nothing():
+            write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
+            write_csv_rows(out / "steady_check.csv", checks,
+                           ("experiment", "run", "quantity", "simulated", "reference",
+                            "relative_deviation", "relative_drift_last_10pct"))
+            write_timeseries(out / "timeseries.h5", results, args.backend)
+            for name, items in by_experiment.items():
+                plot_experiment(out / f"{name}.png", items)
+            if rig is not None:
+                keep_rig_fmu(rig, Path(args.fmus), out)
     # static_depth_m is the end point of a creep that a finite run has not reached: reported,
     # not counted as a deviation
     worst = max((abs(c["relative_deviation"]) for c in checks
