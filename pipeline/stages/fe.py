@@ -18,7 +18,8 @@ Every capsule and indentation run is repeated with the reduced layer model
 models/tissue_layer_fe.py), in ``fe.layer_workers`` processes beside the FE (0: in the stage's
 process after it); the bed's depth at rest is its quasi-static creep (models/rig.py).
 
-Outputs in ``--out`` (all through atomic_write):
+Outputs in ``--out`` (all through atomic_write, as one unit: every file this run writes is new,
+or, after a failure on the way such as a full disk, every one as it was):
     summary.csv          the bed's summary columns plus wall_thickness_mm, one row per run
                          (settled values; creep: the specimen's compression at the test's end)
     runs.csv             per run: settle time, settled flag, drift, penetration, wall time
@@ -76,10 +77,12 @@ from lapcam.models.fe.experiments import (
 )
 from lapcam.models.parameters import warn_extrapolated
 from lapcam.pipeline.files import (
+    all_or_nothing,
     atomic_write,
     add_timings_argument,
     check_output_folder,
     check_timings_folder,
+    pending,
     read_timings,
     save_png,
     write_csv_rows,
@@ -541,33 +544,38 @@ def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started
         walls[f"layer/{run_.experiment}/{run_.label}"] = float(res["wall_s"])
     for r in runs_rows:
         r.pop("wall_s", None)
-    write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
-    write_csv_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
-    write_csv_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
-    write_csv_rows(out / "comparison.csv", comparison, COMPARISON_COLUMNS)
-    write_csv_rows(out / "layer.csv", layer_rows, LAYER_COLUMNS)
-    if rest_rows:
-        write_csv_rows(out / "indentation.csv", rest_rows, INDENTATION_COLUMNS)
-    if calibration:
-        write_csv_rows(out / "calibration.csv", calibration, tuple(calibration[0]))
-    if choice_rows:
-        write_csv_rows(out / "closed_form_choices.csv", choice_rows, tuple(choice_rows[0]))
-    replaced = {e for e, group in EXPERIMENT_GROUP.items() if group in groups}
-    if "creep" in groups:
-        replaced.add("creep_tau_s")
-    write_timeseries(out / "timeseries.h5", h5_items, replaced)
-    h5 = out / "timeseries.h5"
-    plot_fig4(out / "fig4a.png", h5, ("linear_speed", "linear_speed_tau_s"), comparison,
-              "Fig. 4(a) layout: 5 N, 10-100 mm/s; left: eta in kN s/m, right: eta read as tau",
-              lambda a: f"v = {1e3 * a['speed_m_per_s']:g} mm/s")
-    plot_fig4(out / "fig4b.png", h5, ("normal_force", "normal_force_tau_s"), comparison,
-              "Fig. 4(b) layout: 50 mm/s, 1-5 N; left: eta in kN s/m, right: eta read as tau",
-              lambda a: f"F_n = {a['normal_force_N']:g} N")
-    plot_fig4(out / "thickness.png", h5, ("thickness",), [],
-              "Wall thickness: 2 N at 50 mm/s", lambda a: f"H = {1e3 * a['thickness_m']:g} mm")
-    plot_creep(out / "creep.png", h5)
-    if rest_rows:
-        plot_indentation(out / "indentation.png", rest_rows, config.layer_grid)
+    # every file of this run new, or every one as it was (a full disk half-way): the figures
+    # read the merged timeseries.h5 from its temporary file (files.pending)
+    with all_or_nothing():
+        write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
+        write_csv_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
+        write_csv_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
+        write_csv_rows(out / "comparison.csv", comparison, COMPARISON_COLUMNS)
+        write_csv_rows(out / "layer.csv", layer_rows, LAYER_COLUMNS)
+        if rest_rows:
+            write_csv_rows(out / "indentation.csv", rest_rows, INDENTATION_COLUMNS)
+        if calibration:
+            write_csv_rows(out / "calibration.csv", calibration, tuple(calibration[0]))
+        if choice_rows:
+            write_csv_rows(out / "closed_form_choices.csv", choice_rows,
+                           tuple(choice_rows[0]))
+        replaced = {e for e, group in EXPERIMENT_GROUP.items() if group in groups}
+        if "creep" in groups:
+            replaced.add("creep_tau_s")
+        write_timeseries(out / "timeseries.h5", h5_items, replaced)
+        h5 = pending(out / "timeseries.h5")
+        plot_fig4(out / "fig4a.png", h5, ("linear_speed", "linear_speed_tau_s"), comparison,
+                  "Fig. 4(a) layout: 5 N, 10-100 mm/s; left: eta in kN s/m, right: eta read "
+                  "as tau", lambda a: f"v = {1e3 * a['speed_m_per_s']:g} mm/s")
+        plot_fig4(out / "fig4b.png", h5, ("normal_force", "normal_force_tau_s"), comparison,
+                  "Fig. 4(b) layout: 50 mm/s, 1-5 N; left: eta in kN s/m, right: eta read "
+                  "as tau", lambda a: f"F_n = {a['normal_force_N']:g} N")
+        plot_fig4(out / "thickness.png", h5, ("thickness",), [],
+                  "Wall thickness: 2 N at 50 mm/s",
+                  lambda a: f"H = {1e3 * a['thickness_m']:g} mm")
+        plot_creep(out / "creep.png", h5)
+        if rest_rows:
+            plot_indentation(out / "indentation.png", rest_rows, config.layer_grid)
     write_timings(args.timings, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
                               "layer_wait_s": layer_wait_s,
                               "stage_s": time.perf_counter() - started})
