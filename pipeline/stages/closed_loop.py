@@ -1,9 +1,16 @@
 """Stage `lapcam closed-loop`: every closed-loop scenario with the controller and with D held.
+
+The runs' files (``<scenario>_<mode>.h5``, summary.csv/json, ``<scenario>.png``) are one unit
+(:func:`~lapcam.pipeline.files.all_or_nothing`), written by this process once the runs have
+ended: the workers return their results, since a worker's writes would not be held back with
+the others. A full disk half-way leaves the folder as it was; an interrupt (Ctrl-C, SIGTERM)
+writes the finished runs' traces with the summary of those runs, as one unit, and no figure.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 from pathlib import Path
 
@@ -13,6 +20,7 @@ from lapcam.models.errors import DataError, LapcamError, ParameterError
 from lapcam.pipeline.config import add_params_argument, positive_int
 from lapcam.pipeline.cosim.block_types import ALLOW_OPTION
 from lapcam.pipeline.files import (
+    all_or_nothing,
     atomic_write,
     add_timings_argument,
     check_output_folder,
@@ -24,10 +32,11 @@ from lapcam.pipeline.files import (
 from lapcam.pipeline.scenarios.closed_loop import (
     SUMMARY_COLUMNS,
     ClosedLoopConfig,
-    load_trace,
     run_scenario,
     scenario_files,
 )
+
+log = logging.getLogger(__name__)
 
 
 def write_summary(rows: list[dict], path: Path) -> None:
@@ -91,15 +100,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_params_argument(parser, "closed_loop", "design")
 
 
-def _run_one(path: str, mode: str, config: ClosedLoopConfig, out_dir: str,
+def _run_one(path: str, mode: str, config: ClosedLoopConfig,
              allow_python_blocks: bool = False) -> dict:
-    """One run in a worker process: simulate, write ``<scenario>_<mode>.h5``, return the row
-    and the wall times (the whole run, and the master's integration alone)."""
+    """One run in a worker process: simulate, return the result (the parent writes it with
+    the stage's other files), the row and the wall times (the whole run, and the master's
+    integration alone)."""
     import time
     t0 = time.perf_counter()
     res, row = run_scenario(Path(path), mode, config, allow_python_blocks=allow_python_blocks)
-    res.to_hdf5(Path(out_dir) / f"{Path(path).stem}_{mode}.h5")
-    return {"row": row, "wall_s": time.perf_counter() - t0,
+    return {"row": row, "result": res, "wall_s": time.perf_counter() - t0,
             "master_wall_s": float(res.stats.get("wall_time_s", math.nan))}
 
 
@@ -154,26 +163,29 @@ def kept_rows(previous: list[dict], planned: set, merge: bool, out_dir: Path,
 
 def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
             workers: int, report=print, timings: dict | None = None,
-            kept: list[dict] = (), allow_python_blocks: bool = False
-            ) -> tuple[list[dict], list[str]]:
-    """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each); the
-    summary is rewritten after every finished run, so an interrupted stage keeps what ran.
-    Returns (rows in scenario/mode order, failures as text); ``timings`` (a dict, if given)
-    receives the wall times, ``{"runs": {"<scenario> <mode>": {...}}, "total_wall_s": ...}``
-    (they go to the stage's timing file, not to its outputs); ``kept``: rows of earlier runs
-    that the summary keeps beside these (:func:`kept_rows`); ``allow_python_blocks``: the
-    user's opt-in to blocks named by a Python import path (``--allow-python-blocks``)."""
+            kept: list[dict] = (), allow_python_blocks: bool = False,
+            figures: bool = False) -> tuple[list[dict], list[str]]:
+    """Every file x mode, on ``workers`` processes (spawned, one BLAS thread each), then the
+    traces, the summary and (``figures``) a figure per scenario written as one unit (module
+    docstring); on an interrupt the finished runs' traces and their summary are written, so an
+    interrupted stage keeps what ran. Returns (rows in scenario/mode order, failures as text);
+    ``timings`` (a dict, if given) receives the wall times, ``{"runs": {"<scenario> <mode>":
+    {...}}, "total_wall_s": ...}`` (they go to the stage's timing file, not to its outputs);
+    ``kept``: rows of earlier runs that the summary keeps beside these (:func:`kept_rows`);
+    ``allow_python_blocks``: the user's opt-in to blocks named by a Python import path
+    (``--allow-python-blocks``)."""
     import time
     from concurrent.futures import as_completed
 
     from lapcam.pipeline.parallel import process_pool
     tasks = sorted(((p, m) for p in files for m in modes),
                    key=lambda pm: -_estimated_cost(pm[0]))
-    rows, failures = [], []
+    rows, failures, results = [], [], {}
     start = time.perf_counter()
 
     def done(path, mode, out):
         rows.append(out["row"])
+        results[(path.stem, mode)] = out["result"]
         r = out["row"]
         if timings is not None:
             timings.setdefault("runs", {})[f"{r['scenario']} {mode}"] = {
@@ -182,32 +194,58 @@ def run_all(files: list[Path], modes, config: ClosedLoopConfig, out_dir: Path,
                f"{out['master_wall_s']:.1f} s): F_c {r['min_Fc_N']:.3f}..{r['max_Fc_N']:.3f} N, "
                f"outside band {r['time_outside_band_s']:.2f} s, fall {r['fall']}, overload "
                f"{r['overload']}, decoupled {r['decoupled']}")
-        write_summary(_ordered(list(kept) + rows), out_dir / "summary.csv")
 
-    if workers <= 1:
-        for path, mode in tasks:
-            try:
-                done(path, mode, _run_one(str(path), mode, config, str(out_dir),
-                                          allow_python_blocks))
-            except LapcamError as exc:
-                failures.append(f"{path.stem} {mode}: {exc}")
-                report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
-    else:
-        with process_pool(workers) as pool:
-            futures = {pool.submit(_run_one, str(p), m, config, str(out_dir),
-                                   allow_python_blocks): (p, m) for p, m in tasks}
-            for fut in as_completed(futures):
-                path, mode = futures[fut]
+    try:
+        if workers <= 1:
+            for path, mode in tasks:
                 try:
-                    done(path, mode, fut.result())
+                    done(path, mode, _run_one(str(path), mode, config, allow_python_blocks))
                 except LapcamError as exc:
                     failures.append(f"{path.stem} {mode}: {exc}")
                     report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
+        else:
+            with process_pool(workers) as pool:
+                futures = {pool.submit(_run_one, str(p), m, config, allow_python_blocks): (p, m)
+                           for p, m in tasks}
+                for fut in as_completed(futures):
+                    path, mode = futures[fut]
+                    try:
+                        done(path, mode, fut.result())
+                    except LapcamError as exc:
+                        failures.append(f"{path.stem} {mode}: {exc}")
+                        report(f"{path.stem:<18} {mode:<6} FAILED: {exc}")
+        write_outputs(out_dir, rows, results, config, kept,
+                      [p.stem for p in files] if figures else ())
+    except KeyboardInterrupt:
+        # also an interrupt while the whole unit was written (it left nothing): what ran stays
+        try:
+            write_outputs(out_dir, rows, results, config, kept)
+        except OSError as exc:       # the interrupt is what the user is told about
+            log.warning("the finished runs were not kept: %s", exc)
+        raise
     total = time.perf_counter() - start
     if timings is not None:
         timings.update(total_wall_s=total, workers=workers)
     report(f"closed-loop: {len(rows)} runs on {workers} worker(s) in {total:.1f} s wall")
     return _ordered(rows), failures
+
+
+def write_outputs(out_dir: Path, rows: list[dict], results: dict, config: ClosedLoopConfig,
+                  kept: list[dict] = (), figures=()) -> None:
+    """The traces of ``results`` ({(scenario, mode): result}), the summary of ``kept`` and
+    ``rows`` and the figures of the scenarios ``figures``, as one unit; nothing when no run
+    finished."""
+    if not rows:
+        return
+    with all_or_nothing():
+        for (scenario, mode), res in sorted(results.items()):
+            res.to_hdf5(Path(out_dir) / f"{scenario}_{mode}.h5")
+        write_summary(_ordered(list(kept) + rows), Path(out_dir) / "summary.csv")
+        for scenario in figures:
+            runs = {m: results[(scenario, m)] for m in ("closed", "open")
+                    if (scenario, m) in results}
+            if runs:
+                plot_run(runs, scenario, config, Path(out_dir) / f"{scenario}.png")
 
 
 def run_stage(args: argparse.Namespace) -> int:
@@ -233,13 +271,9 @@ def run_stage(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     timings: dict = {}
     rows, failures = run_all(files, args.modes, config, args.out, workers, timings=timings,
-                             kept=kept, allow_python_blocks=args.allow_python_blocks)
+                             kept=kept, allow_python_blocks=args.allow_python_blocks,
+                             figures=True)
     write_timings(args.timings, "closed_loop", timings)
-    for path in files:
-        runs = {m: load_trace(args.out / f"{path.stem}_{m}.h5") for m in args.modes
-                if (args.out / f"{path.stem}_{m}.h5").is_file()}
-        if runs:
-            plot_run(runs, path.stem, config, args.out / f"{path.stem}.png")
     limit = config.max_outside_band_fraction
     for r in rows:
         if r["mode"] == "closed":
