@@ -544,21 +544,37 @@ def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started
         walls[f"layer/{run_.experiment}/{run_.label}"] = float(res["wall_s"])
     for r in runs_rows:
         r.pop("wall_s", None)
-    # every file of this run new, or every one as it was (a full disk half-way): the figures
-    # read the merged timeseries.h5 from its temporary file (files.pending)
+    _write_outputs(out, groups, config, h5_items, summary=summary, runs=runs_rows,
+                   verification=checks, comparison=comparison, layer=layer_rows,
+                   indentation=rest_rows, calibration=calibration, choices=choice_rows)
+    write_timings(args.timings, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
+                              "layer_wait_s": layer_wait_s,
+                              "stage_s": time.perf_counter() - started})
+    print(f"lapcam fe: groups {', '.join(groups)}: {len(runs)} capsule runs, {len(rests)} "
+          f"indentation runs, each repeated with the layer model ({config.layer_grid} grid); "
+          f"kernels {kernels.build_s:.1f} s; waited {layer_wait_s:.1f} s for the layer model; "
+          f"wrote {out / 'summary.csv'}, verification.csv, comparison.csv, layer.csv, "
+          f"timeseries.h5 and figures in {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+def _write_outputs(out: Path, groups, config, h5_items, *, summary, runs, verification,
+                   comparison, layer, indentation, calibration, choices) -> None:
+    """Every output file of the run, as one unit: all new, or after a failure on the way (a
+    full disk) all as they were. The figures read the merged timeseries.h5 from its temporary
+    file (files.pending): it is not in place before the unit is."""
     with all_or_nothing():
         write_csv_rows(out / "summary.csv", summary, SUMMARY_COLUMNS)
-        write_csv_rows(out / "runs.csv", runs_rows, RUN_COLUMNS)
-        write_csv_rows(out / "verification.csv", checks, VERIFICATION_COLUMNS)
+        write_csv_rows(out / "runs.csv", runs, RUN_COLUMNS)
+        write_csv_rows(out / "verification.csv", verification, VERIFICATION_COLUMNS)
         write_csv_rows(out / "comparison.csv", comparison, COMPARISON_COLUMNS)
-        write_csv_rows(out / "layer.csv", layer_rows, LAYER_COLUMNS)
-        if rest_rows:
-            write_csv_rows(out / "indentation.csv", rest_rows, INDENTATION_COLUMNS)
+        write_csv_rows(out / "layer.csv", layer, LAYER_COLUMNS)
+        if indentation:
+            write_csv_rows(out / "indentation.csv", indentation, INDENTATION_COLUMNS)
         if calibration:
             write_csv_rows(out / "calibration.csv", calibration, tuple(calibration[0]))
-        if choice_rows:
-            write_csv_rows(out / "closed_form_choices.csv", choice_rows,
-                           tuple(choice_rows[0]))
+        if choices:
+            write_csv_rows(out / "closed_form_choices.csv", choices, tuple(choices[0]))
         replaced = {e for e, group in EXPERIMENT_GROUP.items() if group in groups}
         if "creep" in groups:
             replaced.add("creep_tau_s")
@@ -574,15 +590,5 @@ def _run(args, config, groups, chains, runs, rests, out, kernels, layer, started
                   "Wall thickness: 2 N at 50 mm/s",
                   lambda a: f"H = {1e3 * a['thickness_m']:g} mm")
         plot_creep(out / "creep.png", h5)
-        if rest_rows:
-            plot_indentation(out / "indentation.png", rest_rows, config.layer_grid)
-    write_timings(args.timings, "fe", {"runs_s": walls, "kernels_s": kernels.build_s,
-                              "layer_wait_s": layer_wait_s,
-                              "stage_s": time.perf_counter() - started})
-    print(f"lapcam fe: groups {', '.join(groups)}: {len(runs)} capsule runs, {len(rests)} "
-          f"indentation runs, each repeated with the layer model ({config.layer_grid} grid); "
-          f"kernels {kernels.build_s:.1f} s; waited {layer_wait_s:.1f} s for the layer model; "
-          f"wrote {out / 'summary.csv'}, verification.csv, comparison.csv, layer.csv, "
-          f"timeseries.h5 and figures in {time.perf_counter() - started:.1f} s")
-    return 0
-
+        if indentation:
+            plot_indentation(out / "indentation.png", indentation, config.layer_grid)
