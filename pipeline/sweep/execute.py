@@ -96,6 +96,7 @@ from lapcam.pipeline.sweep.runs import (
     finished,
     plan_runs,
     run_one,
+    stop_running_tasks,
 )
 from lapcam.pipeline.sweep.runs_table import _RunsTable
 
@@ -176,6 +177,10 @@ def run_sweep(cohort: Cohort, out: str | Path, *, config: SweepConfig = SweepCon
             failures, n_estimated = _execute(client, cohort, todo, out, config, closed_loop,
                                              (estimation_config, design_config), progress,
                                              as_completed, tqdm, table)
+        except BaseException:
+            if cluster is not None:      # our own workers: not another client's on a cluster
+                _stop_running_tasks(client)
+            raise
         finally:
             if own:
                 client.close()
@@ -188,6 +193,16 @@ def run_sweep(cohort: Cohort, out: str | Path, *, config: SweepConfig = SweepCon
                         n_run=len(todo) - len(run_failures), n_failed=len(run_failures),
                         failures=failures, wall_time_s=time.perf_counter() - t_start,
                         n_estimated=n_estimated)
+
+
+def _stop_running_tasks(client) -> None:
+    """End the tasks the local workers run (an interrupt, an error), so that the workers close
+    at once, their tasks' ``finally`` clauses run (no unzipped FMU left in the temporary
+    folder) and no worker is killed past the nanny's timeout."""
+    try:
+        client.run(stop_running_tasks, on_error="ignore")
+    except Exception as exc:         # noqa: BLE001 -- closing the cluster still ends them
+        log.debug("stopping the running tasks: %r", exc)
 
 
 def _execute(client, cohort, todo, out, config, closed_loop, retune_configs, progress,

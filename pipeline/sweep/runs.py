@@ -4,10 +4,13 @@
 from __future__ import annotations
 
 import copy
+import ctypes
 import dataclasses
+import functools
 import json
 import math
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -136,6 +139,61 @@ def effective_controller_sha256(doc: dict | None) -> str | None:
     return _hash({k: doc.get(k) for k in ("controller", "set_point_N", "limits")})
 
 
+class WorkerClosing(BaseException):
+    """Raised by :func:`stop_running_tasks` in a worker thread that runs a sweep task. A
+    BaseException, so that no ``except Exception`` on the way keeps the run going; the task's
+    ``finally`` clauses run (the master removes its unzipped FMU folder)."""
+
+
+#: Worker threads running a :func:`stoppable` task in this process.
+_running: set[int] = set()
+_running_lock = threading.Lock()
+
+
+def stoppable(task):
+    """A sweep task that :func:`stop_running_tasks` can end. dask runs a task in a worker
+    thread that closing the worker does not stop: a worker busy in a 10-minute run outlives
+    the nanny's close timeout and is killed, and a killed process runs no ``finally`` (its
+    unzipped FMUs would stay in the temporary folder). Ended so, the task returns None."""
+    @functools.wraps(task)
+    def wrapper(*args, **kwargs):
+        thread = threading.get_ident()
+        with _running_lock:
+            _running.add(thread)
+        try:
+            try:
+                return task(*args, **kwargs)
+            finally:
+                with _running_lock:
+                    _running.discard(thread)
+        except WorkerClosing:       # also one that arrives just after the task returned
+            return None
+    return wrapper
+
+
+async def stop_running_tasks(dask_worker=None, timeout_s: float = 10.0) -> int:
+    """On a worker (``Client.run``): raise :class:`WorkerClosing` in every thread that runs a
+    :func:`stoppable` task, and wait up to ``timeout_s`` for them and the worker's executing
+    tasks to end (the exception arrives when the thread next runs Python code: between two
+    FMU calls, not inside one). Returns the number of tasks stopped."""
+    import asyncio
+    import time
+    with _running_lock:
+        threads = sorted(_running)
+        for thread in threads:
+            ctypes.pythonapi.PyThreadState_SetAsyncExc(ctypes.c_ulong(thread),
+                                                       ctypes.py_object(WorkerClosing))
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with _running_lock:
+            busy = bool(_running)
+        if not busy and not getattr(getattr(dask_worker, "state", None), "executing", ()):
+            break
+        await asyncio.sleep(0.05)
+    return len(threads)
+
+
+@stoppable
 def run_one(patient, scenario: ScenarioSpec, variant: str, controller: dict | None,
             closed_loop: ClosedLoopConfig, cache_dir: str, estimate: dict | None = None,
             same_doc: dict | None = None, same_result: dict | None = None) -> dict:
@@ -191,6 +249,7 @@ def run_one(patient, scenario: ScenarioSpec, variant: str, controller: dict | No
             "cpu_time_s": time.process_time() - c0, "pid": os.getpid()}
 
 
+@stoppable
 def estimate_one(patient, estimation_config, design_config=None) -> dict:
     """Insertion test, estimation and retune for one patient (on a worker):
     ``{"controller": controller.json-style dict or None, "error", "estimate": {...}}``."""
