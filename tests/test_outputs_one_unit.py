@@ -75,7 +75,7 @@ def test_disk_full_during_export_fmus_leaves_the_previous_fmus(tmp_path, monkeyp
     assert not no_temporary_files(out)
 
 
-# ---- interaction ---------------------------------------------------------------------------------
+# ---- interaction -------------------------------------------------------------------------------
 
 def _experiment(folder: Path, motion_s: float) -> list[str]:
     """A small linear-motion experiment: four output files."""
@@ -160,10 +160,10 @@ runs:
     assert list(scratch.iterdir()) == []
 
 
-# ---- fe --------------------------------------------------------------------------------------------
+# ---- fe ----------------------------------------------------------------------------------------
 
 def _fe_params(path: Path, creep_duration_s: float) -> Path:
-    # the creep group at two loads, coarse, without the layer model (tests/fe/test_fe_stage.py)
+    # the creep group, coarse and short, without the layer model (tests/fe/test_fe_stage.py)
     path.write_text("fe:\n  h_surface_m: 0.001\n  travel_step_m: 0.0001\n"
                     f"  creep_duration_s: {creep_duration_s}\n  layer_grid: none\n")
     return path

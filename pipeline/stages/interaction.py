@@ -144,7 +144,6 @@ def keep_rig_fmu(rig: Path, fmus_dir: Path, out_dir: Path) -> Path:
     local = out_dir / "fmus"
     atomic_write(local / "Rig.fmu", lambda tmp: shutil.copyfile(rig, tmp))
     tissue = tissue_fmu(fmus_dir)
-    local.mkdir(parents=True, exist_ok=True)
     atomic_symlink(local / "Tissue.fmu", os.path.relpath(tissue.resolve(), local.resolve()))
     return local
 
