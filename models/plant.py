@@ -122,6 +122,55 @@ def _output(model: ComponentModel, y: ca.SX, name: str) -> ca.SX:
     return y[model.index("outputs", name)]
 
 
+def _plant_variables(capsule: ComponentModel, tissue: ComponentModel, magnet: ComponentModel,
+                     e_s_m: float, e_r_m: float, h_min_m: float, h_max_m: float):
+    """The Plant's (outputs, inputs, parameters) variables, in the order of its ``y``, ``u``
+    and ``p`` (:func:`compose_plant`); ranges come from the components' declarations."""
+    def declared(model, name):  # the declared range of a component's output
+        v = model.outputs[model.index("outputs", name)]
+        return {"min": v.min, "max": v.max}
+
+    outputs = (
+        Variable("plant.F_c", "N", "contact force on the capsule (tissue normal force, what the "
+                 "FlexiForce sensors measure)", nominal=1.0, **declared(tissue, "tissue.F_n")),
+        Variable("plant.h", "m", "stator-rotor magnet centre distance H + D + e_s + e_r - delta "
+                 "(Hall-effect estimate); the range is the magnet model's validity",
+                 min=h_min_m, max=h_max_m, nominal=0.05),
+        Variable("plant.contact_length", "m", "contact arc length r (theta_F + theta_B) "
+                 "(ribbon potentiometers)", nominal=0.01, **declared(tissue, "tissue.arc")),
+        Variable("plant.x", "m", "capsule lateral position", nominal=1e-3,
+                 **declared(capsule, "capsule.x")),
+        Variable("plant.psi", "rad", "capsule yaw angle", nominal=1.0,
+                 **declared(capsule, "capsule.psi")),
+        Variable("plant.delta", "m", "indentation of the capsule into the wall", nominal=1e-3,
+                 **declared(capsule, "capsule.delta")),
+        Variable("plant.F_x", "N", "tissue horizontal resisting force, positive against +x "
+                 "motion", nominal=0.1, **declared(tissue, "tissue.F_x")),
+        Variable("plant.F_m", "N", "vertical magnetic pull on the capsule, positive up",
+                 nominal=1.0, **declared(magnet, "magnet.F_y")),
+    )
+    wall = next((v for v in tissue.inputs if v.name == "tissue.H"), None)
+    inputs = (
+        Variable("plant.D", "m", "stator-to-skin gap set by the robot arm", min=0.0, max=0.060,
+                 start=0.010, nominal=0.01),
+        Variable("plant.x_s", "m", "stator lateral position", min=-1.0, max=1.0, start=0.0,
+                 nominal=0.01),
+        Variable("plant.psi_s", "rad", "stator yaw angle", min=-100.0, max=100.0, start=0.0,
+                 nominal=1.0),
+        Variable("plant.H", "m", "abdominal wall thickness (insufflated)" + (
+            ": the tissue layer's thickness (its influence matrices' range)" if wall else ""),
+            min=wall.min if wall else 0.0, max=wall.max if wall else 0.2, start=0.026,
+            nominal=0.026),
+    )
+    parameters = capsule.parameters + tissue.parameters + magnet.parameters + (
+        Variable("plant.e_s", "m", "depth of the stator magnet's centre in its housing",
+                 min=0.0, max=0.1, start=e_s_m, nominal=e_s_m),
+        Variable("plant.e_r", "m", "depth of the rotor magnet's centre below the capsule top",
+                 min=0.0, max=0.1, start=e_r_m, nominal=e_r_m),
+    )
+    return outputs, inputs, parameters
+
+
 def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: ComponentModel,
                   e_s_m: float, e_r_m: float, h_min_m: float = 0.0,
                   h_max_m: float = 1.0, description: str = "") -> ComponentModel:
@@ -194,48 +243,8 @@ def compose_plant(capsule: ComponentModel, tissue: ComponentModel, magnet: Compo
     F_c = _output(tissue, yt, "tissue.F_n")
     y = ca.vertcat(F_c, h, _output(tissue, yt, "tissue.arc"), x, psi, delta,
                    _output(tissue, yt, "tissue.F_x"), wires["capsule.F_my"])
-    def declared(model, name):  # the declared range of a component's output
-        v = model.outputs[model.index("outputs", name)]
-        return {"min": v.min, "max": v.max}
-
-    outputs = (
-        Variable("plant.F_c", "N", "contact force on the capsule (tissue normal force, what the "
-                 "FlexiForce sensors measure)", nominal=1.0, **declared(tissue, "tissue.F_n")),
-        Variable("plant.h", "m", "stator-rotor magnet centre distance H + D + e_s + e_r - delta "
-                 "(Hall-effect estimate); the range is the magnet model's validity",
-                 min=h_min_m, max=h_max_m, nominal=0.05),
-        Variable("plant.contact_length", "m", "contact arc length r (theta_F + theta_B) "
-                 "(ribbon potentiometers)", nominal=0.01, **declared(tissue, "tissue.arc")),
-        Variable("plant.x", "m", "capsule lateral position", nominal=1e-3,
-                 **declared(capsule, "capsule.x")),
-        Variable("plant.psi", "rad", "capsule yaw angle", nominal=1.0,
-                 **declared(capsule, "capsule.psi")),
-        Variable("plant.delta", "m", "indentation of the capsule into the wall", nominal=1e-3,
-                 **declared(capsule, "capsule.delta")),
-        Variable("plant.F_x", "N", "tissue horizontal resisting force, positive against +x "
-                 "motion", nominal=0.1, **declared(tissue, "tissue.F_x")),
-        Variable("plant.F_m", "N", "vertical magnetic pull on the capsule, positive up",
-                 nominal=1.0, **declared(magnet, "magnet.F_y")),
-    )
-    wall = next((v for v in tissue.inputs if v.name == "tissue.H"), None)
-    inputs = (
-        Variable("plant.D", "m", "stator-to-skin gap set by the robot arm", min=0.0, max=0.060,
-                 start=0.010, nominal=0.01),
-        Variable("plant.x_s", "m", "stator lateral position", min=-1.0, max=1.0, start=0.0,
-                 nominal=0.01),
-        Variable("plant.psi_s", "rad", "stator yaw angle", min=-100.0, max=100.0, start=0.0,
-                 nominal=1.0),
-        Variable("plant.H", "m", "abdominal wall thickness (insufflated)" + (
-            ": the tissue layer's thickness (its influence matrices' range)" if wall else ""),
-            min=wall.min if wall else 0.0, max=wall.max if wall else 0.2, start=0.026,
-            nominal=0.026),
-    )
-    parameters = capsule.parameters + tissue.parameters + magnet.parameters + (
-        Variable("plant.e_s", "m", "depth of the stator magnet's centre in its housing",
-                 min=0.0, max=0.1, start=e_s_m, nominal=e_s_m),
-        Variable("plant.e_r", "m", "depth of the rotor magnet's centre below the capsule top",
-                 min=0.0, max=0.1, start=e_r_m, nominal=e_r_m),
-    )
+    outputs, inputs, parameters = _plant_variables(capsule, tissue, magnet, e_s_m, e_r_m,
+                                                   h_min_m, h_max_m)
     ode = ca.vertcat(xdot_c, xdot_t)
     extra = {}
     if bottleneck is not None:
