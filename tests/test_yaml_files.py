@@ -186,3 +186,86 @@ def test_one_changed_key_gives_the_shipped_config_or_one_error_naming_the_file(t
         f"{section}.{key} = {value!r} was accepted as {held!r}"
     assert not isinstance(value, (dict, str)) or isinstance(held, (dict, str)), \
         f"{section}.{key} = {value!r} was accepted as {held!r}"
+
+
+# ---- property: one key of a closed-loop scenario's block changed -----------------------------
+
+SCENARIOS = sorted(p.stem for p in (ROOT / "experiments" / "closed_loop").glob("*.yaml")
+                   if p.stem != "system")
+
+
+def _scenario(name: str) -> dict:
+    """A shipped closed-loop scenario with its paths made absolute (it is written elsewhere)."""
+    doc = yaml.safe_load((ROOT / "experiments" / "closed_loop" / f"{name}.yaml").read_text())
+    doc["system"] = str(ROOT / "experiments" / "closed_loop" / "system.yaml")
+    for block in doc["blocks"]:
+        if isinstance(block.get("controller"), dict) and "design" in block["controller"]:
+            block["controller"]["design"] = str(ROOT / "results" / "controller" /
+                                                "controller.json")
+    return doc
+
+
+@st.composite
+def block_edits(draw):
+    """(scenario, block index, key path, kind, value): one change to one argument of one block
+    of a shipped scenario, or to one key of a block's group (``controller: {D0_m: ...}``)."""
+    scenario = draw(st.sampled_from(SCENARIOS))
+    blocks = _scenario(scenario)["blocks"]
+    index = draw(st.integers(0, len(blocks) - 1))
+    block = blocks[index]
+    paths = [(k,) for k in block if k != "class"] + [
+        (k, sub) for k, v in block.items() if isinstance(v, dict) for sub in v if sub != "design"]
+    path = draw(st.sampled_from(paths))
+    kind = draw(st.sampled_from(["duplicate", "odd value", "unknown key"]))
+    return scenario, index, path, kind, draw(ODD_VALUES)
+
+
+def _flow(mapping: dict) -> str:
+    return "{" + ", ".join(f"{k}: {_to_yaml(v)}" for k, v in mapping.items()) + "}"
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(block_edits())
+def test_one_changed_block_argument_is_taken_as_meant_or_one_error_naming_the_file(tmp_path,
+                                                                                   edit):
+    """Whatever is done to one argument of one block of a shipped closed-loop scenario (a
+    value of another kind, NaN or infinity, a second copy, an unknown key), reading the file
+    gives one error naming it, never another exception, or a system that holds only what the
+    argument's kind allows (never a non-finite number, never text or a list where the shipped
+    file has a number)."""
+    from lapcam.models.errors import LapcamError
+    from lapcam.pipeline.cosim import System
+    scenario, index, path, kind, value = edit
+    doc = _scenario(scenario)
+    block = doc["blocks"][index]
+    target = block if len(path) == 1 else block[path[0]]
+    key, shipped = path[-1], target[path[-1]]
+    if kind == "odd value":
+        target[key] = value
+    elif kind == "unknown key":
+        target[f"{key}_x"] = 1
+    blocks_text = []
+    for i, b in enumerate(doc["blocks"]):
+        items = [f"{k}: {_flow(v) if isinstance(v, dict) else _to_yaml(v)}" for k, v in b.items()]
+        if i == index and kind == "duplicate" and len(path) == 1:
+            items.append(f"{key}: {_to_yaml(shipped)}")
+        if i == index and kind == "duplicate" and len(path) == 2:
+            group = path[0]
+            items = [f"{group}: {_flow(b[group])[:-1]}, {key}: {_to_yaml(shipped)}}}"
+                     if item.startswith(f"{group}:") else item for item in items]
+        blocks_text.append("  - " + "\n    ".join(items))
+    rest = {k: v for k, v in doc.items() if k != "blocks"}
+    file = tmp_path / f"{scenario}.yaml"
+    file.write_text(yaml.safe_dump(rest) + "blocks:\n" + "\n".join(blocks_text) + "\n")
+    try:
+        System.from_yaml(file)
+    except LapcamError as exc:
+        message = str(exc)
+        assert str(file) in message and "\n" not in message, message
+        return
+    where = f"{scenario} blocks[{index}].{'.'.join(path)}"
+    assert kind == "odd value", f"{kind} of {where} was accepted"
+    assert not _contains_non_finite(value), f"{where} = {value!r} was accepted"
+    for kind_of in (str, dict, list, bool):
+        assert not isinstance(value, kind_of) or isinstance(shipped, kind_of), \
+            f"{where} = {value!r} was accepted where the shipped file has {shipped!r}"

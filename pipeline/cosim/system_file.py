@@ -233,6 +233,67 @@ def spec_class(spec: dict, where: str, allow_python_blocks: bool = False):
     return block_class(spec["class"], block_where(spec, where), allow_python_blocks)
 
 
+#: What each annotated kind of a block argument is, in messages.
+_KIND_TEXT = {"float": "a finite number", "int": "a whole number", "bool": "true or false",
+              "str": "text", "dict": "a mapping", "list": "a list", "None": "null"}
+
+#: Mapping arguments of a registered type that are another registered type's arguments.
+NESTED_BLOCK_ARGUMENTS = {("ForceControlLoop", "hall"): "HallSensor",
+                          ("ForceControlLoop", "controller"): "ForceController",
+                          ("ForceControlLoop", "arm"): "Arm",
+                          ("ForceControlLoop", "plan"): "MotionPlan",
+                          ("ProportionalForceController", "arm"): "Arm"}
+
+
+def argument_kinds(cls, key: str) -> set[str] | None:
+    """The kinds of value (:data:`_KIND_TEXT`) the block class ``cls`` takes for ``key``, from
+    its signature: the annotation's alternatives (``float | None``: a number or null), else
+    the default's type (a tuple: a list). None when the signature does not say (an unknown
+    key, or a kind no file can write): the class's own checks then decide."""
+    import inspect
+    param = inspect.signature(cls).parameters.get(key)
+    if param is None:
+        return None
+    annotation = param.annotation
+    if isinstance(annotation, str):
+        kinds = {alt.strip().split("[")[0] for alt in annotation.split("|")}
+    elif param.default is not inspect.Parameter.empty and isinstance(param.default, (tuple, list)):
+        kinds = {"list", "None"}
+    else:
+        return None
+    kinds = {"list" if k == "tuple" else k for k in kinds}
+    return kinds if kinds <= set(_KIND_TEXT) else None
+
+
+def _is_kind(value, kinds: set[str]) -> bool:
+    if value is None:
+        return "None" in kinds
+    if isinstance(value, bool):
+        return "bool" in kinds
+    if isinstance(value, int):
+        return bool({"int", "float"} & kinds)
+    if isinstance(value, float):
+        return math.isfinite(value) and ("float" in kinds or
+                                         ("int" in kinds and value.is_integer()))
+    return {str: "str", dict: "dict", list: "list"}.get(type(value)) in kinds
+
+
+def check_block_arguments(type_name: str, cls, kwargs: dict, where: str) -> None:
+    """Each of a registered block's arguments from a file is of a kind its class takes
+    (:func:`argument_kinds`): a name that is text, a seed that is a whole number, a switch
+    that is true or false, a number that is finite, a group that is a mapping (whose keys
+    are checked against the class it configures). YAML's own types arrive unconverted, so
+    ``true`` for a number or ``0.0`` for a list would otherwise be taken in silence."""
+    for key, value in kwargs.items():
+        kinds = argument_kinds(cls, key)
+        if kinds is not None and not _is_kind(value, kinds):
+            expected = " or ".join(_KIND_TEXT[k] for k in sorted(kinds, key=list(_KIND_TEXT).index))
+            raise DataError(f"{where}: {key} must be {expected}, got {value!r}")
+        nested = NESTED_BLOCK_ARGUMENTS.get((type_name, key))
+        if nested is not None and isinstance(value, dict):
+            check_block_arguments(nested, block_class(nested, where), value, f"{where}: {key}")
+
+
 def check_sample_time(value, where: str) -> float:
     """A block's ``sample_time_s`` from a file: a finite number of seconds > 0 (YAML writes
     it unquoted, ``0.01`` or ``1.0e-3``; units are in the key's name, not the value)."""
@@ -251,9 +312,12 @@ def make_block(spec: dict, where: str, allow_python_blocks: bool = False, cls=No
     kwargs = {k: v for k, v in spec.items() if k != "class"}
     if "sample_time_s" in kwargs:       # every block type's, checked before the block sees it
         check_sample_time(kwargs["sample_time_s"], where)
+    type_name = spec["class"].strip() if isinstance(spec.get("class"), str) else None
+    if type_name in BLOCK_TYPES:
+        check_block_arguments(type_name, cls, kwargs, where)
     try:
         return cls(**kwargs)
-    except (TypeError, ValueError) as exc:    # a missing key, a value of the wrong kind
+    except (TypeError, ValueError, OverflowError) as exc:   # a missing key, a wrong kind
         raise DataError(f"{where}: {spec['class']}({', '.join(kwargs)}): {exc}") from None
     except LapcamError as exc:      # a bad parameter, or a file the block reads
         raise DataError(f"{where}: {exc}") from None
