@@ -155,9 +155,14 @@ class JacobianAssembler:
         # A partial refresh keeps the output rows' state columns, saving one forward call per
         # state of an FMU without adjoints; it converges worse than a full J (stale coupling:
         # measured 47 vs 40 Jacobians, 54 vs 36 rejected steps on components_arm.yaml), so it
-        # is used only where that saving is large (a tissue bed, not a 6-state capsule).
-        self.partial_jacobian_useful = any(p.get("n_out") and p["fmu"]._adj is None
-                                           and p["n"] > 32 for p in self.parts)
+        # is used only where that saving is large (a tissue bed, not a 6-state capsule) and
+        # the kept rows are few. The dense derivative rows are kept with the outputs: where
+        # they are most of the FMU's rows (the layer tissue: 323 of 390, every cell's
+        # pressure depends on every cell's creep) a partial J is mostly the old one, and
+        # Newton fails on it (measured on a pi rad/s pan: 596 against 78 Newton failures).
+        self.partial_jacobian_useful = any(
+            p.get("n_out") and p["fmu"]._adj is None and p["n"] > 32
+            and len(p.get("dense_rows", ())) <= p["n"] // 8 for p in self.parts)
         if any(p["fmu"]._dd is None and (p["n"] or p["u_idx"]) for p in self.parts):
             missing = [p["fmu"].name for p in self.parts if p["fmu"]._dd is None]
             raise ParameterError(f"FMU instances {missing} provide no directional derivatives")

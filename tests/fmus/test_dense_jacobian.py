@@ -122,3 +122,29 @@ def test_the_fmus_directional_derivatives_are_the_jacobians(layer, tmp_path):
 def ctypes_array(x):
     from ctypes import c_double
     return (c_double * len(x))(*x)
+
+
+def _tissue_master(path):
+    from lapcam.pipeline.cosim import Master, System
+    from fmpy import read_model_description
+    names = {v.name for v in read_model_description(str(path)).modelVariables}
+    values = {"tissue.delta": DELTA_M, "tissue.v": 0.02, "tissue.omega": 0.5, "tissue.H": H_M}
+    system = System(fmus={"tissue": path}, inputs={
+        name: (lambda t, value=value: value) for name, value in values.items() if name in names})
+    return Master(system, rtol=1e-6)
+
+
+def test_the_master_refreshes_a_dense_fmus_jacobian_in_full(layer, tmp_path):
+    """A partial refresh keeps the output rows and the dense derivative rows of the last J.
+    On the layer, where every contact cell's rows depend on every cell's creep, those are most
+    of the rows (a partial J would be mostly the old one, and Newton fails on it): the master
+    refreshes its Jacobian in full."""
+    master = _tissue_master(export_fmu(layer, tmp_path, adjoint_derivatives=True))
+    try:
+        master.simulate(0.01, 0.01, None, False)
+        (part,) = master.jacobians.parts
+        assert part["fmu"]._adj is None            # the cached Jacobian's FMU: no adjoints
+        assert len(part["dense_rows"]) > part["n"] // 2, (len(part["dense_rows"]), part["n"])
+        assert master.jacobians.partial_jacobian_useful is False
+    finally:
+        master.close()
