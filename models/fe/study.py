@@ -292,10 +292,11 @@ def strip_nodes(run: CapsuleRun, spacing_m: float) -> tuple[int, int]:
 
 def run_cost(run: CapsuleRun, disc: Discretisation) -> tuple[float, float]:
     """(work, bytes of the strip's dense influence matrix) of a capsule run, counted before it
-    starts. The work is the strip's nodes squared times the steps: a run's time grows as the
-    square of its nodes (measured on a 4 mm slide: 14 and 3.9 times longer as h_surface_m
-    halved from 0.25 to 0.125 mm and on to 0.0625 mm, the kernel's build 4 and 1.8 times),
-    and linearly with its steps; the matrix is (2 nodes)^2 float64 values."""
+    starts. The work is the strip's nodes squared times the steps, 4 times per halving of
+    h_surface_m: measured on a 4 mm slide (benchmarks/bench_fe_mesh.py, docs/benchmarks.md)
+    the kernel and the run together grew 1.7-4.3 times per halving from 0.25 to 0.0625 mm, the
+    run alone 1.5-14 times, its share growing as h falls; and the work is linear in the steps.
+    The matrix is (2 nodes)^2 float64 values."""
     _, n_nodes = strip_nodes(run, disc.h_surface_m / 2.0)
     n_steps = indentation_step_count(run.indentation_s, disc) \
         + math.ceil(run.travel_m / disc.travel_step_m - 1e-9)
