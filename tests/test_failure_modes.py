@@ -970,3 +970,37 @@ def fe_stage_runs(params):
     config = load_section(params, "fe", FEConfig)
     chains = {"kNs_per_m": table1(), "tau_s": table1()}
     return config, capsule_runs(config, chains, GROUPS)
+
+
+# ---- 15. an FMU of another FMI version, or a model description that fails the schema ---------
+
+def _relabelled_fmu(source: Path, dest: Path, old: str, new: str) -> Path:
+    """A copy of the FMU ``source`` with ``old`` replaced by ``new`` in its
+    modelDescription.xml (every other member as it was)."""
+    import zipfile
+    with zipfile.ZipFile(source) as src, zipfile.ZipFile(dest, "w") as out:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                text = data.decode()
+                assert old in text
+                data = text.replace(old, new, 1).encode()
+            out.writestr(item, data)
+    return dest
+
+
+@pytest.mark.parametrize("old, new, needles", [
+    ('fmiVersion="3.0"', 'fmiVersion="2.0"',
+     ["instance 'capsule' is an FMI 2.0 FMU; lapcam co-simulates FMI 3.0 model-exchange FMUs"]),
+    ("instantiationToken=", "instantiationTokenX=",
+     ["not a readable FMU (Failed to validate modelDescription.xml:", "'instantiationTokenX'"]),
+], ids=["fmi2", "schema"])
+def test_an_fmu_of_another_fmi_version_is_one_line(tmp_path, capsys, pipeline_fmus, old, new,
+                                                  needles):
+    """Before: FMI 3.0 schema errors for every element of the description, 12 lines."""
+    fmu = _relabelled_fmu(pipeline_fmus["Capsule"], tmp_path / "Capsule.fmu", old, new)
+    system = tmp_path / "system.yaml"
+    system.write_text(f"fmus: {{capsule: {fmu}}}\nrun: {{stop_time_s: 0.1}}\n")
+    assert main(["cosim", str(system), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    one_line_error(capsys, str(fmu), *needles)
+    assert not (tmp_path / "out").exists()

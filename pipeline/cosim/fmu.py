@@ -30,6 +30,29 @@ def vr_array(vrs) -> ctypes.Array:
     return (c_uint32 * max(len(vrs), 1))(*vrs)
 
 
+def fmi_version(path: Path) -> str | None:
+    """The ``fmiVersion`` attribute of an FMU's modelDescription.xml, read before the file is
+    validated (a schema of another FMI version would report every element); None when the
+    archive or the attribute cannot be read (the validation then says why)."""
+    import re
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as archive:
+            head = archive.open("modelDescription.xml").read(4096).decode("utf-8", "replace")
+    except (OSError, KeyError, zipfile.BadZipFile):
+        return None
+    match = re.search(r"""fmiVersion\s*=\s*["']([^"']*)["']""", head)
+    return match.group(1) if match else None
+
+
+def first_lines(exc: Exception, n: int = 2) -> str:
+    """An exception's message on one line: its first ``n`` lines and how many more there are
+    (a schema validation lists every element it rejects)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    more = f"; and {len(lines) - n} more" if len(lines) > n else ""
+    return " ".join(lines[:n]) + more
+
+
 class FmuInstance:
     """One instantiated model-exchange FMU with fast access to its Float64 variables."""
 
@@ -40,10 +63,15 @@ class FmuInstance:
         if not path.is_file():
             raise ParameterError(f"FMU of instance {name!r} not found: {path}")
         self.name, self.path = name, path
+        version = fmi_version(path)
+        if version is not None and not version.startswith("3."):
+            raise ParameterError(f"{path}: instance {name!r} is an FMI {version} FMU; lapcam "
+                                 f"co-simulates FMI 3.0 model-exchange FMUs (export the model "
+                                 f"as FMI 3.0)")
         try:
             md = read_model_description(str(path))
         except Exception as exc:
-            raise ParameterError(f"{path}: not a readable FMU ({exc})") from exc
+            raise ParameterError(f"{path}: not a readable FMU ({first_lines(exc)})") from exc
         if md.fmiVersion != "3.0" or md.modelExchange is None:
             raise ParameterError(f"{path}: instance {name!r} must be an FMI 3.0 model-exchange "
                                  f"FMU (fmiVersion {md.fmiVersion}, model exchange "
