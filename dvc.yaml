@@ -223,6 +223,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/files.py
       - pipeline/parallel.py
       - pipeline/stages/__init__.py
@@ -258,6 +259,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/cli.py
       - pipeline/config.py
+      - pipeline/cost.py
       - pipeline/control/__init__.py
       - pipeline/control/controller_file.py
       - pipeline/control/design.py
