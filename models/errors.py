@@ -5,6 +5,15 @@ class LapcamError(Exception):
     """Base class of every error lapcam raises on purpose (the CLI prints these without a traceback)."""
 
 
+#: How a table's rows are named in :class:`DataError` messages: by the file's line number.
+ROW_NOTE = "(row = line number in the file, header = line 1)"
+
+
+def csv_line(index: int) -> int:
+    """CSV line number of data row ``index`` (0-based): the header is line 1."""
+    return int(index) + 2
+
+
 class DataError(LapcamError):
     """Raw or stored measurement data that does not meet the documented format."""
 

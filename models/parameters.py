@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from lapcam.models.errors import DataError, ParameterError
+from lapcam.models.errors import ROW_NOTE, DataError, ParameterError, csv_line
 
 #: Cross-section of the paper's creep specimens, 20 mm x 20 mm [m^2] (docs/models.md 1).
 SPECIMEN_AREA_M2 = 4.0e-4
@@ -93,10 +93,6 @@ def table1(eta_reading: str = "kNs_per_m") -> dict[float, VoigtChain]:
     return chains
 
 
-#: How a parameters.csv row is named in messages: the file's line number.
-ROW_NOTE = "(row = line number in the file, header = line 1)"
-
-
 def _positive_cell(frame: pd.DataFrame, index, column: str, path: Path, expected: str) -> float:
     """The cell as a finite number > 0, else a :class:`DataError` naming file, line, column.
     The number is pandas' own parse of the cell (the values every stage has always used)."""
@@ -110,7 +106,7 @@ def _positive_cell(frame: pd.DataFrame, index, column: str, path: Path, expected
                  f"{number:g}" if math.isfinite(number) or isinstance(value, float) else
                  repr(value))
         raise DataError(f"got {shown}; expected {expected} {ROW_NOTE}", file=path,
-                        row=int(index) + 2, column=column)
+                        row=csv_line(index), column=column)
     return number
 
 
@@ -141,7 +137,7 @@ def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float,
                                 "a whole number of chain elements >= 1")
         if not length.is_integer():
             raise DataError(f"got {length:g}; expected a whole number of "
-                            f"chain elements >= 1 {ROW_NOTE}", file=path, row=int(index) + 2,
+                            f"chain elements >= 1 {ROW_NOTE}", file=path, row=csv_line(index),
                             column="n_elements")
         lengths[index] = int(length)
     rows = [i for i in frame.index if lengths[i] == n_elements]
@@ -163,11 +159,11 @@ def read_fitted_parameters(path: str | Path, n_elements: int = 4) -> dict[float,
         if load in chains:      # the last would win in silence
             raise DataError(f"load {load:g} N has a second {n_elements}-element row (the first "
                             f"is line {line_of[load]}); expected one row per load and chain "
-                            f"length {ROW_NOTE}", file=path, row=int(i) + 2, column="load_N")
+                            f"length {ROW_NOTE}", file=path, row=csv_line(i), column="load_N")
         E = tuple(_positive_cell(frame, i, c, path, "a stiffness > 0 in N/m") for c in stiffness)
         eta = tuple(_positive_cell(frame, i, c, path, "a damping > 0 in N s/m")
                     for c in viscosity)
-        chains[load], line_of[load] = VoigtChain(E, eta), int(i) + 2
+        chains[load], line_of[load] = VoigtChain(E, eta), csv_line(i)
     return chains
 
 

@@ -53,6 +53,26 @@ _held_back: contextvars.ContextVar[list | None] = contextvars.ContextVar(
     "lapcam_held_back_outputs", default=None)
 
 
+@contextmanager
+def _beside(path: Path, suffix: str):
+    """A free temporary name beside ``path`` (the folder made if needed), removed again on
+    any error; an operating-system error (a full disk, no permission) names ``path``, the
+    output that failed, not the temporary name."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=suffix, dir=path.parent)
+    except OSError as exc:     # a full disk, a read-only folder: the output is what failed
+        raise _naming(exc, path) from exc
+    try:
+        os.close(fd)
+        yield tmp
+    except BaseException as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            raise _naming(exc, path) from exc
+        raise
+
+
 def atomic_write(path: str | Path, write) -> None:
     """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``.
 
@@ -62,45 +82,22 @@ def atomic_write(path: str | Path, write) -> None:
     error (a full disk, no permission) names ``path``, not the temporary file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp" + path.suffix,
-                                   dir=path.parent)
-    except OSError as exc:     # a full disk, a read-only folder: the output is what failed
-        raise _naming(exc, path) from exc
-    try:
-        os.close(fd)
+    with _beside(path, ".tmp" + path.suffix) as tmp:
         write(tmp)
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the usual permissions
         _place(tmp, path)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.filename in (None, tmp):
-            raise _naming(exc, path) from exc
-        raise
 
 
 def atomic_symlink(path: str | Path, target: str | Path) -> None:
     """``path`` as a symbolic link to ``target``, made beside it and renamed onto it as
     :func:`atomic_write` does (held back inside :func:`all_or_nothing` like a file)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise _naming(exc, path) from exc
-    try:
-        os.close(fd)
+    with _beside(path, ".tmp") as tmp:
         os.unlink(tmp)          # mkstemp reserved the name; the link takes it
         os.symlink(target, tmp)
         _place(tmp, path)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.filename in (None, tmp):
-            raise _naming(exc, path) from exc
-        raise
 
 
 def _place(tmp: str, path: Path) -> None:

@@ -7,7 +7,6 @@ group, a scenario of a tenth of a second)."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import tempfile
 from pathlib import Path
@@ -17,22 +16,15 @@ import pytest
 from lapcam.pipeline import files as files_module
 from lapcam.pipeline.cli import main
 
+from tests.closed_loop_scenarios import tiny_scenario
+from tests.test_failure_modes import (
+    DiskFullAt,
+    check_every_position,
+    run_with_disk_full_at,
+    tree_hashes,
+)
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _failure_modes():
-    """tests/test_failure_modes.py, for its full-disk helpers (pytest's importlib mode puts no
-    test folder on sys.path)."""
-    spec = importlib.util.spec_from_file_location(
-        "lapcam_tests_failure_modes", Path(__file__).with_name("test_failure_modes.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-_fm = _failure_modes()
-DiskFullAt, check_every_position, tree_hashes = (_fm.DiskFullAt, _fm.check_every_position,
-                                                 _fm.tree_hashes)
 
 
 def no_temporary_files(folder: Path) -> list[Path]:
@@ -144,7 +136,7 @@ runs:
     argv = ["interaction", "--out", str(out), "--fmus", str(fmus), "--workers", "1",
             "--params", str(ROOT / "params.yaml"), "--experiments", str(folder / "small.yaml")]
     # summary, steady_check, timeseries, small.png, fmus/Rig.fmu, fmus/Tissue.fmu: the last fails
-    status, fake = _fm.run_with_disk_full_at(monkeypatch, 6, argv)
+    status, fake = run_with_disk_full_at(monkeypatch, 6, argv)
     err = capsys.readouterr().err
     assert status == 2 and fake.calls == 6, err
     assert "No space left on device" in err and str(out / "fmus" / "Tissue.fmu") in err, err
@@ -206,25 +198,7 @@ def test_disk_full_during_fe_leaves_the_previous_outputs(tmp_path, monkeypatch, 
 def _scenario(path: Path, H_after_m: float) -> Path:
     """A closed-loop scenario on Plant.fmu of a tenth of a second: the wall ramps from 26 mm to
     ``H_after_m`` over 0.02-0.1 s."""
-    path.write_text(f"""
-system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
-fmus: {{plant: {ROOT / 'fmus' / 'Plant.fmu'}}}
-inputs:
-  plant.H: {{table: {{time_s: [0.0, 0.02, 0.1], value: [0.026, 0.026, {H_after_m}]}}}}
-blocks:
-  - class: ForceSensor
-    name: force_sensor
-    force_input: plant.F_c
-    seed: 1
-  - class: ForceControlLoop
-    name: loop
-    tick_s: 0.005
-    controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
-                  h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
-run:
-  stop_time_s: 0.1
-""")
-    return path
+    return tiny_scenario(path, H_after_m, ramp_s=(0.02, 0.1), stop_time_s=0.1)
 
 
 def test_disk_full_during_closed_loop_leaves_the_previous_outputs(tmp_path, monkeypatch, capsys,
@@ -269,7 +243,7 @@ def test_an_interrupted_closed_loop_keeps_the_finished_runs_as_one_unit(tmp_path
     out = tmp_path / "out"
     argv = ["closed-loop", "--out", str(out), "--workers", "1", "--params",
             str(ROOT / "params.yaml"), "--scenarios", str(scenarios)]
-    status, fake = _fm.run_with_disk_full_at(monkeypatch, 2, argv)   # the summary after the trace
+    status, fake = run_with_disk_full_at(monkeypatch, 2, argv)   # the summary after the trace
     err = capsys.readouterr().err
     assert status == 130 and "interrupted (Ctrl-C)" in err, err
     assert fake.calls == 2 and list(out.iterdir()) == []

@@ -71,7 +71,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from lapcam.models.errors import DataError
+from lapcam.models.errors import ROW_NOTE, DataError, csv_line
 from lapcam.pipeline.creep.raw_format import RAW_COLUMNS
 from lapcam.pipeline.creep.store import CreepTest, write_store
 
@@ -129,9 +129,6 @@ CLOCK_JUMP_FACTOR = 50.0
 START_DISPLACEMENT_FRACTION = 0.5
 
 
-_ROW_NOTE = "(row = line number in the file, header = line 1)"
-
-
 _EXPECTED = ", ".join(RAW_COLUMNS)
 
 
@@ -162,11 +159,6 @@ class IngestSummary:
     tests_per_load: dict[float, int]
 
 
-def _line(index: int) -> int:
-    """CSV line number of data row ``index`` (0-based): the header is line 1."""
-    return int(index) + 2
-
-
 def _read_text(path: Path) -> str:
     """The text of a raw CSV file (UTF-8, an optional byte-order mark), or a DataError naming it."""
     try:
@@ -176,19 +168,19 @@ def _read_text(path: Path) -> str:
                         file=path) from None
     if data[:2] in (b"\xff\xfe", b"\xfe\xff") or (b"\x00" in data[:200]):
         raise DataError("UTF-16 (or binary) content; expected a CSV text file in UTF-8: save it "
-                        f"as 'CSV UTF-8' {_ROW_NOTE}", file=path, row=1)
+                        f"as 'CSV UTF-8' {ROW_NOTE}", file=path, row=1)
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = data[:exc.start].count(b"\n") + 1
         raise DataError(f"byte 0x{data[exc.start]:02x} is not UTF-8 text (Latin-1 or Windows "
                         f"encoding?); expected a CSV file in UTF-8: save it as 'CSV UTF-8' "
-                        f"{_ROW_NOTE}", file=path, row=line) from None
+                        f"{ROW_NOTE}", file=path, row=line) from None
     # Old Mac (CR) and Windows (CR LF) line ends: one line end for the csv module and pandas.
     text = text.replace("\r\n", "\n").replace("\r", "\n")
     if "\x00" in text:
         line = text[:text.index("\x00")].count("\n") + 1
-        raise DataError(f"a NUL character (binary content); expected CSV text {_ROW_NOTE}",
+        raise DataError(f"a NUL character (binary content); expected CSV text {ROW_NOTE}",
                         file=path, row=line)
     return text
 
@@ -206,7 +198,7 @@ def _csv_rows(path: Path, text: str):
             return
         except csv.Error as exc:
             raise DataError(f"not readable as CSV ({exc}); expected comma-separated fields "
-                            f"{_ROW_NOTE}", file=path, row=start) from None
+                            f"{ROW_NOTE}", file=path, row=start) from None
         yield start, row
 
 
@@ -238,40 +230,40 @@ def _check_header(path: Path, text: str) -> list[str]:
     if names and names[0].lower().startswith("sep="):
         raise DataError(f"line 1 '{','.join(names)}' is a spreadsheet's separator line; "
                         f"expected the header '{','.join(RAW_COLUMNS)}': remove the line "
-                        f"{_ROW_NOTE}", file=path, row=1)
+                        f"{ROW_NOTE}", file=path, row=1)
     if not any(names):
         raise DataError(f"line 1 is empty; expected the header '{','.join(RAW_COLUMNS)}' "
-                        f"{_ROW_NOTE}", file=path, row=1)
+                        f"{ROW_NOTE}", file=path, row=1)
     if len(names) == 1 and any(sep in names[0] for sep in ";\t"):
         raise DataError(f"header '{names[0]}' is not comma-separated; expected the columns "
-                        f"{_EXPECTED} separated by ',' {_ROW_NOTE}", file=path, row=1)
+                        f"{_EXPECTED} separated by ',' {ROW_NOTE}", file=path, row=1)
     seen = set()
     for position, name in enumerate(names, start=1):
         if name == "":
             raise DataError(f"header field {position} is empty (a trailing or doubled comma?); "
-                            f"expected the columns {_EXPECTED} {_ROW_NOTE}", file=path, row=1)
+                            f"expected the columns {_EXPECTED} {ROW_NOTE}", file=path, row=1)
         if name in seen:
             raise DataError(f"column '{name}' appears twice in the header; expected each of "
-                            f"{_EXPECTED} once {_ROW_NOTE}", file=path, row=1, column=name)
+                            f"{_EXPECTED} once {ROW_NOTE}", file=path, row=1, column=name)
         seen.add(name)
     missing = [c for c in RAW_COLUMNS if c not in seen]
     extra = [c for c in names if c not in RAW_COLUMNS]
     for name in extra:
         unit = _unit_mismatch(name)
         if unit:
-            raise DataError(f"{unit} {_ROW_NOTE}", file=path, row=1, column=name)
+            raise DataError(f"{unit} {ROW_NOTE}", file=path, row=1, column=name)
         close = difflib.get_close_matches(name, missing, n=1, cutoff=0.6) \
             or difflib.get_close_matches(name, RAW_COLUMNS, n=1, cutoff=0.6)
         if close:
             raise DataError(f"unexpected column '{name}': probably a typo for '{close[0]}'; "
                             f"rename it to '{close[0]}' (expected columns: {_EXPECTED}) "
-                            f"{_ROW_NOTE}", file=path, row=1, column=name)
+                            f"{ROW_NOTE}", file=path, row=1, column=name)
     if extra:
         raise DataError(f"unexpected column '{extra[0]}'; expected exactly the columns "
-                        f"{_EXPECTED}: remove it {_ROW_NOTE}", file=path, row=1, column=extra[0])
+                        f"{_EXPECTED}: remove it {ROW_NOTE}", file=path, row=1, column=extra[0])
     if missing:
         raise DataError(f"missing column '{missing[0]}'; expected the columns {_EXPECTED} "
-                        f"{_ROW_NOTE}", file=path, row=1, column=missing[0])
+                        f"{ROW_NOTE}", file=path, row=1, column=missing[0])
     return names
 
 
@@ -286,14 +278,14 @@ def _numeric(frame: pd.DataFrame, column: str, path: Path) -> np.ndarray:
             what = "empty cell" if raw == "" else (
                 f"NaN value '{raw}'" if raw.lower() in ("nan", "na", "n/a", "null", "none")
                 else f"non-numeric value '{raw}'")
-            raise DataError(f"{what}; expected a number {_ROW_NOTE}", file=path,
-                            row=_line(bad[0]), column=column)
+            raise DataError(f"{what}; expected a number {ROW_NOTE}", file=path,
+                            row=csv_line(bad[0]), column=column)
         values = converted
     array = values.to_numpy(dtype=float)
     bad = np.flatnonzero(~np.isfinite(array))
     if bad.size:
-        raise DataError(f"value {array[bad[0]]} is not finite; expected a number {_ROW_NOTE}",
-                        file=path, row=_line(bad[0]), column=column)
+        raise DataError(f"value {array[bad[0]]} is not finite; expected a number {ROW_NOTE}",
+                        file=path, row=csv_line(bad[0]), column=column)
     return array
 
 
@@ -317,7 +309,7 @@ def _check_field_counts(path: Path, text: str, n_columns: int) -> None:
         else:
             hint = "a missing or extra field, a decimal comma or another separator?"
         raise DataError(f"{len(row)} fields, expected {n_columns} ({_EXPECTED}; {hint}) "
-                        f"{_ROW_NOTE}", file=path, row=line)
+                        f"{ROW_NOTE}", file=path, row=line)
 
 
 def _read_frame(path: Path, text: str) -> pd.DataFrame:
@@ -342,13 +334,13 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
     text = _read_text(path)
     if not text:
         raise DataError(f"empty file (0 bytes); expected a header line '{','.join(RAW_COLUMNS)}' "
-                        f"and data rows {_ROW_NOTE}", file=path, row=1)
+                        f"and data rows {ROW_NOTE}", file=path, row=1)
     names = _check_header(path, text)
     _check_field_counts(path, text, len(names))
     frame = _read_frame(path, text)
     if len(frame) == 0:
         raise DataError(f"the file has a header but no data rows; expected rows of "
-                        f"{_EXPECTED} from line 2 {_ROW_NOTE}", file=path, row=2)
+                        f"{_EXPECTED} from line 2 {ROW_NOTE}", file=path, row=2)
     cols = {c: _numeric(frame, c, path) for c in NUMERIC_COLUMNS}
     codes, names = pd.factorize(frame["specimen"].astype(str))
     specimen = np.array([name.strip() for name in names], dtype=object)[codes]
@@ -357,19 +349,19 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
                                                               for s in specimen])):
         raise DataError(f"specimen name {specimen[index]!r}: expected a non-empty name without "
                         f"'/', line breaks or control characters (an unclosed '\"'?) (e.g. S1) "
-                        f"{_ROW_NOTE}", file=path, row=_line(index), column="specimen")
+                        f"{ROW_NOTE}", file=path, row=csv_line(index), column="specimen")
     repeat = cols["repeat"]
     bad = np.flatnonzero((repeat != np.round(repeat)) | (repeat < 0) | (repeat > MAX_REPEAT))
     if bad.size:
         raise DataError(f"repeat {repeat[bad[0]]:g}: expected a whole number from 0 to "
-                        f"{MAX_REPEAT} {_ROW_NOTE}",
-                        file=path, row=_line(bad[0]), column="repeat")
+                        f"{MAX_REPEAT} {ROW_NOTE}",
+                        file=path, row=csv_line(bad[0]), column="repeat")
     repeat = repeat.astype(np.int64)
     time, disp_mm, load = cols["time_s"], cols["displacement_mm"], cols["load_N"]
     bad = np.flatnonzero(load <= 0)
     if bad.size:
-        raise DataError(f"load {load[bad[0]]:g} N: expected a positive force in N {_ROW_NOTE}",
-                        file=path, row=_line(bad[0]), column="load_N")
+        raise DataError(f"load {load[bad[0]]:g} N: expected a positive force in N {ROW_NOTE}",
+                        file=path, row=csv_line(bad[0]), column="load_N")
 
     change = np.ones(len(frame), bool)
     change[1:] = (specimen[1:] != specimen[:-1]) | (repeat[1:] != repeat[:-1])
@@ -377,10 +369,10 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
     stops = np.append(starts[1:], len(frame))
     tests = []
     for a, b in zip(starts, stops):
-        name = f"test (specimen {specimen[a]}, repeat {repeat[a]}, lines {_line(a)}-{_line(b - 1)})"
+        name = f"test (specimen {specimen[a]}, repeat {repeat[a]}, lines {csv_line(a)}-{csv_line(b - 1)})"
         if b - a < 2:
-            raise DataError(f"{name} has 1 sample; expected at least 2 {_ROW_NOTE}",
-                            file=path, row=_line(a), column="time_s")
+            raise DataError(f"{name} has 1 sample; expected at least 2 {ROW_NOTE}",
+                            file=path, row=csv_line(a), column="time_s")
         t = time[a:b]
         dt = np.diff(t)
         bad = np.flatnonzero(dt <= 0)
@@ -388,15 +380,15 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
             j = a + bad[0] + 1
             raise DataError(f"time {time[j]:g} s is not greater than the previous row's "
                             f"{time[j - 1]:g} s; expected time strictly increasing within the "
-                            f"{name} (a new test needs its own specimen or repeat) {_ROW_NOTE}",
-                            file=path, row=_line(j), column="time_s")
+                            f"{name} (a new test needs its own specimen or repeat) {ROW_NOTE}",
+                            file=path, row=csv_line(j), column="time_s")
         interval = float(np.median(dt))
         tolerance = TIME_START_TOLERANCE_INTERVALS * interval
         if abs(t[0]) > tolerance:
             raise DataError(f"{name} starts at t = {t[0]:g} s; expected the load step at t = 0 "
                             f"(first time within {TIME_START_TOLERANCE_INTERVALS:g} sample "
-                            f"intervals = {tolerance:.3g} s of 0) {_ROW_NOTE}",
-                            file=path, row=_line(a), column="time_s")
+                            f"intervals = {tolerance:.3g} s of 0) {ROW_NOTE}",
+                            file=path, row=csv_line(a), column="time_s")
         _check_clock(path, name, t, a)
         _check_start_displacement(path, name, disp_mm[a:b], a)
         _check_time_units(path, name, t)
@@ -407,11 +399,11 @@ def read_raw_file(path: str | Path) -> list[CreepTest]:
             raise DataError(f"load {load[j]:g} N differs from the {name}'s first load "
                             f"{F[0]:g} N; expected a constant load within "
                             f"{LOAD_TOLERANCE_REL:.0%} ({LOAD_TOLERANCE_REL * F[0]:.3g} N) "
-                            f"{_ROW_NOTE}", file=path, row=_line(j), column="load_N")
+                            f"{ROW_NOTE}", file=path, row=csv_line(j), column="load_N")
         tests.append(CreepTest(load_N=float(np.median(F)), specimen=str(specimen[a]),
                                repeat=int(repeat[a]), time_s=t.copy(),
                                displacement_m=disp_mm[a:b] * 1e-3, source_file=path.name,
-                               source_first_row=_line(a)))
+                               source_first_row=csv_line(a)))
     _check_units(path, disp_mm)
     _check_load_units(path, load)
     return tests
@@ -431,8 +423,8 @@ def _check_clock(path: Path, name: str, t: np.ndarray, first: int) -> None:
                 f"samples, {dt[k] / typical:.0f} times the {typical:.4g} s between the samples "
                 f"around them) in the {name}: a clock jump or two records joined? expected one "
                 f"continuous record per test (more than {CLOCK_JUMP_FACTOR:g} times the "
-                f"intervals around is a jump) {_ROW_NOTE}",
-                file=path, row=_line(first + k + 1), column="time_s")
+                f"intervals around is a jump) {ROW_NOTE}",
+                file=path, row=csv_line(first + k + 1), column="time_s")
 
 
 def _check_start_displacement(path: Path, name: str, disp_mm: np.ndarray, first: int) -> None:
@@ -443,8 +435,8 @@ def _check_start_displacement(path: Path, name: str, disp_mm: np.ndarray, first:
             f"the {name} starts at displacement {disp_mm[0]:g} mm, {abs(disp_mm[0]) / peak:.0%} "
             f"of its largest {peak:g} mm; expected the displacement from the load step (0 at "
             f"t = 0, at most {START_DISPLACEMENT_FRACTION:.0%} of the largest): an absolute "
-            f"position? subtract the test's first value {_ROW_NOTE}",
-            file=path, row=_line(first), column="displacement_mm")
+            f"position? subtract the test's first value {ROW_NOTE}",
+            file=path, row=csv_line(first), column="displacement_mm")
 
 
 def _check_time_units(path: Path, name: str, t: np.ndarray) -> None:
@@ -482,7 +474,7 @@ def _check_units(path: Path, disp_mm: np.ndarray) -> None:
         raise DataError(f"displacement {disp_mm[i]:g} mm, while 90% of the file's values are "
                         f"at most {bulk:.3g} mm; expected a creep displacement ({TYPICAL_RANGE}"
                         f", at most {MICROMETRES_ABOVE_MM:g} mm): a typo or a logger glitch? "
-                        f"{_ROW_NOTE}", file=path, row=_line(i), column="displacement_mm")
+                        f"{ROW_NOTE}", file=path, row=csv_line(i), column="displacement_mm")
     if peak == 0.0:
         message = (f"every displacement_mm value in file {path} is 0: no creep recorded? "
                    f"expected mm, {TYPICAL_RANGE}")
@@ -539,7 +531,7 @@ def read_raw_folder(raw_dir: str | Path) -> tuple[list[CreepTest], int]:
                     f"duplicated test (specimen {test.specimen}, repeat {test.repeat}, load "
                     f"{test.load_N:g} N): the same test already starts at line {other_row} of "
                     f"{other_path}; expected each (specimen, repeat, load) once: renumber the "
-                    f"repeat or remove one copy {_ROW_NOTE}",
+                    f"repeat or remove one copy {ROW_NOTE}",
                     file=path, row=test.source_first_row, column="repeat")
             first_seen[test.test_id] = where
             tests.append(test)

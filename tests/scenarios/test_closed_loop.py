@@ -22,6 +22,9 @@ from lapcam.pipeline.scenarios.closed_loop import (
 )
 from lapcam.pipeline.stages.closed_loop import run_all
 
+from tests.closed_loop_scenarios import tiny_scenario
+from tests.processes import processes_in_session
+
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ClosedLoopConfig()
 
@@ -64,41 +67,13 @@ def test_controller_holds_the_band_through_a_wall_step(tmp_path, plant_fmu, wall
     assert np.max(np.abs(np.diff(res["loop.D"]) / np.diff(t))) <= 0.030 + 1e-9
 
 
-def _tiny_scenario(path: Path, H_after_m: float | None = None, *, H_input: str | None = None,
-                   tick_s: float = 0.005, loop_extra: str = "") -> Path:
-    """A short closed-loop scenario on Plant.fmu: the wall ramps from 26 mm to ``H_after_m``
-    over 0.1-0.3 s (or ``H_input``, a YAML input spec), explicit controller gains."""
-    fmu = ROOT / "fmus" / "Plant.fmu"
-    H = H_input or f"{{table: {{time_s: [0.0, 0.1, 0.3], value: [0.026, 0.026, {H_after_m}]}}}}"
-    path.write_text(f"""
-system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}
-fmus: {{plant: {fmu}}}
-inputs:
-  plant.H: {H}
-blocks:
-  - class: ForceSensor
-    name: force_sensor
-    force_input: plant.F_c
-    seed: 1
-  - class: ForceControlLoop
-    name: loop
-    tick_s: {tick_s}
-    {loop_extra}
-    controller: {{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, ki_m_per_Ns: 0.045,
-                  h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}}
-run:
-  stop_time_s: 0.3
-""")
-    return path
-
-
 def test_parallel_stage_writes_one_summary_equal_to_the_serial_runs(tmp_path):
     """Two scenarios x {closed, open} on a 2-process pool: ONE summary.csv with all four rows
     in scenario/mode order, a trace per run, and the same numbers as running them here."""
     if not (ROOT / "fmus" / "Plant.fmu").exists():
         pytest.skip("fmus/Plant.fmu not built (make fmus)")
-    files = [_tiny_scenario(tmp_path / "a_thin.yaml", 0.022),
-             _tiny_scenario(tmp_path / "b_thick.yaml", 0.030)]
+    files = [tiny_scenario(tmp_path / "a_thin.yaml", 0.022),
+             tiny_scenario(tmp_path / "b_thick.yaml", 0.030)]
     modes = ["closed", "open"]
     par, ser = tmp_path / "par", tmp_path / "ser"
     par.mkdir()
@@ -128,20 +103,6 @@ def test_parallel_stage_writes_one_summary_equal_to_the_serial_runs(tmp_path):
         opened["a_thin"]["max_Fc_N"], rel=1e-12)
 
 
-def _processes_in_session(session: int) -> list[str]:
-    """The processes (pid and command name) of session ``session``, from /proc."""
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:          # ended while we looked
-            continue
-        name, rest = text[text.index("(") + 1:text.rindex(")")], text[text.rindex(")") + 2:]
-        if int(rest.split()[3]) == session:
-            found.append(f"{stat.parent.name} {name}")
-    return found
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc to list "
                     "the processes of the command's session")
 def test_sigterm_to_closed_loop_with_two_workers_leaves_no_process_and_no_temporary_file(
@@ -155,7 +116,7 @@ def test_sigterm_to_closed_loop_with_two_workers_leaves_no_process_and_no_tempor
     scenarios = tmp_path / "scenarios"
     scenarios.mkdir()
     for name, H in (("a_thin", 0.022), ("b_thick", 0.030)):
-        path = _tiny_scenario(scenarios / f"{name}.yaml", H)
+        path = tiny_scenario(scenarios / f"{name}.yaml", H)
         path.write_text(path.read_text().replace("stop_time_s: 0.3", "stop_time_s: 600"))
     out, scratch = tmp_path / "out", tmp_path / "tmp"
     scratch.mkdir()
@@ -175,13 +136,13 @@ def test_sigterm_to_closed_loop_with_two_workers_leaves_no_process_and_no_tempor
         proc.send_signal(signal.SIGTERM)                      # to the command only
         _, err = proc.communicate(timeout=60)
         deadline = time.monotonic() + 20
-        while _processes_in_session(proc.pid) and time.monotonic() < deadline:
+        while processes_in_session(proc.pid) and time.monotonic() < deadline:
             time.sleep(0.2)
-        left = _processes_in_session(proc.pid)
+        left = processes_in_session(proc.pid)
     finally:
         if proc.poll() is None:
             proc.kill()
-        if _processes_in_session(proc.pid):       # do not leave them to the next test
+        if processes_in_session(proc.pid):       # do not leave them to the next test
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 143, err
     lines = [line for line in err.splitlines() if line.strip() and not line.startswith("INFO")]
@@ -210,7 +171,7 @@ def test_continuous_motion_matches_a_finely_held_arm(tmp_path):
         pytest.skip("fmus/Plant.fmu not built (make fmus)")
     results = {}
     for continuous in (True, False):
-        path = _tiny_scenario(tmp_path / f"step_{continuous}.yaml",
+        path = tiny_scenario(tmp_path / f"step_{continuous}.yaml",
                               H_input="{step: {time_s: 0.05, before: 0.026, after: 0.036}}",
                               tick_s=0.001,
                               loop_extra=f"continuous_motion: {str(continuous).lower()}")

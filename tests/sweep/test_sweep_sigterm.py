@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.processes import alive, descendants, processes_in_session
+
 ROOT = Path(__file__).resolve().parents[2]
 PLANT_FMU = ROOT / "fmus" / "Plant.fmu"
 DESIGN = ROOT / "results" / "controller" / "controller.json"
@@ -28,50 +30,6 @@ scenarios:
 controllers: [default]
 default_controller: {design}
 """
-
-
-def _processes_in_session(session: int) -> list[str]:
-    """The processes (pid and command name) of session ``session``, from /proc."""
-    found = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:          # ended while we looked
-            continue
-        name, rest = text[text.index("(") + 1:text.rindex(")")], text[text.rindex(")") + 2:]
-        if int(rest.split()[3]) == session:
-            found.append(f"{stat.parent.name} {name}")
-    return found
-
-
-def _alive(pids) -> list[int]:
-    """The pids of ``pids`` that still run (a zombie has ended)."""
-    alive = []
-    for pid in pids:
-        try:
-            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        except (OSError, IndexError):
-            continue
-        if state != "Z":
-            alive.append(pid)
-    return alive
-
-
-def _descendants(pid: int) -> list[int]:
-    """Every process below ``pid`` (children, their children, ...), from /proc."""
-    children: dict[int, list[int]] = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        children.setdefault(ppid, []).append(int(stat.parent.name))
-    found, todo = [], [pid]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            found.append(child)
-            todo.append(child)
-    return found
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux's /proc to list "
@@ -108,19 +66,19 @@ def test_sigterm_to_a_sweep_on_two_workers_leaves_no_process_and_no_temporary_fi
         time.sleep(1.0)
         # the local cluster's processes (its scheduler and nannies are threads of the command):
         # two workers and multiprocessing's resource tracker
-        started = _descendants(proc.pid)
+        started = descendants(proc.pid)
         assert len(started) >= 3, started
         proc.send_signal(signal.SIGTERM)                      # to the command only
         _, err = proc.communicate(timeout=90)
         deadline = time.monotonic() + 20
-        while (_alive(started) or _processes_in_session(proc.pid)) and \
+        while (alive(started) or processes_in_session(proc.pid)) and \
                 time.monotonic() < deadline:
             time.sleep(0.2)
-        left, in_session = _alive(started), _processes_in_session(proc.pid)
+        left, in_session = alive(started), processes_in_session(proc.pid)
     finally:
         if proc.poll() is None:
             proc.kill()
-        if _processes_in_session(proc.pid):       # do not leave them to the next test
+        if processes_in_session(proc.pid):       # do not leave them to the next test
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 143, err
     assert left == [] and in_session == [], (left, in_session)
