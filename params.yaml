@@ -29,7 +29,7 @@ fit:
   min_duration_s: 5.0       # shortest record [s] (Table I's slowest retardation time is ~10 s)
 
 tissue:                     # the tissue model of the loop (docs/models.md 2.2, 2.10): Plant and PlantTissue FMUs, design, estimation, sweeps
-  model: bed                # bed (Winkler bed) or layer (viscoelastic bonded layer, FE-consistent)
+  model: layer                # bed (Winkler bed) or layer (viscoelastic bonded layer, FE-consistent)
 
 export_fmus:
   nominal_load_N: 2.0       # tissue parameters are taken at this normal force (docs/models.md 1)

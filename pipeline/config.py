@@ -99,7 +99,7 @@ class TissueConfig:
     ``lapcam.models.plant.TISSUE_MODELS``; docs/models.md 2.2 and 2.10). One value for every
     stage: a controller designed on one tissue and verified on another would prove nothing."""
 
-    model: str = "bed"
+    model: str = "layer"
 
     def __post_init__(self):
         from lapcam.models.tissue_models import check_tissue_model

@@ -10,6 +10,6 @@ blocks:
   - class: ForceControlLoop
     name: loop
     tick_s: 0.005
-    controller: {design: results/controller/controller.json, D0_m: 0.010}
+    controller: {design: results/controller/controller.json, D0_m: 0.00935}
 run:
   stop_time_s: 3.0

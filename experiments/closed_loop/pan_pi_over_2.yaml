@@ -9,7 +9,7 @@ blocks:
   - class: ForceControlLoop
     name: loop
     tick_s: 0.005
-    controller: {design: results/controller/controller.json, D0_m: 0.010}
+    controller: {design: results/controller/controller.json, D0_m: 0.00935}
     plan: {time_s: [0.0, 0.5, 2.5], x_s_m: [0.0, 0.0, 0.0], psi_s_rad: [0.0, 0.0, 3.141592653589793]}
 run:
   stop_time_s: 3.0

@@ -1,6 +1,6 @@
 # A tissue 0.5 x as stiff as Table I (2 N row: every E_i and eta_i scaled, tau_i kept), with
 # the wall thinning 30 -> 20 mm over 0.5 s from 0.5 s (as thickness_step.yaml); the stator starts
-# at D = 6 mm (about 2 N on the 30 mm wall).
+# at D = 5.37 mm, the 2 N gap of the 30 mm wall on the fitted tissue (2.06 N on this one).
 system: system.yaml
 description: tissue 0.5 x Table I, wall thins 30 -> 20 mm over 0.5 s
 start_values:
@@ -22,6 +22,6 @@ blocks:
   - class: ForceControlLoop
     name: loop
     tick_s: 0.005
-    controller: {design: results/controller/controller.json, D0_m: 0.006}
+    controller: {design: results/controller/controller.json, D0_m: 0.00537}
 run:
   stop_time_s: 2.5
