@@ -134,7 +134,7 @@ def png_tag(data: bytes, alt: str, width: str = "100%") -> str:
     if not data.startswith(b"\x89PNG\r\n\x1a\n"):
         raise DataError(f"not a PNG image ({alt})")
     b64 = base64.b64encode(data).decode("ascii")
-    return (f'<img alt="{esc(alt)}" style="max-width:{width}" '
+    return (f'<img alt="{esc(alt)}" style="max-width:min({width},100%)" '
             f'src="data:image/png;base64,{b64}">')
 
 
@@ -156,7 +156,8 @@ def figure_png(fig) -> bytes:
 def table(frame: pd.DataFrame, cls: str = "", flag_columns=(), digits: int = 4) -> str:
     """A DataFrame as an HTML table; cells of ``flag_columns`` that are False/"false" are red,
     True green (the columns where True is good)."""
-    head = "".join(f"<th>{esc(c)}</th>" for c in frame.columns)
+    # a header may break after an underscore, so a column is as wide as its values
+    head = "".join(f"<th>{esc(c).replace('_', '_<wbr>')}</th>" for c in frame.columns)
     rows = []
     for _, r in frame.iterrows():
         cells = []
@@ -171,8 +172,9 @@ def table(frame: pd.DataFrame, cls: str = "", flag_columns=(), digits: int = 4) 
                 style = ' class="text"'          # prose (notes): wrapped, left-aligned
             cells.append(f"<td{style}>{esc(fmt(v, digits))}</td>")
         rows.append("<tr>" + "".join(cells) + "</tr>")
-    return (f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>'
-            + "".join(rows) + "</tbody></table>")
+    # the box scrolls sideways when the table is wider than the page
+    return (f'<div class="scroll"><table class="{cls}"><thead><tr>{head}</tr></thead><tbody>'
+            + "".join(rows) + "</tbody></table></div>")
 
 
 def _as_bool(v):
@@ -710,13 +712,17 @@ SECTIONS = [
 
 
 STYLE = """
-body{font-family:sans-serif;margin:1.5em auto;max-width:1200px;color:#222;line-height:1.4}
+body{font-family:sans-serif;margin:1.5em auto;padding:0 1em;max-width:1200px;color:#222;line-height:1.4;overflow-wrap:break-word}
 h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-top:.6em}
-table{border-collapse:collapse;font-size:.8em;margin:.5em 0;display:block;overflow-x:auto}
-th,td{border:1px solid #ccc;padding:2px 6px;text-align:right;white-space:nowrap}
-th{background:#f0f0f0}td.text{text-align:left;white-space:normal;min-width:24em}td.ok{background:#e3f5e1}td.bad{background:#f8d7d7}.badtxt{color:#a00}
-figure{margin:.5em 0}figcaption{font-size:.8em;color:#555}img{height:auto}
-.grid2{display:grid;grid-template-columns:repeat(auto-fit,minmax(480px,1fr));gap:1em}
+.scroll{overflow-x:auto;margin:.5em 0}
+table{border-collapse:collapse;font-size:.8em}
+#estimation table,#sweep table{display:block;overflow-x:auto;margin:.5em 0}
+#estimation td,#sweep td{white-space:normal}#estimation th,#sweep th{overflow-wrap:anywhere}
+th,td{border:1px solid #ccc;padding:2px 6px;text-align:right}
+td{white-space:nowrap}th{background:#f0f0f0;vertical-align:bottom}
+td.text{text-align:left;white-space:normal;min-width:12em}td.ok{background:#e3f5e1}td.bad{background:#f8d7d7}.badtxt{color:#a00}
+figure{margin:.5em 0}figcaption{font-size:.8em;color:#555}img{max-width:100%;height:auto}
+.grid2{display:grid;grid-template-columns:repeat(auto-fit,minmax(min(480px,100%),1fr));gap:1em}
 pre{font-size:.75em;background:#f7f7f7;overflow-x:auto}
 """
 
