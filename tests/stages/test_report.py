@@ -7,6 +7,7 @@ of `lapcam design`, `closed-loop`, `fit` and `interaction`), so the test needs n
 from __future__ import annotations
 
 import base64
+import html
 import json
 import re
 import shutil
@@ -188,12 +189,9 @@ def test_fmi_tools_section_reads_the_benchmark_table(stage_outputs, tmp_path):
         build_html(replace(stage_outputs, fmi_tools=tmp_path / "absent.csv"))
 
 
-def test_fe_section_answers_from_the_comparison_and_lists_the_checks(stage_outputs, tmp_path):
-    """results/fe: the answer to "does speed lower the horizontal force" is read from the FE
-    column of comparison.csv (here falling, so "reproduced"), with the bed's ratio range and
-    the verification table; a missing comparison column is an error naming the file."""
-    from dataclasses import replace
-
+def _fe_folder(tmp_path: Path) -> tuple[Path, list[dict]]:
+    """A small `lapcam fe` output: three linear-speed rows (the FE's horizontal force falling
+    with speed) and one verification check; the folder and the comparison rows."""
     from lapcam.models.fe.comparison import COMPARISON_COLUMNS
     from lapcam.models.fe.experiments import VERIFICATION_COLUMNS
     fe = tmp_path / "fe"
@@ -209,6 +207,16 @@ def test_fe_section_answers_from_the_comparison_and_lists_the_checks(stage_outpu
     pd.DataFrame([dict(zip(VERIFICATION_COLUMNS, ("hertz", "half_width_m", 1.98e-3, 2e-3,
                                                  -0.0082)))]).to_csv(fe / "verification.csv",
                                                                     index=False)
+    return fe, rows
+
+
+def test_fe_section_answers_from_the_comparison_and_lists_the_checks(stage_outputs, tmp_path):
+    """results/fe: the answer to "does speed lower the horizontal force" is read from the FE
+    column of comparison.csv (here falling, so "reproduced"), with the bed's ratio range and
+    the verification table; a missing comparison column is an error naming the file."""
+    from dataclasses import replace
+
+    fe, rows = _fe_folder(tmp_path)
     page = build_html(replace(stage_outputs, fe=fe))
     assert 'id="fe"' in page and "falls (0.900, 0.800, 0.700 N" in page
     assert "The paper says it falls: reproduced" in page and "0.78-2.14 times" in page
@@ -271,21 +279,33 @@ def _png_shapes_decoded(page: str) -> list[tuple[int, int]]:
             for b64 in re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)]
 
 
-def test_page_renders_in_headless_chromium(stage_outputs, tmp_path):
-    if not CHROMIUM.exists() and shutil.which("chromium") is None:
+def _chromium() -> str:
+    """The headless browser, or the test skips saying which package brings it."""
+    if CHROMIUM.exists():
+        return str(CHROMIUM)
+    if shutil.which("chromium") is None:
         pytest.skip("headless Chromium (/usr/bin/chromium, Debian package chromium) not installed")
-    page = build_html(stage_outputs)
-    widths = _png_widths(page)
-    probe = tmp_path / "probe.html"
-    probe.write_text(page.replace("</body>", CHECK_SCRIPT + "</body>"), encoding="utf-8")
-    exe = str(CHROMIUM) if CHROMIUM.exists() else shutil.which("chromium")
-    proc = subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu",
+    return shutil.which("chromium")
+
+
+def _rendered(page: str, script: str, result_id: str, probe: Path, width_px: int = 0):
+    """The DOM after the load event of ``page`` with ``script`` added, and the JSON the script
+    wrote into ``<pre id=result_id>`` (a viewport ``width_px`` wide, if given)."""
+    probe.write_text(page.replace("</body>", script + "</body>"), encoding="utf-8")
+    size = [f"--window-size={width_px},900", "--hide-scrollbars"] if width_px else []
+    proc = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu", *size,
                            "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
                           capture_output=True, text=True, timeout=120)
     dom = proc.stdout
-    m = re.search(r'<pre id="image-check">(.*?)</pre>', dom)
+    m = re.search(rf'<pre id="{result_id}">(.*?)</pre>', dom, re.S)
     assert m, f"the check script did not run; chromium stderr: {proc.stderr[-2000:]}"
-    images = json.loads(m.group(1))
+    return dom, json.loads(html.unescape(m.group(1)))
+
+
+def test_page_renders_in_headless_chromium(stage_outputs, tmp_path):
+    page = build_html(stage_outputs)
+    widths = _png_widths(page)
+    dom, images = _rendered(page, CHECK_SCRIPT, "image-check", tmp_path / "probe.html")
     # every embedded image decoded, at the pixel width its PNG header states
     assert len(images) == len(widths)
     assert all(decoded and w > 0 and h > 0 for decoded, w, h in images)
@@ -298,6 +318,88 @@ def test_page_renders_in_headless_chromium(stage_outputs, tmp_path):
     for s in SCENARIOS:
         assert f'id="scenario-{s}"' in dom
 
+
+
+# at the load event: every element whose right edge lies past the viewport, unless it sits in a
+# sideways-scrolling box that itself fits (the box's scroll bar reaches the rest), and every
+# such box whose content is wider than the box (a table not shown whole), with the heading
+# above it
+LAYOUT_SCRIPT = """<script>
+window.addEventListener('load', function () {
+  var limit = document.documentElement.clientWidth;
+  function right(el) { return el.getBoundingClientRect().right + window.scrollX; }
+  function scroller(el) {
+    for (var a = el.parentElement; a && a !== document.body; a = a.parentElement) {
+      var ox = getComputedStyle(a).overflowX;
+      if (ox === 'auto' || ox === 'scroll') return a;
+    }
+    return null;
+  }
+  function heading(el) {
+    for (var e = el; e; e = e.previousElementSibling || e.parentElement) {
+      if (e.tagName === 'H2' || e.tagName === 'H3') return e.textContent;
+    }
+    return '';
+  }
+  var past = [], cut = [];
+  [].forEach.call(document.body.querySelectorAll('*'), function (el) {
+    var r = el.getBoundingClientRect();
+    if (r.width === 0 && r.height === 0) return;
+    var box = scroller(el);
+    if (right(el) > limit + 0.5 && !(box && right(box) <= limit + 0.5))
+      past.push([el.tagName, heading(el), Math.round(right(el) - limit)]);
+    var ox = getComputedStyle(el).overflowX;
+    if ((ox === 'auto' || ox === 'scroll') && el.scrollWidth > el.clientWidth)
+      cut.push([heading(el), el.scrollWidth - el.clientWidth]);
+  });
+  var p = document.createElement('pre'); p.id = 'layout-check';
+  p.textContent = JSON.stringify({width: limit, past: past, cut: cut});
+  document.body.appendChild(p);
+});
+</script>"""
+
+
+@pytest.fixture()
+def wide_outputs(stage_outputs, tmp_path):
+    """The stage outputs with the design stage's full tables (twelve operating points, the
+    margins table's own columns, notes as long as the design writes) and an FE section whose
+    indentation figure is 1000 px wide."""
+    from dataclasses import replace
+    f = stage_outputs.controller / "controller.json"
+    doc = json.loads(f.read_text())
+    note = ("after the +10 mm wall step 5 N needs D = -7.88 mm; at the range's end the force is "
+            "2.045 N; band edge: the loop passes through this force but does not regulate to "
+            "it; only the margins are specs here")
+    ops = [dict(_op(f"row_{k}N", float(k), 0.026, 0.010, 2.0, True), note=note)
+           for k in range(1, 13)]
+    doc["achieved"].update(operating_points=ops, met_at=[o["operating_point"] for o in ops],
+                           not_met_at=[])
+    f.write_text(json.dumps(doc))
+    pd.DataFrame([{"operating_point": o["operating_point"], "phase_margin_deg": 71.2523,
+                   "gain_margin_db": 12.7517, "crossover_hz": 1.56067, "settling_s": 0.475,
+                   "overshoot_N": 6.62815e-06, "specs_judged": "all", "all_met": "true",
+                   "physically_infeasible": "false", "tissue_extrapolated": "false",
+                   "tissue_from_load_N": 0.5, "note": note} for o in ops]).to_csv(
+        stage_outputs.controller / "margins.csv", index=False)
+    fe, _ = _fe_folder(tmp_path)
+    _png(fe / "indentation.png", 1000, 300)
+    return replace(stage_outputs, fe=fe)
+
+
+@pytest.mark.parametrize("width_px", [1280, 800])
+def test_page_fits_the_viewport_in_headless_chromium(wide_outputs, tmp_path, width_px):
+    """At 1280 and 800 px no element reaches past the viewport's right edge (a table wider
+    than the page scrolls inside its own box); at 1280 px the operating-point and margins
+    tables are shown whole, their notes column included."""
+    page = build_html(wide_outputs)
+    _, layout = _rendered(page, LAYOUT_SCRIPT, "layout-check", tmp_path / "layout.html",
+                          width_px)
+    assert layout["width"] == width_px
+    assert layout["past"] == [], f"past the right edge [tag, heading, px]: {layout['past']}"
+    if width_px == 1280:
+        cut = [c for c in layout["cut"] if c[0] in ("Operating points",
+                                                   "Margins and step responses")]
+        assert cut == [], f"tables not shown whole [heading, px hidden]: {cut}"
 
 def test_the_normal_force_trend_is_judged_only_over_covered_loads():
     """The FE's Fig. 4(b) trend with normal force is a statement about the tissue: rows whose
