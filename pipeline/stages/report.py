@@ -239,7 +239,8 @@ def section_verdict(inputs: ReportInputs) -> str:
     ach = _key(doc, "achieved", f)
     met, not_met = ach.get("met_at", []), ach.get("not_met_at", [])
     summary = read_csv(inputs.closed_loop / "summary.csv", ("scenario", "mode", "fall", "overload",
-                                                            "time_outside_band_s", "duration_s"),
+                                                            "time_outside_band_s", "duration_s",
+                                                            "rms_error_N"),
                        "`lapcam closed-loop`")
     items = [f"<li>Design specs met at <b>{len(met)}</b> of {len(met) + len(not_met)} operating "
              f"points" + (f"; <b class=\"badtxt\">not met</b> at {esc(', '.join(not_met))}"
@@ -265,6 +266,12 @@ def section_verdict(inputs: ReportInputs) -> str:
         label = "closed loop" if mode == "closed" else "D held (open loop)"
         items.append(f"<li>{label}: {len(s)} scenarios, {falls} with a fall, {over} with an "
                      f"overload, at most {frac:.2f} % of a run outside the band.</li>")
+    worse = closed_worse(summary)
+    if worse:
+        items.append("<li class=\"badtxt\">The closed loop's rms force error is larger than with "
+                     "D held in " + esc(", ".join(f"{s} ({c:.3g} against {h:.3g} N)"
+                                                  for s, (c, h) in worse.items()))
+                     + "; their figures' captions say why.</li>")
     return "<h2 id=\"verdict\">Verdict</h2><ul>" + "".join(items) + "</ul>"
 
 
@@ -421,6 +428,72 @@ def closed_loop_figure(scenario: str, traces: dict, band: tuple, set_point: floa
         plt.close(fig)
 
 
+
+SENSOR_SIGNAL = "force_sensor.F_c"     # the force sensor block's reading in the closed-loop runs
+CHASE_S = 0.25       # after the start at rest: the loop's first move, when reading and truth part
+READING_MEAN_S = 0.1     # the reading averaged over this long before CHASE_S (its white noise)
+
+
+def _hysteresis_band_N() -> float:
+    """The force sensor model's hysteresis band [N] (its default: the scenarios keep it)."""
+    import inspect
+
+    from lapcam.pipeline.control.sensors import ForceSensor
+    return float(inspect.signature(ForceSensor).parameters["hysteresis_N"].default)
+
+
+def _chase(closed_trace) -> str:
+    """The true force against the sensor's reading from the start at rest to CHASE_S, from the
+    closed run's trace; "" without the reading or a run that short."""
+    if closed_trace is None or SENSOR_SIGNAL not in closed_trace:
+        return ""
+    t, F, reading = (closed_trace[k] for k in ("time_s", "plant.F_c", SENSOR_SIGNAL))
+    if t[-1] < CHASE_S:
+        return ""
+    i = int(np.argmin(np.abs(t - CHASE_S)))
+    window = (t > t[i] - READING_MEAN_S) & (t <= t[i])
+    read = float(np.nanmean(reading[window])) if np.isfinite(reading[window]).any() else math.nan
+    if math.isnan(read):
+        return ""
+    way = "falls" if F[i] < F[0] else "rises"
+    return (f" From rest the true force {way} from {F[0]:.3f} N at the start to {F[i]:.3f} N "
+            f"at {t[i]:.2f} s while the sensor reads {read:.3f} N (its mean over the "
+            f"{READING_MEAN_S:g} s before).")
+
+
+def closed_worse(summary: pd.DataFrame) -> dict[str, tuple[float, float]]:
+    """{scenario: (closed, held-D rms force error [N])} of the scenarios whose closed-loop
+    rms force error is larger than with D held."""
+    out = {}
+    for scenario, rows in summary.groupby("scenario", sort=False):
+        rms = rows.set_index("mode")["rms_error_N"].astype(float)
+        if {"closed", "open"} <= set(rms.index) and rms["closed"] > rms["open"]:
+            out[scenario] = (float(rms["closed"]), float(rms["open"]))
+    return out
+
+
+def closed_worse_note(rows: pd.DataFrame, closed_trace) -> str:
+    """Why a scenario's closed-loop rms force error exceeds its held-D one, as a paragraph for
+    its figure's caption; "" where it does not. ``rows``: the scenario's summary rows (closed
+    and open), ``closed_trace``: its closed run (:func:`_trace`) or None."""
+    worse = closed_worse(rows)
+    if not worse:
+        return ""
+    closed, held = next(iter(worse.values()))
+    open_row = rows[rows["mode"] == "open"].iloc[0]
+    times = f", {closed / held:.3g} times" if held > 0 else ""
+    return ('<span class="why badtxt"><br>'
+            f"The closed loop's rms force error, {closed:.3g} N, is larger than with D held "
+            f"({held:.3g} N{times}; held, the true force stays within "
+            f"{float(open_row['min_Fc_N']):.3f}-{float(open_row['max_Fc_N']):.3f} N). The loop "
+            f"regulates the force sensor's reading, not the true force: the reading carries the "
+            f"sensor's gain error and lags the true force inside its hysteresis band "
+            f"({_hysteresis_band_N():.2f} N wide), so the loop moves D on an error it cannot see: "
+            f"the reading can sit on the set point while the true force is up to half the "
+            f"band off it."
+            + esc(_chase(closed_trace)) + "</span>")
+
+
 def section_closed_loop(inputs: ReportInputs) -> str:
     folder = inputs.closed_loop
     summary = read_csv(folder / "summary.csv",
@@ -447,7 +520,9 @@ def section_closed_loop(inputs: ReportInputs) -> str:
              f"(the truth), not the sensor's reading.</p>",
              table(ok, flag_columns=("no fall", "no overload", "no decoupled"))]
     for scenario in dict.fromkeys(summary["scenario"]):
-        traces = {m: _trace(folder / f"{scenario}_{m}.h5") for m in ("closed", "open")}
+        traces = {m: _trace(folder / f"{scenario}_{m}.h5", ("plant.F_c", SENSOR_SIGNAL))
+                  for m in ("closed", "open")}
+        why = closed_worse_note(summary[summary["scenario"] == scenario], traces["closed"])
         if any(v is not None for v in traces.values()):
             tag = png_tag(closed_loop_figure(scenario, traces, band, set_point),
                           f"{scenario}: contact force, closed and open loop")
@@ -456,7 +531,7 @@ def section_closed_loop(inputs: ReportInputs) -> str:
         else:
             tag = f"<p>{esc(scenario)}: no trace in {esc(folder)}</p>"
         parts.append(f'<figure class="scenario" id="scenario-{esc(scenario)}">{tag}'
-                     f"<figcaption>{esc(scenario)}</figcaption></figure>")
+                     f"<figcaption>{esc(scenario)}{why}</figcaption></figure>")
     return "".join(parts)
 
 

@@ -418,3 +418,38 @@ def test_the_normal_force_trend_is_judged_only_over_covered_loads():
     assert "not judged" in text and "1 of the 3" in text and "With the normal force (" not in text
     text = _fe_answers(frame([False, False, False]))      # all covered: 0.1, 0.4, 0.3
     assert "With the normal force (1 to 5 N) it rises to a peak at 3 N, then falls" in text
+
+
+def test_the_caption_says_why_exactly_where_the_closed_loop_is_worse(stage_outputs):
+    """A made-up summary: closed worse than D held in thickness_step (its closed trace with the
+    sensor's reading) and traverse_50mm_s (no reading in its trace), equal in noise_burst, better
+    in anchoring. Only the first two figures' captions say why, with the rms errors from the
+    summary and, where the reading is there, the true force against the reading at 0.25 s."""
+    cl = stage_outputs.closed_loop
+    rows = []
+    for scenario, closed, held in (("thickness_step", 0.2, 0.05), ("traverse_50mm_s", 0.3, 0.1),
+                                   ("noise_burst", 0.1, 0.1), ("anchoring", 0.1, 0.5)):
+        for mode, rms in (("closed", closed), ("open", held)):
+            rows.append({"scenario": scenario, "mode": mode, "duration_s": 2.0, "min_Fc_N": 1.9,
+                         "max_Fc_N": 2.1, "time_outside_band_s": 0.0, "fall": "false",
+                         "overload": "false", "decoupled": "false", "settling_s": 0.5,
+                         "rms_error_N": rms})
+    pd.DataFrame(rows).to_csv(cl / "summary.csv", index=False)
+    t = np.round(np.arange(0.0, 2.0 + 1e-9, 0.01), 10)
+    truth = np.where(t < 0.25, 2.005 - (2.005 - 1.84) * t / 0.25, 1.84)   # falls, then stays
+    CosimResult(t, {"plant.F_c": truth, "force_sensor.F_c": np.full_like(t, 2.0)},
+                {"plant.F_c": "N", "force_sensor.F_c": "N"}).to_hdf5(cl / "thickness_step_closed.h5")
+    page = build_html(stage_outputs)
+    captions = dict(re.findall(r'<figure class="scenario" id="scenario-([^"]+)">.*?'
+                               r'<figcaption>(.*?)</figcaption>', page, re.S))
+    assert set(captions) == {"thickness_step", "traverse_50mm_s", "noise_burst", "anchoring"}
+    assert {s for s, c in captions.items() if 'class="why' in c} == {"thickness_step",
+                                                                      "traverse_50mm_s"}
+    step, traverse = html.unescape(captions["thickness_step"]), captions["traverse_50mm_s"]
+    assert "rms force error, 0.2 N, is larger than with D held (0.05 N, 4 times" in step
+    assert "hysteresis band (0.40 N wide)" in step
+    assert ("From rest the true force falls from 2.005 N at the start to 1.840 N at 0.25 s "
+            "while the sensor reads 2.000 N") in step
+    assert "(0.1 N, 3 times" in traverse and "From rest" not in traverse
+    assert ("larger than with D held in thickness_step (0.2 against 0.05 N), traverse_50mm_s "
+            "(0.3 against 0.1 N); their figures") in page
