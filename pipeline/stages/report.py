@@ -13,7 +13,8 @@ the controller:
    Nyquist, step-response and linearisation figures;
 4. closed-loop scenarios (``summary.csv``; each scenario's contact force against time with the
    band [F_min, F_max] drawn, closed loop and D held side by side, drawn here from the runs'
-   HDF5 traces);
+   HDF5 traces; where the closed loop's rms force error is larger than with D held, the
+   caption says why, from the summary and the run's sensor reading against the true force);
 5. the tissue fit (``metrics.json``, ``parameters.csv``, ``creep_fit.png``);
 6. the interaction experiments (``summary.csv``, ``steady_check.csv``, their figures);
 7. optional: the online estimation and the cohort sweep, shown only when
@@ -25,6 +26,11 @@ sweep sections first call ``lapcam.pipeline.estimation.report_section(folder)`` 
 ``estimation_report_section``) / ``lapcam.pipeline.sweep.sweep_report_section(folder)`` if
 those modules provide them, and fall back to rendering the folder's CSV/JSON files and
 figures).
+
+Layout: a table sits in its own box that scrolls sideways when the table is wider than the
+page (headers break after underscores, notes wrap), images are never wider than the page, so no
+element reaches past a 1280 or 800 px window (at 1280 px the design stage's tables are shown
+whole).
 
 A required input that is missing is a :class:`DataError` naming the file and the stage that
 makes it. The page is written atomically.
