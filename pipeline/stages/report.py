@@ -488,10 +488,11 @@ def closed_worse_note(rows: pd.DataFrame, closed_trace) -> str:
     closed, held = next(iter(worse.values()))
     open_row = rows[rows["mode"] == "open"].iloc[0]
     times = f", {closed / held:.3g} times" if held > 0 else ""
+    low, high = (f"{float(open_row[c]):.3f}" for c in ("min_Fc_N", "max_Fc_N"))
+    held_range = f"at {low} N" if low == high else f"within {low}-{high} N"
     return ('<span class="why badtxt"><br>'
             f"The closed loop's rms force error, {closed:.3g} N, is larger than with D held "
-            f"({held:.3g} N{times}; held, the true force stays within "
-            f"{float(open_row['min_Fc_N']):.3f}-{float(open_row['max_Fc_N']):.3f} N). The loop "
+            f"({held:.3g} N{times}; held, the true force stays {held_range}). The loop "
             f"regulates the force sensor's reading, not the true force: the reading carries the "
             f"sensor's gain error and lags the true force inside its hysteresis band "
             f"({_hysteresis_band_N():.2f} N wide), so the loop moves D on an error it cannot see: "

@@ -438,7 +438,8 @@ def test_the_caption_says_why_exactly_where_the_closed_loop_is_worse(stage_outpu
     t = np.round(np.arange(0.0, 2.0 + 1e-9, 0.01), 10)
     truth = np.where(t < 0.25, 2.005 - (2.005 - 1.84) * t / 0.25, 1.84)   # falls, then stays
     CosimResult(t, {"plant.F_c": truth, "force_sensor.F_c": np.full_like(t, 2.0)},
-                {"plant.F_c": "N", "force_sensor.F_c": "N"}).to_hdf5(cl / "thickness_step_closed.h5")
+                {"plant.F_c": "N", "force_sensor.F_c": "N"}).to_hdf5(
+        cl / "thickness_step_closed.h5")
     page = build_html(stage_outputs)
     captions = dict(re.findall(r'<figure class="scenario" id="scenario-([^"]+)">.*?'
                                r'<figcaption>(.*?)</figcaption>', page, re.S))
@@ -446,7 +447,8 @@ def test_the_caption_says_why_exactly_where_the_closed_loop_is_worse(stage_outpu
     assert {s for s, c in captions.items() if 'class="why' in c} == {"thickness_step",
                                                                       "traverse_50mm_s"}
     step, traverse = html.unescape(captions["thickness_step"]), captions["traverse_50mm_s"]
-    assert "rms force error, 0.2 N, is larger than with D held (0.05 N, 4 times" in step
+    assert ("rms force error, 0.2 N, is larger than with D held (0.05 N, 4 times; held, the "
+            "true force stays within 1.900-2.100 N)") in step
     assert "hysteresis band (0.40 N wide)" in step
     assert ("From rest the true force falls from 2.005 N at the start to 1.840 N at 0.25 s "
             "while the sensor reads 2.000 N") in step
