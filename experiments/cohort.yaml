@@ -10,6 +10,7 @@
 # the patient's insertion measurement (lapcam.pipeline.estimation), and D held (open loop):
 # 200 x 3 x 3 = 1800 runs of 2-3.5 simulated seconds. That is a cluster's job (README: Sweeps);
 # experiments/cohort_small.yaml is the quick check.
+format: 1
 description: design cohort, 200 patients
 cohort:
   n_patients: 200

@@ -3,6 +3,7 @@
 # 26 mm), one short scenario: the 10 mm wall-thickness step of closed_loop/thickness_step.yaml
 # moved to 0.1 s and cut at 0.5 s (the dip and the start of the recovery). The step starts from
 # each patient's own wall. Default and retuned controller: 16 runs.
+format: 1
 description: quick check, 8 patients, 0.5 s wall step
 cohort:
   n_patients: 8

@@ -3,6 +3,7 @@
 # wall-thickness step of closed_loop/thickness_step.yaml moved to 0.1 s and cut at 0.5 s, from
 # each patient's own wall; default and retuned controller: 400 runs + 200 estimations, about
 # 4 minutes on this 2-core machine with 2 workers (benchmarks/bench_sweep.py times it).
+format: 1
 description: 200 patients, 0.5 s wall step
 cohort:
   n_patients: 200

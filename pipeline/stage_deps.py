@@ -3,7 +3,7 @@
 DVC reruns a stage when one of its dependencies changes, so a stage must list every source
 file whose change can change its outputs: the stage module and, transitively, every
 ``lapcam.*`` module it imports (at module level or inside a function), the modules of the
-block types that the stage's experiment files name (``class: ForceControlLoop``, through the
+block types that the stage's experiment files name (``type: force_control_loop``, through the
 registry :data:`lapcam.pipeline.cosim.block_types.BLOCK_TYPES`, read here as text), and the
 package data those modules read. The analysis is static (``ast``), so nothing is imported to
 compute it.
@@ -29,8 +29,9 @@ PACKAGES = {"lapcam.models": "models", "lapcam.pipeline": "pipeline", "lapcam.fm
 # Package data read at run time by a module: module -> files.
 PACKAGE_DATA = {"lapcam.models.parameters": ["models/table1_creep_parameters.csv"],
                 "lapcam.fmus.cosimulation": ["fmus/cosimulation.c"]}
-# Blocks named in experiment files (``class: ForceControlLoop``: a registered type).
-_BLOCK_CLASS = re.compile(r"^[\s{-]*class:\s*[\"']?([A-Za-z_][\w.:]*)", re.MULTILINE)
+# Blocks named in experiment files (``type: force_control_loop``: a registered type; the
+# ``class:`` key and a class name or import path are other spellings of a type).
+_BLOCK_CLASS = re.compile(r"^[\s{-]*(?:type|class):\s*[\"']?([A-Za-z_][\w.:]*)", re.MULTILINE)
 _BLOCK_TYPES_FILE = ROOT / "pipeline" / "cosim" / "block_types.py"
 
 
@@ -43,14 +44,20 @@ def block_type_modules() -> dict[str, str]:
             node, ast.Assign) else None)
         if isinstance(target, ast.Name) and target.id == "BLOCK_TYPES":
             table = ast.literal_eval(node.value)
-            return {name: path.partition(":")[0] for name, path in table.items()}
+            modules = {name: path.partition(":")[0] for name, path in table.items()}
+            # a class name, or an import path ending in one, is read as its type
+            modules.update({path.partition(":")[2]: path.partition(":")[0]
+                            for path in table.values()})
+            return modules
     raise RuntimeError(f"{_BLOCK_TYPES_FILE}: no BLOCK_TYPES table")
 
 
 def experiment_block_modules(yaml_text: str) -> list[str]:
     """The modules of the blocks an experiment file names (registered types)."""
     types = block_type_modules()
-    return [types[name] for name in _BLOCK_CLASS.findall(yaml_text) if name in types]
+    names = [name.rpartition(":")[2] if name.startswith("lapcam.") else name
+             for name in _BLOCK_CLASS.findall(yaml_text)]
+    return [types[name] for name in names if name in types]
 
 
 def module_file(name: str) -> Path | None:

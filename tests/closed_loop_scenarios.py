@@ -22,11 +22,11 @@ fmus: {{plant: {fmu}}}
 inputs:
   plant.H: {H}
 blocks:
-  - class: ForceSensor
+  - type: force_sensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: ForceControlLoop
+  - type: force_control_loop
     name: loop
     tick_s: {tick_s}
     {loop_extra}

@@ -81,11 +81,11 @@ fmus: {{plant: {fmu}}}
 inputs:
   plant.H: {{step: {{time_s: {step_time_s}, before: 0.026, after: 0.036}}}}
 blocks:
-  - class: ForceSensor
+  - type: force_sensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1{sensor}
-  - class: ForceControlLoop
+  - type: force_control_loop
     name: loop
     tick_s: 0.005
     controller: {controller}

@@ -834,7 +834,7 @@ def test_a_bad_block_sample_time_names_file_block_and_key(tmp_path, plant_fmu, v
     from lapcam.pipeline.cosim import System
     system = plant_system(tmp_path, plant_fmu, "inputs:\n  plant.H: 0.026\n  plant.x_s: 0.0\n"
                           "  plant.psi_s: 0.0\nconnections:\n  - [holder.D, plant.D]\n"
-                          "blocks:\n  - class: SampleHold\n    name: sensor\n"
+                          "blocks:\n  - type: sample_hold\n    name: sensor\n"
                           f"    sample_time_s: {value}\n    signals: [plant.F_c]\n")
     with pytest.raises(DataError) as exc:
         System.from_yaml(system)

@@ -213,7 +213,7 @@ def block_edits(draw):
     blocks = _scenario(scenario)["blocks"]
     index = draw(st.integers(0, len(blocks) - 1))
     block = blocks[index]
-    paths = [(k,) for k in block if k != "class"] + [
+    paths = [(k,) for k in block if k != "type"] + [
         (k, sub) for k, v in block.items() if isinstance(v, dict) for sub in v if sub != "design"]
     path = draw(st.sampled_from(paths))
     kind = draw(st.sampled_from(["duplicate", "odd value", "unknown key"]))

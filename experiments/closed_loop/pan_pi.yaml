@@ -1,12 +1,13 @@
 # Pan at pi rad/s for 2 s (stator yaw ramp), wall 26 mm.
+format: 1
 system: system.yaml
 description: pan at pi rad/s
 blocks:
-  - class: ForceSensor
+  - type: force_sensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: ForceControlLoop
+  - type: force_control_loop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.010}

@@ -1,8 +1,9 @@
 # Closed-loop system: Plant.fmu, the FlexiForce sensor block, and one block
-# (class: ForceControlLoop) holding the Hall sensor, the force controller
+# (type: force_control_loop) holding the Hall sensor, the force controller
 # with its safety layer (gains from `lapcam design`), the robot arm on D and the motion plan.
 # Scenario files name this file (system: system.yaml) and add the force sensor and the loop
 # (their parameters differ per scenario) and the wall thickness.
+format: 1
 description: Plant.fmu under force control (controller + safety layer, docs/models.md 2.5-2.6)
 fmus:
   plant: ../../fmus/Plant.fmu

@@ -1,6 +1,7 @@
 # A tissue 2 x as stiff as Table I (2 N row: every E_i and eta_i scaled, tau_i kept), with
 # the wall thinning 30 -> 20 mm over 0.5 s from 0.5 s (as thickness_step.yaml); the stator starts
 # at D = 6 mm (about 2 N on the 30 mm wall).
+format: 1
 system: system.yaml
 description: tissue 2 x Table I, wall thins 30 -> 20 mm over 0.5 s
 start_values:
@@ -15,11 +16,11 @@ start_values:
 inputs:
   plant.H: {table: {time_s: [0.0, 0.5, 1.0], value: [0.030, 0.030, 0.020]}}
 blocks:
-  - class: ForceSensor
+  - type: force_sensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: ForceControlLoop
+  - type: force_control_loop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.006}

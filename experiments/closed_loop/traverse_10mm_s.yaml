@@ -4,16 +4,17 @@
 # but still holding; beyond 44.6 mm a held stator's pull no longer carries the weight and the
 # capsule falls. The controller closes the gap to D = 0 (reached at H = 36 mm, the thickest wall
 # on which 2 N is reachable) and then holds 0.69 N at 46 mm, inside the band.
+format: 1
 system: system.yaml
 description: 100 mm traverse at 10 mm/s, wall 20 -> 46 mm
 inputs:
   plant.H: {table: {time_s: [0.0, 0.5, 10.5], value: [0.020, 0.020, 0.046]}}
 blocks:
-  - class: ForceSensor
+  - type: force_sensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1
-  - class: ForceControlLoop
+  - type: force_control_loop
     name: loop
     tick_s: 0.005
     controller: {design: results/controller/controller.json, D0_m: 0.016}

@@ -1,6 +1,7 @@
 # Plant.fmu driven as experiments/fmu_inputs/Plant_gap_step.csv drives it: the stator gap D
 # steps from 10 mm to 12 mm at t = 0.5 s, the stator held still (x_s, psi_s 0), wall 26 mm.
 # The reference of the co-simulation interface's test (tests/fmus/test_cosimulation.py).
+format: 1
 description: Plant.fmu, open loop, D steps 10 -> 12 mm at 0.5 s
 fmus:
   plant: ../../fmus/Plant.fmu

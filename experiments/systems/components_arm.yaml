@@ -6,6 +6,7 @@
 # (lapcam.models.plant): the same system as plant.yaml, wired by the master.
 # The stator geometry h = H + D + e_s + e_r - delta (docs/models.md 2.4; e_s = 10 mm, e_r = 6 mm)
 # is a linear combination in the connection list.
+format: 1
 description: Capsule + PlantTissue + Magnet, the proportional controller driving a robot arm on D
 fmus:
   capsule: ../../fmus/Capsule.fmu
@@ -30,7 +31,7 @@ connections:
   - [tissue.F_x, capsule.F_x]
   - [tissue.T, capsule.T_t]
 blocks:
-  - class: ProportionalForceController
+  - type: proportional_force_controller
     arm: {}
     name: controller
     sample_time_s: 0.01

@@ -1,5 +1,6 @@
 # The composed Plant FMU alone, the stator gap D driven by a 100 Hz proportional force
 # controller (closed-loop-sized); the wall thickens by 4 mm at t = 1 s.
+format: 1
 description: Plant.fmu with a proportional force controller on D
 fmus:
   plant: ../../fmus/Plant.fmu
@@ -9,7 +10,7 @@ inputs:
 connections:
   - [controller.D, plant.D]
 blocks:
-  - class: ProportionalForceController
+  - type: proportional_force_controller
     name: controller
     sample_time_s: 0.01
     force_input: plant.F_c

@@ -4,6 +4,7 @@
 # does, instead of a jump of D at every sample. benchmarks/bench_cosim.py --arm.
 # The composed Plant FMU alone, the stator gap D driven by a 100 Hz proportional force
 # controller (closed-loop-sized); the wall thickens by 4 mm at t = 1 s.
+format: 1
 description: Plant.fmu, the proportional controller driving a robot arm on D
 fmus:
   plant: ../../fmus/Plant.fmu
@@ -13,7 +14,7 @@ inputs:
 connections:
   - [controller.D, plant.D]
 blocks:
-  - class: ProportionalForceController
+  - type: proportional_force_controller
     arm: {}
     name: controller
     sample_time_s: 0.01

@@ -3,6 +3,7 @@ time they give external inputs.
 
 Format (every key but ``fmus`` optional; paths relative to the file)::
 
+    format: 1                  # the file format's version (absent: 1)
     fmus:                      # instance name -> FMU
       plant: ../../fmus/Plant.fmu
     initial_states_from: ../../fmus/Plant.fmu   # start the states at another FMU's start values
@@ -18,7 +19,7 @@ Format (every key but ``fmus`` optional; paths relative to the file)::
       - [controller.D, plant.D]
       - [stator.H + stator.D + 0.016 - capsule.delta, magnet.h]
     blocks:                    # discrete blocks: a registered type plus keyword parameters
-      - class: ProportionalForceController      # (lapcam.pipeline.cosim.block_types)
+      - type: proportional_force_controller     # (docs/block_types.md)
         name: controller
         sample_time_s: 0.01
         force_input: plant.F_c
@@ -38,6 +39,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import logging
 import math
 from pathlib import Path
 
@@ -47,13 +49,16 @@ from lapcam.pipeline.cosim import ssp
 from lapcam.pipeline.cosim.block_types import (
     ALLOW_OPTION,
     BLOCK_TYPES,
-    registered_type_of,
+    FORMAT_VERSION,
+    resolve_type,
     types_text,
 )
 from lapcam.pipeline.files import read_yaml
 
-KEYS = {"fmus", "initial_states_from", "start_values", "inputs", "connections", "blocks", "run",
-        "system", "description", "record"}
+log = logging.getLogger(__name__)
+
+KEYS = {"format", "fmus", "initial_states_from", "start_values", "inputs", "connections",
+        "blocks", "run", "system", "description", "record"}
 RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
 
 
@@ -70,7 +75,58 @@ def _read(path: Path) -> dict:
     if unknown:
         raise DataError(f"unknown keys {sorted(unknown)}; expected some of {sorted(KEYS)}",
                         file=str(path))
+    check_format(data.pop("format", FORMAT_VERSION), str(path))
+    if isinstance(data.get("blocks"), list):
+        data["blocks"] = canonical_blocks(data["blocks"], str(path))
     return data
+
+
+def check_format(version, file: str) -> None:
+    """A file's ``format:`` is a version this package reads (:data:`FORMAT_VERSION`)."""
+    if isinstance(version, bool) or version != FORMAT_VERSION:
+        raise DataError(f"format: {version!r} is not a file format this lapcam reads (it reads "
+                        f"'format: {FORMAT_VERSION}'; a newer lapcam may read this file)",
+                        file=file)
+
+
+#: The notices given in this process (each once: a file is read once per run it serves).
+_NOTICES: set[str] = set()
+
+
+def _notice(text: str) -> None:
+    if text not in _NOTICES:
+        _NOTICES.add(text)
+        log.warning(text)
+
+
+def canonical_block(spec, where: str) -> dict:
+    """A ``blocks:`` entry with its type under ``type:`` as the registered name
+    (:func:`~lapcam.pipeline.cosim.block_types.resolve_type`): another spelling of a
+    registered type (its class name, a ``lapcam`` import path, the ``class:`` key) is read as
+    that type with a one-line notice naming the line to write. A name that is no registered
+    type stays as written (:func:`block_class` judges it)."""
+    if not isinstance(spec, dict) or not ({"type", "class"} & set(spec)):
+        raise DataError(f"{where}: a block needs 'type: <block type>' (one of {types_text()}) "
+                        f"and its parameters")
+    if "type" in spec and "class" in spec:
+        raise DataError(f"{block_where(spec, where)}: give the block's type once, as "
+                        f"'type: ...', not both 'type:' and 'class:'")
+    key = "type" if "type" in spec else "class"
+    target = spec[key]
+    if not isinstance(target, str) or not target.strip():
+        raise DataError(f"{block_where(spec, where)}: type must name a registered block type "
+                        f"({types_text()}), got {target!r}")
+    name, other_spelling = resolve_type(target.strip())
+    written = name or target.strip()
+    if other_spelling or key == "class":
+        _notice(f"{block_where(spec, where)}: '{key}: {target.strip()}' is read as "
+                f"'type: {written}'; write that (docs/block_types.md)")
+    return {"type": written, **{k: v for k, v in spec.items() if k not in ("type", "class")}}
+
+
+def canonical_blocks(blocks: list, file: str) -> list:
+    """:func:`canonical_block` of every entry of a file's ``blocks:`` list."""
+    return [canonical_block(spec, f"{file}: blocks[{i}]") for i, spec in enumerate(blocks)]
 
 
 def merge_documents(base: dict, over: dict) -> dict:
@@ -184,33 +240,30 @@ def time_function(spec, where: str):
 
 
 def block_class(target, where: str, allow_python_blocks: bool = False):
-    """The class a block's ``class:`` names: a registered type of
+    """The class a block's ``type:`` names: a registered type of
     :data:`~lapcam.pipeline.cosim.block_types.BLOCK_TYPES` (only the table's own import
-    paths are imported); an import path only with ``allow_python_blocks`` (the user's
+    paths are imported); another import path only with ``allow_python_blocks`` (the user's
     explicit ``--allow-python-blocks``). Anything else is a :class:`DataError` naming
     ``where`` and the registered types, raised before anything is imported."""
     if not isinstance(target, str) or not target.strip():
-        raise DataError(f"{where}: class must name a registered block type ({types_text()}), "
+        raise DataError(f"{where}: type must name a registered block type ({types_text()}), "
                         f"got {target!r}")
     target = target.strip()
-    if target in BLOCK_TYPES:
-        module_name, _, cls_name = BLOCK_TYPES[target].partition(":")
+    name, _ = resolve_type(target)
+    if name is not None:
+        module_name, _, cls_name = BLOCK_TYPES[name].partition(":")
         return getattr(importlib.import_module(module_name), cls_name)
-    alias = registered_type_of(target)
-    if alias is not None:
-        raise DataError(f"{where}: class {target!r} is an import path; blocks are named by "
-                        f"their registered type: write 'class: {alias}'")
     if not allow_python_blocks:
         if ":" in target or "." in target:
-            raise DataError(f"{where}: class {target!r} is not a registered block type (a file "
+            raise DataError(f"{where}: type {target!r} is not a registered block type (a file "
                             f"imports no Python code); use one of {types_text()}, or for a "
                             f"Python block class of your own give {ALLOW_OPTION} to lapcam "
                             f"cosim or lapcam closed-loop")
         raise DataError(f"{where}: {unknown_name('block type', target, BLOCK_TYPES)}; the "
-                        f"registered types are {types_text()}")
+                        f"registered types are {types_text()} (docs/block_types.md)")
     module_name, sep, cls_name = target.partition(":")   # the user's own class, opted in
     if not (sep and module_name and cls_name):
-        raise DataError(f"{where}: class {target!r}: expected a registered block type or, with "
+        raise DataError(f"{where}: type {target!r}: expected a registered block type or, with "
                         f"{ALLOW_OPTION}, a Python class as 'module:Class'")
     try:
         return getattr(importlib.import_module(module_name), cls_name)
@@ -226,11 +279,9 @@ def block_where(spec, where: str) -> str:
 
 def spec_class(spec: dict, where: str, allow_python_blocks: bool = False):
     """The class of a ``blocks:`` entry (:func:`block_class`), after checking the entry's
-    shape."""
-    if not isinstance(spec, dict) or "class" not in spec:
-        raise DataError(f"{where}: a block needs 'class: <block type>' (one of {types_text()}) "
-                        f"and its parameters")
-    return block_class(spec["class"], block_where(spec, where), allow_python_blocks)
+    shape (:func:`canonical_block`)."""
+    spec = canonical_block(spec, where)
+    return block_class(spec["type"], block_where(spec, where), allow_python_blocks)
 
 
 #: What each annotated kind of a block argument is, in messages.
@@ -238,11 +289,11 @@ _KIND_TEXT = {"float": "a finite number", "int": "a whole number", "bool": "true
               "str": "text", "dict": "a mapping", "list": "a list", "None": "null"}
 
 #: Mapping arguments of a registered type that are another registered type's arguments.
-NESTED_BLOCK_ARGUMENTS = {("ForceControlLoop", "hall"): "HallSensor",
-                          ("ForceControlLoop", "controller"): "ForceController",
-                          ("ForceControlLoop", "arm"): "Arm",
-                          ("ForceControlLoop", "plan"): "MotionPlan",
-                          ("ProportionalForceController", "arm"): "Arm"}
+NESTED_BLOCK_ARGUMENTS = {("force_control_loop", "hall"): "hall_sensor",
+                          ("force_control_loop", "controller"): "force_controller",
+                          ("force_control_loop", "arm"): "arm",
+                          ("force_control_loop", "plan"): "motion_plan",
+                          ("proportional_force_controller", "arm"): "arm"}
 
 
 def argument_kinds(cls, key: str) -> set[str] | None:
@@ -307,18 +358,18 @@ def check_sample_time(value, where: str) -> float:
 def make_block(spec: dict, where: str, allow_python_blocks: bool = False, cls=None):
     """The block a ``blocks:`` entry describes: its class (:func:`spec_class`, or ``cls``
     when resolved already) called with the entry's other keys."""
+    spec = canonical_block(spec, where)
     cls = spec_class(spec, where, allow_python_blocks) if cls is None else cls
     where = block_where(spec, where)
-    kwargs = {k: v for k, v in spec.items() if k != "class"}
+    kwargs = {k: v for k, v in spec.items() if k != "type"}
     if "sample_time_s" in kwargs:       # every block type's, checked before the block sees it
         check_sample_time(kwargs["sample_time_s"], where)
-    type_name = spec["class"].strip() if isinstance(spec.get("class"), str) else None
-    if type_name in BLOCK_TYPES:
-        check_block_arguments(type_name, cls, kwargs, where)
+    if spec["type"] in BLOCK_TYPES:
+        check_block_arguments(spec["type"], cls, kwargs, where)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError, OverflowError) as exc:   # a missing key, a wrong kind
-        raise DataError(f"{where}: {spec['class']}({', '.join(kwargs)}): {exc}") from None
+        raise DataError(f"{where}: {spec['type']}({', '.join(kwargs)}): {exc}") from None
     except LapcamError as exc:      # a bad parameter, or a file the block reads
         raise DataError(f"{where}: {exc}") from None
 
@@ -327,13 +378,12 @@ def check_registered_blocks(blocks, file: str, origin: str) -> None:
     """Every entry of ``blocks`` names a registered type (``origin``, e.g. "an SSP archive",
     says where Python block classes are never taken from); checked before anything is built."""
     for i, spec in enumerate(blocks or []):
-        target = spec.get("class") if isinstance(spec, dict) else None
-        if not (isinstance(target, str) and target.strip() in BLOCK_TYPES):
-            alias = registered_type_of(target) if isinstance(target, str) else None
-            use = f"write 'class: {alias}'" if alias else f"use one of {types_text()}"
-            raise DataError(f"{block_where(spec, f'blocks[{i}]')}: class {target!r} is not a "
+        target = canonical_block(spec, f"{file}: blocks[{i}]")["type"]
+        if target not in BLOCK_TYPES:
+            raise DataError(f"{block_where(spec, f'blocks[{i}]')}: type {target!r} is not a "
                             f"registered block type, and {origin} names registered types "
-                            f"only (never a Python class); {use}", file=file)
+                            f"only (never a Python class); use one of {types_text()}",
+                            file=file)
 
 
 def state_starts(fmu_path: str | Path) -> dict[str, float]:
@@ -381,7 +431,7 @@ def document_arguments(data: dict, file: str, allow_python_blocks: bool = False)
         if not (isinstance(c, list) and len(c) == 2 and all(isinstance(s, str) for s in c)):
             raise DataError(f"connections[{i}] must be [source, target], got {c!r}", file=file)
         conns.append((c[0], c[1]))
-    specs = data.get("blocks") or []
+    specs = canonical_blocks(data.get("blocks") or [], file)
     wheres = [f"{file}: blocks[{i}]" for i in range(len(specs))]
     # every class resolved before any block is built
     classes = [spec_class(b, w, allow_python_blocks) for b, w in zip(specs, wheres)]

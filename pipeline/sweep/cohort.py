@@ -11,7 +11,13 @@ from pathlib import Path
 
 import numpy as np
 from lapcam.models.errors import DataError, LapcamError
-from lapcam.pipeline.cosim.system_file import merge_documents, merged_document
+from lapcam.pipeline.cosim.block_types import FORMAT_VERSION
+from lapcam.pipeline.cosim.system_file import (
+    canonical_blocks,
+    check_format,
+    merge_documents,
+    merged_document,
+)
 from lapcam.pipeline.files import check_name, read_yaml
 from lapcam.pipeline.sweep.config import (
     COHORT_KEYS,
@@ -111,6 +117,8 @@ def _load_scenario(entry, index: int, cohort_file: Path, fmus: dict,
         raise DataError(f"{where}: overrides must be a mapping (keys of a system file)",
                         file=str(cohort_file))
     system = merge_documents(system, overrides)
+    if isinstance(system.get("blocks"), list):     # an override's blocks, spelt as in a file
+        system["blocks"] = canonical_blocks(system["blocks"], f"{cohort_file}: {where}")
     # validate it as the master will read it (fmus, blocks, inputs), on the client, now; a
     # design path in the scenario is relative to the working directory: the run replaces it
     from lapcam.pipeline.cosim import System
@@ -158,6 +166,7 @@ def load_cohort(path: str | Path, allow_long_run: bool = False) -> Cohort:
     if unknown:
         raise DataError(f"unknown keys {sorted(unknown)}; expected some of {sorted(COHORT_KEYS)}",
                         file=file)
+    check_format(data.pop("format", FORMAT_VERSION), file)
     if ("cohort" in data) == ("patients" in data):
         raise DataError("give exactly one of 'cohort: {n_patients, seed, config}' and "
                         "'patients: [files]'", file=file)

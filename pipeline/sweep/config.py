@@ -12,7 +12,7 @@ from lapcam.models.errors import ParameterError
 VARIANTS = ("default", "retuned", "open")
 
 
-COHORT_KEYS = {"description", "cohort", "patients", "scenarios", "controllers",
+COHORT_KEYS = {"format", "description", "cohort", "patients", "scenarios", "controllers",
                "default_controller"}
 
 

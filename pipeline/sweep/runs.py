@@ -107,7 +107,7 @@ def patient_system(system: dict, patient, design: str | dict, loop_block: str,
     s["inputs"] = inputs
     found = False
     for block in s.get("blocks") or []:
-        if block.get("class") == "ForceSensor":
+        if block.get("type") == "force_sensor":
             block["noise_sigma_N"] = float(patient.force_noise_N)
             block["seed"] = int(patient.seed)
             block["gain_error"] = getattr(patient, "force_gain_error", None)

@@ -115,8 +115,8 @@ def test_a_scenario_with_a_bad_controller_file_stops_the_stage_in_one_line(tmp_p
     folder.mkdir()
     (folder / "bad.yaml").write_text(f"""system: {SCENARIOS / 'system.yaml'}
 blocks:
-  - {{class: ForceSensor, name: force_sensor, force_input: plant.F_c, seed: 1}}
-  - {{class: ForceControlLoop, name: loop, controller: {{design: {bad}}}}}
+  - {{type: force_sensor, name: force_sensor, force_input: plant.F_c, seed: 1}}
+  - {{type: force_control_loop, name: loop, controller: {{design: {bad}}}}}
 """)
     out = tmp_path / "out"
     assert main(["closed-loop", "--scenarios", str(folder), "--out", str(out), "--workers", "1",

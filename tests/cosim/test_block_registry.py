@@ -68,11 +68,11 @@ def _assert_one_line(capsys, *needles) -> str:
 @pytest.mark.parametrize("target", list(_code_blocks(Path("x"))))
 def test_a_system_file_naming_python_code_runs_nothing(tmp_path, capsys, probe, target):
     ran, imported = probe
-    block = {"class": target, "name": "evil", **_code_blocks(ran)[target]}
+    block = {"type": target, "name": "evil", **_code_blocks(ran)[target]}
     path = _system_file(tmp_path / "evil.yaml", block)
     assert main(["cosim", str(path), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     line = _assert_one_line(capsys, str(path), "blocks[0] 'evil'", repr(target),
-                            "not a registered block type", "ForceControlLoop",
+                            "not a registered block type", "force_control_loop",
                             "--allow-python-blocks")
     assert "lapcam cosim: error:" in line
     assert not ran.exists() and not imported.exists()
@@ -85,57 +85,56 @@ def test_every_block_is_checked_before_any_is_built(tmp_path, probe):
     ran, imported = probe
     path = tmp_path / "two.yaml"
     path.write_text(f"fmus: {{plant: Plant.fmu}}\nblocks:\n"
-                    f"  - {{class: SampleHold, name: s, sample_time_s: 0.01, "
+                    f"  - {{type: sample_hold, name: s, sample_time_s: 0.01, "
                     f"signals: [plant.F_c]}}\n"
-                    f"  - {{class: '{PROBE_MODULE}:Block', name: later}}\n")
+                    f"  - {{type: '{PROBE_MODULE}:Block', name: later}}\n")
     with pytest.raises(DataError, match=r"blocks\[1\] 'later'"):
         System.from_yaml(path)
     assert not imported.exists() and PROBE_MODULE not in sys.modules
 
 
-def test_an_import_path_of_a_project_class_names_its_type(tmp_path):
-    path = _system_file(tmp_path / "old.yaml", {
-        "class": "lapcam.pipeline.control.force_control:ForceControlLoop", "name": "loop"})
-    with pytest.raises(DataError) as info:
-        System.from_yaml(path)
-    message = str(info.value)
-    assert str(path) in message and "blocks[0] 'loop'" in message
-    assert "is an import path" in message and "write 'class: ForceControlLoop'" in message
-
-
 def test_an_unknown_type_lists_close_matches_and_the_types(tmp_path):
-    path = _system_file(tmp_path / "typo.yaml", {"class": "ForceControlLop", "name": "loop"})
-    with pytest.raises(DataError, match="unknown block type 'ForceControlLop'; close matches: "
-                                        "ForceControlLoop") as info:
+    path = _system_file(tmp_path / "typo.yaml", {"type": "force_control_lop", "name": "loop"})
+    with pytest.raises(DataError, match="unknown block type 'force_control_lop'; close matches: "
+                                        "force_control_loop") as info:
         System.from_yaml(path)
-    assert "the registered types are Arm, ForceControlLoop" in str(info.value)
+    assert "the registered types are arm, force_control_loop" in str(info.value)
+    assert "docs/block_types.md" in str(info.value) and "\n" not in str(info.value)
 
 
 def test_the_registry_holds_the_project_blocks_and_the_bundled_files_use_it():
     import importlib
+    import re
     for name, path in BLOCK_TYPES.items():
         module, _, cls = path.partition(":")
         block = getattr(importlib.import_module(module), cls)
-        assert block.__name__ == name and callable(getattr(block, "step"))
+        # the type is the class's name in snake case
+        assert re.sub(r"(?<!^)(?=[A-Z])", "_", block.__name__).lower() == name
+        assert callable(getattr(block, "step"))
     used = set()
     for yaml_file in sorted((ROOT / "experiments").rglob("*.yaml")):
         from lapcam.pipeline.files import read_yaml
         data = read_yaml(yaml_file, "file")
         for block in (data.get("blocks") or []) if isinstance(data, dict) else []:
-            used.add(block["class"])
+            assert "class" not in block, yaml_file
+            used.add(block["type"])
     assert used and used <= set(BLOCK_TYPES), used - set(BLOCK_TYPES)
 
 
 def test_stage_deps_count_the_modules_of_the_named_types():
     from lapcam.pipeline.stage_deps import experiment_block_modules
-    text = "blocks:\n  - class: HallSensor\n  - {class: 'SampleHold', name: s}\n  - class: x:Y\n"
+    text = ("blocks:\n  - type: hall_sensor\n  - {type: 'sample_hold', name: s}\n"
+            "  - type: x:Y\n  - class: ForceControlLoop\n"
+            "  - class: lapcam.pipeline.controller:Arm\n")
     assert experiment_block_modules(text) == ["lapcam.pipeline.control.sensors",
-                                              "lapcam.pipeline.cosim.blocks"]
+                                              "lapcam.pipeline.cosim.blocks",
+                                              "lapcam.pipeline.control.force_control",
+                                              "lapcam.pipeline.control.arm"]
 
 
 def test_a_python_block_of_ones_own_only_with_the_opt_in(tmp_path, capsys, probe):
     ran, imported = probe
-    path = _system_file(tmp_path / "mine.yaml", {"class": f"{PROBE_MODULE}:Block",
+    path = _system_file(tmp_path / "mine.yaml", {"type": f"{PROBE_MODULE}:Block",
                                                  "name": "mine"})
     with pytest.raises(DataError, match="--allow-python-blocks"):
         System.from_yaml(path)
@@ -172,7 +171,7 @@ def _ssd_with_blocks(folder: Path, fmu: Path, blocks: list) -> Path:
 def test_an_ssp_annotation_never_names_python_code(tmp_path, capsys, probe, pipeline_fmus):
     """Not even with --allow-python-blocks: an archive is a model exchanged as data."""
     ran, imported = probe
-    blocks = [{"class": target, "name": "evil", **kw}
+    blocks = [{"type": target, "name": "evil", **kw}
               for target, kw in _code_blocks(ran).items()]
     for block in blocks:
         path = _ssd_with_blocks(tmp_path, pipeline_fmus["Magnet"], [block])
@@ -180,7 +179,7 @@ def test_an_ssp_annotation_never_names_python_code(tmp_path, capsys, probe, pipe
                      "--allow-python-blocks", "--no-progress"]) == 2
         _assert_one_line(capsys, str(path), "blocks[0] 'evil'",
                          "annotation org.lapcam.cosim names registered types only",
-                         "ForceControlLoop")
+                         "force_control_loop")
     assert not ran.exists() and not imported.exists() and PROBE_MODULE not in sys.modules
 
 
@@ -193,7 +192,7 @@ def test_a_cohort_override_never_names_python_code(tmp_path, probe):
     (tmp_path / "scenario.yaml").write_text(
         f"system: {ROOT / 'experiments' / 'closed_loop' / 'system.yaml'}\n")
     for target, kw in _code_blocks(ran).items():
-        override = json.dumps({"blocks": [{"class": target, "name": "evil", **kw}]})
+        override = json.dumps({"blocks": [{"type": target, "name": "evil", **kw}]})
         path = tmp_path / "cohort.yaml"
         path.write_text(f"cohort: {{n_patients: 1, seed: 0}}\nscenarios:\n"
                         f"  - {{path: scenario.yaml, overrides: {override}}}\n"
@@ -202,15 +201,15 @@ def test_a_cohort_override_never_names_python_code(tmp_path, probe):
             load_cohort(path)
         message = str(info.value)
         assert str(path) in message and "scenarios[0]" in message and "'evil'" in message
-        assert "not a registered block type" in message and "ForceControlLoop" in message
+        assert "not a registered block type" in message and "force_control_loop" in message
     assert not ran.exists() and not imported.exists() and PROBE_MODULE not in sys.modules
 
 
 def test_export_ssp_writes_type_names_and_refuses_python_blocks(tmp_path, capsys, probe):
     from lapcam.pipeline.cosim.system_file import merged_document
     document = merged_document(ROOT / "experiments" / "systems" / "plant.yaml")
-    assert [b["class"] for b in document["blocks"]] == ["ProportionalForceController"]
-    path = _system_file(tmp_path / "mine.yaml", {"class": f"{PROBE_MODULE}:Block",
+    assert [b["type"] for b in document["blocks"]] == ["proportional_force_controller"]
+    path = _system_file(tmp_path / "mine.yaml", {"type": f"{PROBE_MODULE}:Block",
                                                  "name": "mine"})
     assert main(["export-ssp", str(path), "--out", str(tmp_path / "out")]) == 2
     _assert_one_line(capsys, str(path), "blocks[0] 'mine'", "an SSP archive names registered "

@@ -62,7 +62,7 @@ def test_components_ssp_says_in_ssp_what_ssp_can_say(archives, pipeline_fmus):
     # blocks by their registered type, never a Python import path
     from lapcam.pipeline.cosim.block_types import BLOCK_TYPES
     blocks = json.loads("".join(annotation[0].itertext()))["blocks"]
-    assert blocks and all(b["class"] in BLOCK_TYPES for b in blocks)
+    assert blocks and all(b["type"] in BLOCK_TYPES for b in blocks)
     document = read_document(archives["components"])
     kept = [c for c in document["connections"] if c[1] == "magnet.h"]
     assert kept == [["stator.H + controller.D + 0.010 + 0.006 - capsule.delta", "magnet.h"]]

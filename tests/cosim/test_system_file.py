@@ -15,7 +15,7 @@ inputs:
 connections:
   - [controller.D, plant.D]
 blocks:
-  - class: ProportionalForceController
+  - type: proportional_force_controller
     name: controller
     sample_time_s: 0.01
     force_input: plant.F_c
