@@ -47,6 +47,12 @@ ALLOW_OPTION = "--allow-python-blocks"
 PACKAGE = "lapcam"
 
 
+def snake_case(name: str) -> str:
+    """``ForceSensor`` -> ``force_sensor``: how a registered type is spelt from its class."""
+    return "".join(f"_{c.lower()}" if c.isupper() and i else c.lower()
+                   for i, c in enumerate(name))
+
+
 def class_name(type_name: str) -> str:
     """The Python class name of a registered type (``force_sensor`` -> ``ForceSensor``)."""
     return BLOCK_TYPES[type_name].partition(":")[2]

@@ -44,13 +44,14 @@ import math
 from pathlib import Path
 
 import numpy as np
-from lapcam.models.errors import DataError, LapcamError, unknown_name
+from lapcam.models.errors import DataError, LapcamError, close_matches, unknown_name
 from lapcam.pipeline.cosim import ssp
 from lapcam.pipeline.cosim.block_types import (
     ALLOW_OPTION,
     BLOCK_TYPES,
     FORMAT_VERSION,
     resolve_type,
+    snake_case,
     types_text,
 )
 from lapcam.pipeline.files import read_yaml
@@ -259,8 +260,10 @@ def block_class(target, where: str, allow_python_blocks: bool = False):
                             f"imports no Python code); use one of {types_text()}, or for a "
                             f"Python block class of your own give {ALLOW_OPTION} to lapcam "
                             f"cosim or lapcam closed-loop")
-        raise DataError(f"{where}: {unknown_name('block type', target, BLOCK_TYPES)}; the "
-                        f"registered types are {types_text()} (docs/block_types.md)")
+        close = close_matches(snake_case(target), BLOCK_TYPES)   # ForceSensr: force_sensor
+        raise DataError(f"{where}: unknown block type {target!r}"
+                        f"{f'; close matches: {close}' if close else ''}; the registered "
+                        f"types are {types_text()} (docs/block_types.md)")
     module_name, sep, cls_name = target.partition(":")   # the user's own class, opted in
     if not (sep and module_name and cls_name):
         raise DataError(f"{where}: type {target!r}: expected a registered block type or, with "

@@ -1,0 +1,15 @@
+# Pan at pi rad/s for 2 s (stator yaw ramp), wall 26 mm.
+system: system.yaml
+description: pan at pi rad/s
+blocks:
+  - class: lapcam.pipeline.controller:ForceSensor
+    name: force_sensor
+    force_input: plant.F_c
+    seed: 1
+  - class: lapcam.pipeline.controller:ForceControlLoop
+    name: loop
+    tick_s: 0.005
+    controller: {design: results/controller/controller.json, D0_m: 0.010}
+    plan: {time_s: [0.0, 0.5, 2.5], x_s_m: [0.0, 0.0, 0.0], psi_s_rad: [0.0, 0.0, 6.283185307179586]}
+run:
+  stop_time_s: 3.0
