@@ -7,7 +7,7 @@
 stages:
   bundled_data:
     desc: "the bundled creep data set (used when data/raw/creep holds no CSV)"
-    cmd: lapcam make-creep-data --out data/bundled/creep
+    cmd: lapcam bundled-data --out data/bundled/creep
     deps:
       - models/__init__.py
       - models/errors.py
@@ -73,7 +73,7 @@ stages:
       - results/fit
   fmus:
     desc: "FMI 3.0 FMUs with the fitted tissue"
-    cmd: lapcam export-fmus --out fmus --parameters results/fit/parameters.csv
+    cmd: lapcam fmus --out fmus --fit-table results/fit/parameters.csv
     deps:
       - results/fit
       - fmus/__init__.py
@@ -194,7 +194,7 @@ stages:
       - results/interaction
   fe:
     desc: "open finite-element study (Section IV): continuum reference against the bed and Eqs. 2-4"
-    cmd: lapcam fe --out results/fe --timings results/timings --parameters results/fit/parameters.csv --interaction results/interaction/summary.csv
+    cmd: lapcam fe --out results/fe --timings results/timings --fit-table results/fit/parameters.csv --interaction results/interaction/summary.csv
     deps:
       - results/fit
       - results/interaction
@@ -234,7 +234,7 @@ stages:
       - results/fe
   design:
     desc: "force controller (python-control)"
-    cmd: lapcam design --out results/controller --parameters results/fit/parameters.csv
+    cmd: lapcam design --out results/controller --fit-table results/fit/parameters.csv
     deps:
       - results/fit
       - models/__init__.py
@@ -353,7 +353,7 @@ stages:
       - results/closed_loop
   estimation:
     desc: "virtual patients: tissue estimated at insertion, controller retuned and judged"
-    cmd: lapcam estimate --cohort --out results/estimation --timings results/timings --controller results/controller/controller.json --no-progress
+    cmd: lapcam estimation --cohort --out results/estimation --timings results/timings --controller results/controller/controller.json --no-progress
     deps:
       - results/controller
       - fmus/__init__.py

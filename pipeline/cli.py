@@ -1,5 +1,11 @@
 """The `lapcam` command-line program: one subcommand per pipeline stage.
 
+A subcommand that runs a stage of ``dvc.yaml`` has that stage's name, hyphens for underscores
+(``lapcam bundled-data`` runs the stage ``bundled_data``, ``lapcam closed-loop`` the stage
+``closed_loop``); ``cosim``, ``export-ssp`` and ``sweep`` are commands outside the pipeline.
+Another name of a stage (:data:`OTHER_NAMES`) runs it, with a one-line notice naming the name
+to write.
+
 Each stage module provides ``add_arguments(parser)`` and ``run(args)``; ``run`` returns the exit
 status. Errors derived from :class:`LapcamError`, and operating-system errors on the files
 the user named (a folder where a file is expected and the reverse, no permission), are
@@ -25,13 +31,13 @@ from lapcam.pipeline.files import NO_SPACE_ADVICE, no_space
 
 # (subcommand, module, one-line help). The order is the order of the pipeline.
 STAGES = [
-    ("make-creep-data", "lapcam.pipeline.stages.make_creep_data",
+    ("bundled-data", "lapcam.pipeline.stages.make_creep_data",
      "generate the bundled creep data set (seeded) from Table I"),
     ("ingest", "lapcam.pipeline.stages.ingest",
      "validate raw creep CSV files and store them in HDF5"),
     ("fit", "lapcam.pipeline.stages.fit",
      "fit 1- to 4-element Voigt chains (Eq. 1) to the creep tests of each load"),
-    ("export-fmus", "lapcam.pipeline.stages.export_fmus",
+    ("fmus", "lapcam.pipeline.stages.export_fmus",
      "export the component models and the composed plant as FMI 3.0 FMUs"),
     ("interaction", "lapcam.pipeline.stages.interaction",
      "the paper's rig experiments (Fig. 4): linear motion, normal force, pan, creep"),
@@ -45,12 +51,15 @@ STAGES = [
      "write system files as SSP 1.0 archives (.ssp) with their FMUs"),
     ("closed-loop", "lapcam.pipeline.stages.closed_loop",
      "run every closed-loop scenario with the controller and with D held (open loop)"),
-    ("estimate", "lapcam.pipeline.stages.estimate",
+    ("estimation", "lapcam.pipeline.stages.estimate",
      "virtual patients: tissue estimation at insertion, controller retuned and judged"),
     ("sweep", "lapcam.pipeline.stages.sweep",
      "virtual-patient cohort sweep of the closed loop on dask.distributed"),
     ("report", "lapcam.pipeline.stages.report", "the tuning report: one self-contained HTML page"),
 ]
+
+#: Other names of stages, still read (scripts written with them keep working) -> the subcommand.
+OTHER_NAMES = {"make-creep-data": "bundled-data", "export-fmus": "fmus", "estimate": "estimation"}
 
 
 class Terminated(KeyboardInterrupt):
@@ -96,8 +105,20 @@ def _subcommand(argv: list[str]) -> str | None:
     return word if word in {name for name, _, _ in STAGES} else None
 
 
+def stage_names(argv: list[str]) -> list[str]:
+    """``argv`` with another name of a stage (:data:`OTHER_NAMES`) as the subcommand replaced
+    by the stage's name, and a one-line notice saying so."""
+    index = next((i for i, a in enumerate(argv) if not a.startswith("-")), None)
+    if index is None or argv[index] not in OTHER_NAMES:
+        return argv
+    name = OTHER_NAMES[argv[index]]
+    print(f"lapcam: notice: 'lapcam {argv[index]}' is read as 'lapcam {name}' (the name of "
+          f"the stage); write that", file=sys.stderr, flush=True)
+    return argv[:index] + [name] + argv[index + 1:]
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = stage_names(sys.argv[1:] if argv is None else list(argv))
     args = build_parser(_subcommand(argv)).parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")

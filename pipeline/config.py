@@ -9,9 +9,11 @@ close matches (a misspelt section would otherwise leave its stage on the default
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 import math
+import sys
 from pathlib import Path
 
 from lapcam.models.errors import (
@@ -168,6 +170,29 @@ def add_params_argument(parser, *sections: str) -> None:
                         help=f"parameter file; its {names} section{'s' if len(sections) > 1 else ''}"
                              f" (default: params.yaml in the working folder; a file that does "
                              f"not exist is an error)")
+
+
+def add_fit_table_argument(parser, help_text: str) -> None:
+    """The ``--fit-table`` option of the stages that read a fit's tissue table (``lapcam fit``'s
+    ``parameters.csv``): a name apart from ``--params`` (params.yaml), which the same stages
+    take. ``--parameters`` is read as ``--fit-table`` with a one-line notice."""
+    parser.add_argument("--fit-table", type=Path, default=None, metavar="CSV", help=help_text)
+    parser.add_argument("--parameters", type=Path, dest="fit_table", action=OtherSpelling,
+                        spelling="--fit-table", help=argparse.SUPPRESS)
+
+
+class OtherSpelling(argparse.Action):
+    """An option's other spelling: its value stored as the option ``spelling`` stores it, with
+    a one-line notice naming the option to write."""
+
+    def __init__(self, option_strings, dest, spelling: str, **kwargs):
+        super().__init__(option_strings, dest, **kwargs)
+        self.spelling = spelling
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog}: notice: {option_string} is read as {self.spelling}; write that",
+              file=sys.stderr, flush=True)
+        setattr(namespace, self.dest, values)
 
 
 # -- numeric command-line options (argparse types): a bad value is an error naming the option,

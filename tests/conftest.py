@@ -43,7 +43,7 @@ def tissue_fmu() -> Path:
 @pytest.fixture(scope="session")
 def pipeline_chain():
     """The tissue chain the pipeline's FMUs were exported with: the fit's parameters.csv at
-    ``export_fmus.nominal_load_N`` of params.yaml (as the stage export-fmus builds it)."""
+    ``export_fmus.nominal_load_N`` of params.yaml (as the stage fmus builds it)."""
     from lapcam.fmus.export import ExportFmusConfig, tissue_chain
     from lapcam.pipeline.config import load_section
     parameters = _built(ROOT / "results" / "fit" / "parameters.csv")

@@ -155,7 +155,7 @@ def test_a_bad_params_file_is_one_line_naming_file_and_key(tmp_path, capsys, tex
     one_line_error(capsys, str(params), *needles)
 
 
-@pytest.mark.parametrize("stage", [["export-fmus"], ["design"]])
+@pytest.mark.parametrize("stage", [["fmus"], ["design"]])
 def test_an_unknown_tissue_model_is_one_line_and_writes_nothing(tmp_path, capsys, stage):
     params = tmp_path / "params.yaml"
     params.write_text("tissue:\n  model: winkler\n")
@@ -203,8 +203,8 @@ def test_every_stage_reads_only_known_sections():
     (["closed-loop", "--out", "o", "--workers", "0"], "argument --workers: must be a whole"),
     (["interaction", "--out", "o", "--rtol", "1"], "argument --rtol: must be in (0, 1)"),
     (["sweep", "c.yaml", "--out", "o", "--workers", "-2"], "argument --workers"),
-    (["estimate", "--cohort", "0", "--out", "o"], "argument --cohort: must be a whole"),
-    (["estimate", "--cohort", "2", "--seed", "-1", "--out", "o"], "argument --seed"),
+    (["estimation", "--cohort", "0", "--out", "o"], "argument --cohort: must be a whole"),
+    (["estimation", "--cohort", "2", "--seed", "-1", "--out", "o"], "argument --seed"),
 ])
 def test_a_non_positive_numeric_option_is_an_error(tmp_path, capsys, monkeypatch, argv, needle):
     monkeypatch.chdir(tmp_path)
@@ -229,7 +229,7 @@ def test_a_patient_name_cannot_write_outside_the_output_folder(tmp_path, capsys)
     patient = tmp_path / "p.yaml"
     patient.write_text("name: ../../escaped\n")
     out = tmp_path / "deep" / "out"
-    assert main(["estimate", "--patient", str(patient), "--out", str(out),
+    assert main(["estimation", "--patient", str(patient), "--out", str(out),
                  "--controller", str(CONTROLLER), "--params", str(ROOT / "params.yaml"),
                  "--no-progress"]) == 2
     one_line_error(capsys, str(patient), "'../../escaped'", "letters, digits")
@@ -575,7 +575,7 @@ def test_a_fit_grid_a_million_times_the_defaults_is_refused_with_its_estimate(tm
 
 
 def test_a_huge_cohort_is_refused_before_sampling(tmp_path, capsys):
-    main(["estimate", "--cohort", "100000", "--out", str(tmp_path / "e"), "--controller",
+    main(["estimation", "--cohort", "100000", "--out", str(tmp_path / "e"), "--controller",
           str(CONTROLLER)])
     err = one_line_error(capsys, "--cohort 100000: 1e+05 patients", "5e+03 times the 20",
                          "--allow-long-run")
@@ -804,12 +804,12 @@ def test_a_bad_cell_in_parameters_csv_names_file_line_and_column(tmp_path, colum
 
 def test_a_load_with_two_rows_of_the_same_chain_is_refused(tmp_path, capsys):
     """Two 4-element rows of one load: the last won in silence. Now one line naming both
-    lines, from `lapcam export-fmus` before anything is built (no output folder)."""
+    lines, from `lapcam fmus` before anything is built (no output folder)."""
     path = table1_parameters_csv(tmp_path / "parameters.csv")
     lines = path.read_text().splitlines()
     path.write_text("\n".join(lines + [lines[3]]) + "\n")
     out = tmp_path / "fmus"
-    assert main(["export-fmus", "--out", str(out), "--parameters", str(path)]) == 2
+    assert main(["fmus", "--out", str(out), "--fit-table", str(path)]) == 2
     one_line_error(capsys, f"{path}, row {len(lines) + 1}, column 'load_N'",
                    "has a second 4-element row (the first is line 4)")
     assert not out.exists()
@@ -898,7 +898,7 @@ def test_a_retune_grid_of_2000_points_per_axis_is_refused(tmp_path, capsys):
     params = tmp_path / "params.yaml"
     params.write_text("tissue: {model: bed}\nestimation:\n  retune_n_grid: 2000\n")
     out = tmp_path / "e"
-    assert main(["estimate", "--cohort", "2", "--out", str(out), "--controller",
+    assert main(["estimation", "--cohort", "2", "--out", str(out), "--controller",
                  str(CONTROLLER), "--params", str(params)]) == 2
     err = capsys.readouterr().err
     assert "estimation.retune_n_grid = 2000: 4e+06 gain sets" in err, err

@@ -1,7 +1,7 @@
 """A stage's output folder as one unit: with the disk full at the n-th file the stage writes, for
 every n, one line naming the path, exit status 2, and the folder exactly as the previous run
 left it (tests/test_failure_modes.py section 9, for the stages that write several files:
-export-fmus, interaction, fe, closed-loop). Files of earlier runs that a run does not write stay
+fmus, interaction, fe, closed-loop). Files of earlier runs that a run does not write stay
 as they are. Every run is shrunk to seconds (two small FMUs, short experiments, one run
 group, a scenario of a tenth of a second)."""
 
@@ -31,7 +31,7 @@ def no_temporary_files(folder: Path) -> list[Path]:
     return [p for p in folder.rglob("*") if ".tmp" in p.name or p.name.endswith(".part")]
 
 
-# ---- export-fmus -------------------------------------------------------------------------------
+# ---- fmus ------------------------------------------------------------------------------------
 
 def _parameters_csv(path: Path, E1: float) -> Path:
     """A fit's parameters.csv with one 4-element row at 2 N (the stage's nominal load)."""
@@ -56,12 +56,12 @@ def test_disk_full_during_export_fmus_leaves_the_previous_fmus(tmp_path, monkeyp
     out = tmp_path / "fmus"
     out.mkdir()
     (out / "Tissue.fmu").write_bytes(b"an FMU this run does not write")
-    argv = ["export-fmus", "--out", str(out), "--params", str(ROOT / "params.yaml"),
-            "--parameters"]
+    argv = ["fmus", "--out", str(out), "--params", str(ROOT / "params.yaml"),
+            "--fit-table"]
     n = check_every_position(monkeypatch, capsys, out,
                              argv + [str(_parameters_csv(tmp_path / "a.csv", 16000))],
                              argv + [str(_parameters_csv(tmp_path / "b.csv", 12000))],
-                             "export-fmus")
+                             "fmus")
     assert n == 2                       # CreepSpecimen.fmu and Magnet.fmu
     assert (out / "Tissue.fmu").read_bytes() == b"an FMU this run does not write"
     assert not no_temporary_files(out)

@@ -207,7 +207,7 @@ def load_patients(folder) -> list[Patient]:
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError("patient folder not found" if not folder.exists() else
-                        "is a file; --patients names a folder (--patient names one file)",
+                        "is a file; expected a folder of patient files",
                         file=folder)
     files = sorted(folder.glob("*.yaml"))
     if not files:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from lapcam.pipeline.config import add_params_argument
+from lapcam.pipeline.config import add_fit_table_argument, add_params_argument
 from lapcam.pipeline.cost import add_allow_long_argument, check_work
 from lapcam.pipeline.control.controller_file import (
     MARGIN_COLUMNS,
@@ -180,9 +180,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder (created): controller.json, margins.csv, bode.png, "
                              "nyquist.png, step_response.png, linearisation_check.png")
     add_params_argument(parser, "design", "tissue")
-    parser.add_argument("--parameters", type=Path, default=None,
-                        help="fitted tissue parameters (`lapcam fit`'s parameters.csv, its "
-                             "4-element rows per load) for the load rows; default: Table I")
+    add_fit_table_argument(parser, "fitted tissue parameters (`lapcam fit`'s parameters.csv, "
+                                   "its 4-element rows per load) for the load rows; default: "
+                                   "Table I")
     add_allow_long_argument(parser)
 
 
@@ -203,15 +203,15 @@ def run(args: argparse.Namespace) -> int:
                getattr(args, "allow_long_run", False),
                seconds_per_unit=DESIGN_S_PER_GRID_POINT)
     chains = None
-    if args.parameters:
-        chains, notes = within_model_range(read_fitted_parameters(args.parameters))
+    if args.fit_table:
+        chains, notes = within_model_range(read_fitted_parameters(args.fit_table))
         for n in notes:
-            log.warning("%s: %s", args.parameters, n)
+            log.warning("%s: %s", args.fit_table, n)
     rows = table1() if chains is None else chains
     outside = warn_extrapolated(log, "operating points (F_min, set point, F_max)",
                                 (config.F_min_N, config.set_point_N, config.F_max_N), rows)
     result = design(config, rows)
-    result["tissue_parameters"] = str(args.parameters) if args.parameters else "Table I"
+    result["tissue_parameters"] = str(args.fit_table) if args.fit_table else "Table I"
     result["tissue_extrapolation"] = {"loads_N": outside, "fitted_loads_N": sorted(rows),
                                       "rule": EXTRAPOLATION_RULE}
     doc = write_outputs(result, config, args.out)

@@ -1,4 +1,4 @@
-"""Stage `lapcam estimate`: virtual patients, tissue estimation at insertion, controller retuned and judged.
+"""Stage `lapcam estimation`: virtual patients, tissue estimation at insertion, controller retuned and judged.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from pathlib import Path
 
 from lapcam.models.errors import DataError, FitError, LapcamError
 from lapcam.pipeline.config import (
+    OtherSpelling,
     add_params_argument,
     load_section,
     non_negative_int,
@@ -79,8 +80,10 @@ def run_patient(patient: Patient, config: EstimationConfig, design_config,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     what = parser.add_mutually_exclusive_group(required=True)
-    what.add_argument("--patient", type=Path, help="one patient file (experiments/patients/*.yaml)")
-    what.add_argument("--patients", type=Path, help="a folder of patient files")
+    what.add_argument("--patient", type=Path, metavar="PATH",
+                      help="one patient file (experiments/patients/*.yaml), or a folder of them")
+    what.add_argument("--patients", type=Path, dest="patient", action=OtherSpelling,
+                      spelling="--patient", help=argparse.SUPPRESS)
     what.add_argument("--cohort", type=positive_int, nargs="?", const=0, metavar="N",
                       help="a sampled cohort of N patients (without N: estimation.cohort_size)")
     parser.add_argument("--seed", type=non_negative_int, default=None,
@@ -145,9 +148,8 @@ def run(args: argparse.Namespace) -> int:
                EstimationConfig().retune_n_grid ** 2, "whose retune is part of a patient's "
                "10-15 s", args.allow_long_run)
     if args.patient is not None:
-        patients = [load_patient(args.patient)]
-    elif args.patients is not None:
-        patients = load_patients(args.patients)
+        patients = load_patients(args.patient) if args.patient.is_dir() else \
+            [load_patient(args.patient)]
     else:
         n_patients = args.cohort or config.cohort_size
         check_work(f"--cohort {n_patients}", "patients to sample and estimate", n_patients,
@@ -160,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:   # each names its output files: one would overwrite another's
         raise DataError(f"patient names must be unique, repeated: {repeated}",
-                        file=args.patients or args.patient)
+                        file=args.patient)
     started = time.perf_counter()
     rows, results = [], []
     failed = []
@@ -195,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     # every output new or every one previous (a full disk half-way leaves no mix); when every
     # patient failed, the summary and metrics that say why are written, nothing else
     with all_or_nothing():
-        if args.patient is None and args.patients is None:   # the sampled patients, as files
+        if args.patient is None:   # the sampled patients, as files
             for p in patients:
                 save_patient(p, child_path(out / "patients", p.name, ".yaml", "patient name"))
         frame = write_summary(rows, out / "summary.csv")

@@ -1,4 +1,4 @@
-"""Stage `lapcam export-fmus`: the component models and the composed plant as FMI 3.0 FMUs.
+"""Stage `lapcam fmus`: the component models and the composed plant as FMI 3.0 FMUs.
 
 The FMUs are one unit (:func:`~lapcam.pipeline.files.all_or_nothing`): a failure at the fifth
 (a full disk, a compiler error, an interrupt) leaves the previous six, never new FMUs of one
@@ -22,7 +22,12 @@ from lapcam.fmus.export import (
     tissue_chain,
 )
 from lapcam.models.errors import FmuExportError, LapcamError
-from lapcam.pipeline.config import add_params_argument, load_section, tissue_model
+from lapcam.pipeline.config import (
+    add_fit_table_argument,
+    add_params_argument,
+    load_section,
+    tissue_model,
+)
 from lapcam.pipeline.files import all_or_nothing, atomic_write, check_output_folder
 
 log = logging.getLogger(__name__)
@@ -30,8 +35,8 @@ log = logging.getLogger(__name__)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder for the .fmu files")
-    parser.add_argument("--parameters", type=Path, default=None,
-                        help="parameters.csv of `lapcam fit` (default: the paper's Table I)")
+    add_fit_table_argument(parser, "parameters.csv of `lapcam fit` (default: the paper's "
+                                   "Table I)")
     add_params_argument(parser, "export_fmus", "tissue")
 
 
@@ -39,8 +44,8 @@ def run(args: argparse.Namespace) -> int:
     config = load_section(args.params, "export_fmus", ExportFmusConfig)
     model_name = tissue_model(args.params)
     check_output_folder(args.out)
-    chain = tissue_chain(args.parameters, config.nominal_load_N, log)
-    source = args.parameters or "Table I"
+    chain = tissue_chain(args.fit_table, config.nominal_load_N, log)
+    source = args.fit_table or "Table I"
     log.info("tissue chain at %g N from %s: E = %s N/m, tau = %s s", config.nominal_load_N,
              source, [round(e, 1) for e in chain.stiffness_N_per_m],
              [round(t, 4) for t in chain.retardation_time_s])

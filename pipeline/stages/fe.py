@@ -1,7 +1,7 @@
 """Stage ``lapcam fe``: the open finite-element study (docs/models.md 2.7) against the bed and the
 paper's closed form (docs/models.md 2.8).
 
-``lapcam fe --out results/fe [--parameters results/fit/parameters.csv] [--only GROUP ...]
+``lapcam fe --out results/fe [--fit-table results/fit/parameters.csv] [--only GROUP ...]
 [--interaction results/interaction/summary.csv] [--params params.yaml]``
 
 Run groups (``--only``; default all): ``creep`` (the specimen creep test at every load row),
@@ -76,6 +76,7 @@ from lapcam.models.fe.experiments import (
     verification_group,
 )
 from lapcam.models.parameters import warn_extrapolated
+from lapcam.pipeline.config import add_fit_table_argument
 from lapcam.pipeline.cost import (
     ALLOW_LONG_OPTION,
     RECORD_LIMIT_BYTES,
@@ -110,9 +111,8 @@ INDENTATION_COLUMNS = ("experiment", "normal_force_N", "time_s", "fe_depth_mm",
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="results folder")
     add_timings_argument(parser, "fe")
-    parser.add_argument("--parameters", type=Path, default=None,
-                        help="a fit's parameters.csv for the project's reading of eta "
-                             "(default: Table I)")
+    add_fit_table_argument(parser, "a fit's parameters.csv for the project's reading of eta "
+                                   "(default: Table I)")
     parser.add_argument("--only", nargs="+", default=None, metavar="GROUP",
                         help=f"run groups, any of {', '.join(GROUPS)} (default: all)")
     parser.add_argument("--interaction", type=Path,
@@ -470,10 +470,10 @@ def run(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
     check_timings_folder(args.timings)
     groups = parse_groups(args.only)
-    if args.parameters is not None and not Path(args.parameters).exists():
+    if args.fit_table is not None and not Path(args.fit_table).exists():
         raise DataError("parameter file not found; run `lapcam fit` first or leave out "
-                        "--parameters", file=args.parameters)
-    chains = load_chains(args.parameters, config)
+                        "--fit-table", file=args.fit_table)
+    chains = load_chains(args.fit_table, config)
     runs = capsule_runs(config, chains, groups)      # validates every run before computing
     rests = indentation_runs(config, chains) if "indentation" in groups else []
     check_study_cost(args, config, runs)

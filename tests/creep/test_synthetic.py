@@ -1,4 +1,4 @@
-"""The bundled creep data generator (stage make-creep-data): shape, determinism, noise model.
+"""The bundled creep data generator (stage bundled-data): shape, determinism, noise model.
 
 References are independent of the generator: Eq. (1) is evaluated here from Table I's E_i and
 eta_i directly (not through VoigtChain.creep_m), and statistics of the noise are compared with
@@ -222,7 +222,7 @@ def test_stage_names_the_params_file_and_section_in_one_line(tmp_path, capsys, t
     params = tmp_path / "params.yaml"
     params.write_text(text)
     out = tmp_path / "raw"
-    assert main(["make-creep-data", "--out", str(out), "--params", str(params)]) == 2
+    assert main(["bundled-data", "--out", str(out), "--params", str(params)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and f"{params}: {expected}" in err
     assert not out.exists()
@@ -235,7 +235,7 @@ def test_stage_output_that_is_a_file_is_one_line(tmp_path, capsys):
     params.write_text("make_creep_data:\n  n_specimens: 1\n  n_repeats: 1\n  duration_s: 0.1\n")
     out = tmp_path / "raw.csv"
     out.write_text("mine\n")
-    assert main(["make-creep-data", "--out", str(out), "--params", str(params)]) == 2
+    assert main(["bundled-data", "--out", str(out), "--params", str(params)]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and f"{out}: exists and is not a folder" in err
     assert out.read_text() == "mine\n"

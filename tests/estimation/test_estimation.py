@@ -178,7 +178,7 @@ def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
                       "estimation:\n  retune_n_grid: 15\n  fe_truth_cache: false\n"
                       "fe:\n  h_surface_m: 0.0005\n  travel_step_m: 0.0001\n"
                       "  travel_m: 0.006\n  end_distance_m: 0.04\n")
-    assert main(["estimate", "--patient", str(patient), "--out", str(out), "--controller",
+    assert main(["estimation", "--patient", str(patient), "--out", str(out), "--controller",
                  str(controller), "--params", str(params), "--no-progress",
                  "--timings", str(tmp_path / "timings")]) == 0
     text = (out / "summary.csv").read_text()

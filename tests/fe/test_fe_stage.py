@@ -52,7 +52,7 @@ def test_forces_outside_the_fitted_loads_use_the_nearest_row_and_are_flagged(tmp
     fitted = fitted_file(tmp_path, (2.0, 3.0))
     params = params_with(tmp_path, fig4b_forces_N="[1.0, 2.5, 5.0]", **SMALL)
     with caplog.at_level("WARNING"):
-        status, out = run_cli(tmp_path, "--parameters", str(fitted), "--only", "normal_force",
+        status, out = run_cli(tmp_path, "--fit-table", str(fitted), "--only", "normal_force",
                               params=params)
     assert status == 0
     warnings = [r.getMessage() for r in caplog.records
@@ -80,7 +80,7 @@ def test_creep_group_needs_no_fig4_load(tmp_path):
     """The creep group runs at the fit's own loads: a fit at 1-4 N is not refused for want of
     a 5 N row, and its rows are exactly the fit's loads."""
     fitted = fitted_file(tmp_path, (1.0, 2.5, 4.0))
-    status, out = run_cli(tmp_path, "--parameters", str(fitted), "--only", "creep",
+    status, out = run_cli(tmp_path, "--fit-table", str(fitted), "--only", "creep",
                           params=params_with(tmp_path, **SMALL))
     assert status == 0
     summary = pd.read_csv(out / "summary.csv")
@@ -89,7 +89,7 @@ def test_creep_group_needs_no_fig4_load(tmp_path):
 
 
 def test_missing_parameters_file(tmp_path, capsys):
-    status, out = run_cli(tmp_path, "--parameters", str(tmp_path / "nope.csv"))
+    status, out = run_cli(tmp_path, "--fit-table", str(tmp_path / "nope.csv"))
     assert status == 2 and "nope.csv" in capsys.readouterr().err
     assert not out.exists()
 

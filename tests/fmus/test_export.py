@@ -451,13 +451,13 @@ def fitted_parameters_csv(tmp_path, rows):
 
 
 def test_stage_uses_fitted_parameters(tmp_path, monkeypatch, capsys):
-    """`lapcam export-fmus --parameters parameters.csv`: the chain at nominal_load_N of the file."""
+    """`lapcam fmus --fit-table parameters.csv`: the chain at nominal_load_N of the file."""
     csv = fitted_parameters_csv(tmp_path, ((1.0, 1.0), (3.0, 2.0)))
     params = tmp_path / "params.yaml"
     params.write_text("export_fmus:\n  nominal_load_N: 2.0\n")
     monkeypatch.setattr(ex, "COMPONENTS", ex.COMPONENTS[:1])  # CreepSpecimen only: fast
     from lapcam.pipeline.cli import main
-    assert main(["export-fmus", "--out", str(tmp_path / "out"), "--parameters", str(csv),
+    assert main(["fmus", "--out", str(tmp_path / "out"), "--fit-table", str(csv),
                  "--params", str(params)]) == 0
     assert "exported in" in capsys.readouterr().out
     fixed = {v.name: v for v in fmpy.read_model_description(
@@ -478,7 +478,7 @@ def test_stage_outside_the_fitted_loads_takes_the_nearest_row(tmp_path, monkeypa
     monkeypatch.setattr(ex, "COMPONENTS", ex.COMPONENTS[:1])  # CreepSpecimen only: fast
     from lapcam.pipeline.cli import main
     with caplog.at_level("WARNING"):
-        assert main(["export-fmus", "--out", str(tmp_path / "out"), "--parameters", str(csv),
+        assert main(["fmus", "--out", str(tmp_path / "out"), "--fit-table", str(csv),
                      "--params", str(params)]) == 0
     warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert len(warned) == 1 and "2 N" in warned[0] and EXTRAPOLATION_RULE in warned[0]
@@ -492,7 +492,7 @@ def test_stage_rejects_unknown_params_key(tmp_path):
     params = tmp_path / "params.yaml"
     params.write_text("export_fmus:\n  nominal_load: 2.0\n")
     from lapcam.pipeline.cli import main
-    assert main(["export-fmus", "--out", str(tmp_path / "out"), "--params", str(params)]) == 2
+    assert main(["fmus", "--out", str(tmp_path / "out"), "--params", str(params)]) == 2
     assert not (tmp_path / "out").exists()
 
 
