@@ -1,8 +1,8 @@
 # The lapcam pipeline: `make run` (= dvc repro with the venv on PATH). Each stage calls one
-# `lapcam` subcommand; its deps are the data it reads and the code it runs (every lapcam module
-# it imports: `python -m lapcam.pipeline.stage_deps STAGE` lists them, and
-# tests/test_dvc_pipeline.py fails if a stage misses one), its params are its params.yaml
-# section. Results folders are whole outputs; metrics and plots inside them are declared
+# `lapcam` subcommand, the stage's name with hyphens for underscores; its deps are the data it
+# reads and the code it runs (every lapcam module it imports: `python -m
+# lapcam.pipeline.stage_deps STAGE` lists them, and tests/test_dvc_pipeline.py fails if a stage
+# misses one), its params are its params.yaml section. Results folders are whole outputs; metrics and plots inside them are declared
 # at the end.
 stages:
   bundled_data:

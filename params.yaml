@@ -86,7 +86,7 @@ sweep:                      # lapcam sweep: virtual-patient cohort sweeps on das
   percentiles: [5, 50, 95]  # of min/max F_c, time outside the band, RMS error
   table_interval_s: 2.0     # runs.h5 is rewritten at most this often while results arrive
 
-estimation:                 # lapcam estimate: tissue estimation at insertion, retune
+estimation:                 # lapcam estimation: tissue estimation at insertion, retune
   window_s: 3.0             # insertion test: D held this long after first touch
   sample_time_s: 0.01       # force sensor and ribbon potentiometers, 100 Hz
   n_potentiometers: 2       # ribbon potentiometers, each reading the contact arc; mean used
@@ -112,7 +112,7 @@ estimation:                 # lapcam estimate: tissue estimation at insertion, r
   D_margin_m: 0.002         # range of D kept in reserve when choosing a feasible set point
   set_point_step_N: 0.05    # a lowered set point is rounded down to this
   cohort: {}                # CohortConfig overrides for --cohort (pipeline/patients.py)
-  cohort_size: 20           # `lapcam estimate --cohort` (the pipeline's stage): patients ...
+  cohort_size: 20           # `lapcam estimation --cohort` (the pipeline's stage): patients ...
   cohort_seed: 0            # ... sampled with this seed
   workers: 2                # processes estimating patients in parallel
 

@@ -4,7 +4,7 @@ Runs ``lapcam fe`` into a temporary folder (all run groups unless --only says ot
 prints the wall time of every run (its timing file, results/timings/fe.json in the pipeline), the slowest Fig. 4 run against the 60 s budget
 and the stage's total against the 8 min budget.
 
-Usage: .venv/bin/python benchmarks/bench_fe.py [--only GROUP ...] [--parameters FILE]
+Usage: .venv/bin/python benchmarks/bench_fe.py [--only GROUP ...] [--fit-table FILE]
        [--params params.yaml]
 """
 
@@ -29,7 +29,7 @@ def bench(only=None, parameters=None, params=Path("params.yaml")) -> int:
         if only:
             argv += ["--only", *only]
         if parameters:
-            argv += ["--parameters", str(parameters)]
+            argv += ["--fit-table", str(parameters)]
         t0 = time.perf_counter()
         status = main(argv)
         total = time.perf_counter() - t0
@@ -53,7 +53,7 @@ def bench(only=None, parameters=None, params=Path("params.yaml")) -> int:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", default=None)
-    ap.add_argument("--parameters", type=Path, default=None)
+    ap.add_argument("--fit-table", type=Path, default=None)
     ap.add_argument("--params", type=Path, default=Path("params.yaml"))
     a = ap.parse_args()
-    raise SystemExit(bench(a.only, a.parameters, a.params))
+    raise SystemExit(bench(a.only, a.fit_table, a.params))

@@ -6,7 +6,7 @@ limits the master's step size on a tissue model (the capsule's bounce on the con
 Each file is run with the master to ``--at`` seconds; the Jacobian there is taken whole and its
 eigenvalues printed: the largest magnitude, the fastest oscillatory modes (imaginary part in
 rad/s, damping ratio) and the states that carry the fastest mode. For the layer, give a scenario
-whose system names a layer Plant.fmu (`lapcam export-fmus --params P`, P with
+whose system names a layer Plant.fmu (`lapcam fmus --params P`, P with
 `tissue.model: layer`).
 """
 

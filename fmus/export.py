@@ -1,4 +1,4 @@
-"""FMI 3.0 model-exchange FMUs from :class:`ComponentModel` objects, and the `export-fmus` stage.
+"""FMI 3.0 model-exchange FMUs from :class:`ComponentModel` objects, and the `fmus` stage.
 
 :func:`export_fmu` turns any ComponentModel into ``<name>.fmu``:
 
@@ -17,7 +17,7 @@
 With ``LAPCAM_BUILD_CACHE`` set, steps 4-5's compile and validation are skipped for a build whose
 inputs were compiled and validated before (:mod:`lapcam.fmus.build_cache`).
 
-The stage ``lapcam export-fmus --out DIR [--parameters parameters.csv] [--params params.yaml]``
+The stage ``lapcam fmus --out DIR [--fit-table parameters.csv] [--params params.yaml]``
 exports CreepSpecimen, Tissue, Capsule, Magnet and Plant (the builders that exist) with tissue
 parameters from the fit (at ``export_fmus.nominal_load_N``) or from Table I.
 """

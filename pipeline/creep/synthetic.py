@@ -1,4 +1,4 @@
-"""Stage `make-creep-data`: the bundled creep data set, generated (seeded) from Table I.
+"""Stage `bundled-data`: the bundled creep data set, generated (seeded) from Table I.
 
 The paper (Section II) loaded five 20 mm x 20 mm porcine abdominal-wall specimens with normal
 forces of 0.5-6 N, repeated every test five times, read a dial indicator of 0.0254 mm
@@ -240,7 +240,7 @@ def write_raw_folder(frame: pd.DataFrame, out_dir: str | Path) -> list[tuple[Pat
 
 def bundled_creep_frame(config: CreepDataConfig, chains=None) -> pd.DataFrame:
     """The bundled data set of ``config`` (the ``make_creep_data`` section), from ``chains``
-    ({load [N]: VoigtChain}; default Table I): what `lapcam make-creep-data` writes."""
+    ({load [N]: VoigtChain}; default Table I): what `lapcam bundled-data` writes."""
     return generate_creep_frame(
         table1() if chains is None else chains, seed=config.seed,
         n_specimens=config.n_specimens, n_repeats=config.n_repeats,

@@ -1,4 +1,4 @@
-"""Stage ``lapcam estimate``: tissue estimation at insertion and controller retuning.
+"""Stage ``lapcam estimation``: tissue estimation at insertion and controller retuning.
 
 The paper's Section VI.A: after anchoring, hold the stator and let the capsule sink into the
 wall -- an in-vivo creep test. Read the indentation from the contact length of two ribbon

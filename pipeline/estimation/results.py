@@ -233,7 +233,7 @@ def report_section(folder: str | Path) -> str:
     folder = Path(folder)
     path = folder / "summary.csv"
     if not path.is_file():
-        raise DataError("no estimation summary; run `lapcam estimate`", file=path)
+        raise DataError("no estimation summary; run `lapcam estimation`", file=path)
     frame = pd.read_csv(path)
     e = html.escape
 

@@ -101,7 +101,7 @@ class ClosedLoopConfig:
 
 def _fmu_tissue_starts(system) -> dict:
     """The tissue parameters the scenario's FMU carries (``tissue.E1..4``, ``tissue.eta1..4``
-    start values: Table I, or the fit when the FMUs were exported with ``--parameters``), so
+    start values: Table I, or the fit when the FMUs were exported with ``--fit-table``), so
     the rest state is computed for the tissue the FMU will simulate. Falls back to the plant's
     default tissue if no FMU declares them."""
     from lapcam.models.plant import default_plant_tissue

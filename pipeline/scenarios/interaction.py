@@ -284,7 +284,7 @@ def build_system(run: Run, fmus_dir: Path):
     paths = {"rig": fmus_dir / "Rig.fmu", "tissue": fmus_dir / "Tissue.fmu"}
     for name, p in paths.items():
         if not p.exists():
-            raise DataError(f"{p.name} not found; run `lapcam export-fmus --out {fmus_dir}`"
+            raise DataError(f"{p.name} not found; run `lapcam fmus --out {fmus_dir}`"
                             + (" (the stage exports Rig.fmu itself if missing)" if name == "rig"
                                else ""), file=p)
     start = {"rig.F_load": run.normal_force_N} | tissue_start_values(run.chain)

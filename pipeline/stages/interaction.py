@@ -114,7 +114,7 @@ def tissue_fmu(fmus_dir: Path) -> Path:
     """``fmus_dir/Tissue.fmu``, or a DataError naming it and the stage that makes it."""
     tissue = fmus_dir / "Tissue.fmu"
     if not tissue.exists():
-        raise DataError(f"Tissue.fmu not found; run `lapcam export-fmus --out {fmus_dir}`",
+        raise DataError(f"Tissue.fmu not found; run `lapcam fmus --out {fmus_dir}`",
                         file=tissue)
     return tissue
 

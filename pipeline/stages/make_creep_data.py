@@ -1,4 +1,4 @@
-"""Stage `lapcam make-creep-data`: the bundled creep data set, seeded, from Table I.
+"""Stage `lapcam bundled-data`: the bundled creep data set, seeded, from Table I.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: {args.out} also holds {len(stale)} CSV file(s) this run did not write "
               f"(ingest reads them too): {', '.join(stale[:5])}{' ...' if len(stale) > 5 else ''}")
     n_tests = sum(w[1] for w in written)
-    print(f"make-creep-data: {len(written)} files, {n_tests} tests, "
+    print(f"bundled-data: {len(written)} files, {n_tests} tests, "
           f"{frame['load_N'].nunique()} loads, {len(frame)} samples, seed {config.seed} "
           f"-> {args.out}")
     return 0
