@@ -66,8 +66,9 @@ RUN_KEYS = {"stop_time_s", "output_interval_s", "rtol"}
 def _read(path: Path) -> dict:
     if path.suffix.lower() in ssp.SUFFIXES:
         document = ssp.read_document(path)
-        check_registered_blocks(document.get("blocks"), str(path),
-                                f"an SSP archive's annotation {ssp.ANNOTATION_TYPE}")
+        if document.get("blocks"):
+            document["blocks"] = check_registered_blocks(
+                document["blocks"], str(path), f"an SSP archive's annotation {ssp.ANNOTATION_TYPE}")
         return document
     data = read_yaml(path, "system file")
     if not isinstance(data, dict):
@@ -377,16 +378,19 @@ def make_block(spec: dict, where: str, allow_python_blocks: bool = False, cls=No
         raise DataError(f"{where}: {exc}") from None
 
 
-def check_registered_blocks(blocks, file: str, origin: str) -> None:
+def check_registered_blocks(blocks, file: str, origin: str) -> list:
     """Every entry of ``blocks`` names a registered type (``origin``, e.g. "an SSP archive",
-    says where Python block classes are never taken from); checked before anything is built."""
-    for i, spec in enumerate(blocks or []):
-        target = canonical_block(spec, f"{file}: blocks[{i}]")["type"]
+    says where Python block classes are never taken from); checked before anything is built.
+    Returns the entries as :func:`canonical_blocks` gives them."""
+    canonical = canonical_blocks(blocks or [], file)
+    for i, spec in enumerate(canonical):
+        target = spec["type"]
         if target not in BLOCK_TYPES:
             raise DataError(f"{block_where(spec, f'blocks[{i}]')}: type {target!r} is not a "
                             f"registered block type, and {origin} names registered types "
                             f"only (never a Python class); use one of {types_text()}",
                             file=file)
+    return canonical
 
 
 def state_starts(fmu_path: str | Path) -> dict[str, float]:

@@ -105,6 +105,17 @@ def test_an_old_release_scenario_runs_with_its_notices(tmp_path, capsys, monkeyp
     assert "'type: force_sensor'" in lines[0] and "'type: force_control_loop'" in lines[1]
 
 
+def test_an_old_import_path_is_read_as_its_type_also_with_python_blocks_allowed(tmp_path,
+                                                                                 notices):
+    """--allow-python-blocks does not make lapcam import an old path of its own class."""
+    from lapcam.pipeline.cosim import System
+    from lapcam.pipeline.cosim.blocks import ProportionalForceController
+    file = _old_tree(tmp_path) / "systems" / "plant_arm.yaml"
+    system = System.from_yaml(file, allow_python_blocks=True)
+    assert [type(b) for b in system.blocks] == [ProportionalForceController]
+    assert "'type: proportional_force_controller'" in notices()[0]
+
+
 def _state(obj):
     """What a block holds, as nested plain data: its attributes down to numbers and text
     (generators by their state, functions by their name)."""
