@@ -43,7 +43,7 @@ def tissue_fmu() -> Path:
 @pytest.fixture(scope="session")
 def pipeline_chain():
     """The tissue chain the pipeline's FMUs were exported with: the fit's parameters.csv at
-    ``export_fmus.nominal_load_N`` of params.yaml (as the stage export-fmus builds it)."""
+    ``export_fmus.nominal_load_N`` of params.yaml (as the stage fmus builds it)."""
     from lapcam.fmus.export import ExportFmusConfig, tissue_chain
     from lapcam.pipeline.config import load_section
     parameters = _built(ROOT / "results" / "fit" / "parameters.csv")
@@ -81,11 +81,11 @@ fmus: {{plant: {fmu}}}
 inputs:
   plant.H: {{step: {{time_s: {step_time_s}, before: 0.026, after: 0.036}}}}
 blocks:
-  - class: ForceSensor
+  - type: force_sensor
     name: force_sensor
     force_input: plant.F_c
     seed: 1{sensor}
-  - class: ForceControlLoop
+  - type: force_control_loop
     name: loop
     tick_s: 0.005
     controller: {controller}
