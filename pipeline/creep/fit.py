@@ -22,7 +22,11 @@ best few starts are refined in two steps, both by a box-bounded Levenberg-Marqua
 on CasADi Jacobians: variable projection over ln tau_i alone (compliances eliminated by
 linear least squares, Kaufman's Jacobian), then the positive parameterisation
 ``p = (ln c_1..ln c_n, ln tau_1..ln tau_n)`` from there, so every compliance and retardation
-time is positive. Elements are reported ordered by retardation time.
+time is positive. Levenberg-Marquardt stops where a step no longer changes the likelihood
+meaningfully, a point that depends on its path and so on the BLAS kernel's rounding; each
+refined start is therefore polished to the minimum by Newton's method on the exact Hessian, with
+every sum taken by CasADi in a fixed order (:func:`_polish`). Elements are reported ordered by
+retardation time.
 
 Model choice. AIC and BIC per (load, n) come from the Gaussian likelihood of the group means
 (the mean curve on a shared grid), ``K ln(RSS_curve / K) + penalty``, K the number of
@@ -34,7 +38,8 @@ Uncertainty. 95 % (configurable) Wald intervals from the Jacobian at the optimum
 ``cov(p) = s^2 (J^T J)^-1`` with ``s^2 = RSS / (N - 2n)``, in the log parameters, mapped to E,
 eta and tau (so they are positive and asymmetric). Directions in which J^T J is numerically
 singular give infinite intervals for the parameters that depend on them; a parameter held at
-a bound of the search box gets NaN intervals. The readings of one test (and of one specimen)
+a bound of the search box is not estimated: its element gets NaN intervals, and J^T J (with its
+condition number) is that of the other parameters. The readings of one test (and of one specimen)
 are correlated, so these intervals treat far more samples as independent than there are and
 are optimistic.
 
@@ -44,6 +49,14 @@ reading noise, or whose largest chain leaves a running-mean deviation from the d
 ``fit.max_deviation_running_mean_pct_of_final`` % of the final displacement stops the stage
 with the load and the figure; ``--allow-poor-fit`` keeps the fit with a warning, and
 metrics.json then lists the problems under ``poor_fit_kept``.
+
+Digits. Every number written carries the digits the data determine, not those of the
+arithmetic: the most significant digits for which the largest difference between two BLAS
+kernels (OpenBLAS Haswell and SkylakeX on the bundled data) stays below a thousandth of the
+last digit. Fitted E, eta, tau: 7 (VALUE_DIGITS); interval ends: 6 (INTERVAL_DIGITS); aic, bic
+and the RMS residuals, second order in the parameters: 10 (OBJECTIVE_DIGITS); the other numbers
+of metrics.json: 7 (METRIC_DIGITS). The outputs are then the same bytes under either kernel
+(tests/creep/test_blas_kernels.py).
 
 Outputs (written atomically into ``--out``): ``parameters.csv``, ``metrics.json``,
 ``creep_fit.png`` (the paper's Fig. 2a) and ``residuals.png``.
@@ -241,6 +254,39 @@ def creep_model_functions(n_elements: int, n_samples: int) -> tuple[ca.Function,
     return _MODEL_CACHE[key]
 
 
+_OBJECTIVE_CACHE: dict[tuple[int, int], ca.Function] = {}
+
+
+def creep_objective_function(n_elements: int, n_samples: int) -> ca.Function:
+    """CasADi function of one (load, n)'s weighted sum of squares and its exact derivatives:
+    ``(p, t, F, y, w) -> (f, g, H, g_abs)``.
+
+    f = sum_k (w_k (d(t_k) - y_k))^2 with d of Eq. (1) (p as in :func:`creep_model_functions`),
+    g = df/dp, H = d2f/dp2 (exact, with the residual's second-order term), g_abs =
+    2 sum_k |w_k r_k| |w_k dd_k/dp|, the size of the terms that make up g. CasADi sums in its
+    own fixed order, not through BLAS, so the values are the same under every BLAS kernel.
+    """
+    key = (n_elements, n_samples)
+    if key not in _OBJECTIVE_CACHE:
+        p = ca.MX.sym("p", 2 * n_elements)
+        t = ca.MX.sym("t", n_samples)
+        force = ca.MX.sym("F")
+        y = ca.MX.sym("y", n_samples)
+        w = ca.MX.sym("w", n_samples)
+        compliance = ca.exp(p[:n_elements])
+        tau = ca.exp(p[n_elements:])
+        d = force * ca.mtimes(1 - ca.exp(-ca.mtimes(t, (1 / tau).T)), compliance)
+        r = w * (d - y)
+        f = ca.sumsqr(r)
+        hessian, gradient = ca.hessian(f, p)
+        g_abs = 2 * ca.mtimes(ca.fabs(ca.jacobian(r, p)).T, w * (ca.fabs(d) + ca.fabs(y)))
+        _OBJECTIVE_CACHE[key] = ca.Function(
+            f"creep_eq1_objective_n{n_elements}", [p, t, force, y, w],
+            [f, gradient, hessian, g_abs], ["p", "t_s", "F_N", "y_m", "w_per_m"],
+            ["f", "g", "H", "g_abs"])
+    return _OBJECTIVE_CACHE[key]
+
+
 class _Problem:
     """Weighted least squares of one (load, n): residual r = sqrt(w) (d(t) - ybar) / scale.
 
@@ -258,6 +304,7 @@ class _Problem:
         self._eval_jac = self._bind(with_jac, [self._d, self._jac_t])
         self._eval_value = self._bind(value, [self._d])
         self._w = np.sqrt(data.weight) / scale_m
+        self._objective = creep_objective_function(n, len(data.time_s))
 
     def _bind(self, function, results):
         buffer, trigger = function.buffer()
@@ -274,6 +321,20 @@ class _Problem:
             return self._w * (self._d - self.data.mean_m), None
         self._eval_jac[1]()
         return self._w * (self._d - self.data.mean_m), self._jac_t.T * self._w[:, None]
+
+    def objective(self, p) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """(f = r^T r, gradient, exact Hessian, g_abs) at p (:func:`creep_objective_function`:
+        the same under every BLAS kernel)."""
+        f, g, hessian, g_abs = (np.asarray(v, dtype=float) for v in self._objective(
+            p, self._t, self._force[0], self.data.mean_m, self._w))
+        return float(f.item()), g.ravel(), hessian, g_abs.ravel()
+
+
+EPS = float(np.finfo(float).eps)
+
+
+#: A log parameter within this of a bound of the search box is held at that bound.
+BOUND_TOLERANCE = 1e-9
 
 
 #: Levenberg-Marquardt stops when a step lowers -2 ln(likelihood) of the mean curve (the
@@ -363,6 +424,87 @@ def _levenberg_marquardt(residual, p0: np.ndarray, lower: np.ndarray, upper: np.
             converged = converged or not step_taken  # no descent possible: a (local) minimum
             break
     return p, rss, iteration, converged
+
+
+#: Iterations of the polish (:func:`_polish`); from the Levenberg-Marquardt result it takes
+#: 1 to 10 on the bundled data.
+POLISH_MAX_ITERATIONS = 100
+
+
+def _held(p: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The log parameters held at a bound of the search box (within BOUND_TOLERANCE)."""
+    return (p <= lower + BOUND_TOLERANCE) | (p >= upper - BOUND_TOLERANCE)
+
+
+def _newton_step(hessian: np.ndarray, gradient: np.ndarray, mu: float) -> np.ndarray | None:
+    """Step of (H + mu diag|H|) dp = -g, or None when that matrix is not positive definite."""
+    damped = hessian + mu * np.diag(np.maximum(np.abs(np.diag(hessian)), 1e-300))
+    try:
+        np.linalg.cholesky(damped)
+        return np.linalg.solve(damped, -gradient)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _polish(problem: _Problem, p: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """From the optimiser's result to the minimum the data determine, to machine precision.
+
+    Levenberg-Marquardt stops where a step no longer changes the likelihood meaningfully; that
+    point depends on its path, and so on the rounding of the BLAS kernel (J^T J of an
+    ill-conditioned chain), and lies up to 1e-2 (relative) from the minimum in an
+    unidentifiable element. The polish takes Newton steps on the exact Hessian
+    (:func:`creep_objective_function`, summed by CasADi in a fixed order), damped
+    (Levenberg-Marquardt on the Hessian) where the full step raises f, over the parameters not
+    held at a bound of the search box. Once every component of the gradient is within its
+    rounding (n_samples x eps x the sizes of its terms), full Newton steps go on while each is
+    at most half the one before (quadratic convergence); a step that no longer halves is made
+    of the gradient's rounding, and the polish stops before it. On the bundled data the point
+    reached is the same under two BLAS kernels to 1e-11 (relative), against 1e-7 for
+    Levenberg-Marquardt's stop.
+
+    Returns (p, f = r^T r at p, converged: that stopping point was reached).
+    """
+    lower, upper = problem.lower, problem.upper
+    free = ~_held(p, lower, upper)
+    f, g, hessian, g_abs = problem.objective(p)
+    rounding = len(problem.data.time_s) * EPS
+    mu, last_step, near = 0.0, math.inf, False
+    for _ in range(POLISH_MAX_ITERATIONS):
+        if not free.any():
+            return p, f, True
+        if not near and np.all(np.abs(g[free]) <= rounding * g_abs[free]):
+            near, last_step = True, math.inf
+        step = _newton_step(hessian[np.ix_(free, free)], g[free], 0.0 if near else mu)
+        if near and (step is None or not np.max(np.abs(step)) <= last_step / 2):
+            return p, f, True
+        if step is not None:
+            trial = np.clip(p + _scatter(step, free), lower, upper)  # a bound stops the step
+            f_trial, g_trial, h_trial, g_abs_trial = problem.objective(trial)
+            # Where f is flat to its rounding, a step counts when it shrinks the gradient.
+            flat = f_trial <= f * (1 + rounding)
+            if f_trial < f or (flat and (near or _relative_gradient(g_trial, g_abs_trial, free)
+                                         < _relative_gradient(g, g_abs, free))):
+                p, f, g, hessian, g_abs = trial, f_trial, g_trial, h_trial, g_abs_trial
+                free &= ~_held(p, lower, upper)
+                last_step = float(np.max(np.abs(step)))
+                mu = 0.0 if mu < 1e-9 else mu / 10
+                continue
+            if near:
+                return p, f, True
+        mu = max(10 * mu, 1e-9)
+        if mu > 1e16:
+            break
+    return p, f, False
+
+
+def _scatter(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    out = np.zeros(mask.shape)
+    out[mask] = values
+    return out
+
+
+def _relative_gradient(g: np.ndarray, g_abs: np.ndarray, free: np.ndarray) -> float:
+    return float(np.max(np.abs(g[free]) / g_abs[free]))
 
 
 def _varpro_residual(problem: _Problem):
@@ -480,8 +622,11 @@ def _intervals(p: np.ndarray, jac_si: np.ndarray, s2: float, n: int, level: floa
     singular values; any component of a along a numerically null direction of J makes it
     infinite. Returns (intervals, condition_number_of_JtJ, notes).
     """
-    # SVD of the triangular factor of J (same singular values and V, much cheaper than J's).
-    _, sv, vt = np.linalg.svd(np.linalg.qr(jac_si, mode="r"))
+    # SVD of the triangular factor of J (same singular values and V, much cheaper than J's),
+    # over the parameters not held at a bound: a held parameter is not estimated, and its
+    # column (a compliance at 1e-8 of the scale) would add a null direction made of rounding.
+    estimated = ~at_bound
+    _, sv, vt = np.linalg.svd(np.linalg.qr(jac_si[:, estimated], mode="r"))
     cond = float((sv[0] / sv[-1]) ** 2) if sv[-1] > 0 else math.inf
     tol = sv[0] * max(jac_si.shape) * np.finfo(float).eps
     nonzero = sv > tol
@@ -496,7 +641,7 @@ def _intervals(p: np.ndarray, jac_si: np.ndarray, s2: float, n: int, level: floa
                      "retardation times or a negligible element; intervals are very wide")
 
     def std(a):
-        coords = vt @ a
+        coords = vt @ a[estimated]
         if np.any(np.abs(coords[~nonzero]) > 1e-6 * np.linalg.norm(a)):
             return math.inf
         return math.sqrt(s2 * float(np.sum((coords[nonzero] / sv[nonzero]) ** 2)))
@@ -590,18 +735,22 @@ def fit_chain(data: PooledData, n: int, config: FitConfig,
         p, rss, iterations, converged = _levenberg_marquardt(
             problem.residual, p0, lower, upper, config.max_iterations, groups)
         iterations += it_vp
-        if best is None or rss < best[1]:
+        # Each start is polished before the best is chosen, so that the choice compares minima:
+        # a polished one first, then the lowest f, a difference within f's rounding
+        # (n_samples eps) being no difference (the earlier start is kept).
+        p, rss, converged = _polish(problem, p)
+        if best is None or (converged, -rss) > (best[3], -best[1] * (1 - groups * EPS)):
             best = (p, rss, iterations, converged)
     p, rss_scaled, iterations, converged = best
 
     order = np.argsort(p[n:], kind="stable")
     p = np.r_[p[:n][order], p[n:][order]]
-    at_bound = (p <= lower + 1e-9) | (p >= upper - 1e-9)     # same box for every element
+    at_bound = _held(p, lower, upper)              # same box for every element
     compliance, tau = np.exp(p[:n]), np.exp(p[n:])
     chain = VoigtChain.from_tau(tuple(1.0 / compliance), tuple(tau))
 
-    r, jac = problem.residual(p)
-    rss_curve = float(r @ r) * final ** 2          # back to m^2
+    _, jac = problem.residual(p)
+    rss_curve = rss_scaled * final ** 2            # back to m^2 (summed by CasADi, see _polish)
     rss = rss_curve + data.within_ss_m2             # pooled residual sum of squares [m^2]
     n_samples = data.n_samples
     k = 2 * n
@@ -619,8 +768,8 @@ def fit_chain(data: PooledData, n: int, config: FitConfig,
                          f"intervals of E [{low:.3g}, {high:.3g}] N/m and tau [{tlow:.3g}, "
                          f"{thigh:.3g}] s span more than a factor of 10: not identifiable on its own")
     if not converged:
-        notes = notes + [f"Levenberg-Marquardt stopped after {iterations} iterations without "
-                         "meeting its tolerance"]
+        notes = notes + [f"the fit stopped after {iterations} Levenberg-Marquardt iterations "
+                         "and the polish without reaching a minimum to machine precision"]
     # Information criteria from the likelihood of the group means (the mean curve when all tests
     # share one time grid): ybar_k ~ N(d(t_k), sigma^2 / w_k), K groups, k + 1 parameters with
     # sigma. Not the i.i.d. likelihood of all readings: there the test-to-test (specimen)
@@ -706,8 +855,51 @@ def _value_columns(n_max: int = MAX_ELEMENTS) -> list[str]:
             + [f"tau{i}_s" for i in range(1, n_max + 1)])
 
 
+#: Significant digits of the written numbers (module doc, "Digits"): the most digits for which
+#: the largest difference between two BLAS kernels (OpenBLAS Haswell and SkylakeX, bundled data)
+#: stays below a thousandth of the last digit. Fitted E, eta, tau (the polished minimum, 2.7e-11
+#: relative apart): 7.
+VALUE_DIGITS = 7
+
+
+#: Ends of the intervals (the SVD of the Jacobian at the minimum, 5.4e-10 apart): 6.
+INTERVAL_DIGITS = 6
+
+
+#: Numbers of the minimum's value (aic, bic and the RMS residuals: second order in the
+#: parameters, 3e-15 apart): 10.
+OBJECTIVE_DIGITS = 10
+
+
+#: Every other number of metrics.json (deviations, autocorrelations, final displacement,
+#: condition number: 3.8e-11 apart): 7.
+METRIC_DIGITS = 7
+
+
+OBJECTIVE_KEYS = ("aic", "bic", "rms_mm", "rms_pooled_mm")
+
+
+def significant(value: float, digits: int) -> float:
+    """value rounded to ``digits`` significant digits (0, inf and NaN as they are)."""
+    if not math.isfinite(value) or value == 0:
+        return value
+    return float(f"{value:.{digits}g}")
+
+
+def _written(item, digits: int):
+    """item (a number, or nested dicts and lists of them) with every float rounded to its
+    digits: OBJECTIVE_DIGITS under an OBJECTIVE_KEYS key, ``digits`` elsewhere."""
+    if isinstance(item, dict):
+        return {key: _written(value, OBJECTIVE_DIGITS if key in OBJECTIVE_KEYS else digits)
+                for key, value in item.items()}
+    if isinstance(item, list):
+        return [_written(value, digits) for value in item]
+    return significant(item, digits) if isinstance(item, float) else item
+
+
 def parameters_frame(result: FitResult) -> pd.DataFrame:
-    """One row per (load, n_elements) in the parameters.csv layout (SI units, NaN = absent)."""
+    """One row per (load, n_elements) in the parameters.csv layout (SI units, NaN = absent),
+    every number rounded to its digits (VALUE_DIGITS, INTERVAL_DIGITS, OBJECTIVE_DIGITS)."""
     values = _value_columns()
     columns = (["load_N", "n_elements"] + values
                + [f"{c}_ci_{side}" for c in values for side in ("low", "high")]
@@ -716,13 +908,16 @@ def parameters_frame(result: FitResult) -> pd.DataFrame:
     for load, lf in result.loads.items():
         for n, fit in sorted(lf.fits.items()):
             row = dict.fromkeys(columns, math.nan)
-            row.update(load_N=load, n_elements=n, aic=fit.aic, bic=fit.bic, rms_mm=fit.rms_m * 1e3)
+            row.update(_written({"aic": fit.aic, "bic": fit.bic, "rms_mm": fit.rms_m * 1e3},
+                                OBJECTIVE_DIGITS), load_N=load, n_elements=n)
             for i, (E, eta, tau) in enumerate(zip(fit.chain.stiffness_N_per_m,
                                                   fit.chain.viscosity_Ns_per_m,
                                                   fit.chain.retardation_time_s), start=1):
-                row[f"E{i}_N_per_m"], row[f"eta{i}_Ns_per_m"], row[f"tau{i}_s"] = E, eta, tau
+                row.update(_written({f"E{i}_N_per_m": E, f"eta{i}_Ns_per_m": eta,
+                                     f"tau{i}_s": tau}, VALUE_DIGITS))
             for name, (low, high) in fit.intervals.items():
-                row[f"{name}_ci_low"], row[f"{name}_ci_high"] = low, high
+                row.update(_written({f"{name}_ci_low": low, f"{name}_ci_high": high},
+                                    INTERVAL_DIGITS))
             rows.append(row)
     frame = pd.DataFrame(rows, columns=columns)
     frame["n_elements"] = frame["n_elements"].astype(int)
@@ -854,5 +1049,5 @@ def metrics_dict(result: FitResult, n_elements: int) -> dict:
             "bic": {str(n): v for n, v in bic.items()},
             "notes": {str(n): list(f.notes) for n, f in lf.fits.items() if f.notes},
         }
-    return out
+    return _written(out, METRIC_DIGITS)
 

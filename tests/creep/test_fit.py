@@ -19,6 +19,7 @@ from lapcam.models.parameters import VoigtChain, read_fitted_parameters, table1
 from lapcam.pipeline import cli
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.creep.fit import (
+    VALUE_DIGITS,
     FitConfig,
     _intervals,
     creep_model_functions,
@@ -332,9 +333,10 @@ def test_outputs_round_trip_through_read_fitted_parameters(bundled_fit, tmp_path
     assert sorted(chains) == sorted(bundled_fit.loads)
     for load, chain in chains.items():
         expected = bundled_fit.loads[load].fits[4].chain
-        # parameters.csv keeps 10 significant digits
-        np.testing.assert_allclose(chain.stiffness_N_per_m, expected.stiffness_N_per_m, rtol=1e-9)
-        np.testing.assert_allclose(chain.viscosity_Ns_per_m, expected.viscosity_Ns_per_m, rtol=1e-9)
+        # parameters.csv keeps VALUE_DIGITS significant digits: the fit's values rounded so
+        for name in ("stiffness_N_per_m", "viscosity_Ns_per_m"):
+            written = [float(f"{v:.{VALUE_DIGITS}g}") for v in getattr(expected, name)]
+            assert list(getattr(chain, name)) == written, name
 
     frame = pd.read_csv(out / "parameters.csv")
     values = ([f"E{i}_N_per_m" for i in range(1, 5)] + [f"eta{i}_Ns_per_m" for i in range(1, 5)]
@@ -347,9 +349,11 @@ def test_outputs_round_trip_through_read_fitted_parameters(bundled_fit, tmp_path
     assert one["E2_N_per_m"].isna().all() and one["tau4_s"].isna().all()
     assert (one["E1_N_per_m_ci_low"] < one["E1_N_per_m"]).all()
     assert (one["E1_N_per_m"] < one["E1_N_per_m_ci_high"]).all()
-    # eta = E * tau in every row (three columns written separately)
+    # eta = E * tau in every row (three columns written separately, each rounded to VALUE_DIGITS
+    # significant digits: at most half a unit of the last digit, 0.5e-6 relative at 7, each)
     four = frame[frame["n_elements"] == 4]
-    np.testing.assert_allclose(four["eta1_Ns_per_m"], four["E1_N_per_m"] * four["tau1_s"], rtol=1e-8)
+    np.testing.assert_allclose(four["eta1_Ns_per_m"], four["E1_N_per_m"] * four["tau1_s"],
+                               rtol=3 * 0.5 * 10.0 ** (1 - VALUE_DIGITS))
 
     metrics = json.loads((out / "metrics.json").read_text())
     assert "fit_time_s" not in metrics   # a wall time: the stage's timing file, not an output
