@@ -22,6 +22,9 @@ from lapcam.pipeline.creep.fit import (
     VALUE_DIGITS,
     FitConfig,
     _intervals,
+    _polish,
+    _Problem,
+    _search_box,
     creep_model_functions,
     deviation_pct,
     fit_store,
@@ -401,3 +404,26 @@ def test_the_stage_writes_only_where_it_is_told(bundled_tests, tmp_path, capsys)
     assert not (tmp_path / "fit2").exists()
     assert cli.main(argv + ["--timings", str(tmp_path / "t")]) == 0
     assert json.loads((tmp_path / "t" / "fit.json").read_text())["fit_time_s"] > 0
+
+
+def test_the_polish_reaches_one_minimum_from_nearby_starts(bundled_tests):
+    """Levenberg-Marquardt's stops lay 1e-7 apart under two BLAS kernels (and up to 1e-2 from the
+    minimum); the polish (Newton on the exact Hessian) from starts 1e-5 apart (relative) must meet
+    at one point to far better (the two kernels' polished minima: 2.7e-11 apart), with every
+    start's sum of squares lowered. 2 N, 4 elements: the worst-conditioned chain at that load."""
+    tests = [t for t in bundled_tests if t.load_N == 2.0]
+    data = pool_tests(tests)
+    chain = fit_tests(tests).loads[2.0].fits[4].chain
+    p = np.log(np.r_[1.0 / np.array(chain.stiffness_N_per_m), chain.retardation_time_s])
+    final, lower, upper = _search_box(data, 4)
+    problem = _Problem(data, 4, lower, upper, scale_m=final)
+    rng = np.random.default_rng(7)
+    polished = []
+    for _ in range(3):
+        start = p + 1e-5 * rng.standard_normal(p.size)
+        q, f, converged = _polish(problem, start)
+        assert converged
+        assert f <= problem.objective(start)[0]
+        polished.append(q)
+    spread = np.max(np.abs(np.array(polished) - polished[0]))
+    assert spread < 1e-9, spread
