@@ -56,7 +56,9 @@ kernels (OpenBLAS Haswell and SkylakeX on the bundled data) stays below a thousa
 last digit. Fitted E, eta, tau: 7 (VALUE_DIGITS); interval ends: 6 (INTERVAL_DIGITS); aic, bic
 and the RMS residuals, second order in the parameters: 10 (OBJECTIVE_DIGITS); the other numbers
 of metrics.json: 7 (METRIC_DIGITS). The outputs are then the same bytes under either kernel
-(tests/creep/test_blas_kernels.py).
+(tests/creep/test_blas_kernels.py). A minimum that is not unique (two elements with the same
+tau: only the sum of their compliances counts) leaves the split where the optimiser's path put
+it; its digits are not the data's, and may differ under another kernel.
 
 Outputs (written atomically into ``--out``): ``parameters.csv``, ``metrics.json``,
 ``creep_fit.png`` (the paper's Fig. 2a) and ``residuals.png``.
@@ -263,8 +265,10 @@ def creep_objective_function(n_elements: int, n_samples: int) -> ca.Function:
 
     f = sum_k (w_k (d(t_k) - y_k))^2 with d of Eq. (1) (p as in :func:`creep_model_functions`),
     g = df/dp, H = d2f/dp2 (exact, with the residual's second-order term), g_abs =
-    2 sum_k |w_k r_k| |w_k dd_k/dp|, the size of the terms that make up g. CasADi sums in its
-    own fixed order, not through BLAS, so the values are the same under every BLAS kernel.
+    2 sum_k |w_k dd_k/dp| w_k (|d_k| + |y_k|): the terms of g with each residual replaced by the
+    size of what it is the difference of, so that eps x g_abs is the scale of g's rounding.
+    CasADi sums in its own fixed order, not through BLAS, so the values are the same under
+    every BLAS kernel.
     """
     key = (n_elements, n_samples)
     if key not in _OBJECTIVE_CACHE:
@@ -456,10 +460,10 @@ def _polish(problem: _Problem, p: np.ndarray) -> tuple[np.ndarray, float, bool]:
     (:func:`creep_objective_function`, summed by CasADi in a fixed order), damped
     (Levenberg-Marquardt on the Hessian) where the full step raises f, over the parameters not
     held at a bound of the search box. Once every component of the gradient is within its
-    rounding (n_samples x eps x the sizes of its terms), full Newton steps go on while each is
+    rounding (K eps g_abs, K distinct sample times), full Newton steps go on while each is
     at most half the one before (quadratic convergence); a step that no longer halves is made
     of the gradient's rounding, and the polish stops before it. On the bundled data the point
-    reached is the same under two BLAS kernels to 1e-11 (relative), against 1e-7 for
+    reached is the same under two BLAS kernels to 2.7e-11 (relative), against 1e-7 for
     Levenberg-Marquardt's stop.
 
     Returns (p, f = r^T r at p, converged: that stopping point was reached).
@@ -737,7 +741,7 @@ def fit_chain(data: PooledData, n: int, config: FitConfig,
         iterations += it_vp
         # Each start is polished before the best is chosen, so that the choice compares minima:
         # a polished one first, then the lowest f, a difference within f's rounding
-        # (n_samples eps) being no difference (the earlier start is kept).
+        # (K eps, K distinct sample times) being no difference (the earlier start is kept).
         p, rss, converged = _polish(problem, p)
         if best is None or (converged, -rss) > (best[3], -best[1] * (1 - groups * EPS)):
             best = (p, rss, iterations, converged)
@@ -1009,7 +1013,8 @@ def quality_problems(result: FitResult, config: FitConfig) -> list[str]:
 
 def metrics_dict(result: FitResult, n_elements: int) -> dict:
     """Per-load fit quality of the n_elements chain and the AIC/BIC choice (the fit time is not
-    here: it differs from run to run; the stage writes it to its timing file)."""
+    here: it differs from run to run; the stage writes it to its timing file), every number
+    rounded to its digits (METRIC_DIGITS, OBJECTIVE_DIGITS under OBJECTIVE_KEYS)."""
     out = {"n_elements_reported": n_elements,
            "confidence_intervals": (
                "Wald intervals from s^2 (J^T J)^-1 of the pooled fit, in log parameters. They "
