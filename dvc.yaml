@@ -1,13 +1,13 @@
 # The lapcam pipeline: `make run` (= dvc repro with the venv on PATH). Each stage calls one
-# `lapcam` subcommand; its deps are the data it reads and the code it runs (every lapcam module
-# it imports: `python -m lapcam.pipeline.stage_deps STAGE` lists them, and
-# tests/test_dvc_pipeline.py fails if a stage misses one), its params are its params.yaml
-# section. Results folders are whole outputs; metrics and plots inside them are declared
+# `lapcam` subcommand, the stage's name with hyphens for underscores; its deps are the data it
+# reads and the code it runs (every lapcam module it imports: `python -m
+# lapcam.pipeline.stage_deps STAGE` lists them, and tests/test_dvc_pipeline.py fails if a stage
+# misses one), its params are its params.yaml section. Results folders are whole outputs; metrics and plots inside them are declared
 # at the end.
 stages:
   bundled_data:
     desc: "the bundled creep data set (used when data/raw/creep holds no CSV)"
-    cmd: lapcam make-creep-data --out data/bundled/creep
+    cmd: lapcam bundled-data --out data/bundled/creep
     deps:
       - models/__init__.py
       - models/errors.py
@@ -73,7 +73,7 @@ stages:
       - results/fit
   fmus:
     desc: "FMI 3.0 FMUs with the fitted tissue"
-    cmd: lapcam export-fmus --out fmus --parameters results/fit/parameters.csv
+    cmd: lapcam fmus --out fmus --fit-table results/fit/parameters.csv
     deps:
       - results/fit
       - fmus/__init__.py
@@ -194,7 +194,7 @@ stages:
       - results/interaction
   fe:
     desc: "open finite-element study (Section IV): continuum reference against the bed and Eqs. 2-4"
-    cmd: lapcam fe --out results/fe --timings results/timings --parameters results/fit/parameters.csv --interaction results/interaction/summary.csv
+    cmd: lapcam fe --out results/fe --timings results/timings --fit-table results/fit/parameters.csv --interaction results/interaction/summary.csv
     deps:
       - results/fit
       - results/interaction
@@ -234,7 +234,7 @@ stages:
       - results/fe
   design:
     desc: "force controller (python-control)"
-    cmd: lapcam design --out results/controller --parameters results/fit/parameters.csv
+    cmd: lapcam design --out results/controller --fit-table results/fit/parameters.csv
     deps:
       - results/fit
       - models/__init__.py
@@ -353,7 +353,7 @@ stages:
       - results/closed_loop
   estimation:
     desc: "virtual patients: tissue estimated at insertion, controller retuned and judged"
-    cmd: lapcam estimate --cohort --out results/estimation --timings results/timings --controller results/controller/controller.json --no-progress
+    cmd: lapcam estimation --cohort --out results/estimation --timings results/timings --controller results/controller/controller.json --no-progress
     deps:
       - results/controller
       - fmus/__init__.py

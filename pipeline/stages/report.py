@@ -13,7 +13,8 @@ the controller:
    Nyquist, step-response and linearisation figures;
 4. closed-loop scenarios (``summary.csv``; each scenario's contact force against time with the
    band [F_min, F_max] drawn, closed loop and D held side by side, drawn here from the runs'
-   HDF5 traces);
+   HDF5 traces; where the closed loop's rms force error is larger than with D held, the
+   caption says why, from the summary and the run's sensor reading against the true force);
 5. the tissue fit (``metrics.json``, ``parameters.csv``, ``creep_fit.png``);
 6. the interaction experiments (``summary.csv``, ``steady_check.csv``, their figures);
 7. optional: the online estimation and the cohort sweep, shown only when
@@ -25,6 +26,11 @@ sweep sections first call ``lapcam.pipeline.estimation.report_section(folder)`` 
 ``estimation_report_section``) / ``lapcam.pipeline.sweep.sweep_report_section(folder)`` if
 those modules provide them, and fall back to rendering the folder's CSV/JSON files and
 figures).
+
+Layout: a table sits in its own box that scrolls sideways when the table is wider than the
+page (headers break after underscores, notes wrap), images are never wider than the page, so no
+element reaches past a 1280 or 800 px window (at 1280 px the design stage's tables are shown
+whole).
 
 A required input that is missing is a :class:`DataError` naming the file and the stage that
 makes it. The page is written atomically.
@@ -134,7 +140,7 @@ def png_tag(data: bytes, alt: str, width: str = "100%") -> str:
     if not data.startswith(b"\x89PNG\r\n\x1a\n"):
         raise DataError(f"not a PNG image ({alt})")
     b64 = base64.b64encode(data).decode("ascii")
-    return (f'<img alt="{esc(alt)}" style="max-width:{width}" '
+    return (f'<img alt="{esc(alt)}" style="max-width:min({width},100%)" '
             f'src="data:image/png;base64,{b64}">')
 
 
@@ -156,7 +162,8 @@ def figure_png(fig) -> bytes:
 def table(frame: pd.DataFrame, cls: str = "", flag_columns=(), digits: int = 4) -> str:
     """A DataFrame as an HTML table; cells of ``flag_columns`` that are False/"false" are red,
     True green (the columns where True is good)."""
-    head = "".join(f"<th>{esc(c)}</th>" for c in frame.columns)
+    # a header may break after an underscore, so a column is as wide as its values
+    head = "".join(f"<th>{esc(c).replace('_', '_<wbr>')}</th>" for c in frame.columns)
     rows = []
     for _, r in frame.iterrows():
         cells = []
@@ -171,8 +178,9 @@ def table(frame: pd.DataFrame, cls: str = "", flag_columns=(), digits: int = 4) 
                 style = ' class="text"'          # prose (notes): wrapped, left-aligned
             cells.append(f"<td{style}>{esc(fmt(v, digits))}</td>")
         rows.append("<tr>" + "".join(cells) + "</tr>")
-    return (f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>'
-            + "".join(rows) + "</tbody></table>")
+    # the box scrolls sideways when the table is wider than the page
+    return (f'<div class="scroll"><table class="{cls}"><thead><tr>{head}</tr></thead><tbody>'
+            + "".join(rows) + "</tbody></table></div>")
 
 
 def _as_bool(v):
@@ -237,7 +245,8 @@ def section_verdict(inputs: ReportInputs) -> str:
     ach = _key(doc, "achieved", f)
     met, not_met = ach.get("met_at", []), ach.get("not_met_at", [])
     summary = read_csv(inputs.closed_loop / "summary.csv", ("scenario", "mode", "fall", "overload",
-                                                            "time_outside_band_s", "duration_s"),
+                                                            "time_outside_band_s", "duration_s",
+                                                            "rms_error_N"),
                        "`lapcam closed-loop`")
     items = [f"<li>Design specs met at <b>{len(met)}</b> of {len(met) + len(not_met)} operating "
              f"points" + (f"; <b class=\"badtxt\">not met</b> at {esc(', '.join(not_met))}"
@@ -263,6 +272,12 @@ def section_verdict(inputs: ReportInputs) -> str:
         label = "closed loop" if mode == "closed" else "D held (open loop)"
         items.append(f"<li>{label}: {len(s)} scenarios, {falls} with a fall, {over} with an "
                      f"overload, at most {frac:.2f} % of a run outside the band.</li>")
+    worse = closed_worse(summary)
+    if worse:
+        items.append("<li class=\"badtxt\">The closed loop's rms force error is larger than with "
+                     "D held in " + esc(", ".join(f"{s} ({c:.3g} against {h:.3g} N)"
+                                                  for s, (c, h) in worse.items()))
+                     + "; their figures' captions say why.</li>")
     return "<h2 id=\"verdict\">Verdict</h2><ul>" + "".join(items) + "</ul>"
 
 
@@ -419,6 +434,73 @@ def closed_loop_figure(scenario: str, traces: dict, band: tuple, set_point: floa
         plt.close(fig)
 
 
+
+SENSOR_SIGNAL = "force_sensor.F_c"     # the force sensor block's reading in the closed-loop runs
+CHASE_S = 0.25       # after the start at rest: the loop's first move, when reading and truth part
+READING_MEAN_S = 0.1     # the reading averaged over this long before CHASE_S (its white noise)
+
+
+def _hysteresis_band_N() -> float:
+    """The force sensor model's hysteresis band [N] (its default: the scenarios keep it)."""
+    import inspect
+
+    from lapcam.pipeline.control.sensors import ForceSensor
+    return float(inspect.signature(ForceSensor).parameters["hysteresis_N"].default)
+
+
+def _chase(closed_trace) -> str:
+    """The true force against the sensor's reading from the start at rest to CHASE_S, from the
+    closed run's trace; "" without the reading or a run that short."""
+    if closed_trace is None or SENSOR_SIGNAL not in closed_trace:
+        return ""
+    t, F, reading = (closed_trace[k] for k in ("time_s", "plant.F_c", SENSOR_SIGNAL))
+    if t[-1] < CHASE_S:
+        return ""
+    i = int(np.argmin(np.abs(t - CHASE_S)))
+    window = (t > t[i] - READING_MEAN_S) & (t <= t[i])
+    read = float(np.nanmean(reading[window])) if np.isfinite(reading[window]).any() else math.nan
+    if math.isnan(read):
+        return ""
+    way = "falls" if F[i] < F[0] else "rises"
+    return (f" From rest the true force {way} from {F[0]:.3f} N at the start to {F[i]:.3f} N "
+            f"at {t[i]:.2f} s while the sensor reads {read:.3f} N (its mean over the "
+            f"{READING_MEAN_S:g} s before).")
+
+
+def closed_worse(summary: pd.DataFrame) -> dict[str, tuple[float, float]]:
+    """{scenario: (closed, held-D rms force error [N])} of the scenarios whose closed-loop
+    rms force error is larger than with D held."""
+    out = {}
+    for scenario, rows in summary.groupby("scenario", sort=False):
+        rms = rows.set_index("mode")["rms_error_N"].astype(float)
+        if {"closed", "open"} <= set(rms.index) and rms["closed"] > rms["open"]:
+            out[scenario] = (float(rms["closed"]), float(rms["open"]))
+    return out
+
+
+def closed_worse_note(rows: pd.DataFrame, closed_trace) -> str:
+    """Why a scenario's closed-loop rms force error exceeds its held-D one, as a paragraph for
+    its figure's caption; "" where it does not. ``rows``: the scenario's summary rows (closed
+    and open), ``closed_trace``: its closed run (:func:`_trace`) or None."""
+    worse = closed_worse(rows)
+    if not worse:
+        return ""
+    closed, held = next(iter(worse.values()))
+    open_row = rows[rows["mode"] == "open"].iloc[0]
+    times = f", {closed / held:.3g} times" if held > 0 else ""
+    low, high = (f"{float(open_row[c]):.3f}" for c in ("min_Fc_N", "max_Fc_N"))
+    held_range = f"at {low} N" if low == high else f"within {low}-{high} N"
+    return ('<span class="why badtxt"><br>'
+            f"The closed loop's rms force error, {closed:.3g} N, is larger than with D held "
+            f"({held:.3g} N{times}; held, the true force stays {held_range}). The loop "
+            f"regulates the force sensor's reading, not the true force: the reading carries the "
+            f"sensor's gain error and lags the true force inside its hysteresis band "
+            f"({_hysteresis_band_N():.2f} N wide), so the loop moves D on an error it cannot see: "
+            f"the reading can sit on the set point while the true force is up to half the "
+            f"band off it."
+            + esc(_chase(closed_trace)) + "</span>")
+
+
 def section_closed_loop(inputs: ReportInputs) -> str:
     folder = inputs.closed_loop
     summary = read_csv(folder / "summary.csv",
@@ -445,7 +527,9 @@ def section_closed_loop(inputs: ReportInputs) -> str:
              f"(the truth), not the sensor's reading.</p>",
              table(ok, flag_columns=("no fall", "no overload", "no decoupled"))]
     for scenario in dict.fromkeys(summary["scenario"]):
-        traces = {m: _trace(folder / f"{scenario}_{m}.h5") for m in ("closed", "open")}
+        traces = {m: _trace(folder / f"{scenario}_{m}.h5", ("plant.F_c", SENSOR_SIGNAL))
+                  for m in ("closed", "open")}
+        why = closed_worse_note(summary[summary["scenario"] == scenario], traces["closed"])
         if any(v is not None for v in traces.values()):
             tag = png_tag(closed_loop_figure(scenario, traces, band, set_point),
                           f"{scenario}: contact force, closed and open loop")
@@ -454,7 +538,7 @@ def section_closed_loop(inputs: ReportInputs) -> str:
         else:
             tag = f"<p>{esc(scenario)}: no trace in {esc(folder)}</p>"
         parts.append(f'<figure class="scenario" id="scenario-{esc(scenario)}">{tag}'
-                     f"<figcaption>{esc(scenario)}</figcaption></figure>")
+                     f"<figcaption>{esc(scenario)}{why}</figcaption></figure>")
     return "".join(parts)
 
 
@@ -710,13 +794,17 @@ SECTIONS = [
 
 
 STYLE = """
-body{font-family:sans-serif;margin:1.5em auto;max-width:1200px;color:#222;line-height:1.4}
+body{font-family:sans-serif;margin:1.5em auto;padding:0 1em;max-width:1200px;color:#222;line-height:1.4;overflow-wrap:break-word}
 h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-top:.6em}
-table{border-collapse:collapse;font-size:.8em;margin:.5em 0;display:block;overflow-x:auto}
-th,td{border:1px solid #ccc;padding:2px 6px;text-align:right;white-space:nowrap}
-th{background:#f0f0f0}td.text{text-align:left;white-space:normal;min-width:24em}td.ok{background:#e3f5e1}td.bad{background:#f8d7d7}.badtxt{color:#a00}
-figure{margin:.5em 0}figcaption{font-size:.8em;color:#555}img{height:auto}
-.grid2{display:grid;grid-template-columns:repeat(auto-fit,minmax(480px,1fr));gap:1em}
+.scroll{overflow-x:auto;margin:.5em 0}
+table{border-collapse:collapse;font-size:.8em}
+#estimation table,#sweep table{display:block;overflow-x:auto;margin:.5em 0}
+#estimation td,#sweep td{white-space:normal}#estimation th,#sweep th{overflow-wrap:anywhere}
+th,td{border:1px solid #ccc;padding:2px 6px;text-align:right}
+td{white-space:nowrap}th{background:#f0f0f0;vertical-align:bottom}
+td.text{text-align:left;white-space:normal;min-width:12em}td.ok{background:#e3f5e1}td.bad{background:#f8d7d7}.badtxt{color:#a00}
+figure{margin:.5em 0}figcaption{font-size:.8em;color:#555}img{max-width:100%;height:auto}
+.grid2{display:grid;grid-template-columns:repeat(auto-fit,minmax(min(480px,100%),1fr));gap:1em}
 pre{font-size:.75em;background:#f7f7f7;overflow-x:auto}
 """
 

@@ -19,8 +19,12 @@ from lapcam.models.parameters import VoigtChain, read_fitted_parameters, table1
 from lapcam.pipeline import cli
 from lapcam.pipeline.config import load_section
 from lapcam.pipeline.creep.fit import (
+    VALUE_DIGITS,
     FitConfig,
     _intervals,
+    _polish,
+    _Problem,
+    _search_box,
     creep_model_functions,
     deviation_pct,
     fit_store,
@@ -332,9 +336,10 @@ def test_outputs_round_trip_through_read_fitted_parameters(bundled_fit, tmp_path
     assert sorted(chains) == sorted(bundled_fit.loads)
     for load, chain in chains.items():
         expected = bundled_fit.loads[load].fits[4].chain
-        # parameters.csv keeps 10 significant digits
-        np.testing.assert_allclose(chain.stiffness_N_per_m, expected.stiffness_N_per_m, rtol=1e-9)
-        np.testing.assert_allclose(chain.viscosity_Ns_per_m, expected.viscosity_Ns_per_m, rtol=1e-9)
+        # parameters.csv keeps VALUE_DIGITS significant digits: the fit's values rounded so
+        for name in ("stiffness_N_per_m", "viscosity_Ns_per_m"):
+            written = [float(f"{v:.{VALUE_DIGITS}g}") for v in getattr(expected, name)]
+            assert list(getattr(chain, name)) == written, name
 
     frame = pd.read_csv(out / "parameters.csv")
     values = ([f"E{i}_N_per_m" for i in range(1, 5)] + [f"eta{i}_Ns_per_m" for i in range(1, 5)]
@@ -347,9 +352,11 @@ def test_outputs_round_trip_through_read_fitted_parameters(bundled_fit, tmp_path
     assert one["E2_N_per_m"].isna().all() and one["tau4_s"].isna().all()
     assert (one["E1_N_per_m_ci_low"] < one["E1_N_per_m"]).all()
     assert (one["E1_N_per_m"] < one["E1_N_per_m_ci_high"]).all()
-    # eta = E * tau in every row (three columns written separately)
+    # eta = E * tau in every row (three columns written separately, each rounded to VALUE_DIGITS
+    # significant digits: at most half a unit of the last digit, 0.5e-6 relative at 7, each)
     four = frame[frame["n_elements"] == 4]
-    np.testing.assert_allclose(four["eta1_Ns_per_m"], four["E1_N_per_m"] * four["tau1_s"], rtol=1e-8)
+    np.testing.assert_allclose(four["eta1_Ns_per_m"], four["E1_N_per_m"] * four["tau1_s"],
+                               rtol=3 * 0.5 * 10.0 ** (1 - VALUE_DIGITS))
 
     metrics = json.loads((out / "metrics.json").read_text())
     assert "fit_time_s" not in metrics   # a wall time: the stage's timing file, not an output
@@ -397,3 +404,26 @@ def test_the_stage_writes_only_where_it_is_told(bundled_tests, tmp_path, capsys)
     assert not (tmp_path / "fit2").exists()
     assert cli.main(argv + ["--timings", str(tmp_path / "t")]) == 0
     assert json.loads((tmp_path / "t" / "fit.json").read_text())["fit_time_s"] > 0
+
+
+def test_the_polish_reaches_one_minimum_from_nearby_starts(bundled_tests):
+    """Levenberg-Marquardt's stops lay 1e-7 apart under two BLAS kernels (and up to 1e-2 from the
+    minimum); the polish (Newton on the exact Hessian) from starts 1e-5 apart (relative) must meet
+    at one point to far better (the two kernels' polished minima: 2.7e-11 apart), with every
+    start's sum of squares lowered. 2 N, 4 elements: the worst-conditioned chain at that load."""
+    tests = [t for t in bundled_tests if t.load_N == 2.0]
+    data = pool_tests(tests)
+    chain = fit_tests(tests).loads[2.0].fits[4].chain
+    p = np.log(np.r_[1.0 / np.array(chain.stiffness_N_per_m), chain.retardation_time_s])
+    final, lower, upper = _search_box(data, 4)
+    problem = _Problem(data, 4, lower, upper, scale_m=final)
+    rng = np.random.default_rng(7)
+    polished = []
+    for _ in range(3):
+        start = p + 1e-5 * rng.standard_normal(p.size)
+        q, f, converged = _polish(problem, start)
+        assert converged
+        assert f <= problem.objective(start)[0]
+        polished.append(q)
+    spread = np.max(np.abs(np.array(polished) - polished[0]))
+    assert spread < 1e-9, spread
