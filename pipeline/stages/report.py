@@ -238,6 +238,11 @@ def _loads(values) -> str:
     return ", ".join(f"{float(F):g}" for F in values)
 
 
+#: What the tissue models of controller.json's ``tissue_model`` are (docs/models.md 2.2, 2.10).
+TISSUE_MODEL_NAMES = {"layer": "the viscoelastic bonded layer the FE study confirms, default",
+                      "bed": "the Winkler bed, kept for comparison"}
+
+
 def section_verdict(inputs: ReportInputs) -> str:
     """Summary at the top: specs per operating point, closed vs open loop outcome."""
     doc = read_json(inputs.controller / "controller.json")
@@ -248,7 +253,11 @@ def section_verdict(inputs: ReportInputs) -> str:
                                                             "time_outside_band_s", "duration_s",
                                                             "rms_error_N"),
                        "`lapcam closed-loop`")
-    items = [f"<li>Design specs met at <b>{len(met)}</b> of {len(met) + len(not_met)} operating "
+    model = doc.get("tissue_model", "bed")
+    items = [f"<li>Tissue model of the design and the loop: <b>{esc(model)}</b> "
+             f"({esc(TISSUE_MODEL_NAMES.get(model, model))}; params.yaml <code>tissue.model</code>; "
+             f"docs/validation.md compares the two models' margins, gaps and verdicts).</li>",
+             f"<li>Design specs met at <b>{len(met)}</b> of {len(met) + len(not_met)} operating "
              f"points" + (f"; <b class=\"badtxt\">not met</b> at {esc(', '.join(not_met))}"
                           if not_met else "") + ".</li>"]
     infeasible = [p for p in ach.get("operating_points", []) if p.get("physically_infeasible")

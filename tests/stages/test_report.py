@@ -121,6 +121,17 @@ def test_page_is_self_contained(stage_outputs):
     assert {300, 250, 200, 180} <= set(widths)        # the input figures, embedded unchanged
 
 
+def test_the_verdict_names_the_tissue_model_of_the_controller(stage_outputs):
+    f = stage_outputs.controller / "controller.json"
+    assert "Tissue model of the design and the loop: <b>bed</b>" in build_html(stage_outputs)
+    doc = json.loads(f.read_text())
+    doc["tissue_model"] = "layer"
+    f.write_text(json.dumps(doc))
+    page = build_html(stage_outputs)
+    assert "Tissue model of the design and the loop: <b>layer</b>" in page
+    assert "bonded layer" in page
+
+
 def test_missing_required_input_names_the_file_and_the_stage(stage_outputs):
     (stage_outputs.fit / "metrics.json").unlink()
     with pytest.raises(DataError, match=r"fit/metrics\.json.*lapcam fit"):
