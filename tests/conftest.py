@@ -52,11 +52,49 @@ def pipeline_chain():
 
 
 @pytest.fixture(scope="session")
-def pipeline_models(pipeline_chain):
+def pipeline_tissue_model() -> str:
+    """params.yaml's ``tissue.model``: the tissue of the pipeline's Plant and PlantTissue FMUs."""
+    from lapcam.pipeline.config import TissueConfig, load_section
+    return load_section(ROOT / "params.yaml", "tissue", TissueConfig).model
+
+
+@pytest.fixture(scope="session")
+def pipeline_models(pipeline_chain, pipeline_tissue_model):
     """{FMU name: native CasADi model} of every pipeline FMU, built as the stage builds them
-    (fmus/export.py build_components: the chain put in, PARAMETER_OVERRIDES applied)."""
+    (fmus/export.py build_components: the chain put in, PARAMETER_OVERRIDES applied, the Plant
+    and PlantTissue on params.yaml's tissue model)."""
     from lapcam.fmus.export import build_components
-    return build_components(pipeline_chain)
+    return build_components(pipeline_chain, pipeline_tissue_model)
+
+
+@pytest.fixture(scope="session")
+def bed_models(pipeline_chain):
+    """{FMU name: native model} of every FMU with the Plant and PlantTissue on the bed."""
+    from lapcam.fmus.export import build_components
+    return build_components(pipeline_chain, "bed")
+
+
+@pytest.fixture(scope="session")
+def bed_fmus(bed_models, pipeline_fmus, pipeline_tissue_model, tmp_path_factory):
+    """{FMU name: path}: the pipeline's FMUs with the Plant and PlantTissue on the bed (the
+    tests of the bed's own FMU paths: adjoint derivatives, the compiled step, the components
+    against the Plant). The pipeline's own when it is on the bed; else exported here as the
+    stage exports them (compiled once per build cache, LAPCAM_BUILD_CACHE)."""
+    if pipeline_tissue_model == "bed":
+        return pipeline_fmus
+    from lapcam.fmus.export import ADJOINT_FMUS, MODEL_EXCHANGE_ONLY, export_fmu
+    out = tmp_path_factory.mktemp("bed_fmus")
+    fmus = dict(pipeline_fmus)
+    for name in ("Plant", "PlantTissue"):
+        fmus[name] = export_fmu(bed_models[name], out, adjoint_derivatives=name in ADJOINT_FMUS,
+                                cosimulation=name not in MODEL_EXCHANGE_ONLY)
+    return fmus
+
+
+@pytest.fixture(scope="session")
+def bed_plant_fmu(bed_fmus) -> Path:
+    """A Plant.fmu on the bed (the pipeline's chain)."""
+    return bed_fmus["Plant"]
 
 
 @pytest.fixture(scope="session")

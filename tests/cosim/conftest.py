@@ -1,7 +1,9 @@
-"""Shared FMUs and scenarios of the co-simulation tests: the pipeline's Plant, PlantTissue,
-Capsule and Magnet FMUs (tests/conftest.py ``pipeline_fmus``, built by `make test-inputs`)
-with the native models of the same chain (``pipeline_models``); only the tiny test models are
-exported here, once per pytest run."""
+"""Shared FMUs and scenarios of the co-simulation tests: the Plant and PlantTissue FMUs on the
+bed (tests/conftest.py ``bed_fmus``: the master's adjoint and per-state paths, which the layer's
+dense FMUs do not take; the layer's own paths are tests/fmus/test_dense_jacobian.py's), the
+pipeline's Capsule and Magnet (``pipeline_fmus``, built by `make test-inputs`), with the native
+models of the same chain (``bed_models``); only the tiny test models are exported here, once per
+pytest run."""
 
 import zipfile
 from pathlib import Path
@@ -51,9 +53,9 @@ def scenario():
 
 
 @pytest.fixture(scope="session")
-def plant_model(pipeline_models):
-    """The composed Plant model the pipeline's Plant.fmu was exported from (fitted chain)."""
-    return pipeline_models["Plant"]
+def plant_model(bed_models):
+    """The composed Plant model (bed, fitted chain) the bed Plant.fmu was exported from."""
+    return bed_models["Plant"]
 
 
 @pytest.fixture(scope="session")
@@ -63,11 +65,11 @@ def component_fmus(pipeline_fmus):
 
 
 @pytest.fixture(scope="session")
-def fmus(pipeline_fmus, component_fmus, plant_model):
-    """(paths, plant model): the pipeline's Plant and PlantTissue, with adjoint derivatives
+def fmus(bed_fmus, component_fmus, plant_model):
+    """(paths, plant model): the bed's Plant and PlantTissue, with adjoint derivatives
     (fmus/export.py ADJOINT_FMUS), plus Capsule and Magnet; all from the same fitted chain."""
     assert {"Plant", "PlantTissue"} <= ADJOINT_FMUS
-    paths = {"Plant": pipeline_fmus["Plant"], "PlantTissue": pipeline_fmus["PlantTissue"],
+    paths = {"Plant": bed_fmus["Plant"], "PlantTissue": bed_fmus["PlantTissue"],
              **component_fmus}
     return paths, plant_model
 
@@ -91,12 +93,12 @@ def without_adjoints(fmu: Path, out: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
-def fmus_without_adjoints(tmp_path_factory, pipeline_fmus, component_fmus):
+def fmus_without_adjoints(tmp_path_factory, bed_fmus, component_fmus):
     """Plant, PlantTissue, Capsule and Magnet FMUs without adjoint derivatives (the master's
-    per-state output rows and partial Jacobians): the pipeline's FMUs, the adjoint ones with
-    the capability switched off in their model description (``without_adjoints``)."""
+    per-state output rows and partial Jacobians): the bed's FMUs, the adjoint ones with the
+    capability switched off in their model description (``without_adjoints``)."""
     out = tmp_path_factory.mktemp("fmus_forward")
-    paths = {name: without_adjoints(pipeline_fmus[name], out) for name in ("Plant", "PlantTissue")}
+    paths = {name: without_adjoints(bed_fmus[name], out) for name in ("Plant", "PlantTissue")}
     for path in paths.values():
         assert not fmpy.read_model_description(str(path)).modelExchange \
             .providesAdjointDerivatives

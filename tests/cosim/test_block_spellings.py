@@ -53,6 +53,16 @@ def _shipped_pair(old: Path) -> Path:
     return ROOT / "experiments" / old.parent.name / old.name
 
 
+def _blocks(path: Path) -> list | None:
+    """The file's blocks without the loop controller's start gap ``D0_m``: the start gap is
+    the scenario's data (the default tissue's 2 N gap of its wall), not the blocks' spelling."""
+    blocks = merged_document(path).get("blocks")
+    for block in blocks or ():
+        if isinstance(block.get("controller"), dict):
+            block["controller"] = {k: v for k, v in block["controller"].items() if k != "D0_m"}
+    return blocks
+
+
 def test_old_release_files_read_as_the_shipped_ones_with_one_notice_per_block(tmp_path,
                                                                                notices):
     tree = _old_tree(tmp_path)
@@ -61,7 +71,7 @@ def test_old_release_files_read_as_the_shipped_ones_with_one_notice_per_block(tm
     for file in files:
         before = len(notices())
         blocks = merged_document(file)["blocks"]
-        assert blocks == merged_document(_shipped_pair(file))["blocks"], file
+        assert _blocks(file) == _blocks(_shipped_pair(file)), file
         lines = notices()[before:]
         assert len(lines) == len(blocks) and all("\n" not in line for line in lines), lines
         for i, line in enumerate(lines):
@@ -85,8 +95,7 @@ def test_old_release_files_after_the_rewrite_the_notice_names(tmp_path, notices)
         file.write_text(text)
     before = len(notices())
     for file in sorted(tree.rglob("*.yaml")):
-        assert merged_document(file).get("blocks") == \
-            merged_document(_shipped_pair(file)).get("blocks")
+        assert _blocks(file) == _blocks(_shipped_pair(file))
     assert notices()[before:] == []
 
 

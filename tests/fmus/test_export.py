@@ -48,6 +48,11 @@ EXCITATION = {
     "Magnet": ({"magnet.dx": 0.005, "magnet.h": 0.05, "magnet.dpsi": 0.1}, 1.0, 11),
     "Plant": ({"plant.x_s": 0.005, "plant.D": 0.012, "plant.psi_s": 0.05}, 0.1, 201),
 }
+# The layer PlantTissue (an input tissue.H): 0.1 mm pressed at once into the unloaded layer
+# (1 mm would be 10 times the layer's 2 N depth), FMPy's CVODE at rtol 1e-8: at 1e-10 it
+# stops on mxstep within the first millisecond (FMPy's ME on the layer, docs/fmi_tools.md).
+LAYER_EXCITATION = ({"tissue.delta": 1.0e-4, "tissue.v": 0.02, "tissue.omega": 0.5,
+                     "tissue.H": 0.026}, 0.3, 31)
 
 
 @pytest.fixture(scope="session")
@@ -149,12 +154,13 @@ def test_fmpy_simulate_defaults_reproduce_eq1(pipeline_fmus, tmp_path, load_N):
 def test_fmu_matches_native_integration(pipeline_fmus, pipeline_models, name):
     fmu = fmu_for(pipeline_fmus, name)
     model = pipeline_models[name]
-    values, stop, n_points = EXCITATION[name]
+    layer = name == "PlantTissue" and "tissue.H" in [v.name for v in model.inputs]
+    values, stop, n_points = LAYER_EXCITATION if layer else EXCITATION[name]
     u = np.array([values.get(v.name, md.input_start(v)) for v in model.inputs])
     output_interval = stop / (n_points - 1)
     result = fmpy.simulate_fmu(   # the model-exchange interface (tests/fmus/test_cosimulation.py)
         str(fmu), fmi_type="ModelExchange", stop_time=stop, output_interval=output_interval,
-        relative_tolerance=1e-10,
+        relative_tolerance=1e-8 if layer else 1e-10,
         input=step_input({v.name: u[i] for i, v in enumerate(model.inputs)}, stop),
         output=[v.name for v in model.outputs])
     t = np.linspace(0.0, stop, n_points)
@@ -169,8 +175,10 @@ def test_fmu_matches_native_integration(pipeline_fmus, pipeline_models, name):
         difference = np.max(np.abs(result[var.name] - reference[var.name]))
         # the same result within 1e-6 relative at tight tolerance (both integrators at
         # rtol 1e-10), relative to the output's largest magnitude over the run; plus 1e-12 SI
-        # units (1 pm, 1 pN, 1 prad) for outputs that are physically 0 and carry round-off only
-        assert difference <= 1e-6 * scale + 1e-12, \
+        # units (1 pm, 1 pN, 1 prad) for outputs that are physically 0 and carry round-off only.
+        # The layer's FMU at rtol 1e-8: 3e-5 (the global error of the penalty contact's stiff
+        # start reaches about 1000 x the local rtol; measured 8.6e-6 on tissue.F_p)
+        assert difference <= (3e-5 if layer else 1e-6) * scale + 1e-12, \
             f"{var.name}: |FMU - native| = {difference:.3g} against max |native| = {scale:.3g}"
 
 
@@ -511,7 +519,7 @@ INPUT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "fmu_inputs"
 README_RUNS = {
     "CreepSpecimen": ("CreepSpecimen_step_2N.csv", None),  # the FMU's DefaultExperiment: 20 s
     "Tissue": ("Tissue_slide_1mm_20mm_per_s.csv", 1.0),
-    "PlantTissue": ("Tissue_slide_1mm_20mm_per_s.csv", 1.0),  # same inputs as Tissue
+    "PlantTissue": ("PlantTissue_slide_0p3mm_20mm_per_s.csv", 1.0),  # with the wall H
     "Capsule": ("Capsule_forces.csv", 1.0),
     "Magnet": ("Magnet_offset_sweep.csv", 1.0),
     "Plant": ("Plant_gap_step.csv", 2.0),

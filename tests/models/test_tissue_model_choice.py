@@ -116,4 +116,4 @@ def test_tissue_model_defaults_and_reads(tmp_path):
     params.write_text("tissue:\n  model: layer\n")
     assert tissue_model(params) == "layer"
     params.write_text("fit: {}\n")
-    assert tissue_model(params) == "bed"          # the section's default (said at WARNING)
+    assert tissue_model(params) == "layer"        # the section's default (said at WARNING)

@@ -47,11 +47,14 @@ def test_summary_metrics_on_a_known_trace():
     assert row["rms_error_N"] == pytest.approx(rms, rel=1e-12)
 
 
-def test_controller_holds_the_band_through_a_wall_step(tmp_path, plant_fmu, wall_step_scenario):
-    """Plant.fmu through the master with the controller (explicit gains, not a stage output):
-    a 10 mm thickening at 0.3 s. The force must stay inside [F_min, F_max] and come back."""
+def test_controller_holds_the_band_through_a_wall_step(tmp_path, bed_plant_fmu,
+                                                       wall_step_scenario):
+    """A bed Plant.fmu through the master with the controller (explicit gains, not a stage
+    output): a 10 mm thickening at 0.3 s, from the 26 mm wall to 36 mm, which the bed's pull
+    still reaches at D = 0 (the layer's stops at 35.4 mm: docs/validation.md). The force must
+    stay inside [F_min, F_max] and come back."""
     scenario = wall_step_scenario(
-        tmp_path / "step.yaml", plant_fmu, step_time_s=0.3, stop_time_s=1.5,
+        tmp_path / "step.yaml", bed_plant_fmu, step_time_s=0.3, stop_time_s=1.5,
         sensor="\n    gain_error: 0.0\n    hysteresis_N: 0.0",
         controller="{sample_time_s: 0.01, set_point_N: 2.0, kp_m_per_N: 0.0024, "
                    "ki_m_per_Ns: 0.045, h_ref_m: 0.051, computation_delay_samples: 1, D0_m: 0.010}")
