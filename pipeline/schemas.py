@@ -9,7 +9,7 @@ editor uses them).
 | ``cohort.schema.json`` | cohort files | ``sweep.config.COHORT_KEYS``, ``SCENARIO_KEYS``, ``STARTS``, ``WALLS``, ``VARIANTS``; ``CohortConfig``; a scenario's overrides as in a system file |
 | ``patient.schema.json`` | patient files | the ``Patient`` dataclass |
 | ``controller.schema.json`` | ``controller.json`` | the key tables of ``control.controller_file`` |
-| ``interaction.schema.json`` | interaction experiment files | ``scenarios.interaction.EXPERIMENT_KEYS``, ``EXPERIMENT_RUN_KEYS``, ``MOTIONS``, ``ETA_READINGS`` |
+| ``interaction.schema.json`` | interaction experiment files | ``scenarios.interaction``'s key sets of a file and of a run, ``MOTIONS``, ``ETA_READINGS`` |
 
 Where a reader has key names but no types for them (system, cohort and interaction files),
 the types and descriptions are in this module's tables, and making the schemas fails when a
@@ -530,6 +530,8 @@ def controller_schema() -> dict:
 # -- interaction experiment files (pipeline/scenarios/interaction.py)
 
 def interaction_schema() -> dict:
+    """The reader's key sets are module-private names (``_FILE_KEYS``, ``_RUN_KEYS``): read
+    here so that a key added there without a schema entry fails :func:`_same_keys`."""
     run = {"type": "object", "properties": {
         "normal_force_N": {"description": "the dead weight pressing the capsule [N]", **_NUMBER,
                            "exclusiveMinimum": 0},
@@ -540,7 +542,7 @@ def interaction_schema() -> dict:
         "motion_s": {"description": "length of the motion phase [s]", **_NUMBER,
                      "exclusiveMinimum": 0}},
         "required": ["normal_force_N", "motion_s"], "additionalProperties": False}
-    _same_keys("interaction run", run["properties"], interaction.EXPERIMENT_RUN_KEYS)
+    _same_keys("interaction run", run["properties"], interaction._RUN_KEYS)
     properties = {
         "experiment": {"description": "the experiment's name", "type": "string",
                        "pattern": "^[A-Za-z0-9_]+$"},
@@ -557,7 +559,7 @@ def interaction_schema() -> dict:
                               "exclusiveMinimum": 0, "default": 0.01},
         "runs": {"description": "the runs of the balance rig", "type": "array",
                  "items": run, "minItems": 1}}
-    _same_keys("interaction experiment", properties, interaction.EXPERIMENT_KEYS)
+    _same_keys("interaction experiment", properties, interaction._FILE_KEYS)
     return {"$schema": DRAFT, "title": "lapcam interaction experiment file",
             "description": "runs of the paper's balance rig (pipeline/scenarios/interaction.py)",
             "type": "object", "properties": properties,

@@ -135,13 +135,11 @@ class Run:
         return f"F{g(self.normal_force_N)}N"
 
 
-#: The keys of an experiment file and of each of its runs (docs/schemas/interaction.schema.json
-#: is made from them).
-EXPERIMENT_KEYS = {"experiment", "motion", "tissue_parameters", "eta_reading", "indentation_s",
-                   "output_interval_s", "runs"}
+_FILE_KEYS = {"experiment", "motion", "tissue_parameters", "eta_reading", "indentation_s",
+              "output_interval_s", "runs"}
 
 
-EXPERIMENT_RUN_KEYS = {"normal_force_N", "speed_m_per_s", "omega_rad_per_s", "motion_s"}
+_RUN_KEYS = {"normal_force_N", "speed_m_per_s", "omega_rad_per_s", "motion_s"}
 
 
 def _number(value, file, where, key, low=None, low_inclusive=True):
@@ -158,11 +156,10 @@ def load_experiment(path: str | Path) -> list[Run]:
     path = Path(path)
     data = read_yaml(path, "experiment file")
     if not isinstance(data, dict):
-        raise DataError("expected a mapping with keys " + ", ".join(sorted(EXPERIMENT_KEYS)),
-                        file=path)
-    unknown = sorted(set(data) - EXPERIMENT_KEYS)
+        raise DataError("expected a mapping with keys " + ", ".join(sorted(_FILE_KEYS)), file=path)
+    unknown = sorted(set(data) - _FILE_KEYS)
     if unknown:
-        raise DataError(f"unknown key(s) {unknown}; expected some of {sorted(EXPERIMENT_KEYS)}",
+        raise DataError(f"unknown key(s) {unknown}; expected some of {sorted(_FILE_KEYS)}",
                         file=path)
     for key in ("experiment", "motion", "runs"):
         if key not in data:
@@ -201,10 +198,9 @@ def load_experiment(path: str | Path) -> list[Run]:
         where = f"runs[{i}]."
         if not isinstance(entry, dict):
             raise DataError(f"runs[{i}] must be a mapping", file=path)
-        bad = sorted(set(entry) - EXPERIMENT_RUN_KEYS)
+        bad = sorted(set(entry) - _RUN_KEYS)
         if bad:
-            raise DataError(f"{where} unknown key(s) {bad}; expected some of "
-                            f"{sorted(EXPERIMENT_RUN_KEYS)}",
+            raise DataError(f"{where} unknown key(s) {bad}; expected some of {sorted(_RUN_KEYS)}",
                             file=path)
         for key in ("normal_force_N", "motion_s"):
             if key not in entry:
