@@ -71,10 +71,8 @@ def params_sections() -> dict:
     return {"make_creep_data": CreepDataConfig, "fit": FitConfig,
             "tissue": config.TissueConfig, "export_fmus": ExportFmusConfig,
             "design": DesignConfig, "closed_loop": ClosedLoopConfig, "sweep": SweepConfig,
-            "estimation": EstimationConfig, "interaction": InteractionConfig, "fe": FEConfig}
-
-
-InteractionConfig = interaction.InteractionConfig
+            "estimation": EstimationConfig, "interaction": interaction.InteractionConfig,
+            "fe": FEConfig}
 
 #: Fields of a section's dataclass whose value comes from another section (``load_section``'s
 #: ``inherited``): a key in this section is an error.
@@ -341,16 +339,17 @@ _NUMBER = {"type": "number"}
 TIME_FUNCTION_REQUIRED = {"step": ("time_s", "before", "after"), "ramp": ("slope_per_s",),
                           "table": ("time_s", "value")}
 
-#: What each parameter of a time function is.
+#: What each parameter of a time function is (units written out: ``slope_per_s`` is in the
+#: signal's unit per second, not in seconds).
 TIME_FUNCTION_TEXT = {
-    ("step", "time_s"): "the step's time", ("step", "before"): "the value before it",
+    ("step", "time_s"): "the step's time [s]", ("step", "before"): "the value before it",
     ("step", "after"): "the value from it on",
-    ("ramp", "start_s"): "the ramp's start (default 0)",
-    ("ramp", "slope_per_s"): "its slope [unit of the signal per s]",
+    ("ramp", "start_s"): "the ramp's start [s] (default 0)",
+    ("ramp", "slope_per_s"): "its slope [the signal's unit per s]",
     ("ramp", "initial"): "the value up to the start (default 0)",
-    ("ramp", "stop_s"): "the ramp's end, held after it (default .inf: no end)",
-    ("table", "time_s"): "the times, increasing", ("table", "value"): "the values at them "
-                                                                      "(linear interpolation)"}
+    ("ramp", "stop_s"): "the ramp's end [s], held after it (default .inf: no end)",
+    ("table", "time_s"): "the times [s], increasing",
+    ("table", "value"): "the values at them (linear interpolation)"}
 
 
 def time_function_schema() -> dict:
@@ -358,7 +357,7 @@ def time_function_schema() -> dict:
     for kind in sorted(system_file.TIME_FUNCTION_KEYS):
         keys = sorted(system_file.TIME_FUNCTION_KEYS[kind])
         array = {"type": "array", "items": _NUMBER, "minItems": 1}
-        parameters = {key: {**_describe(TIME_FUNCTION_TEXT[kind, key], key),
+        parameters = {key: {"description": TIME_FUNCTION_TEXT[kind, key],
                             **(array if kind == "table" else _NUMBER)} for key in keys}
         variants.append({"type": "object", "title": kind, "properties": {kind: {
             "type": "object", "properties": parameters,
