@@ -203,6 +203,8 @@ WRONG = [
     ("system.schema.json", "a fraction for a seed", blocks({**SENSOR, "seed": 1.5})),
     ("system.schema.json", "text for a number", blocks({**SENSOR, "noise_sigma_N": "0.02"})),
     ("system.schema.json", "type and class", blocks({**SENSOR, "class": "ForceSensor"})),
+    ("system.schema.json", "a required parameter missing",
+     blocks({"type": "sample_hold", "name": "hold", "sample_time_s": 0.01})),
     ("system.schema.json", "misspelt key of a group",
      blocks({**PROPORTIONAL, "arm": {"rate_limit": 0.03}})),
     ("system.schema.json", "step without after",
@@ -302,3 +304,16 @@ def test_an_old_spelling_matches_the_deprecated_alternative_that_names_the_type(
     assert "'type: force_sensor'" in variant["description"]
     [variant] = _block_variants(SENSOR)
     assert variant["title"] == "force_sensor" and "deprecated" not in variant
+
+
+def test_a_reader_key_without_a_schema_entry_stops_the_generator(monkeypatch):
+    from lapcam.pipeline.cosim import system_file
+    from lapcam.pipeline.sweep import config as sweep_config
+    monkeypatch.setattr(system_file, "KEYS", system_file.KEYS | {"solver"})
+    with pytest.raises(ValueError, match=r"the system file keys .* are not the reader's .*'solver'"):
+        schemas.system_schema()
+    monkeypatch.undo()
+    monkeypatch.setattr(sweep_config, "COHORT_KEYS", sweep_config.COHORT_KEYS - {"patients"})
+    with pytest.raises(ValueError, match=r"the cohort file keys .*'patients'.* are not the "
+                                         r"reader's"):
+        schemas.cohort_schema()
