@@ -1,0 +1,308 @@
+"""The operating envelope: the contact forces the magnet and the arm can hold on a wall, the wall
+thickening the arm can follow, and the verdict that keeps a physical limit apart from a
+controller that fails (docs/models.md 2.6).
+
+Statics only: the rest relation of :class:`lapcam.models.plant_statics.PlantCase` with the
+configured tissue model, ``F_my(h) - m g = F_n(delta, H)`` and ``h = H + D + e_s + e_r -
+delta`` (docs/models.md 2.4). The pull falls with h and h grows with D, so at rest the contact
+force F(D, H) falls monotonically with the gap D and with the wall H. On a wall H the arm
+(D in [D_min, D_max]) therefore reaches exactly the band ``[F(D_max, H), F(D_min, H)]``.
+
+A wall thickening by s at set point F is rejected (the loop brings the force back to F) only if
+some D in the range gives F on the wall H + s. The thicker wall needs a smaller D, so:
+
+* the largest set point that rejects the step: ``F(D_min, H + s)``, kept at or below
+  ``F_max - tol`` (tol: the settling tolerance, so the settled force stays in the band);
+* the largest thickening rejectable at set point F: ``H_max(F) - H`` with ``H_max`` the wall on
+  which F needs exactly ``D = D_min``;
+* the magnet that would serve wall H at the step: the pull is proportional to the stator's
+  moment (dipole: ``F_my = 3 mu0 m_r m_s / (2 pi h^4)`` on the axis; a measured force table
+  scaled as a whole), and the indentation delta at F belongs to the tissue alone, so the factor
+  is ``k = (F + m g) / F_my(h*)`` at ``h* = H + s + D_min + e_s + e_r - delta(F, H + s)``. For a
+  stator of the same volume the moment is proportional to the remanence, so k is also the
+  remanence factor.
+
+A set point is admissible on a wall when its settled band ``F +- tol`` lies inside ``[F_min,
+F_max]`` and the arm reaches it; a wall with no admissible set point is outside the envelope.
+The loop is judged after a thickening only (the design's disturbance); a thinning needs a
+larger D, and the arm's range ends far above every anchoring gap.
+
+Cost: about six rest-relation solves per wall (each a brentq on delta over the tissue's static
+force), a few hundredths of a second on the bed and about a second on the layer's one-slice
+plant (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from lapcam.models.errors import ParameterError
+from lapcam.models.geometry import centre_distance_m
+from lapcam.models.magnet import MagnetParams
+from lapcam.models.plant_statics import PlantCase
+from lapcam.pipeline.control.design_config import DesignConfig
+from scipy.optimize import brentq
+
+#: The verdicts, best first: every spec met; met with a lowered set point or a smaller
+#: rejectable step (a physically feasible plan exists, the controller's failures at the
+#: design's point are all physical); the wall has no admissible set point with this magnet and
+#: arm; the controller fails a spec where the arm and the magnet could serve.
+VERDICTS = ("meets_specs", "meets_with_limits", "outside_envelope", "fails_specs")
+
+
+@dataclass(frozen=True)
+class WallEnvelope:
+    """What the magnet and the arm can do on one wall, at one set point and one thickening.
+
+    Forces [N]: ``F_at_D_min_N``/``F_at_D_max_N`` the band's top and bottom on this wall,
+    ``F_at_D_min_after_step_N`` the top on the wall ``step_m`` thicker; ``admissible_N`` the
+    set points (low, high) whose settled band lies in [F_min, F_max] and that the arm reaches
+    (low > high: none); ``max_set_point_N`` the largest admissible set point that rejects the
+    whole step (NaN: none). At ``set_point_N``: the gap it needs ``D_needed_m`` (outside the
+    arm's range when unreachable), the largest rejectable thickening ``max_rejectable_step_m``
+    and the thickest wall ``thickest_wall_m`` (NaN when the set point is unreachable here).
+    ``pull_scale_needed``: the factor on the stator's moment (or remanence) that holds the set
+    point on the thicker wall at D_min; ``stator_moment_needed_A_m2`` that moment (dipole
+    magnets; NaN with a force table)."""
+
+    wall_m: float
+    set_point_N: float
+    step_m: float
+    F_at_D_min_N: float
+    F_at_D_max_N: float
+    F_at_D_min_after_step_N: float
+    admissible_N: tuple[float, float]
+    max_set_point_N: float
+    D_needed_m: float
+    max_rejectable_step_m: float
+    thickest_wall_m: float
+    pull_scale_needed: float
+    stator_moment_needed_A_m2: float
+
+    @property
+    def inside(self) -> bool:
+        """Some set point is admissible on this wall."""
+        return self.admissible_N[0] <= self.admissible_N[1]
+
+    @property
+    def set_point_reachable(self) -> bool:
+        return math.isfinite(self.max_rejectable_step_m)
+
+    @property
+    def step_rejectable(self) -> bool:
+        return self.set_point_reachable and self.max_rejectable_step_m >= self.step_m
+
+
+def check_set_point(F_N: float, config: DesignConfig, where: str = "set point") -> None:
+    """A set point must lie in the band [F_min, F_max] (design: section)."""
+    if not (isinstance(F_N, (int, float)) and math.isfinite(F_N)
+            and config.F_min_N <= F_N <= config.F_max_N):
+        raise ParameterError(f"envelope: {where} {F_N!r} N is outside the force band "
+                             f"[design.F_min_N, design.F_max_N] = [{config.F_min_N:g}, "
+                             f"{config.F_max_N:g}] N; expected a set point inside the band")
+
+
+def with_magnet(case: PlantCase, magnet: MagnetParams) -> PlantCase:
+    """``case`` for the statics with another magnet of the same geometry (e_s, e_r): the rest
+    relation (``static_force_N``, ``gap_for_force_m``) uses ``params.magnet``; the composed
+    plant (``rest``, linearisations) keeps the magnet it was built with."""
+    mp = case.params.magnet
+    if (magnet.e_s_m, magnet.e_r_m) != (mp.e_s_m, mp.e_r_m):
+        raise ParameterError(f"envelope: another magnet must keep the plant's geometry e_s_m = "
+                             f"{mp.e_s_m}, e_r_m = {mp.e_r_m} m, got {magnet.e_s_m}, "
+                             f"{magnet.e_r_m} m")
+    return replace(case, params=replace(case.params, magnet=magnet))
+
+
+def indentation_m(case: PlantCase, F_N: float, wall_m: float) -> float:
+    """Indentation delta [m] at which the tissue carries F at rest on wall H (the tissue alone,
+    whatever the magnet)."""
+    return brentq(lambda d: case.bed_force_N(d, wall_m) - F_N, 1e-9,
+                  0.5 * case.params.tissue.radius_m, xtol=1e-13, rtol=1e-12)
+
+
+def _wall_range_m(case: PlantCase) -> tuple[float, float]:
+    """The walls the tissue model accepts (the layer's thickness grid; the bed: any)."""
+    return getattr(case.params.tissue, "thickness_range_m", (1e-4, 1.0))
+
+
+def _gap_m(case: PlantCase, F_N: float, wall_m: float) -> float:
+    """D [m] that gives F on wall H (no range limit); NaN if the pull at touching housings is
+    below F + m g (no distance gives it)."""
+    try:
+        return case.gap_for_force_m(F_N, wall_m)[0]
+    except ParameterError:
+        return math.nan
+
+
+def thickest_wall_m(case: PlantCase, F_N: float, D_m: float, guess_m: float) -> float:
+    """The wall H [m] on which F needs exactly the gap D: secant steps on ``D(F, H) - D``
+    from ``guess_m`` (``dD/dH`` is -1 on the bed, near it on the layer, so two or three steps
+    do). NaN when it would lie outside the tissue model's walls."""
+    lo, hi = _wall_range_m(case)
+    H0 = min(max(guess_m, lo), hi)
+    H1 = min(H0 + 1e-4, hi) if H0 < hi else H0 - 1e-4
+    f0, f1 = _gap_m(case, F_N, H0) - D_m, _gap_m(case, F_N, H1) - D_m
+    for _ in range(30):
+        if not math.isfinite(f1) or abs(f1) < 1e-10 or f1 == f0:
+            break
+        H2 = H1 - f1 * (H1 - H0) / (f1 - f0)
+        if not lo <= H2 <= hi:
+            return math.nan
+        H0, f0, H1 = H1, f1, H2
+        f1 = _gap_m(case, F_N, H1) - D_m
+    return H1 if math.isfinite(f1) and abs(f1) < 1e-9 else math.nan
+
+
+def magnet_needed(case: PlantCase, F_N: float, wall_m: float, D_m: float) -> tuple[float, float]:
+    """(factor on the stator's pull, stator moment [A.m^2] or NaN with a force table) that
+    makes F the rest force at gap D on wall H (module docstring)."""
+    mp = case.params.magnet
+    h = centre_distance_m(wall_m, D_m, mp.e_s_m, mp.e_r_m, indentation_m(case, F_N, wall_m))
+    scale = (F_N + case.weight_N) / case.magnet_model().pull_N(h)
+    return scale, (math.nan if mp.has_table else scale * mp.moment_stator_A_m2)
+
+
+def wall_envelope(case: PlantCase, wall_m: float, config: DesignConfig,
+                  set_point_N: float | None = None,
+                  step_m: float | None = None) -> WallEnvelope:
+    """The envelope of one wall (:class:`WallEnvelope`) at ``set_point_N`` (default: the
+    design's) and a thickening ``step_m`` (default: the design's disturbance step)."""
+    F = config.set_point_N if set_point_N is None else set_point_N
+    s = config.disturbance_step_m if step_m is None else step_m
+    check_set_point(F, config)
+    tol = config.settling_tolerance_N
+    top = case.static_force_N(config.D_min_m, wall_m)
+    bottom = case.static_force_N(config.D_max_m, wall_m)
+    top_after = case.static_force_N(config.D_min_m, wall_m + s)
+    admissible = (max(bottom, config.F_min_N + tol), min(top, config.F_max_N - tol))
+    best = min(top_after, admissible[1])
+    best = best if best >= admissible[0] else math.nan
+    D = _gap_m(case, F, wall_m)
+    reachable = config.D_min_m <= D <= config.D_max_m
+    H_max = (thickest_wall_m(case, F, config.D_min_m, wall_m + D - config.D_min_m)
+             if reachable else math.nan)
+    scale, moment = magnet_needed(case, F, wall_m + s, config.D_min_m)
+    return WallEnvelope(wall_m, F, s, top, bottom, top_after, admissible, best, D,
+                        H_max - wall_m, H_max, scale, moment)
+
+
+def check_magnet_serves(case: PlantCase, config: DesignConfig) -> None:
+    """One line if the plant's magnet leaves every wall of the design's range [thin_wall_m,
+    thick_wall_m] without an admissible set point: too weak at D_min on the thinnest wall, or
+    too strong at D_max on the thickest."""
+    mp, tol = case.params.magnet, config.settling_tolerance_N
+    thin, thick = config.thin_wall_m, config.thick_wall_m
+    what = ("force table" if mp.has_table else
+            f"moment_stator_A_m2 = {mp.moment_stator_A_m2:g} A.m^2")
+    top = case.static_force_N(config.D_min_m, thin)
+    if top < config.F_min_N + tol:
+        scale, moment = magnet_needed(case, config.F_min_N + tol, thin, config.D_min_m)
+        need = f"{moment:.3g} A.m^2" if math.isfinite(moment) else f"{scale:.3g} x the pull"
+        raise ParameterError(
+            f"magnet: {what} gives at most {top:.3g} N at D = {config.D_min_m * 1e3:g} mm on "
+            f"the thinnest wall ({thin * 1e3:g} mm), below F_min + settling tolerance = "
+            f"{config.F_min_N + tol:g} N: no wall in [{thin * 1e3:g}, {thick * 1e3:g}] mm can "
+            f"be served; expected a stator of at least {need}")
+    bottom = case.static_force_N(config.D_max_m, thick)
+    if bottom > config.F_max_N - tol:
+        raise ParameterError(
+            f"magnet: {what} gives at least {bottom:.3g} N at D = {config.D_max_m * 1e3:g} mm "
+            f"on the thickest wall ({thick * 1e3:g} mm), above F_max - settling tolerance = "
+            f"{config.F_max_N - tol:g} N: no wall in [{thin * 1e3:g}, {thick * 1e3:g}] mm can "
+            f"be served; expected a weaker stator or a longer arm range (design.D_max_m)")
+
+
+def _magnet_text(env: WallEnvelope, case: PlantCase, config: DesignConfig) -> str:
+    mp = case.params.magnet
+    now = "the force table's pull" if mp.has_table else f"{mp.moment_stator_A_m2:g} A.m^2"
+    moment = ("" if not math.isfinite(env.stator_moment_needed_A_m2)
+              else f"a stator moment of {env.stator_moment_needed_A_m2:.3g} A.m^2 ")
+    return (f"{moment}({env.pull_scale_needed:.3g} x {now}) would hold {env.set_point_N:g} N "
+            f"at D = {config.D_min_m * 1e3:g} mm after the +{env.step_m * 1e3:g} mm step")
+
+
+def _limits_text(env: WallEnvelope, config: DesignConfig) -> str:
+    """How the wall can be served: the step at the set point, the set point for the step."""
+    s_mm, parts = env.step_m * 1e3, []
+    if env.set_point_reachable:
+        parts.append(f"at {env.set_point_N:g} N the arm rejects a thickening of at most "
+                     f"{env.max_rejectable_step_m * 1e3:.2f} mm (design step {s_mm:g} mm)")
+    else:
+        parts.append(f"{env.set_point_N:g} N needs D = {env.D_needed_m * 1e3:.2f} mm, outside "
+                     f"the arm's range [{config.D_min_m * 1e3:g}, {config.D_max_m * 1e3:g}] mm; "
+                     f"set points {env.admissible_N[0]:.3g}-{env.admissible_N[1]:.3g} N are "
+                     f"reachable")
+    if math.isfinite(env.max_set_point_N):
+        parts.append(f"the full {s_mm:g} mm step with a set point of at most "
+                     f"{env.max_set_point_N:.3f} N")
+    else:
+        parts.append(f"no admissible set point rejects the full {s_mm:g} mm step (at D = "
+                     f"{config.D_min_m * 1e3:g} mm the thicker wall gives "
+                     f"{env.F_at_D_min_after_step_N:.3f} N)")
+    return "; ".join(parts)
+
+
+def _safety_text(env: WallEnvelope, config: DesignConfig) -> str:
+    F = env.F_at_D_min_after_step_N
+    return (f"after the whole step the force settles at {F:.3f} N at D = "
+            f"{config.D_min_m * 1e3:g} mm, " + ("inside the band" if F >= config.F_min_N
+                                                else f"below F_min = {config.F_min_N:g} N"))
+
+
+def classify(row: dict, env: WallEnvelope, case: PlantCase,
+             config: DesignConfig) -> tuple[str, str]:
+    """(verdict, reason) of one operating point or patient: ``row`` is the design's
+    :func:`lapcam.pipeline.control.design.judge` result there, ``env`` its wall's envelope at
+    the same set point. A wall outside the envelope is never a controller's failure; a spec
+    missed only because the arm's range ends (set point unreachable, step not rejectable) is
+    met with limits; any other missed spec is the controller's."""
+    if not env.inside:
+        return "outside_envelope", (
+            f"on a {env.wall_m * 1e3:.1f} mm wall the arm reaches "
+            f"{env.F_at_D_max_N:.3f}-{env.F_at_D_min_N:.3f} N (D in [{config.D_min_m * 1e3:g}, "
+            f"{config.D_max_m * 1e3:g}] mm): no set point with its settled band (+-"
+            f"{config.settling_tolerance_N:g} N) inside [{config.F_min_N:g}, "
+            f"{config.F_max_N:g}] N; " + _magnet_text(env, case, config))
+    margins_only = row.get("specs_judged") == "margins"
+    controller = [k.replace("_met", "") for k in ("margins_met", "overshoot_met")
+                  if not row[k] and not (margins_only and k == "overshoot_met")]
+    physical = not row["reachable"] or not row.get("step_feasible", True)
+    if not margins_only and not row["settling_met"] and not physical:
+        controller.append("settling")
+    if controller:
+        return "fails_specs", (f"the controller misses {'+'.join(controller)} where the arm "
+                               f"and the magnet can serve")
+    if row["all_met"]:
+        reason = "all specs met"
+        if not margins_only and env.set_point_reachable:
+            reason += (f"; at {env.set_point_N:g} N the arm rejects a thickening of up to "
+                       f"{env.max_rejectable_step_m * 1e3:.2f} mm")
+        return "meets_specs", reason
+    return "meets_with_limits", "; ".join((_limits_text(env, config), _safety_text(env, config),
+                                           _magnet_text(env, case, config)))
+
+
+def envelope_columns(env: WallEnvelope) -> dict:
+    """The envelope's figures as table columns (margins.csv, the estimation's summary.csv)."""
+    return {"max_set_point_N": env.max_set_point_N,
+            "max_rejectable_step_mm": 1e3 * env.max_rejectable_step_m}
+
+
+def envelope_grid(case: PlantCase, config: DesignConfig, n: int = 25) -> dict:
+    """The reachable band over walls for the figure: {"wall_m", "F_at_D_min_N",
+    "F_at_D_max_N", "max_set_point_for_step_N"} on ``n`` walls from about two thirds of the
+    thinnest to the thickest plus 1.5 steps (inside the tissue model's walls). The step's
+    curve is the top of the band one step thicker (module docstring)."""
+    import numpy as np
+    lo, hi = _wall_range_m(case)
+    s = config.disturbance_step_m
+    walls = np.linspace(max(lo, config.thin_wall_m / 1.5),
+                        min(hi - s, config.thick_wall_m + 1.5 * s), n)
+    top = [case.static_force_N(config.D_min_m, H) for H in walls]
+    after = [case.static_force_N(config.D_min_m, H + s) for H in walls]
+    bottom = [case.static_force_N(config.D_max_m, H) for H in walls]
+    return {"wall_m": walls, "F_at_D_min_N": np.array(top), "F_at_D_max_N": np.array(bottom),
+            "max_set_point_for_step_N": np.minimum(after, config.F_max_N
+                                                   - config.settling_tolerance_N)}
