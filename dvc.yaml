@@ -264,6 +264,7 @@ stages:
       - pipeline/control/controller_file.py
       - pipeline/control/design.py
       - pipeline/control/design_config.py
+      - pipeline/control/envelope.py
       - pipeline/control/law.py
       - pipeline/control/linearisation.py
       - pipeline/control/loop.py
@@ -391,6 +392,7 @@ stages:
       - pipeline/control/controller_file.py
       - pipeline/control/design.py
       - pipeline/control/design_config.py
+      - pipeline/control/envelope.py
       - pipeline/control/law.py
       - pipeline/control/linearisation.py
       - pipeline/control/loop.py
@@ -467,6 +469,7 @@ stages:
       - pipeline/control/controller_file.py
       - pipeline/control/design.py
       - pipeline/control/design_config.py
+      - pipeline/control/envelope.py
       - pipeline/control/law.py
       - pipeline/control/linearisation.py
       - pipeline/control/loop.py

@@ -203,3 +203,6 @@ MARGIN_COLUMNS = ["operating_point", "phase_margin_deg", "gain_margin_db", "cros
 MARGIN_FLAG_COLUMNS = ["specs_judged", "all_met", "physically_infeasible", "tissue_extrapolated",
                        "tissue_from_load_N", "note"]
 
+# the operating envelope's verdict (pipeline/control/envelope.py): safety apart from performance
+VERDICT_COLUMNS = ["verdict", "verdict_reason", "max_set_point_N", "max_rejectable_step_mm"]
+

@@ -64,8 +64,16 @@ wall at a rate the arm can follow.
 Settling and overshoot are judged on both the linear sampled loop and the loop with the arm's
 rate and range limits (:func:`simulate_rate_limited`); ``settling_s`` is the larger.
 
+Every judged point also gets the operating envelope's verdict (:mod:`.envelope`): meets_specs;
+meets_with_limits (the specs missed only where the arm's range ends: the reason gives the
+largest rejectable thickening at the set point and the largest set point that rejects the whole
+step); outside_envelope (no set point with its settled band inside [F_min, F_max] is reachable on
+that wall; the reason gives the stator that would serve); fails_specs (the controller misses a
+spec the arm and the magnet could meet). envelope.csv and envelope.png show the reachable band
+over walls.
+
 Outputs (``--out``, each written atomically): controller.json, margins.csv, bode.png,
-nyquist.png, step_response.png, linearisation_check.png.
+nyquist.png, step_response.png, linearisation_check.png, envelope.csv, envelope.png.
 """
 
 from __future__ import annotations
@@ -83,6 +91,12 @@ from lapcam.models.plant import (
 )
 from lapcam.models.tissue import build_tissue, chain_parameter_names
 from lapcam.pipeline.control.design_config import DesignConfig
+from lapcam.pipeline.control.envelope import (
+    check_magnet_serves,
+    envelope_grid,
+    point_verdict,
+    statics_case,
+)
 from lapcam.pipeline.control.loop import (
     LoopModel,
     build_loop,
@@ -246,10 +260,35 @@ def design(config: DesignConfig, chains: dict[float, VoigtChain] | None = None) 
                  "(rel. error %.1e), schedule %.3f, step feasible %s", lp.op.name,
                  lp.op.D_m * 1e3, lp.op.D_needed_m * 1e3, lp.op.F_c_N, lp.op.h_m * 1e3,
                  lp.plant.nstates, lp.reduction_error_rel, lp.schedule, lp.step_feasible)
+    nominal = statics_case(ref.case, config.tissue_model)
+    check_magnet_serves(nominal, config)      # before the search: one line, not a design
     gains, search = design_gains(loops, config)
     rows = [judge(gains, lp, config, feas[lp.op.name]) for lp in loops]
+    feasibility = feasibility_summary(points, config)
+    feasibility["envelope"] = add_verdicts(loops, rows, config)
     return {"gains": gains, "loops": loops, "rows": rows, "search": search, "ref": ref,
-            "magnet": magnet, "feasibility": feasibility_summary(points, config)}
+            "magnet": magnet, "feasibility": feasibility,
+            "envelope": envelope_grid(nominal, config)}
+
+
+def add_verdicts(loops: list[LoopModel], rows: list[dict], config: DesignConfig) -> dict:
+    """Each judged row gains the envelope's verdict, its reason, ``max_set_point_N`` and
+    ``max_rejectable_step_mm`` (:mod:`lapcam.pipeline.control.envelope`); returns the magnet
+    that would serve the thickest wall at the design's step (for controller.json)."""
+    cache, thickest = {}, None
+    for lp, r in zip(loops, rows):
+        columns, env = point_verdict(lp.op.case, lp.op.wall_m, lp.op.target_F_c_N, r, config,
+                                     cache)
+        r.update(columns)
+        if lp.op.name.endswith("_thickest"):
+            thickest = env
+    return {} if thickest is None else {
+        "thickest_wall_m": thickest.wall_m, "disturbance_step_m": thickest.step_m,
+        "pull_scale_to_serve_thickest_wall": thickest.pull_scale_needed,
+        "stator_moment_to_serve_thickest_wall_A_m2": thickest.stator_moment_needed_A_m2,
+        "note": ("the stator moment (or, same volume, remanence) that holds the set point at "
+                 "D_min on the thickest wall after the disturbance step; the pull is "
+                 "proportional to it")}
 
 
 def within_model_range(chains: dict[float, VoigtChain]) -> tuple[dict, list[str]]:

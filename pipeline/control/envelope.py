@@ -64,7 +64,9 @@ class WallEnvelope:
     and the thickest wall ``thickest_wall_m`` (NaN when the set point is unreachable here).
     ``pull_scale_needed``: the factor on the stator's moment (or remanence) that holds the set
     point on the thicker wall at D_min; ``stator_moment_needed_A_m2`` that moment (dipole
-    magnets; NaN with a force table)."""
+    magnets; NaN with a force table). ``step_at_lowest_set_point_m``: where neither the set
+    point nor the whole step can be served, the largest thickening rejectable at the lowest
+    admissible set point (else NaN)."""
 
     wall_m: float
     set_point_N: float
@@ -79,6 +81,7 @@ class WallEnvelope:
     thickest_wall_m: float
     pull_scale_needed: float
     stator_moment_needed_A_m2: float
+    step_at_lowest_set_point_m: float = math.nan
 
     @property
     def inside(self) -> bool:
@@ -184,8 +187,14 @@ def wall_envelope(case: PlantCase, wall_m: float, config: DesignConfig,
     H_max = (thickest_wall_m(case, F, config.D_min_m, wall_m + D - config.D_min_m)
              if reachable else math.nan)
     scale, moment = magnet_needed(case, F, wall_m + s, config.D_min_m)
+    floor_step = math.nan
+    if not reachable and math.isnan(best) and admissible[0] <= admissible[1]:
+        # neither the set point nor the whole step: the most the lowest set point rejects
+        low = admissible[0]
+        floor_step = thickest_wall_m(case, low, config.D_min_m,
+                                     wall_m + _gap_m(case, low, wall_m) - config.D_min_m) - wall_m
     return WallEnvelope(wall_m, F, s, top, bottom, top_after, admissible, best, D,
-                        H_max - wall_m, H_max, scale, moment)
+                        H_max - wall_m, H_max, scale, moment, floor_step)
 
 
 def check_magnet_serves(case: PlantCase, config: DesignConfig) -> None:
@@ -241,6 +250,9 @@ def _limits_text(env: WallEnvelope, config: DesignConfig) -> str:
         parts.append(f"no admissible set point rejects the full {s_mm:g} mm step (at D = "
                      f"{config.D_min_m * 1e3:g} mm the thicker wall gives "
                      f"{env.F_at_D_min_after_step_N:.3f} N)")
+        if math.isfinite(env.step_at_lowest_set_point_m):
+            parts.append(f"at the lowest admissible set point, {env.admissible_N[0]:.3g} N, "
+                         f"it rejects at most {env.step_at_lowest_set_point_m * 1e3:.2f} mm")
     return "; ".join(parts)
 
 
@@ -279,6 +291,10 @@ def classify(row: dict, env: WallEnvelope, case: PlantCase,
         if not margins_only and env.set_point_reachable:
             reason += (f"; at {env.set_point_N:g} N the arm rejects a thickening of up to "
                        f"{env.max_rejectable_step_m * 1e3:.2f} mm")
+            if not env.step_rejectable:
+                reason += (f" (after the whole +{env.step_m * 1e3:g} mm step the force at D = "
+                           f"{config.D_min_m * 1e3:g} mm, {env.F_at_D_min_after_step_N:.3f} "
+                           f"N, is within the settling tolerance)")
         return "meets_specs", reason
     return "meets_with_limits", "; ".join((_limits_text(env, config), _safety_text(env, config),
                                            _magnet_text(env, case, config)))
@@ -290,19 +306,46 @@ def envelope_columns(env: WallEnvelope) -> dict:
             "max_rejectable_step_mm": 1e3 * env.max_rejectable_step_m}
 
 
-def envelope_grid(case: PlantCase, config: DesignConfig, n: int = 25) -> dict:
-    """The reachable band over walls for the figure: {"wall_m", "F_at_D_min_N",
-    "F_at_D_max_N", "max_set_point_for_step_N"} on ``n`` walls from about two thirds of the
-    thinnest to the thickest plus 1.5 steps (inside the tissue model's walls). The step's
-    curve is the top of the band one step thicker (module docstring)."""
+def statics_case(case: PlantCase, model: str) -> PlantCase:
+    """The one-slice plant of ``case``'s chain: the same vertical rest relation as any number
+    of pan slices (tests/control/test_envelope.py), at a fraction of the cost."""
+    return PlantCase.build(case.params.tissue.chain, n_slices=1, model=model)
+
+
+def point_verdict(case: PlantCase, wall_m: float, set_point_N: float, row: dict,
+                  config: DesignConfig, cache: dict | None = None) -> tuple[dict, WallEnvelope]:
+    """The verdict columns of one judged point (``row``: the judge's result for the plant
+    ``case`` at ``set_point_N`` on wall ``wall_m``): verdict, verdict_reason and
+    :func:`envelope_columns`; and the envelope. ``cache`` ({}) keeps envelopes of points met
+    before (the design's alias points)."""
+    statics = statics_case(case, config.tissue_model)
+    key = (statics.params.tissue.chain, wall_m, set_point_N)
+    env = None if cache is None else cache.get(key)
+    if env is None:
+        env = wall_envelope(statics, wall_m, config, set_point_N)
+        if cache is not None:
+            cache[key] = env
+    verdict, reason = classify(row, env, statics, config)
+    return {"verdict": verdict, "verdict_reason": reason, **envelope_columns(env)}, env
+
+
+def envelope_grid(case: PlantCase, config: DesignConfig) -> dict:
+    """The reachable band over walls for the figure and envelope.csv: {"wall_m",
+    "F_at_D_min_N", "F_at_D_max_N", "max_set_point_for_step_N"} on walls a quarter step apart
+    from about two thirds of the thinnest to the thickest plus 1.5 steps (inside the tissue
+    model's walls). The step's curve is the band's top one step thicker (module docstring),
+    read off the same grid; it is capped at F_max - tol and NaN where it falls below F_min +
+    tol (no admissible set point rejects the step)."""
     import numpy as np
     lo, hi = _wall_range_m(case)
     s = config.disturbance_step_m
-    walls = np.linspace(max(lo, config.thin_wall_m / 1.5),
-                        min(hi - s, config.thick_wall_m + 1.5 * s), n)
-    top = [case.static_force_N(config.D_min_m, H) for H in walls]
-    after = [case.static_force_N(config.D_min_m, H + s) for H in walls]
-    bottom = [case.static_force_N(config.D_max_m, H) for H in walls]
-    return {"wall_m": walls, "F_at_D_min_N": np.array(top), "F_at_D_max_N": np.array(bottom),
-            "max_set_point_for_step_N": np.minimum(after, config.F_max_N
-                                                   - config.settling_tolerance_N)}
+    lo, hi = max(lo, config.thin_wall_m / 1.5), min(hi - s, config.thick_wall_m + 1.5 * s)
+    walls = lo + 0.25 * s * np.arange(int(math.floor((hi - lo) / (0.25 * s))) + 1)
+    longer = np.concatenate([walls, walls[-1] + 0.25 * s * np.arange(1, 5)])
+    top = np.array([case.static_force_N(config.D_min_m, H) for H in longer])
+    bottom = np.array([case.static_force_N(config.D_max_m, H) for H in walls])
+    tol = config.settling_tolerance_N
+    best = np.minimum(top[4:], config.F_max_N - tol)
+    best[best < np.maximum(bottom, config.F_min_N + tol)] = np.nan
+    return {"wall_m": walls, "F_at_D_min_N": top[:len(walls)], "F_at_D_max_N": bottom,
+            "max_set_point_for_step_N": best}

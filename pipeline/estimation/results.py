@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 from lapcam.models.errors import DataError
 from lapcam.models.plant import default_plant_tissue
+from lapcam.pipeline.control.envelope import VERDICTS
 from lapcam.pipeline.estimation.estimator import EstimationResult
 from lapcam.pipeline.estimation.insertion import indentation_from_arc_m
 from lapcam.pipeline.estimation.patients import Patient
@@ -33,12 +34,12 @@ SUMMARY_COLUMNS = [
     "default_gain_margin_db", "default_settling_s", "default_reachable", "retuned_phase_margin_deg",
     "retuned_gain_margin_db", "retuned_settling_s", "retuned_reachable", "default_meets_specs",
     "retuned_meets_specs", "default_fails_because", "retuned_fails_because", "retune_note",
-    "error"]
+    "verdict", "verdict_reason", "max_set_point_N", "max_rejectable_step_mm", "error"]
 
 
 #: Per-patient wall times: in the rows and the returned frame, not in summary.csv (they differ
 #: from run to run); the stage writes them to its timing file (:func:`timings_doc`).
-TIMING_COLUMNS = ["compute_s", "retune_s", "fe_truth_s", "fe_truth_cached"]
+TIMING_COLUMNS = ["compute_s", "retune_s", "fe_truth_s", "fe_truth_cached", "envelope_s"]
 #: The issue's limit on the estimation's compute time [s].
 COMPUTE_LIMIT_S = 0.5
 
@@ -212,7 +213,10 @@ def write_cohort_metrics(frame: pd.DataFrame, path: Path) -> None:
            "bed_same_model_drag_error_pct_max_abs": worst("bed_same_model_drag_error_pct"),
            "window_s": worst("window_s"),
            "default_meets_specs": count("default_meets_specs"),
-           "retuned_meets_specs": count("retuned_meets_specs")}
+           "retuned_meets_specs": count("retuned_meets_specs"),
+           # the default controller's envelope verdicts (pipeline/control/envelope.py)
+           "verdicts": {v: int(frame["verdict"].eq(v).sum()) if "verdict" in frame else 0
+                        for v in VERDICTS}}
     atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2) + "\n"))
 
 
@@ -285,14 +289,23 @@ def report_section(folder: str | Path) -> str:
                      + "</table></details>")
     parts.append(f"<p><b>Default controller meets the specs on {int(default_ok.sum())} of {n} "
                  f"patients; the retuned one on {int(retuned_ok.sum())} of {n}.</b></p>")
+    if "verdict" in frame:
+        counts = frame["verdict"].fillna("not classified (error)").value_counts()
+        parts.append("<p>" + e("Verdicts of the default controller (operating envelope: a "
+                               "limit of the magnet and the arm apart from a controller that "
+                               "fails): " + ", ".join(f"{n} {v}" for v, n in counts.items())
+                               + ".") + "</p>")
     failing = frame[~default_ok]
     if len(failing):
         cols = [c for c in ("patient", "true_wall_thickness_mm", "true_stiffness_scale",
-                            "true_time_scale", "default_fails_because", "retuned_meets_specs",
-                            "retuned_fails_because", "retune_note") if c in failing]
+                            "true_time_scale", "default_fails_because", "verdict",
+                            "max_set_point_N", "max_rejectable_step_mm", "verdict_reason",
+                            "retuned_meets_specs", "retuned_fails_because", "retune_note")
+                if c in failing]
         rows = "".join("<tr>" + "".join(f"<td>{e(str(r[c]))}</td>" for c in cols) + "</tr>"
                        for _, r in failing.iterrows())
-        parts.append("<h3>Patients on which the default controller fails</h3><table><tr>"
+        parts.append("<h3>Patients on which the default controller misses a spec, and "
+                     "why</h3><table><tr>"
                      + "".join(f"<th>{e(c)}</th>" for c in cols) + "</tr>" + rows + "</table>")
     else:
         parts.append("<p>The default controller meets the specs on every patient.</p>")

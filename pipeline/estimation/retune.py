@@ -151,6 +151,20 @@ def judge_on_truth(patient: Patient, controllers: dict, design_config,
     return out
 
 
+def envelope_verdict(patient: Patient, row: dict, design_config) -> dict:
+    """The operating envelope's verdict of a controller judged on the patient's true plant
+    (``row``: :func:`judge_on_truth`'s result for it): verdict, verdict_reason,
+    max_set_point_N and max_rejectable_step_mm at the controller's set point on the true wall
+    (:func:`lapcam.pipeline.control.envelope.point_verdict`, statics only), and the time it
+    took [s] (``envelope_s``)."""
+    from lapcam.pipeline.control.envelope import point_verdict
+    started = time.perf_counter()
+    case = plant_case(patient.chain(), 1, design_config.tissue_model)
+    columns, _ = point_verdict(case, patient.wall_thickness_m, float(row["op"]["target_F_c_N"]),
+                               row, design_config)
+    return {**columns, "envelope_s": time.perf_counter() - started}
+
+
 def truth_checks(true_chain: VoigtChain, est_chain: VoigtChain, config: EstimationConfig) -> dict:
     """Static indentation at ``check_force_N`` (closed form) and steady pressure drag at
     ``check_speed_m_per_s`` (tissue_steady's marching solver) with the true and estimated

@@ -16,6 +16,7 @@ from lapcam.pipeline.cost import add_allow_long_argument, check_work
 from lapcam.pipeline.control.controller_file import (
     MARGIN_COLUMNS,
     MARGIN_FLAG_COLUMNS,
+    VERDICT_COLUMNS,
     _finite,
     controller_json,
 )
@@ -141,6 +142,66 @@ def plot_linearisation(check: dict, path):
     plt.close(fig)
 
 
+#: envelope.csv: the reachable band over walls (pipeline.control.envelope.envelope_grid)
+ENVELOPE_COLUMNS = ["wall_mm", "F_at_D_max_N", "F_at_D_min_N", "max_set_point_for_step_N"]
+
+
+def envelope_frame(result: dict) -> pd.DataFrame:
+    g = result["envelope"]
+    return pd.DataFrame({"wall_mm": 1e3 * g["wall_m"], "F_at_D_max_N": g["F_at_D_max_N"],
+                         "F_at_D_min_N": g["F_at_D_min_N"],
+                         "max_set_point_for_step_N": g["max_set_point_for_step_N"]},
+                        columns=ENVELOPE_COLUMNS)
+
+
+def plot_envelope(result: dict, config: DesignConfig, path):
+    """Wall thickness against the contact force the arm reaches (D in its range), the largest
+    set point that rejects the design's thickening, the band and the set point; the wall
+    operating points marked with their verdicts."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    frame = envelope_frame(result)
+    top_y = 1.3 * config.F_max_N
+    H = frame["wall_mm"]
+    fig, ax = plt.subplots(figsize=(8, 5), dpi=110)
+    ax.fill_between(H, frame["F_at_D_max_N"], np.minimum(frame["F_at_D_min_N"], top_y),
+                    color="tab:blue", alpha=0.18,
+                    label=f"reachable: D in [{config.D_min_m * 1e3:g}, "
+                          f"{config.D_max_m * 1e3:g}] mm")
+    ax.plot(H, np.minimum(frame["F_at_D_min_N"], top_y), color="tab:blue", lw=1.2,
+            label=f"at D = {config.D_min_m * 1e3:g} mm (the most the magnet pulls; "
+                  f"clipped at {top_y:g} N)")
+    ax.plot(H, frame["max_set_point_for_step_N"], color="tab:orange", lw=1.5,
+            label=f"largest set point rejecting a +{config.disturbance_step_m * 1e3:g} mm "
+                  f"thickening")
+    for F, name in ((config.F_min_N, "F_min"), (config.F_max_N, "F_max")):
+        ax.axhline(F, color="r", lw=0.8)
+        ax.annotate(name, (H.iloc[-1], F), fontsize=8, color="r", va="bottom", ha="right")
+    ax.axhline(config.set_point_N, color="k", lw=0.8, ls="--", label="set point")
+    markers = {"meets_specs": "o", "meets_with_limits": "s", "outside_envelope": "X",
+               "fails_specs": "v"}
+    walls = [r for r in result["rows"] if r["op"]["name"].startswith("wall_")]
+    for i, r in enumerate(sorted(walls, key=lambda r: r["op"]["wall_m"])):
+        op = r["op"]
+        ax.plot(1e3 * op["wall_m"], op["target_F_c_N"], markers[r["verdict"]], ms=8,
+                mfc="none", color="k")
+        ax.annotate(f"{op['wall_m'] * 1e3:g} mm: {r['verdict']}", (1e3 * op["wall_m"],
+                    op["target_F_c_N"]), fontsize=7, xytext=(4, 8 if i % 2 else -14),
+                    textcoords="offset points")
+    ax.set_xlim(H.iloc[0], H.iloc[-1])
+    ax.set_ylim(0, top_y)
+    ax.set_xlabel("wall thickness H [mm]")
+    ax.set_ylabel("contact force at rest F_c [N]")
+    ax.set_title(f"Operating envelope ({config.tissue_model} tissue, the set point's chain)",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    save_png(fig, path)
+    plt.close(fig)
+
+
 def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -152,7 +213,7 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
                              "max_abs_difference_N": step["max_abs_difference_N"],
                              "step_amplitude_N": step["step_amplitude_N"]}}
     doc = controller_json(result, config, checks)
-    cols = MARGIN_COLUMNS + MARGIN_FLAG_COLUMNS
+    cols = MARGIN_COLUMNS + MARGIN_FLAG_COLUMNS + VERDICT_COLUMNS
     frame = pd.DataFrame([{k: r.get(k, "") for k in cols} for r in result["rows"]], columns=cols)
     for c in ("all_met", "physically_infeasible", "tissue_extrapolated"):
         frame[c] = frame[c].map(lambda b: "true" if b else "false")
@@ -172,13 +233,17 @@ def write_outputs(result: dict, config: DesignConfig, out_dir: Path) -> dict:
         atomic_write(out_dir / "step_response.png", lambda tmp: plot_steps(result, config, tmp))
         atomic_write(out_dir / "linearisation_check.png",
                      lambda tmp: plot_linearisation(step, tmp))
+        atomic_write(out_dir / "envelope.csv", lambda tmp: envelope_frame(result).to_csv(
+            tmp, index=False, float_format="%.6g"))
+        atomic_write(out_dir / "envelope.png", lambda tmp: plot_envelope(result, config, tmp))
     return doc
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path,
                         help="output folder (created): controller.json, margins.csv, bode.png, "
-                             "nyquist.png, step_response.png, linearisation_check.png")
+                             "nyquist.png, step_response.png, linearisation_check.png, "
+                             "envelope.csv, envelope.png")
     add_params_argument(parser, "design", "tissue")
     add_fit_table_argument(parser, "fitted tissue parameters (`lapcam fit`'s parameters.csv, "
                                    "its 4-element rows per load) for the load rows; default: "
@@ -225,6 +290,7 @@ def run(args: argparse.Namespace) -> int:
                  r["gain_margin_db"], r["crossover_hz"], r["settling_s"],
                  r["settling_rate_limited_s"], r["overshoot_N"],
                  "met" if r["all_met"] else "NOT met")
+        log.info("%-22s %s: %s", r["operating_point"], r["verdict"], r["verdict_reason"])
     log.info("all specs met: %s; wrote %s", doc["achieved"]["all_met"], args.out)
     return 0
 

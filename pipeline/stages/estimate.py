@@ -39,6 +39,7 @@ from lapcam.pipeline.estimation.results import (
 )
 from lapcam.pipeline.estimation.retune import (
     checks_for,
+    envelope_verdict,
     estimate_patient,
     judge_on_truth,
     same_model_bed_errors,
@@ -72,7 +73,9 @@ def run_patient(patient: Patient, config: EstimationConfig, design_config,
     checks = checks_for(patient, result, config)
     verdicts = judge_on_truth(patient, {"default": default_controller,
                                         "retuned": result.controller}, design_config, config)
-    extra = {"truth": "fe" if uses_fe_truth(config) else f"plant_{config.tissue_model}"}
+    extra = {"truth": "fe" if uses_fe_truth(config) else f"plant_{config.tissue_model}",
+             # the default controller's verdict: a physical limit apart from a failure
+             **envelope_verdict(patient, verdicts["default"], design_config)}
     if uses_fe_truth(config):
         extra.update(same_model_bed_errors(patient, config, design_config))
     return summary_row(patient, result, checks, verdicts, extra), result
@@ -188,11 +191,12 @@ def run(args: argparse.Namespace) -> int:
         rows.append(row)
         results.append(result)
         log.info("%s: s_E %.3f (true %.3f), s_t %.3f (true %.3f), wall %.1f mm (true %.1f), "
-                 "indentation %+.1f %%, drag %+.1f %%, compute %.3f s, default %s, retuned %s",
-                 p.name, row["est_stiffness_scale"], p.stiffness_scale, row["est_time_scale"],
-                 p.time_scale, row["est_wall_thickness_mm"], row["true_wall_thickness_mm"],
-                 row["indentation_error_pct"], row["drag_error_pct"], row["compute_s"],
-                 row["default_meets_specs"], row["retuned_meets_specs"])
+                 "indentation %+.1f %%, drag %+.1f %%, compute %.3f s, default %s (%s: %s), "
+                 "retuned %s", p.name, row["est_stiffness_scale"], p.stiffness_scale,
+                 row["est_time_scale"], p.time_scale, row["est_wall_thickness_mm"],
+                 row["true_wall_thickness_mm"], row["indentation_error_pct"],
+                 row["drag_error_pct"], row["compute_s"], row["default_meets_specs"],
+                 row["verdict"], row["verdict_reason"], row["retuned_meets_specs"])
     out = Path(args.out)
     # every output new or every one previous (a full disk half-way leaves no mix); when every
     # patient failed, the summary and metrics that say why are written, nothing else

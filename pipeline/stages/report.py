@@ -377,13 +377,27 @@ def section_margins(inputs: ReportInputs) -> str:
                      "step (linear sampled loop and with the arm's rate and range limits)")]
     for name, cap in (("nyquist.png", "Nyquist plot (zoom on -1)"),
                       ("linearisation_check.png", "Small step of D: nonlinear plant against the "
-                       "reduced linear model")):
+                       "reduced linear model"),
+                      ("envelope.png", "Operating envelope: the contact force the arm reaches on "
+                       "each wall, the largest set point that rejects the wall step, the band "
+                       "and the set point")):
         if (inputs.controller / name).is_file():
             figs.append(png_file(inputs.controller / name, cap))
     return ("<h2 id=\"margins\">Margins and step responses</h2><p>" + esc(spec_txt) + "</p>"
+            + _verdicts_paragraph(margins)
             + table(margins, flag_columns=("margins_met", "settling_met", "overshoot_met",
                                            "all_met"))
             + '<div class="grid2">' + "".join(figs) + "</div>")
+
+
+def _verdicts_paragraph(margins: pd.DataFrame) -> str:
+    """How many operating points each envelope verdict has (margins.csv's ``verdict``)."""
+    if "verdict" not in margins:
+        return ""
+    counts = margins["verdict"].value_counts()
+    return ("<p>" + esc("Verdicts (operating envelope: a limit of the magnet and the arm apart "
+                        "from a controller that fails): " + ", ".join(
+                            f"{n} {v}" for v, n in counts.items()) + ".") + "</p>")
 
 
 def _trace(path: Path, signals=("plant.F_c",)):

@@ -75,6 +75,18 @@ def test_thickest_wall_is_where_the_rest_force_at_D_min_is_the_set_point(bed, la
         case.static_force_N(config.D_min_m, H + 5e-5)
 
 
+def test_thickest_wall_serves_the_lowest_set_point_where_nothing_else_is(bed):
+    """46 mm on the bed: 2 N is unreachable and no admissible set point rejects the whole step;
+    the lowest admissible one (F_min + tol) is reached at D_min on the wall that much thicker."""
+    env = wall_envelope(bed, 0.046, BED)
+    assert not env.set_point_reachable and math.isnan(env.max_set_point_N)
+    low = BED.F_min_N + BED.settling_tolerance_N
+    assert env.admissible_N[0] == low
+    H = 0.046 + env.step_at_lowest_set_point_m
+    assert 0 < env.step_at_lowest_set_point_m < BED.disturbance_step_m
+    assert bed.static_force_N(BED.D_min_m, H) == pytest.approx(low, abs=1e-6)
+
+
 def test_largest_set_point_for_the_step_against_a_scan_of_set_points(layer):
     """Each set point on a 0.01 N grid: does a gap in the arm's range give it on the wall one
     step thicker (gap_for_force_m)? The envelope's figure lies between the last yes and the

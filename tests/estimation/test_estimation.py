@@ -230,7 +230,7 @@ def test_report_section_names_the_patients_the_default_fails_on(tmp_path):
         "p_thick,44.0,-3.5,8.0,3.0,0.03,false,true,unreachable,set point lowered to 0.6 N\n")
     page = report_section(folder)
     assert "on 1 of 2" in page and "the retuned one on 2 of 2" in page
-    failing = page[page.index("default controller fails"):]
+    failing = page[page.index("default controller misses a spec"):]
     assert "p_thick" in failing and "unreachable" in failing and "p_thin" not in failing
     assert "worst |error| 3.50 %" in page and "worst 8.00 %" in page
     assert "results/timings/estimation.json" in page
