@@ -189,7 +189,10 @@ def controller_json(result: dict, config: DesignConfig, checks: dict) -> dict:
             "band_<F>N: the band's edges with their own load's tissue, margins only; "
             "wall_<H>mm: walls at the set point. physically_infeasible marks a spec no "
             "controller can meet with this magnet and arm (see note); tissue_extrapolated a "
-            "force outside the fitted loads, where the nearest row's tissue is used"),
+            "force outside the fitted loads, where the nearest row's tissue is used; verdict "
+            "(operating envelope): meets_specs, meets_with_limits (missed only where the arm's "
+            "range ends; verdict_reason says how much), outside_envelope (no admissible set "
+            "point on that wall with this magnet), fails_specs (the controller's failure)"),
         "linearisation_checks": checks,
         "design_search": result["search"],
     }

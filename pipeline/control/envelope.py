@@ -38,7 +38,7 @@ import math
 from dataclasses import dataclass, replace
 
 from lapcam.models.errors import ParameterError
-from lapcam.models.geometry import centre_distance_m
+from lapcam.models.geometry import centre_distance_m, stator_gap_m
 from lapcam.models.magnet import MagnetParams
 from lapcam.models.plant_statics import PlantCase
 from lapcam.pipeline.control.design_config import DesignConfig
@@ -130,23 +130,84 @@ def _wall_range_m(case: PlantCase) -> tuple[float, float]:
     return getattr(case.params.tissue, "thickness_range_m", (1e-4, 1.0))
 
 
-def _gap_m(case: PlantCase, F_N: float, wall_m: float) -> float:
-    """D [m] that gives F on wall H (no range limit); NaN if the pull at touching housings is
-    below F + m g (no distance gives it)."""
-    try:
-        return case.gap_for_force_m(F_N, wall_m)[0]
-    except ParameterError:
+def _secant(f, x0: float, lo: float, hi: float):
+    """Root of f by secant steps from x0 and x0 (1 + 1e-3), kept inside (lo, hi), to brentq's
+    tolerances of PlantCase (1e-13 m + 1e-12 relative); None where a step leaves the interval,
+    stalls or does not converge (the caller then takes the bracketing solve)."""
+    x1 = x0 * (1 + 1e-3)
+    f0, f1 = f(x0), f(x1)
+    for _ in range(25):
+        if f1 == 0.0:
+            return x1
+        if f1 == f0:
+            return None
+        x2 = x1 - f1 * (x1 - x0) / (f1 - f0)
+        if not lo < x2 < hi:
+            return None
+        if abs(x2 - x1) <= 1e-13 + 1e-12 * abs(x2):
+            return x2
+        x0, f0, x1, f1 = x1, f1, x2, f(x2)
+    return None
+
+
+class WarmStatics:
+    """The rest relation of one case, each solve started at the indentation the last one found
+    (the envelope's solves lie close together: a secant step or three instead of a dozen
+    bracketing steps, each one steady-state solve of the tissue). Where a secant fails, the
+    case's own bracketing solve (:meth:`PlantCase.static_force_N`, ``gap_for_force_m``)."""
+
+    def __init__(self, case: PlantCase):
+        self.case, self.delta_m = case, None
+        self.hi_m = 0.5 * case.params.tissue.radius_m
+
+    def _warm(self, f):
+        if self.delta_m is None:
+            return None
+        d = _secant(f, self.delta_m, 1e-9, self.hi_m)
+        if d is not None:
+            self.delta_m = d
+        return d
+
+    def indentation_m(self, F_N: float, wall_m: float) -> float:
+        d = self._warm(lambda dl: self.case.bed_force_N(dl, wall_m) - F_N)
+        if d is None:
+            d = self.delta_m = indentation_m(self.case, F_N, wall_m)
+        return d
+
+    def gap_m(self, F_N: float, wall_m: float) -> float:
+        """D [m] that gives F on wall H (no range limit, as ``gap_for_force_m``); NaN if the
+        pull at touching housings is below F + m g (no distance gives it)."""
+        mp = self.case.params.magnet
+        try:
+            h = self.case.magnet_model().distance_for_pull_m(F_N + self.case.weight_N)
+        except ParameterError:
+            return math.nan
+        return stator_gap_m(h, wall_m, mp.e_s_m, mp.e_r_m, self.indentation_m(F_N, wall_m))
+
+    def force_N(self, D_m: float, wall_m: float) -> float:
+        """Contact force at rest at gap D on wall H (as ``static_force_N``: 0 if the capsule
+        falls, inf beyond the tissue's indentation range)."""
+        case, mp, mm = self.case, self.case.params.magnet, self.case.magnet_model()
+
+        def pull(dl):
+            return mm.pull_N(centre_distance_m(wall_m, D_m, mp.e_s_m, mp.e_r_m, dl)) - case.weight_N
+
+        d = self._warm(lambda dl: pull(dl) - case.bed_force_N(dl, wall_m))
+        return pull(d) if d is not None else case.static_force_N(D_m, wall_m)
+
+
+def thickest_wall_m(statics: WarmStatics, F_N: float, D_m: float, wall_m: float,
+                    gap_m: float) -> float:
+    """The wall H [m] on which F needs exactly the gap D, from a wall ``wall_m`` on which it
+    needs ``gap_m``: secant steps on ``D(F, H) - D``, the first to ``wall_m + gap_m - D`` (exact
+    on the bed, where ``dD/dH = -1``; the layer's indentation grows slightly with H, so one or
+    two more steps). NaN when it would lie outside the tissue model's walls."""
+    lo, hi = _wall_range_m(statics.case)
+    H0, f0 = wall_m, gap_m - D_m
+    H1 = wall_m + f0
+    if not lo <= H1 <= hi:
         return math.nan
-
-
-def thickest_wall_m(case: PlantCase, F_N: float, D_m: float, guess_m: float) -> float:
-    """The wall H [m] on which F needs exactly the gap D: secant steps on ``D(F, H) - D``
-    from ``guess_m`` (``dD/dH`` is -1 on the bed, near it on the layer, so two or three steps
-    do). NaN when it would lie outside the tissue model's walls."""
-    lo, hi = _wall_range_m(case)
-    H0 = min(max(guess_m, lo), hi)
-    H1 = min(H0 + 1e-4, hi) if H0 < hi else H0 - 1e-4
-    f0, f1 = _gap_m(case, F_N, H0) - D_m, _gap_m(case, F_N, H1) - D_m
+    f1 = statics.gap_m(F_N, H1) - D_m
     for _ in range(30):
         if not math.isfinite(f1) or abs(f1) < 1e-10 or f1 == f0:
             break
@@ -154,15 +215,18 @@ def thickest_wall_m(case: PlantCase, F_N: float, D_m: float, guess_m: float) -> 
         if not lo <= H2 <= hi:
             return math.nan
         H0, f0, H1 = H1, f1, H2
-        f1 = _gap_m(case, F_N, H1) - D_m
+        f1 = statics.gap_m(F_N, H1) - D_m
     return H1 if math.isfinite(f1) and abs(f1) < 1e-9 else math.nan
 
 
-def magnet_needed(case: PlantCase, F_N: float, wall_m: float, D_m: float) -> tuple[float, float]:
+def magnet_needed(case: PlantCase, F_N: float, wall_m: float, D_m: float,
+                  statics: WarmStatics | None = None) -> tuple[float, float]:
     """(factor on the stator's pull, stator moment [A.m^2] or NaN with a force table) that
     makes F the rest force at gap D on wall H (module docstring)."""
     mp = case.params.magnet
-    h = centre_distance_m(wall_m, D_m, mp.e_s_m, mp.e_r_m, indentation_m(case, F_N, wall_m))
+    delta = (indentation_m(case, F_N, wall_m) if statics is None
+             else statics.indentation_m(F_N, wall_m))
+    h = centre_distance_m(wall_m, D_m, mp.e_s_m, mp.e_r_m, delta)
     scale = (F_N + case.weight_N) / case.magnet_model().pull_N(h)
     return scale, (math.nan if mp.has_table else scale * mp.moment_stator_A_m2)
 
@@ -176,23 +240,23 @@ def wall_envelope(case: PlantCase, wall_m: float, config: DesignConfig,
     s = config.disturbance_step_m if step_m is None else step_m
     check_set_point(F, config)
     tol = config.settling_tolerance_N
-    top = case.static_force_N(config.D_min_m, wall_m)
+    st = WarmStatics(case)
+    D = st.gap_m(F, wall_m)          # first: the later solves start at its indentation
+    top = st.force_N(config.D_min_m, wall_m)
     bottom = case.static_force_N(config.D_max_m, wall_m)
-    top_after = case.static_force_N(config.D_min_m, wall_m + s)
+    top_after = st.force_N(config.D_min_m, wall_m + s)
     admissible = (max(bottom, config.F_min_N + tol), min(top, config.F_max_N - tol))
     best = min(top_after, admissible[1])
     best = best if best >= admissible[0] else math.nan
-    D = _gap_m(case, F, wall_m)
     reachable = config.D_min_m <= D <= config.D_max_m
-    H_max = (thickest_wall_m(case, F, config.D_min_m, wall_m + D - config.D_min_m)
-             if reachable else math.nan)
-    scale, moment = magnet_needed(case, F, wall_m + s, config.D_min_m)
+    H_max = thickest_wall_m(st, F, config.D_min_m, wall_m, D) if reachable else math.nan
+    scale, moment = magnet_needed(case, F, wall_m + s, config.D_min_m, st)
     floor_step = math.nan
     if not reachable and math.isnan(best) and admissible[0] <= admissible[1]:
         # neither the set point nor the whole step: the most the lowest set point rejects
         low = admissible[0]
-        floor_step = thickest_wall_m(case, low, config.D_min_m,
-                                     wall_m + _gap_m(case, low, wall_m) - config.D_min_m) - wall_m
+        floor_step = thickest_wall_m(st, low, config.D_min_m, wall_m,
+                                     st.gap_m(low, wall_m)) - wall_m
     return WallEnvelope(wall_m, F, s, top, bottom, top_after, admissible, best, D,
                         H_max - wall_m, H_max, scale, moment, floor_step)
 

@@ -42,14 +42,20 @@ def scan(case, wall_m, config, n):
                      for D in np.linspace(config.D_min_m, config.D_max_m, n)])
 
 
-@pytest.mark.parametrize("wall_m", [0.026, 0.046])
-def test_band_is_what_a_scan_of_the_arm_range_reaches(bed, wall_m):
-    env = wall_envelope(bed, wall_m, BED)
-    forces = scan(bed, wall_m, BED, 61)
+@pytest.mark.parametrize("model, wall_m, n", [("bed", 0.026, 61), ("bed", 0.046, 61),
+                                              ("layer", 0.036, 4)])
+def test_band_is_what_a_scan_of_the_arm_range_reaches(bed, layer, model, wall_m, n):
+    """The envelope's warm-started solves against PlantCase.static_force_N's bracketing ones."""
+    case, config = (bed, BED) if model == "bed" else (layer, LAYER)
+    env = wall_envelope(case, wall_m, config)
+    forces = scan(case, wall_m, config, n)
     # the rest force falls with D over the whole range: the band's edges are its ends
     assert np.all(np.diff(forces) <= 0)
     assert forces[0] == pytest.approx(env.F_at_D_min_N, rel=1e-9)
     assert forces[-1] == pytest.approx(env.F_at_D_max_N, abs=1e-9)
+    # one step thicker: the top of the band there
+    assert case.static_force_N(config.D_min_m, wall_m + config.disturbance_step_m) == \
+        pytest.approx(env.F_at_D_min_after_step_N, rel=1e-9)
 
 
 def test_bed_step_is_a_shift_of_the_gap(bed):

@@ -197,6 +197,12 @@ def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
     assert "unreachable" in row["default_fails_because"]
     assert row["retuned_reachable"] and row["retuned_phase_margin_deg"] >= 45.0
     assert row["retuned_fails_because"] == "settling+step_infeasible"
+    # the default's failure is the arm's range, not the controller: set points up to the
+    # force at D = 0 are reachable, the reason says how much and which magnet would serve
+    assert row["verdict"] == "meets_with_limits"
+    assert "needs D = -" in row["verdict_reason"] and "A.m^2" in row["verdict_reason"]
+    assert pd.isna(row["max_rejectable_step_mm"]) and pd.isna(row["max_set_point_N"])
+    assert timings["patients"]["thick"]["envelope_s"] > 0
     assert 0.5 < row["retuned_set_point_N"] < 2.0
     assert abs(row["indentation_error_pct"]) < 10 and abs(row["drag_error_pct"]) < 15
     doc = json.loads((out / "controllers" / "thick.json").read_text())
