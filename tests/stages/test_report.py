@@ -455,3 +455,19 @@ def test_the_caption_says_why_exactly_where_the_closed_loop_is_worse(stage_outpu
     assert "(0.1 N, 3 times" in traverse and "From rest" not in traverse
     assert ("larger than with D held in thickness_step (0.2 against 0.05 N), traverse_50mm_s "
             "(0.3 against 0.1 N); their figures") in page
+
+
+def test_margins_section_counts_the_verdicts_and_shows_the_envelope(stage_outputs):
+    """margins.csv with the envelope's verdicts: the section counts them, the table carries the
+    reason and the envelope figure appears; without the column nothing is claimed."""
+    ctl = stage_outputs.controller
+    assert "Verdicts" not in build_html(stage_outputs)
+    frame = pd.read_csv(ctl / "margins.csv")
+    frame["verdict"] = ["meets_specs", "meets_with_limits"]
+    frame["verdict_reason"] = ["all specs met", "2 N needs D = -9.98 mm, outside the arm's range"]
+    frame.to_csv(ctl / "margins.csv", index=False)
+    _png(ctl / "envelope.png", 240, 150)
+    page = build_html(stage_outputs)
+    assert "1 meets_specs, 1 meets_with_limits" in page
+    assert "outside the arm&#x27;s range" in page or "outside the arm's range" in page
+    assert "Operating envelope" in page
