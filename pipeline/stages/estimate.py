@@ -226,6 +226,9 @@ def run(args: argparse.Namespace) -> int:
              frame["indentation_error_pct"].abs().max(), frame["drag_error_pct"].abs().max(),
              frame["compute_s"].max(), timing_file or "timings not written: no --timings",
              int(frame["default_meets_specs"].sum()), int(frame["retuned_meets_specs"].sum()))
+    if "verdict" in frame:
+        log.info("default controller's verdicts (operating envelope): %s", ", ".join(
+            f"{n} {v}" for v, n in frame["verdict"].value_counts().items()))
     if uses_fe_truth(config):
         log.info("bed estimator on the bed's own truth (for comparison): |indentation error| "
                  "max %.1f %%, |drag error| max %.1f %%",
