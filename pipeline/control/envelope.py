@@ -27,9 +27,9 @@ F_max]`` and the arm reaches it; a wall with no admissible set point is outside 
 The loop is judged after a thickening only (the design's disturbance); a thinning needs a
 larger D, and the arm's range ends far above every anchoring gap.
 
-Cost: about six rest-relation solves per wall (each a brentq on delta over the tissue's static
-force), a few hundredths of a second on the bed and about a second on the layer's one-slice
-plant (docs/benchmarks.md).
+Cost: about 40 steady-state solves of the tissue per wall on the one-slice plant (warm-started
+secants, :class:`WarmStatics`): 0.02-0.035 s on the bed, 1.0-1.5 s on the layer
+(docs/validation.md).
 """
 
 from __future__ import annotations
