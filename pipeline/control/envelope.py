@@ -28,7 +28,7 @@ The loop is judged after a thickening only (the design's disturbance); a thinnin
 larger D, and the arm's range ends far above every anchoring gap.
 
 Cost: about 40 steady-state solves of the tissue per wall on the one-slice plant (warm-started
-secants, :class:`WarmStatics`): 0.02-0.035 s on the bed, 1.0-1.5 s on the layer
+secants, :class:`WarmStatics`): 0.02 s of CPU per wall on the bed, 0.85 s on the layer
 (docs/validation.md).
 """
 
