@@ -344,7 +344,10 @@ def classify(row: dict, env: WallEnvelope, case: PlantCase,
     margins_only = row.get("specs_judged") == "margins"
     controller = [k.replace("_met", "") for k in ("margins_met", "overshoot_met")
                   if not row[k] and not (margins_only and k == "overshoot_met")]
-    physical = not row["reachable"] or not row.get("step_feasible", True)
+    # the judge's step check moves D by the step (exact on the bed); the envelope's is exact
+    # on every tissue: either one finding the arm's range too short makes it physical
+    physical = (not row["reachable"] or not row.get("step_feasible", True)
+                or not env.step_rejectable)
     if not margins_only and not row["settling_met"] and not physical:
         controller.append("settling")
     if controller:

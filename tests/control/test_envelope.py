@@ -165,6 +165,10 @@ def test_verdicts_keep_a_physical_limit_apart_from_the_controller(bed):
     assert classify(_row(margins_met=False), _env(), bed, BED)[0] == "fails_specs"
     slow = _env(max_rejectable_step_m=0.02, thickest_wall_m=0.056, D_needed_m=0.02)
     assert classify(_row(reachable=True, step_feasible=True), slow, bed, BED)[0] == "fails_specs"
+    # the judge's D-shift finds the step feasible, the exact envelope 0.03 mm short: physical
+    short = _env(max_rejectable_step_m=9.97e-3, thickest_wall_m=0.04597, D_needed_m=0.01)
+    assert classify(_row(reachable=True, step_feasible=True), short, bed, BED)[0] == \
+        "meets_with_limits"
     met = _row(reachable=True, step_feasible=True, settling_met=True, all_met=True)
     assert classify(met, slow, bed, BED)[0] == "meets_specs"
     # a band edge: margins only, its settling is no spec
