@@ -409,7 +409,9 @@ def envelope_grid(case: PlantCase, config: DesignConfig) -> dict:
     lo, hi = max(lo, config.thin_wall_m / 1.5), min(hi - s, config.thick_wall_m + 1.5 * s)
     walls = lo + 0.25 * s * np.arange(int(math.floor((hi - lo) / (0.25 * s))) + 1)
     longer = np.concatenate([walls, walls[-1] + 0.25 * s * np.arange(1, 5)])
-    top = np.array([case.static_force_N(config.D_min_m, H) for H in longer])
+    st = WarmStatics(case)        # neighbouring walls: each solve starts at the last one's
+    st.indentation_m(config.set_point_N, walls[-1])     # a first indentation to start from
+    top = np.array([st.force_N(config.D_min_m, H) for H in longer])
     bottom = np.array([case.static_force_N(config.D_max_m, H) for H in walls])
     tol = config.settling_tolerance_N
     best = np.minimum(top[4:], config.F_max_N - tol)
