@@ -17,6 +17,7 @@ from lapcam.pipeline.control.envelope import (
     check_magnet_serves,
     check_set_point,
     classify,
+    envelope_grid,
     indentation_m,
     wall_envelope,
     with_magnet,
@@ -104,6 +105,22 @@ def test_largest_set_point_for_the_step_against_a_scan_of_set_points(layer):
     assert ok[0] and not ok[-1] and ok == sorted(ok, reverse=True)
     last = grid[np.flatnonzero(ok)[-1]]
     assert last <= env.max_set_point_N < last + 0.01
+
+
+def test_the_figures_grid_is_the_rest_relation_and_the_walls_envelope(bed):
+    """envelope.csv's band (warm-started over neighbouring walls) against static_force_N, and
+    its step curve against wall_envelope's largest set point on the same wall."""
+    g = envelope_grid(bed, BED)
+    assert np.allclose(np.diff(g["wall_m"]), BED.disturbance_step_m / 4)
+    for i in (0, len(g["wall_m"]) // 2, len(g["wall_m"]) - 1):
+        H = g["wall_m"][i]
+        assert g["F_at_D_min_N"][i] == pytest.approx(bed.static_force_N(BED.D_min_m, H),
+                                                     rel=1e-9)
+        assert g["F_at_D_max_N"][i] == pytest.approx(bed.static_force_N(BED.D_max_m, H),
+                                                     abs=1e-9)
+    i = int(np.argmin(np.abs(g["wall_m"] - 0.026)))
+    expected = wall_envelope(bed, g["wall_m"][i], BED).max_set_point_N
+    assert g["max_set_point_for_step_N"][i] == pytest.approx(expected, rel=1e-9)
 
 
 def test_magnet_needed_against_the_dipole_pull_law(bed):
