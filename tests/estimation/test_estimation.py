@@ -197,6 +197,12 @@ def test_estimate_cli_retuned_passes_where_the_default_fails(tmp_path):
     assert "unreachable" in row["default_fails_because"]
     assert row["retuned_reachable"] and row["retuned_phase_margin_deg"] >= 45.0
     assert row["retuned_fails_because"] == "settling+step_infeasible"
+    # the default's failure is the arm's range, not the controller: set points up to the
+    # force at D = 0 are reachable, the reason says how much and which magnet would serve
+    assert row["verdict"] == "meets_with_limits"
+    assert "needs D = -" in row["verdict_reason"] and "A.m^2" in row["verdict_reason"]
+    assert pd.isna(row["max_rejectable_step_mm"]) and pd.isna(row["max_set_point_N"])
+    assert timings["patients"]["thick"]["envelope_s"] > 0
     assert 0.5 < row["retuned_set_point_N"] < 2.0
     assert abs(row["indentation_error_pct"]) < 10 and abs(row["drag_error_pct"]) < 15
     doc = json.loads((out / "controllers" / "thick.json").read_text())
@@ -230,7 +236,7 @@ def test_report_section_names_the_patients_the_default_fails_on(tmp_path):
         "p_thick,44.0,-3.5,8.0,3.0,0.03,false,true,unreachable,set point lowered to 0.6 N\n")
     page = report_section(folder)
     assert "on 1 of 2" in page and "the retuned one on 2 of 2" in page
-    failing = page[page.index("default controller fails"):]
+    failing = page[page.index("default controller misses a spec"):]
     assert "p_thick" in failing and "unreachable" in failing and "p_thin" not in failing
     assert "worst |error| 3.50 %" in page and "worst 8.00 %" in page
     assert "results/timings/estimation.json" in page
