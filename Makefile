@@ -50,10 +50,10 @@ browser: sundials
 # and possible (root with apt-get, as on CI); otherwise the FMUs are model exchange only and the
 # tests that need co-simulation are skipped, saying why.
 sundials:
-	@{ [ -f /usr/include/cvode/cvode.h ] && ldconfig -p | grep -q libtbb.so.12; } || \
+	@{ [ -f /usr/include/cvode/cvode.h ] && [ -f /usr/include/suitesparse/klu.h ] && ldconfig -p | grep -q libtbb.so.12; } || \
 	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
-	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libsundials-dev libtbb12 >/dev/null; }; } || \
-	  echo "make: libsundials-dev is not installed; the FMUs are built for model exchange only"
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libsundials-dev libsuitesparse-dev libtbb12 >/dev/null; }; } || \
+	  echo "make: libsundials-dev or libsuitesparse-dev is not installed; the FMUs are built for model exchange only"
 
 # Two pytest-xdist workers (this project's machines have two cores), a test file per work unit
 # (module fixtures are built once) in collection order: tests/conftest.py puts the slow

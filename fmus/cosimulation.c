@@ -1,25 +1,27 @@
 /* ---- lapcam.fmus.cosimulation: FMI 3.0 co-simulation on SUNDIALS CVODE --------------------
  * Inserted into the generated wrapper after its evaluation functions. The co-simulation
- * instance is the model-exchange instance plus a CVODE integrator (BDF, Newton iteration, dense
- * direct linear solver) whose right-hand side is evaluate() and whose Jacobian is assembled
- * column by column from the generated forward directional derivatives (evaluate_forward()),
- * so the Newton matrix is the model's exact Jacobian, not a finite-difference one.
+ * instance is the model-exchange instance plus a CVODE integrator (BDF, Newton iteration,
+ * sparse direct linear solver KLU) whose right-hand side is evaluate() and whose Jacobian is
+ * assembled from the generated forward directional derivatives (evaluate_forward()) and, for
+ * the dense rows, adjoint ones, into the Jacobian's sparsity pattern: the Newton matrix is the
+ * model's exact Jacobian, not a finite-difference one, and KLU factors it on that pattern.
  * Inputs are held constant over a communication step (zero-order hold, as an importer without
  * input derivatives sets them). The integrator keeps its history from one step to the next and
- * restarts (CVodeReInit) only when an input, a parameter, a state or the time was changed by
- * the importer since the last step: a jump of an input is a discontinuity of the right-hand
- * side, across which BDF history would be wrong.
+ * restarts (CVodeReInit) whenever an input, a parameter, a state or the time was changed by
+ * the importer since the last step: any change of an input is a jump of the right-hand side,
+ * across which the BDF history would be wrong.
  */
 #if N_ZERO > 0
 #error "lapcam co-simulation: models with event indicators are not supported"
 #endif
 #include <cvode/cvode.h>
 #include <nvector/nvector_serial.h>
-#include <sunlinsol/sunlinsol_dense.h>
-#include <sunmatrix/sunmatrix_dense.h>
+#include <sunlinsol/sunlinsol_klu.h>
+#include <sunmatrix/sunmatrix_sparse.h>
 #if SUNDIALS_VERSION_MAJOR != 6
 #error "lapcam co-simulation: written for SUNDIALS 6 (CVodeSetErrHandlerFn is gone in 7)"
 #endif
+/* lapcam: the Jacobian's tables (lapcam.fmus.cosimulation._jacobian_tables) */
 
 #define LAPCAM_N_KNOWN (N_X + N_U + N_P)
 typedef struct {
@@ -33,12 +35,42 @@ typedef struct {
   /* states, inputs and parameters and time after the last step: a change means restart */
   double known[LAPCAM_N_KNOWN + 1];
   int started;
+  /* the last Jacobian's values, whether they belong to the states CVODE integrates (not to
+   * states the importer has set since), and whether the next call may hand them out again */
+  double saved_jacobian[LAPCAM_NNZ > 0 ? LAPCAM_NNZ : 1];
+  int saved_valid, reuse_jacobian;
+  long restarts;
+  long counters[6];  /* profiling builds: CVODE's counters summed over restarts */
 } lapcam_cs_state;
+
+/* CVODE's counters (steps, right-hand sides, Jacobians, linear setups, error test and Newton
+ * failures) summed into s->counters: CVodeReInit sets them to zero */
+static void lapcam_cs_count(lapcam_cs_state* s) {
+  long n[6] = {0, 0, 0, 0, 0, 0};
+  int k;
+  CVodeGetNumSteps(s->cvode, &n[0]);
+  CVodeGetNumRhsEvals(s->cvode, &n[1]);
+  CVodeGetNumJacEvals(s->cvode, &n[2]);
+  CVodeGetNumLinSolvSetups(s->cvode, &n[3]);
+  CVodeGetNumErrTestFails(s->cvode, &n[4]);
+  CVodeGetNumNonlinSolvConvFails(s->cvode, &n[5]);
+  for (k = 0; k < 6; ++k) s->counters[k] += n[k];
+}
 
 static void lapcam_cs_free(casadi_fmi_memory* m) {
   lapcam_cs_state* s;
   if (!m || !m->cs) return;
   s = (lapcam_cs_state*)m->cs;
+#ifdef LAPCAM_CS_STATS
+  /* profiling builds only (-DLAPCAM_CS_STATS): the counters on stderr */
+  if (s->cvode) {
+    lapcam_cs_count(s);
+    fprintf(stderr, "lapcam CVODE: %ld steps, %ld rhs, %ld Jacobians, %ld linear setups, %ld "
+            "error test fails, %ld Newton fails; %ld restarts\n", s->counters[0],
+            s->counters[1], s->counters[2], s->counters[3], s->counters[4], s->counters[5],
+            s->restarts);
+  }
+#endif
   if (s->cvode) CVodeFree(&s->cvode);
   if (s->solver) SUNLinSolFree(s->solver);
   if (s->jacobian) SUNMatDestroy(s->jacobian);
@@ -76,11 +108,27 @@ static int lapcam_cs_rhs(sunrealtype t, N_Vector y, N_Vector ydot, void* user_da
 static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix J,
                               void* user_data, N_Vector tmp1, N_Vector tmp2, N_Vector tmp3) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)user_data;
+  lapcam_cs_state* s = (lapcam_cs_state*)m->cs;
   const double* x = N_VGetArrayPointer(y);
-  size_t i, j, k, p;
+  sunindextype* start = SM_INDEXPTRS_S(J);
+  sunindextype* row = SM_INDEXVALS_S(J);
+  double* data = SM_DATA_S(J);
+  size_t i, j, k;
+  sunindextype p;
   int c, flag = 0;
-  double* column;
   (void)fy; (void)tmp1; (void)tmp2; (void)tmp3;
+  /* CVODE zeroes the matrix, pattern included, before each call */
+  memcpy(start, lapcam_csc_start, sizeof(lapcam_csc_start));
+  memcpy(row, lapcam_csc_row, sizeof(lapcam_csc_row));
+  /* CVODE asks for a new Jacobian on the first step after every restart. After a restart on
+   * moved inputs only (lapcam_cs_start), the last one was taken at these states a moment ago:
+   * a Newton matrix for the modified Newton iteration, whose convergence test stays in force.
+   * Should the iteration fail, CVODE asks again and gets a new one. */
+  if (s->reuse_jacobian) {
+    s->reuse_jacobian = 0;
+    memcpy(data, s->saved_jacobian, sizeof(s->saved_jacobian));
+    return 0;
+  }
   m->t = t;
   for (i = 0; i < N_X; ++i) m->v[x_vr[i]] = x[i];
   m->up_to_date = 0;
@@ -88,7 +136,7 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
   m->up_to_date = 1;
   /* One forward directional derivative per colour: the columns of a colour share no row of
    * the sparsity pattern (ModelStructure), so seeding them together gives each of their
-   * entries exactly (lapcam_cs_colours, written by lapcam.fmus.cosimulation). */
+   * entries exactly (lapcam_colour_*, written by lapcam.fmus.cosimulation). */
   memset(m->d, 0, sizeof(m->d));
   for (c = 0; c < LAPCAM_N_COLOURS && !flag; ++c) {
     for (k = lapcam_colour_start[c]; k < lapcam_colour_start[c + 1]; ++k)
@@ -96,10 +144,9 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
     flag = evaluate_forward(m);
     for (k = lapcam_colour_start[c]; k < lapcam_colour_start[c + 1]; ++k) {
       j = lapcam_colour_column[k];
-      column = SM_COLUMN_D(J, j);
-      for (i = 0; i < N_X; ++i) column[i] = 0.0;
-      for (p = lapcam_pattern_start[j]; p < lapcam_pattern_start[j + 1]; ++p)
-        column[lapcam_pattern_row[p]] = m->d[xdot_vr[lapcam_pattern_row[p]]];
+      for (p = start[j]; p < start[j + 1]; ++p)
+        if (lapcam_csc_kind[p] != 2)
+          data[p] = lapcam_csc_kind[p] == 1 ? m->d[xdot_vr[row[p]]] : 0.0;
     }
     memset(m->d, 0, sizeof(m->d));
   }
@@ -109,9 +156,11 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
     i = lapcam_dense_row[k];
     m->d[xdot_vr[i]] = 1.0;
     flag = evaluate_adjoint(m);
-    for (j = 0; j < N_X; ++j) SM_ELEMENT_D(J, i, j) = m->d[x_vr[j]];
+    for (j = 0; j < N_X; ++j) data[lapcam_dense_position[k * N_X + j]] = m->d[x_vr[j]];
     memset(m->d, 0, sizeof(m->d));
   }
+  if (!flag) memcpy(s->saved_jacobian, data, sizeof(s->saved_jacobian));
+  s->saved_valid = !flag;
   return flag ? 1 : 0;
 }
 
@@ -131,25 +180,32 @@ static void lapcam_cs_knowns(const casadi_fmi_memory* m, double* out) {
   out[k] = m->t;
 }
 
-/* Whether the importer changed a state, input or parameter (or the time) since the last step
- * enough to restart the integrator. States, parameters and time: any change beyond rounding
- * (an importer that interpolates a constant input, FMPy, sets it a few units in the last
- * place apart from step to step). Inputs: a change of more than 1e-3 of the input's nominal
- * value is a jump (a step of the stator gap); smaller changes - an input coupled to another
- * FMU's output, which moves a little at every communication point of a fine grid - keep the
- * BDF history and step size, and CVODE's error test absorbs the small kink of the right-hand
- * side. A restart at every such point would cost a Jacobian (N_X directional derivatives)
- * and order-1 steps per communication step. */
+/* Whether the importer changed a state, input or parameter (or the time) since the last step:
+ * any change beyond rounding (an importer that interpolates a constant input, FMPy, sets it a
+ * few units in the last place apart from step to step) restarts the integrator. An input that
+ * moves at every communication point (a ramp, or another FMU's output on a fine grid) is a
+ * jump of the right-hand side at every point: BDF steps across it on a history that belongs to
+ * the old input fail their error test and shrink to the kink, which costs far more than a
+ * restart (a Jacobian and an order-1 step on the sparse factorization). */
+static int lapcam_cs_differs(const double* now, const double* before, size_t k) {
+  return fabs(now[k] - before[k]) > 1e-12 * (fabs(now[k]) + fabs(before[k])) +
+                                    (k == LAPCAM_N_KNOWN ? 1e-12 : 0.0);
+}
+
 static int lapcam_cs_changed(const double* now, const double* before) {
   size_t k;
-  double tolerance;
-  for (k = 0; k <= LAPCAM_N_KNOWN; ++k) {
-    tolerance = 1e-12 * (fabs(now[k]) + fabs(before[k]));
-    if (k >= N_X && k < N_X + N_U) tolerance = 1e-3 * lapcam_u_nominal[k - N_X];
-    if (k == LAPCAM_N_KNOWN) tolerance += 1e-12;
-    if (fabs(now[k] - before[k]) > tolerance) return 1;
-  }
+  for (k = 0; k <= LAPCAM_N_KNOWN; ++k)
+    if (lapcam_cs_differs(now, before, k)) return 1;
   return 0;
+}
+
+/* Whether only inputs changed: the states are where CVODE left them, and its last step size
+ * is a sound first step after the restart (the error test of the order-1 step checks it). */
+static int lapcam_cs_inputs_only(const double* now, const double* before) {
+  size_t k;
+  for (k = 0; k <= LAPCAM_N_KNOWN; ++k)
+    if ((k < N_X || k >= N_X + N_U) && lapcam_cs_differs(now, before, k)) return 0;
+  return 1;
 }
 
 /* CVODE created on the first step, (re)started when the importer changed anything */
@@ -176,7 +232,14 @@ static int lapcam_cs_start(casadi_fmi_memory* m, lapcam_cs_state* s) {
     if (!flag) flag = CVodeSetJacFn(s->cvode, lapcam_cs_jacobian);
     if (!flag) flag = CVodeSetMaxNumSteps(s->cvode, 100000);
   } else {
-    flag = CVodeReInit(s->cvode, m->t, s->y);
+    sunrealtype h = 0.0;  /* 0: CVODE estimates the first step */
+    if (lapcam_cs_inputs_only(now, s->known)) flag = CVodeGetCurrentStep(s->cvode, &h);
+    else s->saved_valid = 0;
+    s->reuse_jacobian = s->saved_valid;
+    if (!flag) flag = CVodeSetInitStep(s->cvode, h);
+    lapcam_cs_count(s);
+    if (!flag) flag = CVodeReInit(s->cvode, m->t, s->y);
+    ++s->restarts;
   }
   s->started = !flag;
   return flag;
@@ -264,8 +327,9 @@ FMI3_Export fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName,
   /* at least one element: SUNDIALS refuses empty vectors, and a state-less model skips CVODE */
   s->y = N_VNew_Serial(N_X > 0 ? N_X : 1, s->context);
   s->atol = N_VNew_Serial(N_X > 0 ? N_X : 1, s->context);
-  s->jacobian = SUNDenseMatrix(N_X > 0 ? N_X : 1, N_X > 0 ? N_X : 1, s->context);
-  s->solver = s->y && s->jacobian ? SUNLinSol_Dense(s->y, s->jacobian, s->context) : 0;
+  s->jacobian = SUNSparseMatrix(N_X > 0 ? N_X : 1, N_X > 0 ? N_X : 1, LAPCAM_NNZ > 0 ? LAPCAM_NNZ : 1, CSC_MAT,
+                                s->context);
+  s->solver = s->y && s->jacobian ? SUNLinSol_KLU(s->y, s->jacobian, s->context) : 0;
   if (!s->y || !s->atol || !s->jacobian || !s->solver) {
     lapcam_log(m, fmi3Error, "logStatusError", "fmi3InstantiateCoSimulation: SUNDIALS setup failed");
     fmi3FreeInstance(m);

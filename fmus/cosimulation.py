@@ -4,17 +4,19 @@ CasADi 3.8.2 generates model-exchange FMUs only; its wrapper's co-simulation ent
 stubs (``fmi3InstantiateCoSimulation`` returns NULL, ``fmi3DoStep`` ``fmi3Fatal``).
 :func:`add_cosimulation` replaces them by ``cosimulation.c`` (next to this module): the same
 instance and the same generated model code, integrated over each communication step by CVODE
-(BDF, Newton iteration, dense direct linear solver; relative tolerance a tenth of the one given
-to ``fmi3EnterInitializationMode`` - default 1e-6 - and ``rtol x nominal`` per state) with the
-exact Jacobian from the generated directional derivatives: forward ones seeded with structurally
-orthogonal groups of states (ModelStructure's sparsity), adjoint ones for the rows that depend
-on most states where the FMU has them. The FMU then holds both interfaces:
+(BDF, Newton iteration, sparse direct linear solver KLU on the Jacobian's pattern; relative
+tolerance a tenth of the one given to ``fmi3EnterInitializationMode`` - default 1e-6 - and
+``rtol x nominal`` per state) with the exact Jacobian from the generated directional
+derivatives: forward ones seeded with structurally orthogonal groups of states (ModelStructure's
+sparsity), adjoint ones for the rows that depend on most states where the FMU has them. CVODE
+restarts on every change the importer makes to an input, state, parameter or the time.
+The FMU then holds both interfaces:
 :func:`add_cosimulation_element` declares ``<CoSimulation>`` beside ``<ModelExchange>``.
 
-SUNDIALS comes from Debian's ``libsundials-dev`` (6.x): linked statically, its symbols hidden
-(``--exclude-libs``), so the FMU needs nothing on the importing machine and cannot clash with
-another SUNDIALS in the same process. :func:`cosimulation_unavailable` says why the interface
-cannot be built here (no headers or archives: ``make sundials`` installs them where it can),
+SUNDIALS comes from Debian's ``libsundials-dev`` (6.x), KLU from SuiteSparse (Debian's
+``libsuitesparse-dev``): linked statically, their symbols hidden (``--exclude-libs``), so the
+FMU needs nothing on the importing machine and cannot clash with another SUNDIALS or KLU in the
+same process. :func:`cosimulation_unavailable` says why the interface cannot be built here (no headers or archives: ``make sundials`` installs them where it can),
 and the FMUs are then model exchange only. ``LAPCAM_FMU_COSIMULATION=0`` builds model exchange
 only on purpose (to measure what the co-simulation interface costs).
 """
@@ -33,12 +35,21 @@ from pathlib import Path
 
 from lapcam.models.errors import FmuExportError
 
-#: SUNDIALS archives linked into the FMU, in link order (each needs the ones after it).
-LIBRARIES = ("sundials_cvode", "sundials_sunlinsoldense", "sundials_sunmatrixdense",
-             "sundials_nvecserial")
+#: SUNDIALS archives linked into the FMU, in link order (each needs the ones after it), then
+#: the sparse direct solver KLU that SUNDIALS' KLU linear solver calls (SuiteSparse, Debian's
+#: libsuitesparse-dev) and KLU's orderings.
+LIBRARIES = ("sundials_cvode", "sundials_sunlinsolklu", "sundials_sunmatrixsparse",
+             "sundials_nvecserial", "klu", "amd", "colamd", "btf", "suitesparseconfig")
 
-_HEADERS = ("cvode/cvode.h", "nvector/nvector_serial.h", "sunlinsol/sunlinsol_dense.h",
-            "sunmatrix/sunmatrix_dense.h")
+_HEADERS = ("cvode/cvode.h", "nvector/nvector_serial.h", "sunlinsol/sunlinsol_klu.h",
+            "sunmatrix/sunmatrix_sparse.h")
+
+#: where Debian keeps klu.h, which sunlinsol_klu.h includes
+SUITESPARSE_INCLUDE = "/usr/include/suitesparse"
+
+
+#: the line of ``cosimulation.c`` that the Jacobian's tables replace (after the includes)
+_TABLES = "/* lapcam: the Jacobian's tables (lapcam.fmus.cosimulation._jacobian_tables) */\n"
 
 
 def template() -> str:
@@ -74,10 +85,10 @@ def cosimulation_unavailable() -> str | None:
 
 
 def link_flags() -> list[str]:
-    """The linker arguments that put SUNDIALS into the FMU's shared library (statically; its
-    symbols stay local to the FMU)."""
-    return ["-Wl,--exclude-libs,ALL", "-Wl,-Bstatic", *[f"-l{lib}" for lib in LIBRARIES],
-            "-Wl,-Bdynamic"]
+    """The compiler and linker arguments that put SUNDIALS and KLU into the FMU's shared library
+    (statically; their symbols stay local to the FMU)."""
+    return [f"-I{SUITESPARSE_INCLUDE}", "-Wl,--exclude-libs,ALL", "-Wl,-Bstatic",
+            *[f"-l{lib}" for lib in LIBRARIES], "-Wl,-Bdynamic"]
 
 
 def _replace_function(text: str, signature: str, replacement: str) -> str:
@@ -94,14 +105,6 @@ def _replace_once(text: str, old: str, new: str) -> str:
         raise FmuExportError(f"adding co-simulation: expected {old.strip()[:60]!r} once in the "
                              f"generated wrapper, found it {text.count(old)} times")
     return text.replace(old, new)
-
-
-def _input_nominals(wrapper: str, variables: dict[int, dict]) -> str:
-    """``lapcam_u_nominal``: the inputs' nominal values (the scale of an input jump that
-    restarts the integrator, ``cosimulation.c``), in the order of the wrapper's ``u_vr``."""
-    refs = _value_references(wrapper, "u_vr")
-    values = [repr(abs(float(variables[vr]["nominal"])) or 1.0) for vr in refs] + ["1.0"]
-    return f"static const double lapcam_u_nominal[N_U + 1] = {{{', '.join(values)}}};\n"
 
 
 def _value_references(wrapper: str, name: str) -> list[int]:
@@ -156,25 +159,37 @@ def _jacobian_tables(wrapper: str, root: ET.Element) -> str:
     by_colour = sorted(range(len(x_vr)), key=lambda j: (colour[j], j))
     starts = [sum(1 for j in by_colour if colour[j] < c) for c in range(n_colours + 1)]
     rows_of = [sorted(i for i, cols in enumerate(pattern) if j in cols) for j in range(len(x_vr))]
-    pattern_start = [0]
-    for rows in rows_of:
-        pattern_start.append(pattern_start[-1] + len(rows))
+    # the sparse Newton matrix, column-compressed: each column's pattern rows, the dense rows
+    # and the diagonal (I - gamma J), rows ascending; kind 1 of an entry: from the forward
+    # derivative of the column's colour, 2: from a dense row's adjoint, 0: a structural zero
+    csc_start, csc_row, csc_kind, dense_position = [0], [], [], [[0] * n for _ in dense]
+    dense_index = {i: k for k, i in enumerate(dense)}
+    for j, rows in enumerate(map(set, rows_of)):
+        for i in sorted(rows | set(dense) | {j}):
+            if i in dense_index:
+                dense_position[dense_index[i]][j] = len(csc_row)
+            csc_kind.append(1 if i in rows else 2 if i in dense_index else 0)
+            csc_row.append(i)
+        csc_start.append(len(csc_row))
 
     def array(kind, name, values):
         return f"static const {kind} {name}[] = {{{', '.join(map(str, values or [0]))}}};\n"
     return (f"#define LAPCAM_N_COLOURS {n_colours}\n#define LAPCAM_N_DENSE {len(dense)}\n"
+            f"#define LAPCAM_NNZ {len(csc_row)}\n"
             + array("size_t", "lapcam_dense_row", dense)
             + array("size_t", "lapcam_colour_start", starts)
             + array("size_t", "lapcam_colour_column", by_colour)
-            + array("size_t", "lapcam_pattern_start", pattern_start)
-            + array("size_t", "lapcam_pattern_row", [i for rows in rows_of for i in rows]))
+            + array("sunindextype", "lapcam_csc_start", csc_start)
+            + array("sunindextype", "lapcam_csc_row", csc_row)
+            + array("unsigned char", "lapcam_csc_kind", csc_kind)
+            + array("sunindextype", "lapcam_dense_position",
+                    [k for row in dense_position for k in row]))
 
 
-def add_cosimulation(wrapper: str, variables: dict[int, dict], root: ET.Element) -> str:
+def add_cosimulation(wrapper: str, root: ET.Element) -> str:
     """The (already patched, :func:`lapcam.fmus.wrapper.patch_wrapper`) wrapper source with the
-    co-simulation interface of ``cosimulation.c`` in place of CasADi's stubs. ``variables``:
-    :func:`lapcam.fmus.model_description.variable_table` of the FMU, ``root`` its repaired
-    modelDescription.xml (the Jacobian's sparsity)."""
+    co-simulation interface of ``cosimulation.c`` in place of CasADi's stubs; ``root``: the
+    FMU's repaired modelDescription.xml (the Jacobian's sparsity)."""
     # the instance gets a pointer to its integrator, zeroed for model-exchange instances
     text = _replace_once(wrapper, "} casadi_fmi_memory;\n",
                          "  void* cs;  /* lapcam: co-simulation integrator, or NULL */\n"
@@ -186,8 +201,7 @@ def add_cosimulation(wrapper: str, variables: dict[int, dict], root: ET.Element)
                       "FMI3_Export fmi3Status fmi3DoStep("):
         text = _replace_function(text, signature, "")
     text = _replace_once(text, "FMI3_Export fmi3Status fmi3Reset(",
-                         _input_nominals(wrapper, variables) + _jacobian_tables(wrapper, root)
-                         + template()
+                         _replace_once(template(), _TABLES, _jacobian_tables(wrapper, root))
                          + "FMI3_Export fmi3Status fmi3Reset(")
     text = _replace_once(text, "  m->t = startTime;\n",
                          "  m->t = startTime;\n"

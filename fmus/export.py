@@ -246,8 +246,7 @@ def export_fmu(model: ComponentModel, out_dir: str | Path, adjoint_derivatives: 
         else:
             model_text, wrapper_text = strip_adjoint(model_text, wrapper_text, name)
         if without_cs is None:
-            wrapper_text = cs.add_cosimulation(wrapper_text, md.variable_table(root),
-                                                root)
+            wrapper_text = cs.add_cosimulation(wrapper_text, root)
             build_xml = build / "buildDescription.xml"
             build_xml.write_text(cs.add_libraries(build_xml.read_text()))
         sources = [model_c, wrap]
