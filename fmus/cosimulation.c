@@ -164,6 +164,17 @@ static int lapcam_cs_jacobian(sunrealtype t, N_Vector y, N_Vector fy, SUNMatrix 
   return flag ? 1 : 0;
 }
 
+/* CVodeReInit initialises the linear solver again, and KLU's would order and analyse the
+ * pattern and factor from scratch at every restart. The pattern is fixed: after the first
+ * analysis a restart keeps it, and KLU refactors on the pivot order it has (falling back to a
+ * full factorization when the pivots have gone bad, by its reciprocal condition estimate). */
+static int lapcam_klu_initialize(SUNLinearSolver solver) {
+  SUNLinearSolverContent_KLU klu = (SUNLinearSolverContent_KLU)solver->content;
+  if (!klu->symbolic) return SUNLinSolInitialize_KLU(solver);
+  klu->last_flag = SUNLS_SUCCESS;
+  return SUNLS_SUCCESS;
+}
+
 static void lapcam_cs_error(int code, const char* module, const char* function, char* message,
                             void* user_data) {
   casadi_fmi_memory* m = (casadi_fmi_memory*)user_data;
@@ -330,6 +341,7 @@ FMI3_Export fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName,
   s->jacobian = SUNSparseMatrix(N_X > 0 ? N_X : 1, N_X > 0 ? N_X : 1, LAPCAM_NNZ > 0 ? LAPCAM_NNZ : 1, CSC_MAT,
                                 s->context);
   s->solver = s->y && s->jacobian ? SUNLinSol_KLU(s->y, s->jacobian, s->context) : 0;
+  if (s->solver) s->solver->ops->initialize = lapcam_klu_initialize;
   if (!s->y || !s->atol || !s->jacobian || !s->solver) {
     lapcam_log(m, fmi3Error, "logStatusError", "fmi3InstantiateCoSimulation: SUNDIALS setup failed");
     fmi3FreeInstance(m);
