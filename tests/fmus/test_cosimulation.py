@@ -17,6 +17,7 @@ from lapcam.fmus import export as ex
 from lapcam.models.parameters import table1
 from lapcam.models.specimen import build_creep_specimen
 from lapcam.pipeline.cosim import System, run
+from lapcam.pipeline.cosim.system_file import TimeFunction
 
 ROOT = Path(__file__).resolve().parents[2]
 INPUTS = ROOT / "experiments" / "fmu_inputs"
@@ -63,6 +64,59 @@ def test_plant_cs_under_fmpy_matches_the_master_on_model_exchange(pipeline_fmus)
     # the gap step moves the force by far more than the tolerance: the comparison can fail
     assert np.ptp(force) > 0.1
     assert np.max(np.abs(result["plant.F_c"] - force)) < 1e-4
+
+
+def _held(times_s: np.ndarray, values: np.ndarray, step_s: float) -> TimeFunction:
+    """The input an importer without input derivatives feeds: the signal's value at each
+    communication point, held over the step (what FMPy CS sets), as a staircase for the master."""
+    def fn(t):
+        return float(np.interp(step_s * np.floor(t / step_s + 1e-9), times_s, values))
+    points = tuple(np.arange(step_s, times_s[-1] + step_s / 2, step_s))
+    return TimeFunction(fn, points, "held", piecewise_constant=True)
+
+
+@pytest.mark.parametrize("case", ["gap step", "ramp"])
+def test_plant_cs_follows_a_moving_input_as_model_exchange_does(pipeline_fmus, case):
+    """FMPy CS at 1 ms communication steps (CVODE inside the FMU, restarted at every input
+    change) against the master on the same FMU's model-exchange interface, fed the same held
+    inputs: the gap D steps 10 -> 12 mm at 20 ms, or ramps 10 -> 11 mm over 20-70 ms (a new
+    value at every communication point). Within 1e-6 N of each other: the CS run asks rtol
+    1e-8 (CVODE runs at 1e-9), the master runs at 1e-10; BDF controls the local error, and
+    across the stiff contact's transient the global error in F_c (2 N) grows to about 80 x
+    CVODE's tolerance (measured 2026-12-25: 1.6e-7 N after the gap step, 3.5e-8 N on the ramp;
+    the dense-solver FMU without restarts: 8.3e-8 and 1.0e-7 N). An input taken up one
+    communication step late moves F_c by 0.36 N (step) and 3.9e-3 N (ramp): checked below
+    to be far above the tolerance."""
+    fmu = cs_fmu(pipeline_fmus, "Plant")
+    step_s, stop_s = 1e-3, 0.12
+    if case == "gap step":
+        times = np.array([0.0, 0.02 - 1e-12, 0.02, stop_s])
+        gap = np.array([0.01, 0.01, 0.012, 0.012])
+    else:
+        times = np.linspace(0.0, stop_s, 121)
+        gap = 0.01 + 0.001 * np.clip((times - 0.02) / 0.05, 0.0, 1.0)
+    signal = np.zeros(len(times), dtype=[("time", float), ("plant.D", float),
+                                         ("plant.x_s", float), ("plant.psi_s", float),
+                                         ("plant.H", float)])
+    signal["time"], signal["plant.D"], signal["plant.H"] = times, gap, 0.026
+    result = fmpy.simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=stop_s,
+                               output_interval=step_s, relative_tolerance=1e-8, input=signal,
+                               output=["plant.F_c"])
+    held = _held(times, gap, step_s)
+    constant = {"plant.x_s": 0.0, "plant.psi_s": 0.0, "plant.H": 0.026}
+    system = System(fmus={"plant": str(fmu)},
+                    inputs={"plant.D": held, **{name: TimeFunction(lambda t, v=v: v, (), str(v),
+                                                                   True)
+                                                for name, v in constant.items()}})
+    reference = run(system, stop_s, output_interval_s=step_s / 2, rtol=1e-10,
+                    record=["plant.F_c"], progress=False)
+    t = result["time"]
+    force = np.interp(t, reference.time_s, reference["plant.F_c"])
+    assert t[-1] == pytest.approx(stop_s)
+    assert np.max(np.abs(result["plant.F_c"] - force)) < 1e-6
+    # the input's effect within one communication step is far above the tolerance: an input
+    # taken up a step late, or a restart from the wrong states, fails the comparison
+    assert np.max(np.abs(np.diff(force))) > 1000 * 1e-6
 
 
 @pytest.mark.parametrize("step_s", [0.5, 0.05])
