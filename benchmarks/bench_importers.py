@@ -1,8 +1,10 @@
 """Plant.fmu in the importers users pick: FMPy's model exchange, FMPy's co-simulation at a fixed
 communication step (CVODE inside the FMU), and lapcam's master (`lapcam cosim`, Radau on model
-exchange), on the same inputs in one run: wall time and the largest difference of the contact
-force F_c from a tight reference (the master at --reference-rtol). With --phases, FMPy CS's wall
-time per communication step at rest, across the gap step and during the ramp (docs/fmi_tools.md).
+exchange), on the same inputs in one run: wall and CPU time and the largest difference of the
+contact force F_c from a tight reference (the master at --reference-rtol). With --phases, FMPy
+CS's CPU time per communication step at rest, across the gap step and during the ramp
+(docs/fmi_tools.md). CPU time is this process's (every engine runs in it, single-threaded):
+on a shared machine it is the figure that does not depend on the other jobs.
 
 The inputs (2 s): the stator gap D at 10 mm (rest), stepping to 12 mm at 0.5 s (the gap step),
 back to 10 mm on a smooth ramp (smoothstep, C1) from 1.0 s to 1.5 s, held to 2 s; x_s = psi_s
@@ -72,10 +74,11 @@ def master_system(fmu: Path) -> System:
 
 
 def run_master(fmu: Path, stop_s: float, step_s: float, rtol: float):
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     result = run(master_system(fmu), stop_s, output_interval_s=step_s, rtol=rtol,
                  record=["plant.F_c"], progress=False)
-    return time.perf_counter() - started, result.time_s, result["plant.F_c"], None
+    return (time.perf_counter() - started, time.process_time() - cpu, result.time_s,
+            result["plant.F_c"], None)
 
 
 def run_fmpy(fmu: Path, stop_s: float, step_s: float, rtol: float, interface: str):
@@ -83,20 +86,20 @@ def run_fmpy(fmu: Path, stop_s: float, step_s: float, rtol: float, interface: st
     finished = []
 
     def step_finished(t, _recorder):
-        finished.append((t, time.perf_counter()))
+        finished.append((t, time.process_time()))
         return True
 
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     result = fmpy.simulate_fmu(str(fmu), fmi_type=interface, stop_time=stop_s,
                                output_interval=step_s, relative_tolerance=rtol,
                                input=fmpy_input(stop_s), output=["plant.F_c"],
                                step_finished=step_finished)
-    wall = time.perf_counter() - started
-    return wall, result["time"], result["plant.F_c"], np.array(finished)
+    return (time.perf_counter() - started, time.process_time() - cpu, result["time"],
+            result["plant.F_c"], np.array(finished))
 
 
 def phase_costs(finished: np.ndarray) -> dict[str, float]:
-    """Mean wall time [ms] of a communication step ending in each phase of PHASES."""
+    """Mean CPU time [ms] of a communication step ending in each phase of PHASES."""
     t, clock = finished[1:, 0], np.diff(finished[:, 1])
     return {name: 1e3 * float(np.mean(clock[(t > a + 1e-12) & (t <= b + 1e-12)]))
             for name, (a, b) in PHASES.items()}
@@ -125,27 +128,28 @@ def main(argv=None) -> int:
                                                                 args.rtol))}
     rows = []
     for fmu in args.fmu:
-        ref_wall, ref_t, ref_f, _ = run_master(fmu, args.stop_time, args.step / 2,
+        ref_wall, _, ref_t, ref_f, _ = run_master(fmu, args.stop_time, args.step / 2,
                                                args.reference_rtol)
         print(f"{fmu}: reference (master, rtol {args.reference_rtol:g}) {ref_wall:.1f} s, "
               f"F_c {ref_f.min():.4f} to {ref_f.max():.4f} N", flush=True)
         for key in args.engines:
             label, runner = engines[key]
-            wall, t, force, finished = runner(fmu)
+            wall, cpu, t, force, finished = runner(fmu)
             if abs(t[-1] - args.stop_time) > 1e-9:
                 raise SystemExit(f"{fmu}: {label} stopped at t = {t[-1]} s")
             error = float(np.max(np.abs(force - np.interp(t, ref_t, ref_f))))
-            rows.append((str(fmu), label, wall, error))
-            print(f"  {label}: {wall:.2f} s, max |dF_c| {error:.3g} N", flush=True)
+            rows.append((str(fmu), label, wall, cpu, error))
+            print(f"  {label}: wall {wall:.2f} s, CPU {cpu:.2f} s, max |dF_c| {error:.3g} N",
+                  flush=True)
             if args.phases and key == "fmpy-cs":
                 costs = phase_costs(finished)
-                print("    wall per communication step [ms]: " +
+                print("    CPU per communication step [ms]: " +
                       ", ".join(f"{name} {ms:.2f}" for name, ms in costs.items()), flush=True)
-    print(f"\n| FMU | engine (rtol {args.rtol:g}) | wall [s] for {args.stop_time:g} s | "
+    print(f"\n| FMU | engine (rtol {args.rtol:g}) | wall [s] for {args.stop_time:g} s | CPU [s] | "
           f"max abs(dF_c) [N] vs master at rtol {args.reference_rtol:g} |")
-    print("|---|---|---|---|")
-    for fmu, label, wall, error in rows:
-        print(f"| {fmu} | {label} | {wall:.2f} | {error:.2g} |")
+    print("|---|---|---|---|---|")
+    for fmu, label, wall, cpu, error in rows:
+        print(f"| {fmu} | {label} | {wall:.2f} | {cpu:.2f} | {error:.2g} |")
     return 0
 
 
