@@ -137,19 +137,23 @@ def main(argv=None) -> int:
             wall, cpu, t, force, finished = runner(fmu)
             if abs(t[-1] - args.stop_time) > 1e-9:
                 raise SystemExit(f"{fmu}: {label} stopped at t = {t[-1]} s")
-            error = float(np.max(np.abs(force - np.interp(t, ref_t, ref_f))))
-            rows.append((str(fmu), label, wall, cpu, error))
-            print(f"  {label}: wall {wall:.2f} s, CPU {cpu:.2f} s, max |dF_c| {error:.3g} N",
-                  flush=True)
+            difference = np.abs(force - np.interp(t, ref_t, ref_f))
+            # before the ramp the input is constant between its jumps, the same for an
+            # importer that holds it over a step: the difference there is the solvers'
+            error = float(np.max(difference))
+            before_ramp = float(np.max(difference[t < RAMP_S[0]]))
+            rows.append((str(fmu), label, wall, cpu, error, before_ramp))
+            print(f"  {label}: wall {wall:.2f} s, CPU {cpu:.2f} s, max |dF_c| {error:.3g} N "
+                  f"({before_ramp:.3g} N before the ramp)", flush=True)
             if args.phases and key == "fmpy-cs":
                 costs = phase_costs(finished)
                 print("    CPU per communication step [ms]: " +
                       ", ".join(f"{name} {ms:.2f}" for name, ms in costs.items()), flush=True)
     print(f"\n| FMU | engine (rtol {args.rtol:g}) | wall [s] for {args.stop_time:g} s | CPU [s] | "
-          f"max abs(dF_c) [N] vs master at rtol {args.reference_rtol:g} |")
-    print("|---|---|---|---|---|")
-    for fmu, label, wall, cpu, error in rows:
-        print(f"| {fmu} | {label} | {wall:.2f} | {cpu:.2f} | {error:.2g} |")
+          f"max abs(dF_c) [N] vs master at rtol {args.reference_rtol:g} | before the ramp |")
+    print("|---|---|---|---|---|---|")
+    for fmu, label, wall, cpu, error, before_ramp in rows:
+        print(f"| {fmu} | {label} | {wall:.2f} | {cpu:.2f} | {error:.2g} | {before_ramp:.2g} |")
     return 0
 
 
