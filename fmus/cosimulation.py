@@ -16,9 +16,10 @@ The FMU then holds both interfaces:
 SUNDIALS comes from Debian's ``libsundials-dev`` (6.x), KLU from SuiteSparse (Debian's
 ``libsuitesparse-dev``): linked statically, their symbols hidden (``--exclude-libs``), so the
 FMU needs nothing on the importing machine and cannot clash with another SUNDIALS or KLU in the
-same process. :func:`cosimulation_unavailable` says why the interface cannot be built here (no headers or archives: ``make sundials`` installs them where it can),
-and the FMUs are then model exchange only. ``LAPCAM_FMU_COSIMULATION=0`` builds model exchange
-only on purpose (to measure what the co-simulation interface costs).
+same process. :func:`cosimulation_unavailable` says why the interface cannot be built here
+(no headers or archives: ``make sundials`` installs them where it can), and the FMUs are then
+model exchange only. ``LAPCAM_FMU_COSIMULATION=0`` builds model exchange only on purpose (to
+measure what the co-simulation interface costs).
 """
 
 from __future__ import annotations
@@ -60,20 +61,22 @@ def template() -> str:
 @functools.lru_cache(maxsize=None)
 def _probe(compiler: str) -> str | None:
     """Why ``compiler`` cannot build the interface (None: it can): headers and static archives
-    of SUNDIALS 6 are looked for with a one-line compile and link."""
+    of SUNDIALS 6 and KLU are looked for with a small compile and link."""
     if shutil.which(compiler) is None:
         return f"C compiler {compiler!r} not found"
     source = "".join(f"#include <{h}>\n" for h in _HEADERS) + (
         "#if SUNDIALS_VERSION_MAJOR != 6\n#error SUNDIALS 6 needed\n#endif\n"
-        "int lapcam_probe(void) { SUNContext c; return SUNContext_Create(NULL, &c); }\n")
+        "int lapcam_probe(void) { SUNContext c; return SUNContext_Create(NULL, &c) ||\n"
+        "  SUNLinSol_KLU(NULL, NULL, c) != NULL; }\n")   # links KLU's archives too
     with tempfile.TemporaryDirectory(prefix="lapcam-sundials-") as tmp:
         (Path(tmp) / "probe.c").write_text(source)
         result = subprocess.run([compiler, "-shared", "-fPIC", "probe.c", "-o", "probe.so",
                                  *link_flags()], cwd=tmp, capture_output=True, text=True)
     if result.returncode != 0:
         last = (result.stderr.strip().splitlines() or ["(no message)"])[-1]
-        return (f"SUNDIALS 6 headers or static libraries not usable by {compiler} ({last}); "
-                f"install Debian's libsundials-dev (make sundials)")
+        return (f"SUNDIALS 6 or KLU headers or static libraries not usable by {compiler} "
+                f"({last}); install Debian's libsundials-dev and libsuitesparse-dev "
+                f"(make sundials)")
     return None
 
 
