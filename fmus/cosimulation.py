@@ -234,15 +234,19 @@ def add_cosimulation_element(root: ET.Element) -> None:
 
 
 def add_libraries(build_description: str) -> str:
-    """buildDescription.xml naming the SUNDIALS libraries the sources link against."""
+    """buildDescription.xml naming the SUNDIALS and SuiteSparse libraries the sources link
+    against."""
     root = ET.fromstring(build_description)
     configuration = root.find("BuildConfiguration")
     if configuration is None:
         raise FmuExportError("buildDescription.xml has no BuildConfiguration")
     for library in LIBRARIES:
         # external: not in the FMU's sources (a system library, linked into the binary)
+        sundials = library.startswith("sundials_")
         ET.SubElement(configuration, "Library",
-                      {"name": library, "version": "6", "external": "true",
-                       "description": "SUNDIALS (Debian libsundials-dev), linked statically"})
+                      {"name": library, "version": "6" if sundials else "5", "external": "true",
+                       "description": "SUNDIALS (Debian libsundials-dev), linked statically"
+                       if sundials else "SuiteSparse (Debian libsuitesparse-dev; KLU and BTF "
+                       "LGPL-2.1+, AMD and COLAMD BSD-3), linked statically"})
     ET.indent(root, space="    ")
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
