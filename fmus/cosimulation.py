@@ -242,11 +242,13 @@ def add_libraries(build_description: str) -> str:
         raise FmuExportError("buildDescription.xml has no BuildConfiguration")
     for library in LIBRARIES:
         # external: not in the FMU's sources (a system library, linked into the binary)
-        sundials = library.startswith("sundials_")
+        if library.startswith("sundials_"):
+            attributes = {"version": "6",
+                          "description": "SUNDIALS (Debian libsundials-dev), linked statically"}
+        else:   # each SuiteSparse library has its own version: the package's is named
+            attributes = {"description": "SuiteSparse 5 (Debian libsuitesparse-dev; KLU and BTF "
+                                         "LGPL-2.1+, AMD and COLAMD BSD-3), linked statically"}
         ET.SubElement(configuration, "Library",
-                      {"name": library, "version": "6" if sundials else "5", "external": "true",
-                       "description": "SUNDIALS (Debian libsundials-dev), linked statically"
-                       if sundials else "SuiteSparse (Debian libsuitesparse-dev; KLU and BTF "
-                       "LGPL-2.1+, AMD and COLAMD BSD-3), linked statically"})
+                      {"name": library, "external": "true", **attributes})
     ET.indent(root, space="    ")
     return '<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
