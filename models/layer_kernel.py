@@ -36,6 +36,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+from scipy import sparse
 from lapcam.models.errors import ParameterError
 
 #: FE strip element size [m] of the kernels (9-node quads: nodes every h/2), the FE study's.
@@ -163,8 +164,16 @@ def _compute_influence(faces: tuple, thickness_m: float, nu: float, h_m: float) 
                            KERNEL_MESH_RATIO)
     G = kernel.matrix(nodes, nodes)
     b = np.diff(f)[:, None]
+    # B^T G B through scipy's sparse products (B has 3 entries per column): their sums run in
+    # one fixed order, where a dense BLAS product's order, and so its last bits, depends on the
+    # number of BLAS threads (the exported FMUs' constants would then depend on it)
+    Bs = sparse.csr_matrix(B)
+
+    def project(g):
+        return Bs.T @ (Bs.T @ g.T).T
+
     # vertical response to vertical loads (yy) and to horizontal loads (yx)
-    return (B.T @ G[1::2, 1::2] @ B) / b, (B.T @ G[1::2, 0::2] @ B) / b
+    return project(G[1::2, 1::2]) / b, project(G[1::2, 0::2]) / b
 
 
 def influence_matrix(faces_m, thickness_m: float, nu: float,
