@@ -53,9 +53,10 @@ def pipeline_chain():
 
 @pytest.fixture(scope="session")
 def pipeline_tissue_model() -> str:
-    """params.yaml's ``tissue.model``: the tissue of the pipeline's Plant and PlantTissue FMUs."""
-    from lapcam.pipeline.config import TissueConfig, load_section
-    return load_section(ROOT / "params.yaml", "tissue", TissueConfig).model
+    """The tissue model the pipeline's Plant.fmu carries (its annotation: what `make
+    test-inputs` built from params.yaml's ``tissue.model``)."""
+    from lapcam.fmus.model_description import fmu_tissue_model
+    return fmu_tissue_model(_built(ROOT / "fmus" / "Plant.fmu"))
 
 
 @pytest.fixture(scope="session")

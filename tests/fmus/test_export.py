@@ -49,8 +49,8 @@ EXCITATION = {
     "Plant": ({"plant.x_s": 0.005, "plant.D": 0.012, "plant.psi_s": 0.05}, 0.1, 201),
 }
 # The layer PlantTissue (an input tissue.H): 0.1 mm pressed at once into the unloaded layer
-# (1 mm would be 10 times the layer's 2 N depth), FMPy's CVODE at rtol 1e-8: at 1e-10 it
-# stops on mxstep within the first millisecond (FMPy's ME on the layer, docs/fmi_tools.md).
+# (1 mm is 2.7 times the layer's 0.37 mm depth at 2 N), FMPy's CVODE at rtol 1e-8: at 1e-10 it
+# stops on mxstep within the first millisecond (measured: 0.1 and 0.3 mm alike).
 LAYER_EXCITATION = ({"tissue.delta": 1.0e-4, "tissue.v": 0.02, "tissue.omega": 0.5,
                      "tissue.H": 0.026}, 0.3, 31)
 
@@ -151,10 +151,11 @@ def test_fmpy_simulate_defaults_reproduce_eq1(pipeline_fmus, tmp_path, load_N):
 # ---- every FMU == the native CasADi integration of the same builder ----------------------
 
 @pytest.mark.parametrize("name", FMU_NAMES)
-def test_fmu_matches_native_integration(pipeline_fmus, pipeline_models, name):
+def test_fmu_matches_native_integration(pipeline_fmus, pipeline_models, pipeline_tissue_model,
+                                       name):
     fmu = fmu_for(pipeline_fmus, name)
     model = pipeline_models[name]
-    layer = name == "PlantTissue" and "tissue.H" in [v.name for v in model.inputs]
+    layer = name == "PlantTissue" and pipeline_tissue_model == "layer"
     values, stop, n_points = LAYER_EXCITATION if layer else EXCITATION[name]
     u = np.array([values.get(v.name, md.input_start(v)) for v in model.inputs])
     output_interval = stop / (n_points - 1)

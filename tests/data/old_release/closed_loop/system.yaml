@@ -1,4 +1,4 @@
-# Closed-loop system of issue 5: Plant.fmu, the FlexiForce sensor block, and one block
+# Closed-loop system: Plant.fmu, the FlexiForce sensor block, and one block
 # (lapcam.pipeline.controller:ForceControlLoop) holding the Hall sensor, the force controller
 # with its safety layer (gains from `lapcam design`), the robot arm on D and the motion plan.
 # Scenario files name this file (system: system.yaml) and add the force sensor and the loop
